@@ -1,0 +1,171 @@
+//! Camera geometry, as Monodepth2's `layers.py`: disparity to depth, poses from axis-angle and
+//! translation, back-projection, projection and warping.
+
+use burn::tensor::Tensor;
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+
+use crate::nets::layers::tensor_from;
+
+pub const MIN_DEPTH: f64 = 0.1;
+pub const MAX_DEPTH: f64 = 100.0;
+
+/// Sigmoid disparity to (scaled disparity, depth) with depth in [min_depth, max_depth].
+pub fn disp_to_depth<B: Backend, const D: usize>(
+    disp: Tensor<B, D>,
+    min_depth: f64,
+    max_depth: f64,
+) -> (Tensor<B, D>, Tensor<B, D>) {
+    let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
+    let scaled = disp * (max_disp - min_disp) + min_disp;
+    (scaled.clone(), scaled.recip())
+}
+
+/// Rotation matrices `[B, 4, 4]` from axis-angle vectors `[B, 1, 3]` (Rodrigues' formula).
+pub fn rot_from_axisangle<B: Backend>(vec: Tensor<B, 3>) -> Tensor<B, 3> {
+    let [b, _, _] = vec.dims();
+    let angle = vec.clone().square().sum_dim(2).sqrt(); // [B, 1, 1]
+    let axis = vec / (angle.clone() + 1e-7);
+    let (ca, sa) = (angle.clone().cos(), angle.sin());
+    let c = ca.clone().neg() + 1.0;
+    let comp = |i| axis.clone().narrow(2, i, 1);
+    let (x, y, z) = (comp(0), comp(1), comp(2));
+    let (xs, ys, zs) = (
+        x.clone() * sa.clone(),
+        y.clone() * sa.clone(),
+        z.clone() * sa,
+    );
+    let (xc, yc, zc) = (x.clone() * c.clone(), y.clone() * c.clone(), z.clone() * c);
+    let (xyc, yzc, zxc) = (
+        x.clone() * yc.clone(),
+        y.clone() * zc.clone(),
+        z.clone() * xc.clone(),
+    );
+    let zero = ca.zeros_like();
+    let one = zero.clone() + 1.0;
+    let entries = vec![
+        x * xc + ca.clone(),
+        xyc.clone() - zs.clone(),
+        zxc.clone() + ys.clone(),
+        zero.clone(),
+        xyc + zs,
+        y * yc + ca.clone(),
+        yzc.clone() - xs.clone(),
+        zero.clone(),
+        zxc - ys,
+        yzc + xs,
+        z * zc + ca,
+        zero.clone(),
+        zero.clone(),
+        zero.clone(),
+        zero,
+        one,
+    ];
+    Tensor::cat(entries, 2).reshape([b, 4, 4])
+}
+
+/// Translation matrices `[B, 4, 4]` from translations `[B, 1, 3]`.
+pub fn translation_matrix<B: Backend>(translation: Tensor<B, 3>) -> Tensor<B, 3> {
+    let [b, _, _] = translation.dims();
+    let device = translation.device();
+    let t = translation.reshape([b, 3, 1]);
+    let top = Tensor::cat(
+        vec![
+            Tensor::<B, 2>::eye(3, &device)
+                .unsqueeze::<3>()
+                .repeat_dim(0, b),
+            t,
+        ],
+        2,
+    );
+    let bottom = tensor_from::<B, 3>(vec![0.0, 0.0, 0.0, 1.0], [1, 1, 4], &device).repeat_dim(0, b);
+    Tensor::cat(vec![top, bottom], 1)
+}
+
+/// The 4x4 transform from the pose network's outputs `[B, 1, 3]`; `invert` gives the inverse
+/// motion (used for the previous frame, whose pair is stacked in temporal order).
+pub fn transformation_from_parameters<B: Backend>(
+    axisangle: Tensor<B, 3>,
+    translation: Tensor<B, 3>,
+    invert: bool,
+) -> Tensor<B, 3> {
+    let r = rot_from_axisangle(axisangle);
+    if invert {
+        let r = r.swap_dims(1, 2);
+        r.matmul(translation_matrix(translation.neg()))
+    } else {
+        translation_matrix(translation).matmul(r)
+    }
+}
+
+/// Homogeneous camera points `[B, 4, H*W]` from depth `[B, 1, H, W]` and `K^-1` `[B, 4, 4]`.
+pub fn backproject<B: Backend>(depth: Tensor<B, 4>, inv_k: Tensor<B, 3>) -> Tensor<B, 3> {
+    let [b, _, h, w] = depth.dims();
+    let device = depth.device();
+    let pixels = pixel_grid::<B>(h, w, &device).repeat_dim(0, b);
+    let rays = inv_k.narrow(1, 0, 3).narrow(2, 0, 3).matmul(pixels);
+    let points = rays * depth.reshape([b, 1, h * w]);
+    Tensor::cat(vec![points, Tensor::ones([b, 1, h * w], &device)], 1)
+}
+
+/// Homogeneous pixel coordinates `[1, 3, H*W]`: x along the width, pixel centres at integers.
+pub fn pixel_grid<B: Backend>(h: usize, w: usize, device: &B::Device) -> Tensor<B, 3> {
+    let xs = (0..h).flat_map(|_| (0..w).map(|x| x as f32));
+    let ys = (0..h).flat_map(|y| (0..w).map(move |_| y as f32));
+    let values = xs
+        .chain(ys)
+        .chain(std::iter::repeat_n(1.0, h * w))
+        .collect();
+    tensor_from(values, [1, 3, h * w], device)
+}
+
+/// Sampling grid `[B, H, W, 2]` in [-1, 1] where points `[B, 4, H*W]` land under `T` and `K`.
+pub fn project<B: Backend>(
+    points: Tensor<B, 3>,
+    k: Tensor<B, 3>,
+    t: Tensor<B, 3>,
+    [h, w]: [usize; 2],
+) -> Tensor<B, 4> {
+    let [b, _, _] = points.dims();
+    let p = k.matmul(t).narrow(1, 0, 3);
+    let cam = p.matmul(points);
+    let pix = cam.clone().narrow(1, 0, 2) / (cam.narrow(1, 2, 1) + 1e-7);
+    let device = pix.device();
+    let norm = tensor_from::<B, 3>(
+        vec![1.0 / (w - 1) as f32, 1.0 / (h - 1) as f32],
+        [1, 2, 1],
+        &device,
+    );
+    ((pix * norm - 0.5) * 2.0)
+        .reshape([b, 2, h, w])
+        .permute([0, 2, 3, 1])
+}
+
+/// Sample `image` at `grid` (bilinear, border padding, align_corners=false), as the loss does.
+pub fn warp<B: Backend>(image: Tensor<B, 4>, grid: Tensor<B, 4>) -> Tensor<B, 4> {
+    let options = GridSampleOptions::new(InterpolateMode::Bilinear)
+        .with_padding_mode(GridSamplePaddingMode::Border)
+        .with_align_corners(false);
+    image.grid_sample_2d(grid, options)
+}
+
+/// The inverse of a 4x4 pinhole intrinsics matrix `[[fx, s, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0],
+/// [0, 0, 0, 1]]` (row-major), in closed form.
+pub fn inverse_intrinsics(k: &[f32; 16]) -> [f32; 16] {
+    let (fx, s, cx, fy, cy) = (
+        k[0] as f64,
+        k[1] as f64,
+        k[2] as f64,
+        k[5] as f64,
+        k[6] as f64,
+    );
+    let mut inv = [0f32; 16];
+    inv[0] = (1.0 / fx) as f32;
+    inv[1] = (-s / (fx * fy)) as f32;
+    inv[2] = ((s * cy - cx * fy) / (fx * fy)) as f32;
+    inv[5] = (1.0 / fy) as f32;
+    inv[6] = (-cy / fy) as f32;
+    inv[10] = 1.0;
+    inv[15] = 1.0;
+    inv
+}

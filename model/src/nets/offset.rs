@@ -1,0 +1,84 @@
+//! Disparity offset refinement (the paper's DA): a per-pixel offset field tells where to read
+//! the coarser disparity when upsampling it, so that depth edges stay sharp.
+
+use burn::module::Module;
+use burn::nn::conv::Conv2d;
+use burn::tensor::Tensor;
+use burn::tensor::activation::elu;
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+
+use super::layers::{BatchNorm2d, Conv3x3, conv2d, tensor_from};
+use crate::resize::resize_bilinear;
+
+/// `OC_s`: 1x1 conv -> BatchNorm -> ELU -> reflection-padded 3x3 conv to (dx, dy).
+#[derive(Module, Debug)]
+pub struct OffsetHead<B: Backend> {
+    pub squeeze: Conv2d<B>,
+    pub bn: BatchNorm2d<B>,
+    pub offset: Conv3x3<B>,
+}
+
+impl<B: Backend> OffsetHead<B> {
+    /// `channels` is the fine feature's, `coarse_channels` the next coarser scale's.
+    pub fn new(channels: usize, coarse_channels: usize, device: &B::Device) -> Self {
+        let inputs = channels + coarse_channels;
+        Self {
+            squeeze: conv2d([inputs, inputs / 2], 1, 1, 0, false, device),
+            bn: BatchNorm2d::new(inputs / 2, device),
+            // Zero-initialised: training starts from plain upsampling.
+            offset: Conv3x3::new([inputs / 2, 2], false, device).zeroed(),
+        }
+    }
+
+    /// Offsets `[B, 2, H_s, W_s]` in pixels of the fine scale, from the fine features and the
+    /// coarser ones.
+    pub fn forward(&self, fine: Tensor<B, 4>, coarse: Tensor<B, 4>) -> Tensor<B, 4> {
+        let [_, _, h, w] = fine.dims();
+        let up = resize_bilinear(coarse, [h, w], true);
+        let x = Tensor::cat(vec![up, fine], 1);
+        self.offset
+            .forward(elu(self.bn.forward(self.squeeze.forward(x)), 1.0))
+    }
+}
+
+/// `Warp(O_s, d_{s+1})`: sample the coarser disparity at the identity grid of the fine scale
+/// moved by the offsets (bilinear, align_corners=true, zeros outside).
+pub fn warp_by_offset<B: Backend>(coarse_disp: Tensor<B, 4>, offset: Tensor<B, 4>) -> Tensor<B, 4> {
+    let [_, _, h, w] = offset.dims();
+    let device = offset.device();
+    let identity = identity_grid::<B>(h, w, &device);
+    // Pixels of the fine scale to normalised units of align_corners=true.
+    let scale = tensor_from::<B, 4>(
+        vec![2.0 / (w.max(2) - 1) as f32, 2.0 / (h.max(2) - 1) as f32],
+        [1, 1, 1, 2],
+        &device,
+    );
+    let grid = identity + offset.permute([0, 2, 3, 1]) * scale;
+    let options = GridSampleOptions::new(InterpolateMode::Bilinear)
+        .with_padding_mode(GridSamplePaddingMode::Zeros)
+        .with_align_corners(true);
+    coarse_disp.grid_sample_2d(grid, options)
+}
+
+/// `[1, H, W, 2]` of (x, y), each `linspace(-1, 1)`.
+fn identity_grid<B: Backend>(h: usize, w: usize, device: &B::Device) -> Tensor<B, 4> {
+    let lin = |n: usize, i: usize| {
+        if n > 1 {
+            -1.0 + 2.0 * i as f32 / (n - 1) as f32
+        } else {
+            0.0
+        }
+    };
+    let values = (0..h)
+        .flat_map(|y| (0..w).flat_map(move |x| [lin(w, x), lin(h, y)]))
+        .collect();
+    tensor_from(values, [1, h, w, 2], device)
+}
+
+/// Build the offset heads and the fusion convolutions' input width for the three finest scales.
+pub fn offset_heads<B: Backend>(num_ch_dec: [usize; 5], device: &B::Device) -> Vec<OffsetHead<B>> {
+    (0..3)
+        .map(|s| OffsetHead::new(num_ch_dec[s], num_ch_dec[s + 1], device))
+        .collect()
+}

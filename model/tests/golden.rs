@@ -1,0 +1,233 @@
+//! Parity with tensors computed by the reference PyTorch Monodepth2 code.
+//!
+//! The folder comes from `MONODIST_GOLDEN` (default `../shared/golden`, relative to the
+//! workspace). Every shape is read from the files, so any golden set with the same names passes.
+//! Each check runs on every backend compiled in (CPU always; CUDA/wgpu with their features).
+
+use std::path::PathBuf;
+
+use burn::tensor::backend::Backend;
+use burn::tensor::{Tensor, TensorData};
+use model::geometry::{
+    MAX_DEPTH, MIN_DEPTH, backproject, disp_to_depth, inverse_intrinsics, project,
+    transformation_from_parameters, warp,
+};
+use model::loss::{LossInputs, mean_normalised, photometric_loss, reprojection_loss, smooth_loss};
+use model::nets::MonodepthConfig;
+use model::ssim::ssim_loss;
+use model::weights::{NamedTensors, load_monodepth2, read_safetensors};
+
+/// Layer functions: relative L2 error.
+const LAYER_TOLERANCE: f64 = 1e-4;
+/// Whole networks through ~20 layers.
+const NETWORK_TOLERANCE: f64 = 1e-3;
+
+fn golden_dir() -> PathBuf {
+    std::env::var_os("MONODIST_GOLDEN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/golden"))
+        })
+}
+
+fn golden(file: &str) -> NamedTensors {
+    let path = golden_dir().join(file);
+    read_safetensors(&path).unwrap_or_else(|e| panic!("{e} (set MONODIST_GOLDEN)"))
+}
+
+/// All shards `md2_resnet18_weights.*.safetensors`, merged.
+fn golden_weights() -> NamedTensors {
+    let mut shards: Vec<_> = std::fs::read_dir(golden_dir())
+        .expect("golden folder")
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy();
+            name.starts_with("md2_resnet18_weights.") && name.ends_with(".safetensors")
+        })
+        .collect();
+    shards.sort();
+    assert!(
+        !shards.is_empty(),
+        "no md2_resnet18_weights.*.safetensors in {:?}",
+        golden_dir()
+    );
+    shards
+        .iter()
+        .flat_map(|p| read_safetensors(p).unwrap())
+        .collect()
+}
+
+struct Golden<'a, B: Backend> {
+    tensors: &'a NamedTensors,
+    device: B::Device,
+    backend: String,
+}
+
+impl<B: Backend> Golden<'_, B> {
+    fn get<const D: usize>(&self, name: &str) -> Tensor<B, D> {
+        let data = self
+            .tensors
+            .get(name)
+            .unwrap_or_else(|| panic!("golden tensor `{name}` missing"));
+        Tensor::from_data(data.clone(), &self.device)
+    }
+
+    /// Relative L2 error of `actual` against the golden tensor `name`, asserted below `tol`.
+    fn check<const D: usize>(&self, name: &str, actual: Tensor<B, D>, tol: f64) {
+        let expected = self.tensors.get(name).unwrap();
+        let err = relative_l2(&actual.into_data(), expected);
+        println!("[{}] {name}: relative L2 error {err:.3e}", self.backend);
+        assert!(
+            err < tol,
+            "[{}] {name}: relative L2 error {err:.3e} >= {tol:e}",
+            self.backend
+        );
+    }
+}
+
+fn relative_l2(actual: &TensorData, expected: &TensorData) -> f64 {
+    assert_eq!(actual.shape, expected.shape, "shape");
+    let a = actual.to_vec::<f32>().unwrap();
+    let e = expected.to_vec::<f32>().unwrap();
+    let diff: f64 = a
+        .iter()
+        .zip(&e)
+        .map(|(a, e)| (*a as f64 - *e as f64).powi(2))
+        .sum();
+    let norm: f64 = e.iter().map(|e| (*e as f64).powi(2)).sum();
+    (diff / norm.max(1e-30)).sqrt()
+}
+
+/// Run `check(&golden, args...)` on every compiled backend.
+macro_rules! for_each_backend {
+    ($tensors:expr, $check:ident $(, $arg:expr)*) => {{
+        #[cfg(feature = "cpu")]
+        $check(&Golden::<model::backend::Cpu> { tensors: $tensors, device: Default::default(), backend: "cpu".into() } $(, $arg)*);
+        #[cfg(feature = "cuda")]
+        $check(&Golden::<model::backend::Cuda> { tensors: $tensors, device: Default::default(), backend: "cuda".into() } $(, $arg)*);
+        #[cfg(feature = "wgpu")]
+        $check(&Golden::<model::backend::Wgpu> { tensors: $tensors, device: Default::default(), backend: "wgpu".into() } $(, $arg)*);
+    }};
+}
+
+fn inv_k<B: Backend>(g: &Golden<B>, name: &str) -> Tensor<B, 3> {
+    let k = &g.tensors[name];
+    let [b, _, _] = [k.shape[0], k.shape[1], k.shape[2]];
+    let values = k.to_vec::<f32>().unwrap();
+    let inv: Vec<f32> = values
+        .chunks_exact(16)
+        .flat_map(|m| inverse_intrinsics(m.try_into().unwrap()))
+        .collect();
+    Tensor::from_data(TensorData::new(inv, [b, 4, 4]), &g.device)
+}
+
+fn geometry<B: Backend>(g: &Golden<B>) {
+    let (aa, t) = (g.get::<3>("pose.axisangle"), g.get::<3>("pose.translation"));
+    g.check(
+        "pose.T",
+        transformation_from_parameters(aa.clone(), t.clone(), false),
+        LAYER_TOLERANCE,
+    );
+    g.check(
+        "pose.T_inv",
+        transformation_from_parameters(aa, t, true),
+        LAYER_TOLERANCE,
+    );
+
+    let (scaled, depth) = disp_to_depth(g.get::<4>("disp"), MIN_DEPTH, MAX_DEPTH);
+    g.check("disp_to_depth.scaled", scaled, LAYER_TOLERANCE);
+    g.check("disp_to_depth.depth", depth, LAYER_TOLERANCE);
+
+    let points = backproject(g.get::<4>("disp_to_depth.depth"), inv_k(g, "K"));
+    g.check("backproject.points", points, LAYER_TOLERANCE);
+    let [_, _, h, w] = g.get::<4>("disp").dims();
+    let pix = project(
+        g.get::<3>("backproject.points"),
+        g.get::<3>("K"),
+        g.get::<3>("pose.T"),
+        [h, w],
+    );
+    g.check("project.pix", pix, LAYER_TOLERANCE);
+    g.check(
+        "warp.border",
+        warp(g.get::<4>("img.-1"), g.get::<4>("project.pix")),
+        LAYER_TOLERANCE,
+    );
+}
+
+fn losses<B: Backend>(g: &Golden<B>) {
+    let (source, target) = (g.get::<4>("img.-1"), g.get::<4>("img.0"));
+    g.check(
+        "ssim.map",
+        ssim_loss(source.clone(), target.clone()),
+        LAYER_TOLERANCE,
+    );
+    g.check(
+        "reproj.map",
+        reprojection_loss(source, target.clone()),
+        LAYER_TOLERANCE,
+    );
+    let smooth = smooth_loss(mean_normalised(g.get::<4>("disp")), target.clone());
+    g.check("smooth.loss", smooth, LAYER_TOLERANCE);
+
+    let mut target_scales = vec![target];
+    target_scales.extend((1..).map_while(|s| {
+        g.tensors
+            .contains_key(&format!("loss.color.{s}"))
+            .then(|| g.get::<4>(&format!("loss.color.{s}")))
+    }));
+    let disps: Vec<_> = (0..target_scales.len())
+        .map(|s| g.get::<4>(&format!("loss.disp.{s}")))
+        .collect();
+    let inputs = LossInputs {
+        target: target_scales,
+        sources: vec![g.get("img.-1"), g.get("img.1")],
+        poses: vec![g.get("pose.T_inv"), g.get("pose.T")],
+        k: g.get("K"),
+        inv_k: inv_k(g, "K"),
+    };
+    g.check(
+        "loss.total",
+        photometric_loss(&disps, &inputs, false).total,
+        LAYER_TOLERANCE,
+    );
+}
+
+fn networks<B: Backend>(g: &Golden<B>, weights: &NamedTensors) {
+    let mut net = MonodepthConfig::new().init::<B>(&g.device);
+    load_monodepth2(&mut net, weights.clone()).expect("golden weights load");
+
+    let features = net.depth.encoder.forward(g.get("net.input"));
+    for (i, f) in features.iter().enumerate() {
+        g.check(&format!("net.features.{i}"), f.clone(), NETWORK_TOLERANCE);
+    }
+    let out = net.depth.decoder.forward(features);
+    for (s, d) in out.disps.into_iter().enumerate() {
+        g.check(&format!("net.disp.{s}"), d, NETWORK_TOLERANCE);
+    }
+    let (axisangle, translation) = net.pose.forward(g.get("net.pose_input"));
+    g.check("net.pose.axisangle", axisangle, NETWORK_TOLERANCE);
+    g.check("net.pose.translation", translation, NETWORK_TOLERANCE);
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn geometry_matches_reference() {
+    let tensors = golden("md2_golden.safetensors");
+    for_each_backend!(&tensors, geometry);
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn losses_match_reference() {
+    let tensors = golden("md2_golden.safetensors");
+    for_each_backend!(&tensors, losses);
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn networks_match_reference() {
+    let tensors = golden("md2_golden.safetensors");
+    let weights = golden_weights();
+    for_each_backend!(&tensors, networks, &weights);
+}
