@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{ElementConversion, Tensor, TensorData};
 use model::geometry::{
     MAX_DEPTH, MIN_DEPTH, backproject, disp_to_depth, inverse_intrinsics, project,
     transformation_from_parameters, warp,
@@ -230,4 +230,83 @@ fn networks_match_reference() {
     let tensors = golden("md2_golden.safetensors");
     let weights = golden_weights();
     for_each_backend!(&tensors, networks, &weights);
+}
+
+fn multiview_check<B: Backend>(g: &Golden<B>) {
+    use model::config::MaskKind;
+    use model::mvc::{check_view, distillation_mask};
+    let views: Vec<_> = ["-1", "1"]
+        .iter()
+        .map(|s| {
+            let view = check_view(
+                g.get(&"mvc.depth.0".to_string()),
+                g.get(&format!("mvc.depth.{s}")),
+                g.get(&format!("mvc.T.{s}")),
+                g.get("mvc.K"),
+                inv_k(g, "mvc.K"),
+            );
+            // Errors are compared where both implementations call the pixel valid.
+            let valid_golden = g.get::<4>(&format!("mvc.valid.{s}"));
+            let both = view.valid.clone() * valid_golden.clone();
+            let differing = mismatch_fraction(view.valid.clone(), valid_golden);
+            println!(
+                "[{}] mvc.valid.{s}: {:.4}% of pixels differ",
+                g.backend,
+                100.0 * differing
+            );
+            assert!(
+                differing <= 1e-3,
+                "[{}] mvc.valid.{s}: {differing} of pixels differ",
+                g.backend
+            );
+            for name in ["e_reproj", "e_geo"] {
+                let ours = if name == "e_reproj" {
+                    view.e_reproj.clone()
+                } else {
+                    view.e_geo.clone()
+                };
+                let key = format!("mvc.{name}.{s}");
+                let expected = g.get::<4>(&key) * both.clone();
+                let err = relative_l2(&(ours * both.clone()).into_data(), &expected.into_data());
+                println!(
+                    "[{}] {key}: relative L2 error {err:.3e} on valid pixels",
+                    g.backend
+                );
+                assert!(err < LAYER_TOLERANCE, "[{}] {key}: {err:.3e}", g.backend);
+            }
+            view
+        })
+        .collect();
+    let mask = distillation_mask(&views, MaskKind::Hard, 4.0, 4.0);
+    let differing = mismatch_fraction(mask, g.get("mvc.mask"));
+    println!(
+        "[{}] mvc.mask: {:.4}% of pixels differ",
+        g.backend,
+        100.0 * differing
+    );
+    assert!(
+        differing <= 1e-3,
+        "[{}] mvc.mask: {differing} of pixels differ",
+        g.backend
+    );
+}
+
+/// Fraction of pixels where two 0/1 maps disagree.
+fn mismatch_fraction<B: Backend>(a: Tensor<B, 4>, b: Tensor<B, 4>) -> f64 {
+    let n = a.shape().num_elements() as f64;
+    let differing: f32 = (a - b)
+        .abs()
+        .greater_elem(0.5)
+        .float()
+        .sum()
+        .into_scalar()
+        .elem();
+    differing as f64 / n
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn multiview_check_matches_reference() {
+    let tensors = golden("mvc_golden.safetensors");
+    for_each_backend!(&tensors, multiview_check);
 }

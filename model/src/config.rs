@@ -1,0 +1,175 @@
+//! `TrainConfig`: the one description of a training run. The coordinator owns it, every worker
+//! receives it, every checkpoint records it.
+
+use std::path::PathBuf;
+
+use burn::config::Config;
+use serde::{Deserialize, Serialize};
+
+use crate::nets::MonodepthConfig;
+
+/// How the learning rate decays over epochs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum LrSchedule {
+    /// `lr * gamma^epoch` (MonoViT and the paper authors' code: gamma 0.9).
+    Exponential { gamma: f64 },
+    /// `lr * factor` from `epoch` on (Monodepth2: x0.1 at epoch 15).
+    Step { epoch: usize, factor: f64 },
+}
+
+impl LrSchedule {
+    /// The learning rate of a 0-based epoch.
+    pub fn lr(&self, base: f64, epoch: usize) -> f64 {
+        match *self {
+            LrSchedule::Exponential { gamma } => base * gamma.powi(epoch as i32),
+            LrSchedule::Step { epoch: at, factor } => {
+                if epoch >= at {
+                    base * factor
+                } else {
+                    base
+                }
+            }
+        }
+    }
+}
+
+/// Which teacher depths the multiview check trusts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum MaskKind {
+    /// The paper: keep pixels whose reprojection and geometric errors are below alpha/beta
+    /// times their image means, for every source.
+    Hard,
+    /// `M = clamp(1 - e_geo, 0, 1)`.
+    Soft,
+    /// `M = 1`: distil every pixel.
+    None,
+}
+
+/// Which source frames the multiview check uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum MvcSources {
+    /// Frames -1 and +1 (the paper).
+    Both,
+    /// Frame +1 only (the authors' public code).
+    Next,
+}
+
+/// AdamW with PyTorch's conventions (burn's own defaults differ: eps 1e-5, weight decay 1e-4).
+#[derive(Config, Debug, PartialEq)]
+pub struct OptimizerConfig {
+    #[config(default = 1e-4)]
+    pub lr: f64,
+    #[config(default = 0.9)]
+    pub beta1: f64,
+    #[config(default = 0.999)]
+    pub beta2: f64,
+    #[config(default = 1e-8)]
+    pub epsilon: f64,
+    #[config(default = 1e-2)]
+    pub weight_decay: f64,
+    #[config(default = "LrSchedule::Exponential { gamma: 0.9 }")]
+    pub schedule: LrSchedule,
+}
+
+/// The paper's additions to Monodepth2, each switchable for the ablations.
+#[derive(Config, Debug, PartialEq)]
+pub struct MethodConfig {
+    /// Self-reference distillation from the previous epoch's snapshot (from epoch 2 on).
+    #[config(default = false)]
+    pub distillation: bool,
+    /// Weight of the distillation loss.
+    #[config(default = 0.1)]
+    pub gamma: f64,
+    #[config(default = "MaskKind::Hard")]
+    pub mask: MaskKind,
+    #[config(default = 4.0)]
+    pub alpha: f64,
+    #[config(default = 4.0)]
+    pub beta: f64,
+    #[config(default = "MvcSources::Both")]
+    pub sources: MvcSources,
+    /// Use the teacher's pose for the multiview check (the paper); else the student's.
+    #[config(default = true)]
+    pub teacher_pose: bool,
+}
+
+#[derive(Config, Debug, PartialEq)]
+pub struct TrainConfig {
+    /// KITTI raw root (or a dataset made by `monodist synth`).
+    pub data: PathBuf,
+    /// Training split file in Monodepth2's format.
+    pub split: PathBuf,
+    #[config(default = 192)]
+    pub height: usize,
+    #[config(default = 640)]
+    pub width: usize,
+    /// Samples per worker per micro-batch.
+    #[config(default = 12)]
+    pub batch_size: usize,
+    /// Micro-batches accumulated per optimiser step on each worker.
+    #[config(default = 1)]
+    pub grad_accum: usize,
+    /// Number of workers (data-parallel replicas).
+    #[config(default = 1)]
+    pub workers: usize,
+    #[config(default = 20)]
+    pub epochs: usize,
+    /// Cap on optimiser steps per epoch (the whole shard when absent).
+    #[config(default = "None")]
+    pub steps_per_epoch: Option<usize>,
+    #[config(default = 0)]
+    pub seed: u64,
+    pub model: MonodepthConfig,
+    pub optimizer: OptimizerConfig,
+    pub method: MethodConfig,
+    /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
+    #[config(default = "None")]
+    pub imagenet_weights: Option<PathBuf>,
+    /// Flip and colour-jitter augmentation.
+    #[config(default = true)]
+    pub augment: bool,
+    /// Monodepth2's 1e-5 noise on the auto-mask's identity terms.
+    #[config(default = true)]
+    pub tie_break_noise: bool,
+    /// Skip split lines whose frames are missing instead of failing.
+    #[config(default = false)]
+    pub skip_missing: bool,
+    /// Drop samples whose images cannot be decoded instead of failing.
+    #[config(default = false)]
+    pub skip_bad: bool,
+}
+
+impl TrainConfig {
+    /// A run of Monodepth2 (no distillation, no offset refinement).
+    pub fn baseline(data: PathBuf, split: PathBuf) -> Self {
+        TrainConfig::new(
+            data,
+            split,
+            MonodepthConfig::new(),
+            OptimizerConfig::new(),
+            MethodConfig::new(),
+        )
+    }
+
+    /// The paper's full method: distillation with the hard multiview mask and offset refinement.
+    pub fn paper(data: PathBuf, split: PathBuf) -> Self {
+        let mut config = Self::baseline(data, split);
+        config.model.offset_refinement = true;
+        config.method.distillation = true;
+        config
+    }
+
+    /// Samples each worker consumes per optimiser step.
+    pub fn samples_per_step(&self) -> usize {
+        self.batch_size * self.grad_accum
+    }
+
+    /// Distillation weight in a 0-based epoch: off in the first epoch (no teacher yet).
+    pub fn distillation_weight(&self, epoch: usize) -> f64 {
+        if self.method.distillation && epoch > 0 {
+            self.method.gamma
+        } else {
+            0.0
+        }
+    }
+}
