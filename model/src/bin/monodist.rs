@@ -1,0 +1,421 @@
+//! `monodist`: synthetic KITTI data, ground-truth export, evaluation and loader benchmarks.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use model::data::calib::IntrinsicsSource;
+use model::data::gt::{GroundTruthSource, VelodyneDepth, export_ground_truth, read_ground_truth, write_ground_truth};
+use model::data::image_io::ImageFormat;
+use model::data::kitti::{KittiRaw, read_split};
+use model::data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
+use model::data::npy::read_npy;
+use model::data::synth::{SynthConfig, generate};
+use model::eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
+
+#[derive(Parser)]
+#[command(
+    name = "monodist",
+    version,
+    about = "Self-supervised monocular depth (Monodepth2 with self-reference distillation): \
+             data, ground truth and evaluation"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Render a procedural dataset in the KITTI raw layout: stereo images, velodyne scans,
+    /// dense true depth, calibration and Monodepth2-format split files.
+    Synth(SynthArgs),
+    /// Export ground-truth depth for a split's lines (Monodepth2's export_gt_depth.py).
+    ExportGt(ExportGtArgs),
+    /// Evaluate predicted disparities against ground truth (Monodepth2's evaluate_depth.py).
+    Evaluate(EvaluateArgs),
+    /// Measure the training loader's throughput in triplets per second.
+    BenchLoader(BenchLoaderArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ImageFormatArg {
+    Png,
+    Jpg,
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Output root (created); gets `<date>/...` and `splits/synth/`.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 3)]
+    drives: u32,
+    /// Frames per drive (at least 3).
+    #[arg(long, default_value_t = 40)]
+    frames: u32,
+    #[arg(long, default_value_t = 1242)]
+    width: u32,
+    #[arg(long, default_value_t = 375)]
+    height: u32,
+    /// Recording day naming the directories (YYYY_MM_DD).
+    #[arg(long, default_value = "2011_09_26")]
+    date: String,
+    /// Image files: png as KITTI's raw download, jpg (quality 92) as Monodepth2's conversion.
+    #[arg(long, value_enum, default_value_t = ImageFormatArg::Png)]
+    image_format: ImageFormatArg,
+    /// Velodyne firings per revolution and laser.
+    #[arg(long, default_value_t = 2000)]
+    lidar_azimuth_steps: u32,
+    #[arg(long, default_value_t = 64)]
+    lidar_rings: u32,
+    /// Share of each drive's usable frames listed in val_files.txt.
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    /// Share of each drive's usable frames listed in test_files.txt.
+    #[arg(long, default_value_t = 0.2)]
+    test_fraction: f64,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum GtSourceArg {
+    /// Project velodyne scans (the Eigen split).
+    Velodyne,
+    /// Read KITTI's improved depth PNGs (the eigen_benchmark split).
+    Improved,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum VelodyneDepthArg {
+    /// The point's forward distance in velodyne coordinates, as Monodepth2's export.
+    Forward,
+    /// The point's z in the rectified camera.
+    CameraZ,
+}
+
+#[derive(Args)]
+struct ExportGtArgs {
+    /// KITTI raw root (`<root>/<date>/<drive>/...`).
+    #[arg(long)]
+    data_path: PathBuf,
+    /// Split file (`<date>/<drive> <frame> <l|r>` a line).
+    #[arg(long)]
+    split_file: PathBuf,
+    #[arg(long, value_enum, default_value_t = GtSourceArg::Velodyne)]
+    source: GtSourceArg,
+    /// Depth stored for velodyne points.
+    #[arg(long, value_enum, default_value_t = VelodyneDepthArg::Forward)]
+    velodyne_depth: VelodyneDepthArg,
+    /// Output `.npz`: one H x W float32 array per split line, named 000000, 000001, ...
+    #[arg(long, default_value = "gt_depths.npz")]
+    out: PathBuf,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ProtocolArg {
+    /// Velodyne ground truth, Garg crop, depths in (1e-3, 80).
+    Eigen,
+    /// KITTI's improved ground truth, every pixel with gt > 0.
+    EigenBenchmark,
+    /// Make3D (Monodepth2 issue #89): central crop, depths below 70 m.
+    Make3d,
+}
+
+#[derive(Args)]
+struct EvaluateArgs {
+    /// Predicted disparities, an N x H x W float32 `.npy` in split order (Monodepth2's
+    /// `--ext_disp_to_eval`; the scaled disparities its `--save_pred_disps` writes).
+    #[arg(long)]
+    pred_disps: PathBuf,
+    #[arg(long, value_enum, default_value_t = ProtocolArg::Eigen)]
+    protocol: ProtocolArg,
+    /// Ground truth from `export-gt` (KITTI protocols).
+    #[arg(long, required_unless_present = "make3d_root")]
+    gt: Option<PathBuf>,
+    /// The split the ground truth was exported from, to name split lines in errors.
+    #[arg(long)]
+    split_file: Option<PathBuf>,
+    /// Make3D root holding make3d_test_files.txt and Gridlaserdata/ (Make3D protocol).
+    #[arg(long)]
+    make3d_root: Option<PathBuf>,
+    /// Skip per-image median scaling (stereo-trained models).
+    #[arg(long)]
+    disable_median_scaling: bool,
+    /// Multiply predicted depths by this (5.4 for Monodepth2's stereo models).
+    #[arg(long, default_value_t = 1.0)]
+    pred_depth_scale_factor: f32,
+    /// Also write the metrics as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum IntrinsicsArg {
+    /// Monodepth2's fixed normalised KITTI intrinsics.
+    Monodepth2,
+    /// P_rect_02/03 of each day's calib_cam_to_cam.txt.
+    Calibration,
+}
+
+#[derive(Args)]
+struct BenchLoaderArgs {
+    #[arg(long)]
+    data_path: PathBuf,
+    #[arg(long)]
+    split_file: PathBuf,
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    #[arg(long, default_value_t = 192)]
+    height: usize,
+    #[arg(long, default_value_t = 12)]
+    batch_size: usize,
+    /// Batches timed (after the warm-up); the split is reshuffled each epoch when it runs out.
+    #[arg(long, default_value_t = 20)]
+    batches: usize,
+    /// Batches loaded before timing starts (fills the prefetch queue and the page cache).
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
+    #[arg(long, default_value_t = 4)]
+    prefetch: usize,
+    /// Turn off flips and colour jitter.
+    #[arg(long)]
+    no_augment: bool,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, value_enum, default_value_t = IntrinsicsArg::Monodepth2)]
+    intrinsics: IntrinsicsArg,
+    /// Skip split lines whose frames are missing (and report how many).
+    #[arg(long)]
+    skip_missing: bool,
+    /// Skip samples with unreadable images or calibration (and report how many).
+    #[arg(long)]
+    skip_bad: bool,
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Synth(args) => synth(args),
+        Command::ExportGt(args) => export_gt(args),
+        Command::Evaluate(args) => evaluate(args),
+        Command::BenchLoader(args) => bench_loader(args),
+    }
+}
+
+fn progress_bar(len: usize, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len as u64);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {what} {{bar:40}} {{pos}}/{{len}} [{{elapsed_precise}} < {{eta}}]"
+        ))
+        .expect("valid progress template"),
+    );
+    bar
+}
+
+fn synth(args: SynthArgs) -> Result<()> {
+    let config = SynthConfig {
+        seed: args.seed,
+        drives: args.drives,
+        frames: args.frames,
+        width: args.width,
+        height: args.height,
+        date: args.date,
+        image_format: match args.image_format {
+            ImageFormatArg::Png => ImageFormat::Png,
+            ImageFormatArg::Jpg => ImageFormat::Jpeg,
+        },
+        lidar: model::data::synth::LidarModel {
+            rings: args.lidar_rings,
+            azimuth_steps: args.lidar_azimuth_steps,
+            ..Default::default()
+        },
+        val_fraction: args.val_fraction,
+        test_fraction: args.test_fraction,
+    };
+    let bar = progress_bar((config.drives * config.frames) as usize, "rendering frames");
+    let summary = generate(&args.out, &config, &|| bar.inc(1))
+        .with_context(|| format!("generating a synthetic dataset in {}", args.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "-> Wrote {} frames to {}; splits in {}: {} train, {} val, {} test",
+        summary.frames_written,
+        args.out.display(),
+        summary.split_dir.display(),
+        summary.train,
+        summary.val,
+        summary.test
+    );
+    Ok(())
+}
+
+fn export_gt(args: ExportGtArgs) -> Result<()> {
+    let entries = read_split(&args.split_file)?;
+    let source = match args.source {
+        GtSourceArg::Velodyne => GroundTruthSource::Velodyne(match args.velodyne_depth {
+            VelodyneDepthArg::Forward => VelodyneDepth::Forward,
+            VelodyneDepthArg::CameraZ => VelodyneDepth::CameraZ,
+        }),
+        GtSourceArg::Improved => GroundTruthSource::Improved,
+    };
+    println!("-> Exporting ground truth depths for {}", args.split_file.display());
+    let bar = progress_bar(entries.len(), "ground truth");
+    let depths = export_ground_truth(&KittiRaw::new(&args.data_path), &entries, source, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    write_ground_truth(&args.out, &depths)?;
+    println!("-> Saved {} depth maps to {}", depths.len(), args.out.display());
+    Ok(())
+}
+
+fn evaluate(args: EvaluateArgs) -> Result<()> {
+    println!("-> Loading predictions from {}", args.pred_disps.display());
+    let pred = read_npy(&args.pred_disps)?;
+    let scaling = Scaling {
+        median: !args.disable_median_scaling,
+        factor: args.pred_depth_scale_factor,
+    };
+    println!("-> Evaluating");
+    let report = match args.protocol {
+        ProtocolArg::Make3d => {
+            let Some(root) = &args.make3d_root else {
+                bail!("--protocol make3d needs --make3d-root");
+            };
+            if scaling != Scaling::default() {
+                bail!("the Make3D protocol always median-scales; drop the scaling options");
+            }
+            let gt = make3d::read_ground_truth(root)?;
+            make3d::evaluate_make3d(&gt, &pred)?
+        }
+        protocol => {
+            let Some(gt_path) = &args.gt else {
+                bail!("the KITTI protocols need --gt (from `monodist export-gt`)");
+            };
+            let gt = read_ground_truth(gt_path)?;
+            let lines: Vec<usize> = match &args.split_file {
+                Some(split) => {
+                    let entries = read_split(split)?;
+                    if entries.len() != gt.len() {
+                        bail!(
+                            "{} lists {} images but {} holds {} ground-truth maps",
+                            split.display(),
+                            entries.len(),
+                            gt_path.display(),
+                            gt.len()
+                        );
+                    }
+                    entries.iter().map(|e| e.line).collect()
+                }
+                None => (1..=gt.len()).collect(),
+            };
+            let protocol = if protocol == ProtocolArg::Eigen {
+                KittiProtocol::Eigen
+            } else {
+                KittiProtocol::EigenBenchmark
+            };
+            if scaling.median {
+                println!("   Mono evaluation - using median scaling");
+            }
+            evaluate_kitti(&gt, &pred, &lines, protocol, scaling)
+                .with_context(|| format!("evaluating {} against {}", args.pred_disps.display(), gt_path.display()))?
+        }
+    };
+    print_report(&report);
+    if let Some(out) = &args.out {
+        write_json(out, &report)?;
+    }
+    Ok(())
+}
+
+fn print_report(report: &EvalReport) {
+    print!("{}", report.table());
+    println!("\n-> Done!");
+}
+
+fn write_json(path: &Path, report: &EvalReport) -> Result<()> {
+    let text = serde_json::to_string_pretty(&report.to_json())?;
+    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+    println!("-> Wrote {}", path.display());
+    Ok(())
+}
+
+fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
+    let options = DatasetOptions {
+        skip_missing: args.skip_missing,
+        skip_bad: args.skip_bad,
+        intrinsics: match args.intrinsics {
+            IntrinsicsArg::Monodepth2 => IntrinsicsSource::Monodepth2,
+            IntrinsicsArg::Calibration => IntrinsicsSource::Calibration,
+        },
+    };
+    let dataset = Arc::new(TripletDataset::open(&args.data_path, &args.split_file, options)?);
+    if dataset.skipped_missing + dataset.skipped_bad_calib > 0 {
+        println!(
+            "-> Skipped {} lines with missing frames and {} with bad calibration",
+            dataset.skipped_missing, dataset.skipped_bad_calib
+        );
+    }
+    let config = LoaderConfig {
+        height: args.height,
+        width: args.width,
+        batch_size: args.batch_size,
+        augment: !args.no_augment,
+        seed: args.seed,
+        prefetch: args.prefetch,
+        skip_bad: args.skip_bad,
+        ..LoaderConfig::default()
+    };
+    config.validate()?;
+    if dataset.len() < config.batch_size {
+        bail!("{} has {} triplets, fewer than one batch", args.split_file.display(), dataset.len());
+    }
+    println!(
+        "-> {} triplets, {}x{}, batch {}, {} rayon threads",
+        dataset.len(),
+        args.width,
+        args.height,
+        args.batch_size,
+        rayon::current_num_threads()
+    );
+    let bar = progress_bar(args.warmup + args.batches, "batches");
+    let mut epoch = 0;
+    let mut loader = EpochLoader::new(Arc::clone(&dataset), config.clone(), epoch)?;
+    let mut timed_triplets = 0;
+    let mut skipped = 0;
+    let mut start = Instant::now();
+    for i in 0..args.warmup + args.batches {
+        if i == args.warmup {
+            start = Instant::now();
+        }
+        let batch = match loader.next() {
+            Some(batch) => batch?,
+            None => {
+                skipped += loader.skipped_bad();
+                epoch += 1;
+                loader = EpochLoader::new(Arc::clone(&dataset), config.clone(), epoch)?;
+                loader.next().context("an epoch with no batches")??
+            }
+        };
+        if i >= args.warmup {
+            timed_triplets += batch.len();
+        }
+        bar.inc(1);
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    skipped += loader.skipped_bad();
+    if skipped > 0 {
+        println!("-> Skipped {skipped} bad samples");
+    }
+    println!(
+        "-> {timed_triplets} triplets in {seconds:.2} s: {:.1} triplets/s at {}x{}",
+        timed_triplets as f64 / seconds,
+        args.width,
+        args.height
+    );
+    Ok(())
+}

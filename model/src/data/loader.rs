@@ -1,0 +1,506 @@
+//! The training loader: triplets of a split, decoded in parallel (rayon), resized to H x W
+//! and to the scale pyramid, augmented, batched, and prefetched by a background thread into a
+//! bounded channel.
+//!
+//! Determinism: each epoch's order is a permutation drawn from (seed, epoch); a triplet's
+//! augmentation is drawn from (seed, epoch, triplet index) alone, so a sample looks the same
+//! whatever the rank, world size or batch it lands in.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::thread::JoinHandle;
+
+use image::RgbImage;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::{DataError, RngStream, stream_rng};
+use super::augment::Augmentation;
+use super::calib::{CameraCalib, IntrinsicsSource, NormalizedIntrinsics};
+use super::image_io::{extend_planar, read_rgb, resize_rgb};
+use super::kitti::{KittiRaw, Triplet, read_split, resolve_triplets};
+
+/// How a split becomes a dataset.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct DatasetOptions {
+    /// Drop split lines whose frames are missing (counted) instead of failing.
+    pub skip_missing: bool,
+    /// Drop triplets whose calibration is malformed (counted) instead of failing; the loader's
+    /// own `skip_bad` handles bad images.
+    pub skip_bad: bool,
+    pub intrinsics: IntrinsicsSource,
+}
+
+/// The triplets of one split, with their intrinsics resolved.
+#[derive(Debug)]
+pub struct TripletDataset {
+    pub triplets: Vec<Triplet>,
+    intrinsics: Vec<NormalizedIntrinsics>,
+    /// Lines dropped because a frame is missing.
+    pub skipped_missing: usize,
+    /// Triplets dropped because their calibration file is malformed.
+    pub skipped_bad_calib: usize,
+}
+
+impl TripletDataset {
+    pub fn open(root: &Path, split: &Path, options: DatasetOptions) -> Result<Self, DataError> {
+        let raw = KittiRaw::new(root);
+        let entries = read_split(split)?;
+        let resolved = resolve_triplets(&raw, split, &entries, options.skip_missing)?;
+        let mut calibrations: HashMap<(String, u8), Option<NormalizedIntrinsics>> = HashMap::new();
+        let mut triplets = Vec::with_capacity(resolved.triplets.len());
+        let mut intrinsics = Vec::with_capacity(resolved.triplets.len());
+        let mut skipped_bad_calib = 0;
+        for triplet in resolved.triplets {
+            let k = match options.intrinsics {
+                IntrinsicsSource::Monodepth2 => Some(NormalizedIntrinsics::MONODEPTH2_KITTI),
+                IntrinsicsSource::Calibration => {
+                    let camera = triplet.entry.side.camera();
+                    let key = (triplet.entry.date().to_string(), camera);
+                    match calibrations.get(&key) {
+                        Some(k) => *k,
+                        None => {
+                            let read = CameraCalib::read(&raw.calib_dir(&triplet.entry), camera);
+                            let k = match read {
+                                Ok(calib) => Some(NormalizedIntrinsics::from_calib(&calib)),
+                                Err(_) if options.skip_bad => None,
+                                Err(e) => return Err(e),
+                            };
+                            calibrations.insert(key, k);
+                            k
+                        }
+                    }
+                }
+            };
+            match k {
+                Some(k) => {
+                    triplets.push(triplet);
+                    intrinsics.push(k);
+                }
+                None => skipped_bad_calib += 1,
+            }
+        }
+        Ok(TripletDataset {
+            triplets,
+            intrinsics,
+            skipped_missing: resolved.skipped_missing,
+            skipped_bad_calib,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.triplets.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.triplets.is_empty()
+    }
+
+    /// Decodes, checks, resizes and augments triplet `index`.
+    pub fn load_sample(
+        &self,
+        index: usize,
+        config: &LoaderConfig,
+        epoch: u64,
+    ) -> Result<Sample, DataError> {
+        let triplet = &self.triplets[index];
+        let augmentation = if config.augment {
+            Augmentation::sample(&mut sample_rng(config.seed, epoch, index))
+        } else {
+            Augmentation::NONE
+        };
+        let decoded: Vec<RgbImage> = triplet
+            .frames
+            .par_iter()
+            .map(|path| read_rgb(path))
+            .collect::<Result<_, _>>()?;
+        let reference = decoded[1].dimensions();
+        for (img, path) in decoded.iter().zip(&triplet.frames) {
+            if img.dimensions() != reference {
+                return Err(DataError::ImageSize {
+                    path: path.clone(),
+                    found: img.dimensions(),
+                    reference: triplet.frames[1].clone(),
+                    expected: reference,
+                });
+            }
+        }
+        let frames: Vec<FramePyramid> = decoded
+            .into_par_iter()
+            .map(|img| FramePyramid::build(&img, config, augmentation))
+            .collect();
+        let (h, w) = (config.height, config.width);
+        let intrinsics = &self.intrinsics[index];
+        let mut sample = Sample {
+            index,
+            images: Vec::with_capacity(3 * 3 * h * w),
+            images_aug: Vec::with_capacity(3 * 3 * h * w),
+            scaled: vec![Vec::new(); config.num_scales - 1],
+            k: intrinsics.k(w, h),
+            k_inv: intrinsics.k_inv(w, h),
+            flipped: augmentation.flip,
+        };
+        for frame in frames {
+            sample.images.extend_from_slice(&frame.full);
+            sample.images_aug.extend_from_slice(&frame.augmented);
+            for (dst, src) in sample.scaled.iter_mut().zip(&frame.scaled) {
+                dst.extend_from_slice(src);
+            }
+        }
+        Ok(sample)
+    }
+}
+
+/// One frame at every scale, planar `[3, h, w]` floats.
+struct FramePyramid {
+    full: Vec<f32>,
+    augmented: Vec<f32>,
+    /// Scales 1.. (the first is half size).
+    scaled: Vec<Vec<f32>>,
+}
+
+impl FramePyramid {
+    fn build(img: &RgbImage, config: &LoaderConfig, augmentation: Augmentation) -> Self {
+        let mut level = resize_rgb(img, config.width as u32, config.height as u32);
+        if augmentation.flip {
+            image::imageops::flip_horizontal_in_place(&mut level);
+        }
+        let mut full = Vec::new();
+        extend_planar(&level, &mut full);
+        let mut augmented = full.clone();
+        if let Some(jitter) = augmentation.jitter {
+            jitter.apply(&mut augmented);
+        }
+        // Each scale is resized from the one above it, as Monodepth2's `preprocess` does.
+        let scaled = (1..config.num_scales)
+            .map(|s| {
+                level = resize_rgb(
+                    &level,
+                    (config.width >> s) as u32,
+                    (config.height >> s) as u32,
+                );
+                let mut planar = Vec::new();
+                extend_planar(&level, &mut planar);
+                planar
+            })
+            .collect();
+        FramePyramid {
+            full,
+            augmented,
+            scaled,
+        }
+    }
+}
+
+/// One loaded triplet; frames in the order -1, 0, +1.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    pub index: usize,
+    /// `[3 frames, 3, H, W]`, flipped if drawn, not colour-jittered: what the losses compare.
+    pub images: Vec<f32>,
+    /// `[3 frames, 3, H, W]`, flipped and colour-jittered: what the networks see.
+    pub images_aug: Vec<f32>,
+    /// `scaled[s - 1]`: `[3 frames, 3, H >> s, W >> s]` for s = 1..num_scales, not jittered.
+    pub scaled: Vec<Vec<f32>>,
+    /// Row-major 4x4 intrinsics at H x W (a flip leaves K unchanged, as in Monodepth2).
+    pub k: [f32; 16],
+    pub k_inv: [f32; 16],
+    pub flipped: bool,
+}
+
+/// Loader settings; [`Default`] is Monodepth2's 640x192 training setup.
+#[derive(Clone, Debug)]
+pub struct LoaderConfig {
+    pub height: usize,
+    pub width: usize,
+    pub batch_size: usize,
+    /// Scales 0..num_scales, scale s being `H >> s` x `W >> s`.
+    pub num_scales: usize,
+    /// Draw flips and colour jitter (training); off for evaluation.
+    pub augment: bool,
+    pub seed: u64,
+    pub rank: usize,
+    pub world_size: usize,
+    /// Batches decoded ahead of the consumer.
+    pub prefetch: usize,
+    /// Drop (and count) samples with unreadable or inconsistent images instead of failing.
+    pub skip_bad: bool,
+}
+
+impl Default for LoaderConfig {
+    fn default() -> Self {
+        LoaderConfig {
+            height: 192,
+            width: 640,
+            batch_size: 12,
+            num_scales: 4,
+            augment: true,
+            seed: 0,
+            rank: 0,
+            world_size: 1,
+            prefetch: 4,
+            skip_bad: false,
+        }
+    }
+}
+
+impl LoaderConfig {
+    pub fn validate(&self) -> Result<(), DataError> {
+        let bad = |m: String| Err(DataError::Config(m));
+        if self.num_scales == 0 {
+            return bad("num_scales must be at least 1".into());
+        }
+        let coarsest = self.num_scales - 1;
+        if self.height >> coarsest == 0 || self.width >> coarsest == 0 {
+            return bad(format!(
+                "{}x{} is too small for {} scales",
+                self.width, self.height, self.num_scales
+            ));
+        }
+        if self.batch_size == 0 || self.prefetch == 0 {
+            return bad("batch_size and prefetch must be at least 1".into());
+        }
+        if self.world_size == 0 || self.rank >= self.world_size {
+            return bad(format!(
+                "rank {} is not below world size {}",
+                self.rank, self.world_size
+            ));
+        }
+        Ok(())
+    }
+
+    /// Image sizes (h, w) of scales 0..num_scales.
+    pub fn scale_sizes(&self) -> Vec<(usize, usize)> {
+        (0..self.num_scales)
+            .map(|s| (self.height >> s, self.width >> s))
+            .collect()
+    }
+}
+
+fn sample_rng(seed: u64, epoch: u64, index: usize) -> ChaCha8Rng {
+    stream_rng(RngStream::Augmentation, seed, epoch, index as u64)
+}
+
+/// The samples rank `rank` of `world` visits in `epoch`, in order: every rank shuffles all
+/// `num_samples` with the same (seed, epoch) permutation, and takes every `world`-th entry
+/// from position `rank` (as PyTorch's `DistributedSampler`), the tail that does not divide
+/// evenly dropped so every rank gets `num_samples / world` samples.
+pub fn shard(num_samples: usize, seed: u64, epoch: u64, rank: usize, world: usize) -> Vec<usize> {
+    assert!(
+        rank < world,
+        "rank {rank} must be below the world size {world}"
+    );
+    let mut order: Vec<usize> = (0..num_samples).collect();
+    order.shuffle(&mut stream_rng(RngStream::EpochOrder, seed, epoch, 0));
+    order
+        .into_iter()
+        .skip(rank)
+        .step_by(world)
+        .take(num_samples / world)
+        .collect()
+}
+
+/// A batch of B samples; frames in the order -1, 0, +1, all arrays row-major.
+#[derive(Clone, Debug)]
+pub struct Batch {
+    pub indices: Vec<usize>,
+    pub height: usize,
+    pub width: usize,
+    /// `[B, 3 frames, 3, H, W]` un-jittered (flipped where drawn).
+    pub images: Vec<f32>,
+    /// `[B, 3 frames, 3, H, W]` jittered: the networks' input.
+    pub images_aug: Vec<f32>,
+    /// `scaled[s - 1]`: `[B, 3 frames, 3, H >> s, W >> s]` un-jittered, for s = 1..num_scales.
+    pub scaled: Vec<Vec<f32>>,
+    /// `[B, 4, 4]` intrinsics at H x W, and their inverses.
+    pub k: Vec<f32>,
+    pub k_inv: Vec<f32>,
+    pub flipped: Vec<bool>,
+}
+
+impl Batch {
+    pub fn len(&self) -> usize {
+        self.indices.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.indices.is_empty()
+    }
+
+    /// Shape of `images` and `images_aug`.
+    pub fn images_shape(&self) -> [usize; 5] {
+        [self.len(), 3, 3, self.height, self.width]
+    }
+
+    fn from_samples(samples: Vec<Sample>, config: &LoaderConfig) -> Self {
+        let mut batch = Batch {
+            indices: Vec::with_capacity(samples.len()),
+            height: config.height,
+            width: config.width,
+            images: Vec::new(),
+            images_aug: Vec::new(),
+            scaled: vec![Vec::new(); config.num_scales - 1],
+            k: Vec::with_capacity(16 * samples.len()),
+            k_inv: Vec::with_capacity(16 * samples.len()),
+            flipped: Vec::with_capacity(samples.len()),
+        };
+        for sample in samples {
+            batch.indices.push(sample.index);
+            batch.images.extend_from_slice(&sample.images);
+            batch.images_aug.extend_from_slice(&sample.images_aug);
+            for (dst, src) in batch.scaled.iter_mut().zip(&sample.scaled) {
+                dst.extend_from_slice(src);
+            }
+            batch.k.extend_from_slice(&sample.k);
+            batch.k_inv.extend_from_slice(&sample.k_inv);
+            batch.flipped.push(sample.flipped);
+        }
+        batch
+    }
+}
+
+/// One epoch of batches for one rank, decoded ahead by a background thread.
+///
+/// Without `skip_bad` the first bad sample ends the epoch with its error. With it, bad samples
+/// are dropped from their batch (which is then smaller; every rank still yields the same number
+/// of batches) and counted in [`EpochLoader::skipped_bad`].
+pub struct EpochLoader {
+    receiver: Option<Receiver<Result<Batch, DataError>>>,
+    worker: Option<JoinHandle<()>>,
+    skipped_bad: Arc<AtomicUsize>,
+    num_batches: usize,
+}
+
+impl EpochLoader {
+    pub fn new(
+        dataset: Arc<TripletDataset>,
+        config: LoaderConfig,
+        epoch: u64,
+    ) -> Result<Self, DataError> {
+        config.validate()?;
+        let order = shard(
+            dataset.len(),
+            config.seed,
+            epoch,
+            config.rank,
+            config.world_size,
+        );
+        let num_batches = order.len() / config.batch_size;
+        let (sender, receiver) = sync_channel(config.prefetch);
+        let skipped_bad = Arc::new(AtomicUsize::new(0));
+        let skipped = Arc::clone(&skipped_bad);
+        let worker = std::thread::Builder::new()
+            .name("monodist-loader".into())
+            .spawn(move || {
+                for indices in order.chunks_exact(config.batch_size) {
+                    let loaded: Vec<Result<Sample, DataError>> = indices
+                        .par_iter()
+                        .map(|&i| dataset.load_sample(i, &config, epoch))
+                        .collect();
+                    let mut samples = Vec::with_capacity(loaded.len());
+                    let mut failure = None;
+                    for result in loaded {
+                        match result {
+                            Ok(sample) => samples.push(sample),
+                            Err(_) if config.skip_bad => {
+                                skipped.fetch_add(1, Ordering::Relaxed);
+                            }
+                            Err(e) => {
+                                failure = Some(e);
+                                break;
+                            }
+                        }
+                    }
+                    let message = match failure {
+                        Some(e) => Err(e),
+                        None => Ok(Batch::from_samples(samples, &config)),
+                    };
+                    let stop = message.is_err();
+                    // A closed channel means the consumer is gone: stop decoding.
+                    if sender.send(message).is_err() || stop {
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| DataError::Config(format!("cannot start the loader thread: {e}")))?;
+        Ok(EpochLoader {
+            receiver: Some(receiver),
+            worker: Some(worker),
+            skipped_bad,
+            num_batches,
+        })
+    }
+
+    /// Batches this epoch yields (fewer if it ends on an error).
+    pub fn num_batches(&self) -> usize {
+        self.num_batches
+    }
+
+    /// Samples dropped so far for bad images (with `skip_bad`).
+    pub fn skipped_bad(&self) -> usize {
+        self.skipped_bad.load(Ordering::Relaxed)
+    }
+}
+
+impl Iterator for EpochLoader {
+    type Item = Result<Batch, DataError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        self.receiver.as_ref()?.recv().ok()
+    }
+}
+
+impl Drop for EpochLoader {
+    fn drop(&mut self) {
+        // Closing the channel first lets a worker blocked on a full channel exit.
+        self.receiver.take();
+        if let Some(worker) = self.worker.take() {
+            let _ = worker.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_partition_a_permutation() {
+        for (n, world) in [(10, 1), (10, 3), (17, 4), (3, 4)] {
+            let shards: Vec<Vec<usize>> = (0..world).map(|r| shard(n, 7, 2, r, world)).collect();
+            let mut all: Vec<usize> = shards.concat();
+            assert!(shards.iter().all(|s| s.len() == n / world));
+            all.sort_unstable();
+            all.dedup();
+            assert_eq!(all.len(), (n / world) * world, "no sample twice");
+            assert!(all.iter().all(|&i| i < n));
+        }
+        assert_eq!(shard(50, 1, 0, 0, 1), shard(50, 1, 0, 0, 1));
+        assert_ne!(shard(50, 1, 0, 0, 1), shard(50, 1, 1, 0, 1), "epochs reshuffle");
+        assert_ne!(shard(50, 1, 0, 0, 1), shard(50, 2, 0, 0, 1), "seeds reshuffle");
+    }
+
+    #[test]
+    fn config_validation() {
+        assert!(LoaderConfig::default().validate().is_ok());
+        let tiny = LoaderConfig {
+            height: 4,
+            ..LoaderConfig::default()
+        };
+        assert!(tiny.validate().unwrap_err().to_string().contains("too small"));
+        let rank = LoaderConfig {
+            rank: 2,
+            world_size: 2,
+            ..LoaderConfig::default()
+        };
+        assert!(rank.validate().is_err());
+        assert_eq!(
+            LoaderConfig::default().scale_sizes(),
+            vec![(192, 640), (96, 320), (48, 160), (24, 80)]
+        );
+    }
+}

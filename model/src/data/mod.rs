@@ -1,0 +1,134 @@
+//! Host-side data: KITTI raw layout and split files, calibration, image decoding, the training
+//! loader, ground truth export and procedural scenes.
+//!
+//! Everything here produces plain `Vec<f32>` with documented shapes, so the data pipeline stays
+//! independent of the tensor backend.
+
+pub mod augment;
+pub mod calib;
+pub mod gt;
+pub mod image_io;
+pub mod kitti;
+pub mod loader;
+pub mod npy;
+pub mod synth;
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Every way reading or writing data can fail; each names the file (and line) at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}:{line}: {message}", path.display())]
+    SplitLine {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error(
+        "{}:{line}: `{sample}` needs frames that do not exist: {} (pass --skip-missing to skip such lines)",
+        split.display(),
+        list_paths(missing)
+    )]
+    MissingFrames {
+        split: PathBuf,
+        line: usize,
+        sample: String,
+        /// The first missing frames, as `.jpg` paths (`.png` is accepted too).
+        missing: Vec<PathBuf>,
+    },
+    #[error("cannot decode image {}: {message}", path.display())]
+    Decode { path: PathBuf, message: String },
+    #[error(
+        "{} is {}x{} but {} of the same triplet is {}x{}: all frames of a triplet must have one size",
+        path.display(), found.0, found.1, reference.display(), expected.0, expected.1
+    )]
+    ImageSize {
+        path: PathBuf,
+        found: (u32, u32),
+        reference: PathBuf,
+        expected: (u32, u32),
+    },
+    #[error("malformed calibration file {}{}: {message}", path.display(), line_suffix(*line))]
+    Calib {
+        path: PathBuf,
+        line: Option<usize>,
+        message: String,
+    },
+    #[error("malformed file {}: {message}", path.display())]
+    Format { path: PathBuf, message: String },
+    #[error("invalid configuration: {0}")]
+    Config(String),
+}
+
+impl DataError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        DataError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn format(path: &Path, message: impl Into<String>) -> Self {
+        DataError::Format {
+            path: path.to_path_buf(),
+            message: message.into(),
+        }
+    }
+}
+
+fn list_paths(paths: &[PathBuf]) -> String {
+    let mut out = String::new();
+    for (i, p) in paths.iter().enumerate() {
+        if i > 0 {
+            out.push_str(", ");
+        }
+        let _ = write!(out, "{} (or .png)", p.display());
+    }
+    out
+}
+
+fn line_suffix(line: Option<usize>) -> String {
+    line.map(|l| format!(":{l}")).unwrap_or_default()
+}
+
+/// Reads a whole file, naming it on failure.
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, DataError> {
+    std::fs::read(path).map_err(|e| DataError::io(path, e))
+}
+
+/// Creates `path`'s parent directories and writes `bytes`, naming the file on failure.
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
+    }
+    std::fs::write(path, bytes).map_err(|e| DataError::io(path, e))
+}
+
+/// The independent random streams of the data pipeline.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum RngStream {
+    EpochOrder = 0,
+    Augmentation = 1,
+    SynthDrive = 2,
+    SynthSplit = 3,
+}
+
+/// A deterministic generator for one stream and three counters (e.g. seed, epoch, sample):
+/// the 32-byte ChaCha seed is their concatenation, so distinct inputs never share a stream.
+pub(crate) fn stream_rng(stream: RngStream, a: u64, b: u64, c: u64) -> ChaCha8Rng {
+    let mut seed = [0u8; 32];
+    for (chunk, v) in seed.chunks_exact_mut(8).zip([stream as u64, a, b, c]) {
+        chunk.copy_from_slice(&v.to_le_bytes());
+    }
+    ChaCha8Rng::from_seed(seed)
+}
