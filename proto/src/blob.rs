@@ -1,0 +1,193 @@
+//! Large byte strings (weights, optimizer state) as streams of [`BlobChunk`]s, and their
+//! checked reassembly.
+
+use bytes::Bytes;
+use tokio_stream::{Stream, StreamExt};
+use tonic::Status;
+
+use crate::{BLOB_CHUNK_BYTES, BlobChunk, BlobId, BlobKind};
+
+/// Largest blob accepted (the weights of the largest encoders are a few hundred MB).
+pub const MAX_BLOB_BYTES: u64 = 4 << 30;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BlobError {
+    #[error("the stream of {0} ended before its first chunk")]
+    Empty(String),
+    #[error("{blob}: chunk {found} in a stream of {expected}")]
+    MixedIds {
+        blob: String,
+        found: String,
+        expected: String,
+    },
+    #[error("{blob}: chunk at offset {found}, expected {expected}")]
+    Offset {
+        blob: String,
+        found: u64,
+        expected: u64,
+    },
+    #[error("{blob}: {len} bytes announced, above the limit of {MAX_BLOB_BYTES}")]
+    TooLarge { blob: String, len: u64 },
+    #[error("{blob}: {received} of {total} bytes received")]
+    Length {
+        blob: String,
+        received: u64,
+        total: u64,
+    },
+    #[error("{blob}: {0}", blob = .1)]
+    Transport(Status, String),
+}
+
+/// `kind@epoch`, for messages.
+pub fn describe(id: &BlobId) -> String {
+    let kind = BlobKind::try_from(id.kind)
+        .map(|k| {
+            k.as_str_name()
+                .trim_start_matches("BLOB_KIND_")
+                .to_lowercase()
+        })
+        .unwrap_or_else(|_| format!("kind {}", id.kind));
+    format!("{kind} (epoch {})", id.epoch)
+}
+
+/// `data` cut into chunks of at most [`BLOB_CHUNK_BYTES`] (one empty chunk for empty data).
+pub fn chunks(id: BlobId, data: Bytes) -> impl Iterator<Item = BlobChunk> + Send + 'static {
+    let total = data.len();
+    let count = total.div_ceil(BLOB_CHUNK_BYTES).max(1);
+    (0..count).map(move |i| {
+        let start = i * BLOB_CHUNK_BYTES;
+        let end = (start + BLOB_CHUNK_BYTES).min(total);
+        BlobChunk {
+            id: Some(id),
+            total_len: total as u64,
+            offset: start as u64,
+            data: data.slice(start..end),
+        }
+    })
+}
+
+/// Reassembles a stream of chunks, checking that they name one blob and tile it exactly.
+pub async fn collect<S>(mut stream: S) -> Result<(BlobId, Vec<u8>), BlobError>
+where
+    S: Stream<Item = Result<BlobChunk, Status>> + Unpin,
+{
+    let transport = |status: Status, id: Option<&BlobId>| {
+        let name = id.map(describe).unwrap_or_else(|| "blob".to_string());
+        BlobError::Transport(status, name)
+    };
+    let first = match stream.next().await {
+        Some(chunk) => chunk.map_err(|s| transport(s, None))?,
+        None => return Err(BlobError::Empty("blob".to_string())),
+    };
+    let id = first.id.unwrap_or_default();
+    let name = describe(&id);
+    let total = first.total_len;
+    if total > MAX_BLOB_BYTES {
+        return Err(BlobError::TooLarge {
+            blob: name,
+            len: total,
+        });
+    }
+    let mut data = Vec::with_capacity(total as usize);
+    let mut next = Some(first);
+    loop {
+        let chunk = match next.take() {
+            Some(chunk) => chunk,
+            None => match stream.next().await {
+                Some(chunk) => chunk.map_err(|s| transport(s, Some(&id)))?,
+                None => break,
+            },
+        };
+        let chunk_id = chunk.id.unwrap_or_default();
+        if chunk_id != id || chunk.total_len != total {
+            return Err(BlobError::MixedIds {
+                found: format!("{} of {} bytes", describe(&chunk_id), chunk.total_len),
+                expected: format!("{name} of {total} bytes"),
+                blob: name,
+            });
+        }
+        if chunk.offset != data.len() as u64 {
+            return Err(BlobError::Offset {
+                blob: name,
+                found: chunk.offset,
+                expected: data.len() as u64,
+            });
+        }
+        if data.len() as u64 + chunk.data.len() as u64 > total {
+            return Err(BlobError::Length {
+                blob: name,
+                received: data.len() as u64 + chunk.data.len() as u64,
+                total,
+            });
+        }
+        data.extend_from_slice(&chunk.data);
+    }
+    if data.len() as u64 != total {
+        return Err(BlobError::Length {
+            blob: name,
+            received: data.len() as u64,
+            total,
+        });
+    }
+    Ok((id, data))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn id() -> BlobId {
+        BlobId {
+            kind: BlobKind::EpochWeights as i32,
+            epoch: 3,
+        }
+    }
+
+    async fn roundtrip(chunks: Vec<BlobChunk>) -> Result<(BlobId, Vec<u8>), BlobError> {
+        collect(tokio_stream::iter(chunks.into_iter().map(Ok))).await
+    }
+
+    #[tokio::test]
+    async fn chunks_reassemble() {
+        for len in [0, 1, BLOB_CHUNK_BYTES, 2 * BLOB_CHUNK_BYTES + 7] {
+            let data: Vec<u8> = (0..len).map(|i| (i % 251) as u8).collect();
+            let parts: Vec<_> = chunks(id(), Bytes::from(data.clone())).collect();
+            assert_eq!(parts.len(), len.div_ceil(BLOB_CHUNK_BYTES).max(1));
+            let (got_id, got) = roundtrip(parts).await.unwrap();
+            assert_eq!(got_id, id());
+            assert_eq!(got, data);
+        }
+    }
+
+    #[tokio::test]
+    async fn broken_streams_are_refused() {
+        let data = Bytes::from(vec![1u8; 2 * BLOB_CHUNK_BYTES + 1]);
+        let mut parts: Vec<_> = chunks(id(), data.clone()).collect();
+        parts.pop();
+        let short = roundtrip(parts).await.unwrap_err().to_string();
+        assert_eq!(
+            short,
+            format!(
+                "epoch_weights (epoch 3): {} of {} bytes received",
+                2 * BLOB_CHUNK_BYTES,
+                2 * BLOB_CHUNK_BYTES + 1
+            )
+        );
+        let mut parts: Vec<_> = chunks(id(), data.clone()).collect();
+        parts.swap(0, 1);
+        assert!(matches!(
+            roundtrip(parts).await,
+            Err(BlobError::Offset { .. })
+        ));
+        let mut parts: Vec<_> = chunks(id(), data).collect();
+        parts[1].id = Some(BlobId {
+            kind: BlobKind::EpochOptimizer as i32,
+            epoch: 3,
+        });
+        assert!(matches!(
+            roundtrip(parts).await,
+            Err(BlobError::MixedIds { .. })
+        ));
+        assert!(matches!(roundtrip(vec![]).await, Err(BlobError::Empty(_))));
+    }
+}
