@@ -89,7 +89,12 @@ pub struct EvalReport {
 }
 
 impl EvalReport {
-    fn new(protocol: &'static str, names: &[&'static str], per_image: &[Vec<f64>], ratios: &[f32]) -> Self {
+    fn new(
+        protocol: &'static str,
+        names: &[&'static str],
+        per_image: &[Vec<f64>],
+        ratios: &[f32],
+    ) -> Self {
         let n = per_image.len() as f64;
         let metrics = names
             .iter()
@@ -105,14 +110,21 @@ impl EvalReport {
     }
 
     pub fn metric(&self, name: &str) -> Option<f64> {
-        self.metrics.iter().find(|(n, _)| *n == name).map(|(_, v)| *v)
+        self.metrics
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, v)| *v)
     }
 
     /// The summary Monodepth2 prints: scale ratios, then a header and a LaTeX-ready row.
     pub fn table(&self) -> String {
         let mut out = String::new();
         if let Some(r) = self.ratios {
-            let _ = writeln!(out, " Scaling ratios | med: {:0.3} | std: {:0.3}", r.median, r.std);
+            let _ = writeln!(
+                out,
+                " Scaling ratios | med: {:0.3} | std: {:0.3}",
+                r.median, r.std
+            );
         }
         out.push_str("\n  ");
         for (name, _) in &self.metrics {
@@ -180,7 +192,12 @@ pub fn garg_crop(height: usize, width: usize) -> (usize, usize, usize, usize) {
 
 /// Applies scaling (factor, optional median ratio) and Monodepth2's clamp to one image's
 /// masked predictions; returns the ratio used.
-fn scale_and_clamp(gt: &[f32], pred: &mut [f32], scaling: Scaling, clamp: (f32, f32)) -> Option<f32> {
+fn scale_and_clamp(
+    gt: &[f32],
+    pred: &mut [f32],
+    scaling: Scaling,
+    clamp: (f32, f32),
+) -> Option<f32> {
     for p in pred.iter_mut() {
         *p *= scaling.factor;
     }
@@ -221,14 +238,23 @@ pub fn evaluate_kitti(
         .par_iter()
         .enumerate()
         .map(|(i, gt)| {
-            let disp = resize_linear(&pred_disps.data[i * h * w..(i + 1) * h * w], h, w, gt.height, gt.width);
+            let disp = resize_linear(
+                &pred_disps.data[i * h * w..(i + 1) * h * w],
+                h,
+                w,
+                gt.height,
+                gt.width,
+            );
             let (r0, r1, c0, c1) = garg_crop(gt.height, gt.width);
             let (mut gt_valid, mut pred_valid) = (Vec::new(), Vec::new());
             for (p, (&g, &d)) in gt.data.iter().zip(&disp).enumerate() {
                 let (row, col) = (p / gt.width, p % gt.width);
                 let valid = match protocol {
                     KittiProtocol::Eigen => {
-                        g > MIN_DEPTH && g < MAX_DEPTH && (r0..r1).contains(&row) && (c0..c1).contains(&col)
+                        g > MIN_DEPTH
+                            && g < MAX_DEPTH
+                            && (r0..r1).contains(&row)
+                            && (c0..c1).contains(&col)
                     }
                     KittiProtocol::EigenBenchmark => g > 0.0,
                 };
@@ -243,13 +269,19 @@ pub fn evaluate_kitti(
                     line: lines.get(i).copied().unwrap_or(i + 1),
                 });
             }
-            let ratio = scale_and_clamp(&gt_valid, &mut pred_valid, scaling, (MIN_DEPTH, MAX_DEPTH));
+            let ratio =
+                scale_and_clamp(&gt_valid, &mut pred_valid, scaling, (MIN_DEPTH, MAX_DEPTH));
             Ok((compute_depth_errors(&gt_valid, &pred_valid), ratio))
         })
         .collect::<Result<_, _>>()?;
     let per_image: Vec<Vec<f64>> = results.iter().map(|(e, _)| e.values().to_vec()).collect();
     let ratios: Vec<f32> = results.iter().filter_map(|(_, r)| *r).collect();
-    Ok(EvalReport::new(protocol.name(), &DepthErrors::NAMES, &per_image, &ratios))
+    Ok(EvalReport::new(
+        protocol.name(),
+        &DepthErrors::NAMES,
+        &per_image,
+        &ratios,
+    ))
 }
 
 /// Monodepth2's `disp_to_depth`: a sigmoid output in [0, 1] to the scaled disparity in
@@ -268,7 +300,11 @@ pub fn disp_to_depth(disp: f32, min_depth: f32, max_depth: f32) -> (f32, f32) {
 pub fn post_process_disparity(left: &[f32], right: &[f32], h: usize, w: usize) -> Vec<f32> {
     let l_mask: Vec<f64> = (0..w)
         .map(|x| {
-            let l = if w > 1 { x as f64 / (w - 1) as f64 } else { 0.0 };
+            let l = if w > 1 {
+                x as f64 / (w - 1) as f64
+            } else {
+                0.0
+            };
             1.0 - (20.0 * (l - 0.05)).clamp(0.0, 1.0)
         })
         .collect();
@@ -310,7 +346,14 @@ mod tests {
         for factor in [1.0, 3.0] {
             let disps = Array::new(vec![1, h, w], gt.data.iter().map(|d| factor / d).collect());
             for protocol in [KittiProtocol::Eigen, KittiProtocol::EigenBenchmark] {
-                let report = evaluate_kitti(std::slice::from_ref(&gt), &disps, &[1], protocol, Scaling::default()).unwrap();
+                let report = evaluate_kitti(
+                    std::slice::from_ref(&gt),
+                    &disps,
+                    &[1],
+                    protocol,
+                    Scaling::default(),
+                )
+                .unwrap();
                 assert!(report.metric("abs_rel").unwrap() < 1e-6, "{report:?}");
                 assert_eq!(report.metric("a1"), Some(1.0));
                 let ratio = report.ratios.unwrap().median;
@@ -323,9 +366,15 @@ mod tests {
     fn empty_mask_is_an_error_naming_the_line() {
         let gt = DepthMap::zeros(4, 4);
         let disps = Array::new(vec![1, 4, 4], vec![1.0; 16]);
-        let err = evaluate_kitti(&[gt], &disps, &[7], KittiProtocol::EigenBenchmark, Scaling::default())
-            .unwrap_err()
-            .to_string();
+        let err = evaluate_kitti(
+            &[gt],
+            &disps,
+            &[7],
+            KittiProtocol::EigenBenchmark,
+            Scaling::default(),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(err.contains("line 7"), "{err}");
     }
 

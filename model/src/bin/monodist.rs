@@ -9,7 +9,9 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use model::data::calib::IntrinsicsSource;
-use model::data::gt::{GroundTruthSource, VelodyneDepth, export_ground_truth, read_ground_truth, write_ground_truth};
+use model::data::gt::{
+    GroundTruthSource, VelodyneDepth, export_ground_truth, read_ground_truth, write_ground_truth,
+};
 use model::data::image_io::ImageFormat;
 use model::data::kitti::{KittiRaw, read_split};
 use model::data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
@@ -263,12 +265,21 @@ fn export_gt(args: ExportGtArgs) -> Result<()> {
         }),
         GtSourceArg::Improved => GroundTruthSource::Improved,
     };
-    println!("-> Exporting ground truth depths for {}", args.split_file.display());
+    println!(
+        "-> Exporting ground truth depths for {}",
+        args.split_file.display()
+    );
     let bar = progress_bar(entries.len(), "ground truth");
-    let depths = export_ground_truth(&KittiRaw::new(&args.data_path), &entries, source, &|| bar.inc(1))?;
+    let depths = export_ground_truth(&KittiRaw::new(&args.data_path), &entries, source, &|| {
+        bar.inc(1)
+    })?;
     bar.finish_and_clear();
     write_ground_truth(&args.out, &depths)?;
-    println!("-> Saved {} depth maps to {}", depths.len(), args.out.display());
+    println!(
+        "-> Saved {} depth maps to {}",
+        depths.len(),
+        args.out.display()
+    );
     Ok(())
 }
 
@@ -320,8 +331,13 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
             if scaling.median {
                 println!("   Mono evaluation - using median scaling");
             }
-            evaluate_kitti(&gt, &pred, &lines, protocol, scaling)
-                .with_context(|| format!("evaluating {} against {}", args.pred_disps.display(), gt_path.display()))?
+            evaluate_kitti(&gt, &pred, &lines, protocol, scaling).with_context(|| {
+                format!(
+                    "evaluating {} against {}",
+                    args.pred_disps.display(),
+                    gt_path.display()
+                )
+            })?
         }
     };
     print_report(&report);
@@ -352,7 +368,11 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
             IntrinsicsArg::Calibration => IntrinsicsSource::Calibration,
         },
     };
-    let dataset = Arc::new(TripletDataset::open(&args.data_path, &args.split_file, options)?);
+    let dataset = Arc::new(TripletDataset::open(
+        &args.data_path,
+        &args.split_file,
+        options,
+    )?);
     if dataset.skipped_missing + dataset.skipped_bad_calib > 0 {
         println!(
             "-> Skipped {} lines with missing frames and {} with bad calibration",
@@ -371,7 +391,11 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
     };
     config.validate()?;
     if dataset.len() < config.batch_size {
-        bail!("{} has {} triplets, fewer than one batch", args.split_file.display(), dataset.len());
+        bail!(
+            "{} has {} triplets, fewer than one batch",
+            args.split_file.display(),
+            dataset.len()
+        );
     }
     println!(
         "-> {} triplets, {}x{}, batch {}, {} rayon threads",

@@ -189,10 +189,7 @@ impl NormalizedIntrinsics {
 
     /// The rectified camera's own intrinsics, normalised by its `S_rect` image size.
     pub fn from_calib(calib: &CameraCalib) -> Self {
-        let (w, h) = (
-            f64::from(calib.image_size.0),
-            f64::from(calib.image_size.1),
-        );
+        let (w, h) = (f64::from(calib.image_size.0), f64::from(calib.image_size.1));
         let p = &calib.p_rect;
         NormalizedIntrinsics {
             fx: p[0][0] / w,
@@ -267,7 +264,10 @@ mod tests {
         let err = file.numbers("calib_time", 2).unwrap_err().to_string();
         assert!(err.contains("c.txt:1"), "{err}");
         let err = file.numbers("P_rect_03", 12).unwrap_err().to_string();
-        assert!(err.contains("c.txt") && err.contains("missing `P_rect_03`"), "{err}");
+        assert!(
+            err.contains("c.txt") && err.contains("missing `P_rect_03`"),
+            "{err}"
+        );
         let err = file.numbers("S_rect_02", 3).unwrap_err().to_string();
         assert!(err.contains("c.txt:2") && err.contains("2 values"), "{err}");
     }
@@ -292,7 +292,10 @@ mod tests {
     #[test]
     fn formatted_values_read_back_exactly() {
         let values = vec![721.5377, -0.1, 1e-9, 3.0];
-        let text = format_calib(&[("calib_time", "now")], &[("X".to_string(), values.clone())]);
+        let text = format_calib(
+            &[("calib_time", "now")],
+            &[("X".to_string(), values.clone())],
+        );
         let file = CalibFile::parse(&text, Path::new("x")).unwrap();
         assert_eq!(file.numbers("X", 4).unwrap(), values);
     }

@@ -91,7 +91,9 @@ fn velodyne_to_image(velo: &VeloToCam, cam: &CameraCalib) -> [[f64; 4]; 3] {
     let mut out = [[0.0f64; 4]; 3];
     for (r, row) in out.iter_mut().enumerate() {
         for (c, v) in row.iter_mut().enumerate() {
-            *v = (0..4).map(|i| cam.p_rect[r][i] * rect_from_velo[i][c]).sum();
+            *v = (0..4)
+                .map(|i| cam.p_rect[r][i] * rect_from_velo[i][c])
+                .sum();
         }
     }
     out
@@ -115,7 +117,12 @@ pub fn project_velodyne(
     // Per Monodepth2 duplicate key: (pixel of its first point, nearest depth, point count).
     let mut groups: HashMap<i64, (usize, f64, usize)> = HashMap::new();
     for point in points.iter().filter(|pt| pt[0] >= 0.0) {
-        let x = [f64::from(point[0]), f64::from(point[1]), f64::from(point[2]), 1.0];
+        let x = [
+            f64::from(point[0]),
+            f64::from(point[1]),
+            f64::from(point[2]),
+            1.0,
+        ];
         let proj = p.map(|row| (0..4).map(|i| row[i] * x[i]).sum::<f64>());
         let u = (proj[0] / proj[2]).round_ties_even() - 1.0;
         let v = (proj[1] / proj[2]).round_ties_even() - 1.0;
@@ -214,11 +221,9 @@ pub fn export_ground_truth(
                     entry.side.camera(),
                     kind,
                 ),
-                GroundTruthSource::Improved => read_depth_png(&raw.improved_depth_path(
-                    &entry.folder,
-                    entry.frame,
-                    entry.side,
-                )),
+                GroundTruthSource::Improved => {
+                    read_depth_png(&raw.improved_depth_path(&entry.folder, entry.frame, entry.side))
+                }
             };
             progress();
             depth
@@ -281,7 +286,11 @@ mod tests {
             t: [0.0, 0.0, 0.0],
         };
         let cam = CameraCalib {
-            p_rect: [[10.0, 0.0, 4.0, 0.0], [0.0, 10.0, 3.0, 0.0], [0.0, 0.0, 1.0, 0.0]],
+            p_rect: [
+                [10.0, 0.0, 4.0, 0.0],
+                [0.0, 10.0, 3.0, 0.0],
+                [0.0, 0.0, 1.0, 0.0],
+            ],
             r_rect_00: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
             image_size: (width, height),
         };
@@ -292,7 +301,11 @@ mod tests {
     fn projection_keeps_nearest_and_shifts_by_one() {
         let (velo, cam) = identity_calib(8, 6);
         // Both project to pixel (u, v) = (4 + 10 * 0 / z, 3) = (4, 3) -> stored at (3, 2).
-        let points = [[5.0, 0.0, 0.0, 0.3], [2.0, 0.0, 0.0, 0.3], [-1.0, 0.0, 0.0, 1.0]];
+        let points = [
+            [5.0, 0.0, 0.0, 0.3],
+            [2.0, 0.0, 0.0, 0.3],
+            [-1.0, 0.0, 0.0, 1.0],
+        ];
         let depth = project_velodyne(&points, &velo, &cam, VelodyneDepth::CameraZ);
         assert_eq!(depth.data[2 * 8 + 3], 2.0);
         assert_eq!(depth.data.iter().filter(|&&d| d > 0.0).count(), 1);
@@ -302,7 +315,12 @@ mod tests {
     fn rounding_is_half_to_even() {
         let (velo, cam) = identity_calib(8, 6);
         // u = 4 + 10 * (-y) / x: y = -0.25, x = 1 gives u = 6.5 -> rounds to 6 -> column 5.
-        let depth = project_velodyne(&[[1.0, -0.25, 0.0, 0.0]], &velo, &cam, VelodyneDepth::Forward);
+        let depth = project_velodyne(
+            &[[1.0, -0.25, 0.0, 0.0]],
+            &velo,
+            &cam,
+            VelodyneDepth::Forward,
+        );
         assert_eq!(depth.data[2 * 8 + 5], 1.0);
     }
 
@@ -312,7 +330,10 @@ mod tests {
         let path = dir.join("0000000000.bin");
         super::super::write_file(&path, &[0u8; 20]).unwrap();
         let err = read_velodyne(&path).unwrap_err().to_string();
-        assert!(err.contains("0000000000.bin") && err.contains("20 bytes"), "{err}");
+        assert!(
+            err.contains("0000000000.bin") && err.contains("20 bytes"),
+            "{err}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -326,7 +347,10 @@ mod tests {
             data: vec![0.0, 1.5, 300.0, 12.25],
         };
         write_depth_png(&path, &depth).unwrap();
-        assert_eq!(read_depth_png(&path).unwrap().data, vec![0.0, 1.5, 0.0, 12.25]);
+        assert_eq!(
+            read_depth_png(&path).unwrap().data,
+            vec![0.0, 1.5, 0.0, 12.25]
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -60,8 +60,7 @@ pub fn resize_rgb(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     let src_view = ImageRef::new(src.width(), src.height(), src.as_raw(), PixelType::U8x3)
         .expect("an RgbImage buffer holds width x height x 3 bytes");
     let mut dst = Image::new(width, height, PixelType::U8x3);
-    let options =
-        ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Lanczos3));
+    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Lanczos3));
     Resizer::new()
         .resize(&src_view, &mut dst, &options)
         .expect("source and destination are both U8x3");
@@ -129,12 +128,20 @@ pub fn read_u16_png(path: &Path) -> Result<(u32, u32, Vec<u16>), DataError> {
     Ok((gray.width(), gray.height(), gray.into_raw()))
 }
 
-pub fn write_u16_png(path: &Path, width: u32, height: u32, values: Vec<u16>) -> Result<(), DataError> {
+pub fn write_u16_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    values: Vec<u16>,
+) -> Result<(), DataError> {
     let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(width, height, values)
         .expect("values hold width x height entries");
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .map_err(|e| decode_error(path, format!("cannot encode: {e}")))?;
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| decode_error(path, format!("cannot encode: {e}")))?;
     super::write_file(path, &bytes)
 }
 

@@ -215,8 +215,9 @@ pub fn resolve_triplets(
     let mut triplets = Vec::with_capacity(entries.len());
     let mut skipped_missing = 0;
     for entry in entries {
-        let found = TRIPLET_OFFSETS
-            .map(|offset| raw.find_image(&entry.folder, i64::from(entry.frame) + offset, entry.side));
+        let found = TRIPLET_OFFSETS.map(|offset| {
+            raw.find_image(&entry.folder, i64::from(entry.frame) + offset, entry.side)
+        });
         if let [Some(prev), Some(cur), Some(next)] = found {
             triplets.push(Triplet {
                 entry: entry.clone(),

@@ -18,11 +18,11 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::{DataError, RngStream, stream_rng};
 use super::augment::Augmentation;
 use super::calib::{CameraCalib, IntrinsicsSource, NormalizedIntrinsics};
 use super::image_io::{extend_planar, read_rgb, resize_rgb};
 use super::kitti::{KittiRaw, Triplet, read_split, resolve_triplets};
+use super::{DataError, RngStream, stream_rng};
 
 /// How a split becomes a dataset.
 #[derive(Clone, Copy, Debug, Default)]
@@ -480,8 +480,16 @@ mod tests {
             assert!(all.iter().all(|&i| i < n));
         }
         assert_eq!(shard(50, 1, 0, 0, 1), shard(50, 1, 0, 0, 1));
-        assert_ne!(shard(50, 1, 0, 0, 1), shard(50, 1, 1, 0, 1), "epochs reshuffle");
-        assert_ne!(shard(50, 1, 0, 0, 1), shard(50, 2, 0, 0, 1), "seeds reshuffle");
+        assert_ne!(
+            shard(50, 1, 0, 0, 1),
+            shard(50, 1, 1, 0, 1),
+            "epochs reshuffle"
+        );
+        assert_ne!(
+            shard(50, 1, 0, 0, 1),
+            shard(50, 2, 0, 0, 1),
+            "seeds reshuffle"
+        );
     }
 
     #[test]
@@ -491,7 +499,12 @@ mod tests {
             height: 4,
             ..LoaderConfig::default()
         };
-        assert!(tiny.validate().unwrap_err().to_string().contains("too small"));
+        assert!(
+            tiny.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("too small")
+        );
         let rank = LoaderConfig {
             rank: 2,
             world_size: 2,

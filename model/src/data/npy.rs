@@ -42,8 +42,7 @@ pub fn encode(array: &Array) -> Vec<u8> {
                 .join(", ")
         ),
     };
-    let mut header =
-        format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
     // Pad with spaces and a final newline so the data starts on a 64-byte boundary.
     let unpadded = MAGIC.len() + 2 + 2 + header.len() + 1;
     header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
@@ -215,9 +214,7 @@ mod tests {
         let mut bytes = encode(&array);
         let at = bytes.windows(3).position(|w| w == b"<f4").unwrap();
         bytes[at + 1] = b'i';
-        let err = decode(&bytes, Path::new("q.npy"))
-            .unwrap_err()
-            .to_string();
+        let err = decode(&bytes, Path::new("q.npy")).unwrap_err().to_string();
         assert!(err.contains("q.npy") && err.contains("<i4"), "{err}");
     }
 }

@@ -12,7 +12,7 @@ use std::path::Path;
 
 use rayon::prelude::*;
 
-use super::{EvalError, EvalReport, resize_nearest, scale_and_clamp, Scaling};
+use super::{EvalError, EvalReport, Scaling, resize_nearest, scale_and_clamp};
 use crate::data::DataError;
 use crate::data::gt::DepthMap;
 use crate::data::npy::Array;
@@ -52,7 +52,10 @@ pub fn read_grid_depth(path: &Path) -> Result<DepthMap, DataError> {
     if grid.size()[..] != [rows, cols, 4] {
         return Err(DataError::format(
             path,
-            format!("`Position3DGrid` is {:?}, expected [55, 305, 4]", grid.size()),
+            format!(
+                "`Position3DGrid` is {:?}, expected [55, 305, 4]",
+                grid.size()
+            ),
         ));
     }
     let matfile::NumericData::Double { real, .. } = grid.data() else {
@@ -84,7 +87,9 @@ pub fn read_ground_truth(root: &Path) -> Result<Vec<DepthMap>, DataError> {
     read_test_names(root)?
         .par_iter()
         .map(|name| {
-            let path = root.join("Gridlaserdata").join(format!("depth_sph_corr-{name}.mat"));
+            let path = root
+                .join("Gridlaserdata")
+                .join(format!("depth_sph_corr-{name}.mat"));
             read_grid_depth(&path).map(|grid| crop(&grid))
         })
         .collect()
@@ -101,7 +106,12 @@ fn make3d_errors(gt: &[f32], pred: &[f32]) -> Vec<f64> {
         abs_rel += d.abs() / g;
         sq_rel += d * d / g;
     }
-    vec![abs_rel / n, sq_rel / n, (sq / n).sqrt(), (sq_log10 / n).sqrt()]
+    vec![
+        abs_rel / n,
+        sq_rel / n,
+        (sq / n).sqrt(),
+        (sq_log10 / n).sqrt(),
+    ]
 }
 
 /// Evaluates `pred_disps` (`[N, h, w]`) against cropped Make3D ground truth.
@@ -133,7 +143,10 @@ pub fn evaluate_make3d(gt: &[DepthMap], pred_disps: &Array) -> Result<EvalReport
                 }
             }
             if gt_valid.is_empty() {
-                return Err(EvalError::NoValidPixels { index: i, line: i + 1 });
+                return Err(EvalError::NoValidPixels {
+                    index: i,
+                    line: i + 1,
+                });
             }
             let ratio = scale_and_clamp(
                 &gt_valid,
@@ -147,7 +160,12 @@ pub fn evaluate_make3d(gt: &[DepthMap], pred_disps: &Array) -> Result<EvalReport
         .collect::<Result<_, _>>()?;
     let per_image: Vec<Vec<f64>> = results.iter().map(|(e, _)| e.clone()).collect();
     let ratios: Vec<f32> = results.iter().map(|(_, r)| *r).collect();
-    Ok(EvalReport::new("make3d", &METRIC_NAMES, &per_image, &ratios))
+    Ok(EvalReport::new(
+        "make3d",
+        &METRIC_NAMES,
+        &per_image,
+        &ratios,
+    ))
 }
 
 #[cfg(test)]
@@ -173,10 +191,14 @@ mod tests {
         let gt = DepthMap {
             height: 21,
             width: 305,
-            data: (0..21 * 305).map(|p| 5.0 + (p % 305 / 61) as f32 * 10.0).collect(),
+            data: (0..21 * 305)
+                .map(|p| 5.0 + (p % 305 / 61) as f32 * 10.0)
+                .collect(),
         };
         let (h, w) = (42, 610);
-        let disps: Vec<f32> = (0..h * w).map(|p| 1.0 / (5.0 + (p % w / 122) as f32 * 10.0)).collect();
+        let disps: Vec<f32> = (0..h * w)
+            .map(|p| 1.0 / (5.0 + (p % w / 122) as f32 * 10.0))
+            .collect();
         let report = evaluate_make3d(&[gt], &Array::new(vec![1, h, w], disps)).unwrap();
         for (name, value) in &report.metrics {
             assert!(value.abs() < 1e-6, "{name} = {value}");

@@ -92,9 +92,18 @@ mod tests {
         assert_eq!(resize_nearest(&src, 3, 4, 3, 4), src);
         // Upsampling a 1x2 row [0, 1] to 1x4: centres at -0.25, 0.25, 0.75, 1.25 in source
         // pixels -> 0 (clamped), 0.25, 0.75, 1 (clamped).
-        assert_eq!(resize_linear(&[0.0, 1.0], 1, 2, 1, 4), vec![0.0, 0.25, 0.75, 1.0]);
-        assert_eq!(resize_nearest(&[0.0, 1.0], 1, 2, 1, 4), vec![0.0, 0.0, 1.0, 1.0]);
+        assert_eq!(
+            resize_linear(&[0.0, 1.0], 1, 2, 1, 4),
+            vec![0.0, 0.25, 0.75, 1.0]
+        );
+        assert_eq!(
+            resize_nearest(&[0.0, 1.0], 1, 2, 1, 4),
+            vec![0.0, 0.0, 1.0, 1.0]
+        );
         // Halving averages pairs.
-        assert_eq!(resize_linear(&[1.0, 3.0, 5.0, 7.0], 1, 4, 1, 2), vec![2.0, 6.0]);
+        assert_eq!(
+            resize_linear(&[1.0, 3.0, 5.0, 7.0], 1, 4, 1, 2),
+            vec![2.0, 6.0]
+        );
     }
 }

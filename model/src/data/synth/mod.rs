@@ -135,7 +135,12 @@ pub fn generate(
         let z = cam0.origin.z;
         let blocks = scene.view(z - config.lidar.max_range - 5.0, z + LOOK_AHEAD);
         for side in [Side::Left, Side::Right] {
-            let view = render_view(&blocks, &rig.camera_pose(&cam0, side), &rig, scene.texture_seed);
+            let view = render_view(
+                &blocks,
+                &rig.camera_pose(&cam0, side),
+                &rig,
+                scene.texture_seed,
+            );
             let ext = config.image_format.extension();
             write_rgb(
                 &raw.image_path(folder, frame, side, ext),
@@ -144,7 +149,12 @@ pub fn generate(
             )?;
             write_depth_png(&raw.improved_depth_path(folder, frame, side), &view.depth)?;
         }
-        let points = scan_lidar(&blocks, &rig.velodyne_pose(&cam0), &config.lidar, scene.texture_seed);
+        let points = scan_lidar(
+            &blocks,
+            &rig.velodyne_pose(&cam0),
+            &config.lidar,
+            scene.texture_seed,
+        );
         write_velodyne(&raw.velodyne_path(folder, frame), &points)?;
         progress();
         Ok::<(), DataError>(())
@@ -152,7 +162,11 @@ pub fn generate(
 
     let splits = assign_splits(config, drives.iter().map(|(folder, _, _)| folder.as_str()));
     let split_dir = out.join("splits").join("synth");
-    for (name, entries) in [("train", &splits[0]), ("val", &splits[1]), ("test", &splits[2])] {
+    for (name, entries) in [
+        ("train", &splits[0]),
+        ("val", &splits[1]),
+        ("test", &splits[2]),
+    ] {
         write_split(&split_dir.join(format!("{name}_files.txt")), entries)?;
     }
     Ok(SynthSummary {
@@ -167,7 +181,10 @@ pub fn generate(
 /// Train, val and test lines: each drive's frames 1..frames-1 (every one has both neighbours)
 /// shuffled and cut by the configured fractions; train and val use both cameras at random,
 /// test the left camera (as the Eigen split), each list in drive and frame order.
-fn assign_splits<'a>(config: &SynthConfig, folders: impl Iterator<Item = &'a str>) -> [Vec<SplitEntry>; 3] {
+fn assign_splits<'a>(
+    config: &SynthConfig,
+    folders: impl Iterator<Item = &'a str>,
+) -> [Vec<SplitEntry>; 3] {
     let mut splits: [Vec<SplitEntry>; 3] = Default::default();
     for (d, folder) in folders.enumerate() {
         let mut rng = stream_rng(RngStream::SynthSplit, config.seed, d as u64, 0);

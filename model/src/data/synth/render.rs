@@ -87,7 +87,12 @@ impl Default for LidarModel {
 
 /// One revolution from a velodyne at `pose`: points (x, y, z, reflectance) in velodyne
 /// coordinates, exactly on the scene's surfaces.
-pub fn scan_lidar(blocks: &[Block], pose: &Pose, lidar: &LidarModel, texture_seed: u64) -> Vec<[f32; 4]> {
+pub fn scan_lidar(
+    blocks: &[Block],
+    pose: &Pose,
+    lidar: &LidarModel,
+    texture_seed: u64,
+) -> Vec<[f32; 4]> {
     (0..lidar.rings)
         .into_par_iter()
         .flat_map_iter(|ring| {
@@ -100,7 +105,8 @@ pub fn scan_lidar(blocks: &[Block], pose: &Pose, lidar: &LidarModel, texture_see
                 + (lidar.min_elevation_deg - lidar.max_elevation_deg) * fraction)
                 .to_radians();
             (0..lidar.azimuth_steps).filter_map(move |step| {
-                let azimuth = std::f64::consts::TAU * f64::from(step) / f64::from(lidar.azimuth_steps);
+                let azimuth =
+                    std::f64::consts::TAU * f64::from(step) / f64::from(lidar.azimuth_steps);
                 let local = Vec3::new(
                     elevation.cos() * azimuth.cos(),
                     elevation.cos() * azimuth.sin(),

@@ -41,7 +41,10 @@ pub struct Rig {
 impl Rig {
     /// KITTI's intrinsics scaled to `width` x `height`, and KITTI-like extrinsics.
     pub fn kitti_like(width: u32, height: u32) -> Self {
-        let (sx, sy) = (f64::from(width) / KITTI_SIZE.0, f64::from(height) / KITTI_SIZE.1);
+        let (sx, sy) = (
+            f64::from(width) / KITTI_SIZE.0,
+            f64::from(height) / KITTI_SIZE.1,
+        );
         let deg = std::f64::consts::PI / 180.0;
         // Velodyne axes (forward, left, up) to camera axes (right, down, forward), then a
         // slight misalignment, as a real mounting has.
@@ -56,7 +59,9 @@ impl Rig {
             r_rect_00: Mat3::rot_y(0.4 * deg)
                 .mul(&Mat3::rot_x(-0.25 * deg))
                 .mul(&Mat3::rot_z(0.55 * deg)),
-            velo_to_cam_r: Mat3::rot_x(0.3 * deg).mul(&Mat3::rot_y(-0.2 * deg)).mul(&axes),
+            velo_to_cam_r: Mat3::rot_x(0.3 * deg)
+                .mul(&Mat3::rot_y(-0.2 * deg))
+                .mul(&axes),
             velo_to_cam_t: Vec3::new(-0.004, -0.076, -0.272),
         }
     }

@@ -17,8 +17,12 @@ pub enum Material {
     /// The ground plane; asphalt, markings or pavement depending on x.
     Ground,
     /// A building front; `style` picks colours and brick or plaster.
-    Facade { style: u32 },
-    Car { paint: [f32; 3] },
+    Facade {
+        style: u32,
+    },
+    Car {
+        paint: [f32; 3],
+    },
     Pole,
 }
 
@@ -65,7 +69,9 @@ impl Scene {
                     height,
                     z,
                     z + length,
-                    Material::Facade { style: rng.random() },
+                    Material::Facade {
+                        style: rng.random(),
+                    },
                 ));
                 let gap = if rng.random_bool(0.3) {
                     rng.random_range(2.0..6.0)
@@ -127,7 +133,11 @@ fn side_box(
     z1: f64,
     material: Material,
 ) -> Block {
-    let (x0, x1) = if side < 0.0 { (-far, -near) } else { (near, far) };
+    let (x0, x1) = if side < 0.0 {
+        (-far, -near)
+    } else {
+        (near, far)
+    };
     Block {
         min: Vec3::new(x0, GROUND_Y - height, z0),
         max: Vec3::new(x1, GROUND_Y, z1),
@@ -189,7 +199,11 @@ fn intersect_box(block: &Block, o: Vec3, d: Vec3) -> Option<(f64, Vec3)> {
             continue;
         }
         let (t0, t1) = ((lo - o) / d, (hi - o) / d);
-        let (near, far, face) = if t0 < t1 { (t0, t1, -axis) } else { (t1, t0, axis) };
+        let (near, far, face) = if t0 < t1 {
+            (t0, t1, -axis)
+        } else {
+            (t1, t0, axis)
+        };
         if near > t_enter {
             t_enter = near;
             normal = face;

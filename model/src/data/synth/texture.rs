@@ -102,7 +102,10 @@ pub fn albedo(hit: &Hit, footprint: f64, seed: u64) -> Rgb {
         Material::Ground => ground(p, footprint, seed),
         Material::Facade { style } => facade(style, along, up, p, footprint, seed),
         Material::Car { paint } => {
-            let body = scale(mix(paint, grey(0.5), 0.3), 0.9 + 0.2 * fbm(seed ^ 0xCA, p, 0.8, 4, footprint));
+            let body = scale(
+                mix(paint, grey(0.5), 0.3),
+                0.9 + 0.2 * fbm(seed ^ 0xCA, p, 0.8, 4, footprint),
+            );
             let glass = (0.95..1.35).contains(&up) && hit.normal.y == 0.0;
             let tyres = up < 0.35 && hit.normal.y == 0.0;
             if glass {
@@ -115,7 +118,11 @@ pub fn albedo(hit: &Hit, footprint: f64, seed: u64) -> Rgb {
         }
         Material::Pole => {
             let band = (to_grid(up, 0.5) < 0.05) as u8 as f32 * detail(0.5, footprint);
-            mix(grey(0.55 + 0.15 * fbm(seed ^ 0x90, p, 0.3, 3, footprint)), grey(0.2), band)
+            mix(
+                grey(0.55 + 0.15 * fbm(seed ^ 0x90, p, 0.3, 3, footprint)),
+                grey(0.2),
+                band,
+            )
         }
     };
     scale(colour, grime)
@@ -137,10 +144,7 @@ fn ground(p: Vec3, footprint: f64, seed: u64) -> Rgb {
         }
     } else {
         let tile = 0.6;
-        let cell = (
-            (p.x / tile).floor() as i64,
-            (p.z / tile).floor() as i64,
-        );
+        let cell = ((p.x / tile).floor() as i64, (p.z / tile).floor() as i64);
         let grout = to_grid(p.x, tile).min(to_grid(p.z, tile)) < 0.02;
         let shade = 0.52
             + 0.14 * (hash(seed ^ 0x7, cell.0, 0, cell.1) - 0.5)
@@ -172,7 +176,10 @@ fn facade(style: u32, along: f64, up: f64, p: Vec3, footprint: f64, seed: u64) -
         let offset = if row % 2 == 0 { 0.0 } else { brick_w / 2.0 };
         let col = ((along + offset) / brick_w).floor() as i64;
         let mortar = to_grid(up, brick_h) < 0.008 || to_grid(along + offset, brick_w) < 0.008;
-        let brick = scale(base, 0.8 + 0.35 * hash(seed ^ u64::from(style), col, row, 0));
+        let brick = scale(
+            base,
+            0.8 + 0.35 * hash(seed ^ u64::from(style), col, row, 0),
+        );
         let mean = scale(base, 0.95);
         let w = detail(brick_h, footprint);
         if mortar {
@@ -181,14 +188,20 @@ fn facade(style: u32, along: f64, up: f64, p: Vec3, footprint: f64, seed: u64) -
             mix(mean, brick, w)
         }
     } else {
-        scale(base, 0.8 + 0.35 * fbm(seed ^ 0xF0 ^ u64::from(style), p, 1.5, 6, footprint))
+        scale(
+            base,
+            0.8 + 0.35 * fbm(seed ^ 0xF0 ^ u64::from(style), p, 1.5, 6, footprint),
+        )
     };
     // Windows on a 2.6 m x 3 m grid above the ground floor.
     let in_window = up > 2.5
         && (0.6..1.9).contains(&along.rem_euclid(2.6))
         && (0.9..2.4).contains(&up.rem_euclid(3.0));
     if in_window {
-        let glass = scale([0.16, 0.19, 0.24], 0.7 + 0.6 * fbm(seed ^ 0x61, p, 1.0, 3, footprint));
+        let glass = scale(
+            [0.16, 0.19, 0.24],
+            0.7 + 0.6 * fbm(seed ^ 0x61, p, 1.0, 3, footprint),
+        );
         mix(wall, glass, detail(2.6, footprint))
     } else {
         wall
@@ -232,7 +245,15 @@ mod tests {
     #[test]
     fn noise_is_bounded_and_varied() {
         let samples: Vec<f32> = (0..500)
-            .map(|i| fbm(1, Vec3::new(i as f64 * 0.37, 0.1, i as f64 * 0.11), 2.0, 5, 0.0))
+            .map(|i| {
+                fbm(
+                    1,
+                    Vec3::new(i as f64 * 0.37, 0.1, i as f64 * 0.11),
+                    2.0,
+                    5,
+                    0.0,
+                )
+            })
             .collect();
         assert!(samples.iter().all(|v| (0.0..1.0).contains(v)));
         let mean = samples.iter().sum::<f32>() / samples.len() as f32;

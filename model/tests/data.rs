@@ -1,0 +1,729 @@
+//! The data pipeline and evaluation, end to end on small synthetic datasets made by `synth`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::{Arc, OnceLock};
+
+use model::data::calib::IntrinsicsSource;
+use model::data::gt::{
+    GroundTruthSource, VelodyneDepth, export_ground_truth, read_depth_png, read_ground_truth,
+    write_ground_truth,
+};
+use model::data::image_io::{ImageFormat, read_rgb, write_rgb};
+use model::data::kitti::{KittiRaw, SplitEntry, read_split};
+use model::data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset, shard};
+use model::data::npy::{Array, write_npy};
+use model::data::synth::{LidarModel, SynthConfig, drive_folder, generate};
+use model::eval::{KittiProtocol, Scaling, evaluate_kitti};
+
+const WIDTH: u32 = 192;
+const HEIGHT: u32 = 64;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn synth_config(seed: u64) -> SynthConfig {
+    SynthConfig {
+        seed,
+        drives: 2,
+        frames: 6,
+        width: WIDTH,
+        height: HEIGHT,
+        lidar: LidarModel {
+            azimuth_steps: 800,
+            ..LidarModel::default()
+        },
+        ..SynthConfig::default()
+    }
+}
+
+/// One shared synthetic dataset (2 drives x 6 frames at 192 x 64), made once per test run.
+fn dataset() -> &'static Path {
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    ROOT.get_or_init(|| {
+        let root = scratch("synth-shared");
+        generate(&root, &synth_config(11), &|| {}).unwrap();
+        root
+    })
+}
+
+fn split(name: &str) -> PathBuf {
+    dataset()
+        .join("splits/synth")
+        .join(format!("{name}_files.txt"))
+}
+
+fn loader_config() -> LoaderConfig {
+    LoaderConfig {
+        height: 32,
+        width: 96,
+        batch_size: 2,
+        prefetch: 2,
+        seed: 5,
+        ..LoaderConfig::default()
+    }
+}
+
+fn open(split_file: &Path, root: &Path, options: DatasetOptions) -> Arc<TripletDataset> {
+    Arc::new(TripletDataset::open(root, split_file, options).unwrap())
+}
+
+fn collect_epoch(
+    dataset: &Arc<TripletDataset>,
+    config: &LoaderConfig,
+    epoch: u64,
+) -> Vec<model::data::loader::Batch> {
+    EpochLoader::new(Arc::clone(dataset), config.clone(), epoch)
+        .unwrap()
+        .map(|b| b.unwrap())
+        .collect()
+}
+
+#[test]
+fn synth_writes_kitti_layout_and_valid_splits() {
+    let root = dataset();
+    let raw = KittiRaw::new(root);
+    let folder = drive_folder("2011_09_26", 1);
+    for side in ['l', 'r'] {
+        let side = if side == 'l' {
+            model::data::kitti::Side::Left
+        } else {
+            model::data::kitti::Side::Right
+        };
+        let image = read_rgb(&raw.image_path(&folder, 0, side, "png")).unwrap();
+        assert_eq!(image.dimensions(), (WIDTH, HEIGHT));
+        let depth = read_depth_png(&raw.improved_depth_path(&folder, 0, side)).unwrap();
+        assert!(depth.data.iter().filter(|&&d| d > 0.0).count() > depth.data.len() / 2);
+    }
+    assert!(raw.velodyne_path(&folder, 5).is_file());
+    let mut total = 0;
+    for name in ["train", "val", "test"] {
+        let entries = read_split(&split(name)).unwrap();
+        total += entries.len();
+        for e in &entries {
+            assert!(
+                (1..5).contains(&e.frame),
+                "{name}: frame {} is a drive's first or last",
+                e.frame
+            );
+        }
+        if name == "test" {
+            assert!(!entries.is_empty());
+            assert!(
+                entries
+                    .iter()
+                    .all(|e| e.side == model::data::kitti::Side::Left)
+            );
+        }
+    }
+    assert_eq!(total, 2 * 4, "every interior frame is in exactly one split");
+    // Deterministic by seed: the same seed renders the same bytes.
+    let again = scratch("synth-again");
+    let mut one_drive = synth_config(11);
+    one_drive.drives = 1;
+    generate(&again, &one_drive, &|| {}).unwrap();
+    let path =
+        |r: &Path| KittiRaw::new(r).image_path(&folder, 3, model::data::kitti::Side::Right, "png");
+    assert_eq!(
+        std::fs::read(path(root)).unwrap(),
+        std::fs::read(path(&again)).unwrap()
+    );
+    // Rendered texture is rich: neighbouring pixels differ.
+    let image = read_rgb(&path(root)).unwrap();
+    let distinct: std::collections::HashSet<_> = image.pixels().map(|p| p.0).collect();
+    assert!(distinct.len() > 500, "{} distinct colours", distinct.len());
+}
+
+#[test]
+fn velodyne_ground_truth_agrees_with_dense_depth() {
+    let root = dataset();
+    let entries = read_split(&split("test")).unwrap();
+    let raw = KittiRaw::new(root);
+    let source = GroundTruthSource::Velodyne(VelodyneDepth::CameraZ);
+    let velodyne = export_ground_truth(&raw, &entries, source, &|| {}).unwrap();
+    let mut checked = 0;
+    let mut within = 0;
+    let mut rel_errors = Vec::new();
+    for (entry, gt) in entries.iter().zip(&velodyne) {
+        let dense =
+            read_depth_png(&raw.improved_depth_path(&entry.folder, entry.frame, entry.side))
+                .unwrap();
+        assert_eq!((gt.height, gt.width), (dense.height, dense.width));
+        for y in 0..gt.height - 2 {
+            for x in 0..gt.width - 2 {
+                let d = gt.data[y * gt.width + x];
+                if d <= 0.0 {
+                    continue;
+                }
+                // Monodepth2 stores a point projecting to (u, v) at (round(u) - 1, round(v) - 1):
+                // its true pixel is (x + 1, y + 1), within half a pixel. On a plane 1/z is affine
+                // in the image, so the point's depth lies within the 3x3 neighbourhood's range.
+                let at = |dx: usize, dy: usize| dense.data[(y + dy) * dense.width + x + dx];
+                let neighbourhood: Vec<f32> = (0..3)
+                    .flat_map(|dy| (0..3).map(move |dx| (dx, dy)))
+                    .map(|(dx, dy)| at(dx, dy))
+                    .collect();
+                if neighbourhood.iter().any(|&v| v == 0.0) {
+                    continue;
+                }
+                let lo = neighbourhood.iter().copied().fold(f32::INFINITY, f32::min);
+                let hi = neighbourhood.iter().copied().fold(0.0, f32::max);
+                checked += 1;
+                // Slack: the PNG's 1/256 m quantisation.
+                if d >= lo - 0.005 && d <= hi + 0.005 {
+                    within += 1;
+                }
+                rel_errors.push(((d - at(1, 1)) / at(1, 1)).abs());
+            }
+        }
+    }
+    assert!(checked > 500, "only {checked} velodyne pixels");
+    let share = within as f64 / checked as f64;
+    // The rest are occlusion edges: the velodyne sits 27 cm behind the camera.
+    assert!(
+        share > 0.98,
+        "{within} of {checked} velodyne depths match the dense depth"
+    );
+    rel_errors.sort_by(f32::total_cmp);
+    let median = rel_errors[rel_errors.len() / 2];
+    assert!(median < 0.01, "median relative difference {median}");
+}
+
+#[test]
+fn perfect_predictions_score_zero_error() {
+    let root = dataset();
+    let raw = KittiRaw::new(root);
+    let entries = read_split(&split("test")).unwrap();
+    for (source, protocol) in [
+        (
+            GroundTruthSource::Velodyne(VelodyneDepth::Forward),
+            KittiProtocol::Eigen,
+        ),
+        (GroundTruthSource::Improved, KittiProtocol::EigenBenchmark),
+    ] {
+        let mut gt = export_ground_truth(&raw, &entries, source, &|| {}).unwrap();
+        // Predictions are clamped to 80 m, so only ground truth below that can be matched
+        // exactly (the synthetic road reaches the horizon; KITTI's maps end near 80 m).
+        for d in gt.iter_mut().flat_map(|g| g.data.iter_mut()) {
+            if *d >= 80.0 {
+                *d = 0.0;
+            }
+        }
+        let (h, w) = (gt[0].height, gt[0].width);
+        let disps: Vec<f32> = gt
+            .iter()
+            .flat_map(|g| g.data.iter().map(|&d| if d > 0.0 { 1.0 / d } else { 1.0 }))
+            .collect();
+        let lines: Vec<usize> = entries.iter().map(|e| e.line).collect();
+        let report = evaluate_kitti(
+            &gt,
+            &Array::new(vec![gt.len(), h, w], disps),
+            &lines,
+            protocol,
+            Scaling::default(),
+        )
+        .unwrap();
+        assert!(report.metric("abs_rel").unwrap() < 1e-6, "{report:?}");
+        assert!(report.metric("rmse").unwrap() < 1e-4, "{report:?}");
+        assert_eq!(report.metric("a1"), Some(1.0));
+        assert_eq!(report.images, entries.len());
+    }
+}
+
+#[test]
+fn loader_is_deterministic_and_shapes_are_as_documented() {
+    let data = open(&split("train"), dataset(), DatasetOptions::default());
+    let config = loader_config();
+    let first = collect_epoch(&data, &config, 0);
+    let second = collect_epoch(&data, &config, 0);
+    assert_eq!(first.len(), data.len() / 2);
+    for (a, b) in first.iter().zip(&second) {
+        assert_eq!(a.indices, b.indices);
+        assert_eq!(a.flipped, b.flipped);
+        assert_eq!(a.images, b.images);
+        assert_eq!(a.images_aug, b.images_aug);
+    }
+    let batch = &first[0];
+    assert_eq!(batch.images_shape(), [2, 3, 3, 32, 96]);
+    assert_eq!(batch.images.len(), 2 * 3 * 3 * 32 * 96);
+    assert_eq!(batch.scaled.len(), 3);
+    assert_eq!(batch.scaled[2].len(), 2 * 3 * 3 * 4 * 12);
+    assert_eq!(batch.k.len(), 32);
+    assert_eq!(batch.k[0], (0.58f64 * 96.0) as f32);
+    assert!(batch.images.iter().all(|v| (0.0..=1.0).contains(v)));
+    let other_epoch = collect_epoch(&data, &config, 1);
+    let order = |batches: &[model::data::loader::Batch]| {
+        batches
+            .iter()
+            .flat_map(|b| b.indices.clone())
+            .collect::<Vec<_>>()
+    };
+    assert_ne!(order(&first), order(&other_epoch), "epochs reshuffle");
+    // Augmentation draws both outcomes over a few epochs, and jitter changes only images_aug.
+    let all: Vec<_> = (0..4)
+        .flat_map(|e| collect_epoch(&data, &config, e))
+        .collect();
+    assert!(
+        all.iter().any(|b| b.flipped.contains(&true))
+            && all.iter().any(|b| b.flipped.contains(&false))
+    );
+    assert!(all.iter().any(|b| b.images != b.images_aug));
+    // Un-augmented, the network input is the loss target.
+    let plain = LoaderConfig {
+        augment: false,
+        ..config
+    };
+    assert!(
+        collect_epoch(&data, &plain, 0)
+            .iter()
+            .all(|b| b.images == b.images_aug && !b.flipped.contains(&true))
+    );
+}
+
+#[test]
+fn flip_mirrors_the_images() {
+    let data = open(&split("train"), dataset(), DatasetOptions::default());
+    let config = LoaderConfig {
+        augment: false,
+        ..loader_config()
+    };
+    let plain = data.load_sample(0, &config, 0).unwrap();
+    // Find an epoch whose draw flips sample 0 without jitter.
+    let augmented = LoaderConfig {
+        augment: true,
+        ..config.clone()
+    };
+    let flipped = (0..64)
+        .map(|epoch| data.load_sample(0, &augmented, epoch).unwrap())
+        .find(|s| s.flipped)
+        .expect("a flip in 64 draws");
+    let (h, w) = (config.height, config.width);
+    for plane in 0..9 {
+        for y in 0..h {
+            for x in 0..w {
+                let a = plain.images[plane * h * w + y * w + x];
+                let b = flipped.images[plane * h * w + y * w + (w - 1 - x)];
+                assert!(
+                    (a - b).abs() < 1.5 / 255.0,
+                    "plane {plane} ({x}, {y}): {a} vs {b}"
+                );
+            }
+        }
+    }
+    assert_eq!(plain.k, flipped.k, "a flip keeps K, as in Monodepth2");
+}
+
+#[test]
+fn shards_cover_every_triplet_once() {
+    let data = open(&split("train"), dataset(), DatasetOptions::default());
+    let world = 2;
+    let config = LoaderConfig {
+        batch_size: 1,
+        ..loader_config()
+    };
+    let mut seen: Vec<usize> = Vec::new();
+    for rank in 0..world {
+        let rank_config = LoaderConfig {
+            rank,
+            world_size: world,
+            ..config.clone()
+        };
+        let indices: Vec<usize> = collect_epoch(&data, &rank_config, 3)
+            .iter()
+            .flat_map(|b| b.indices.clone())
+            .collect();
+        assert_eq!(indices, shard(data.len(), config.seed, 3, rank, world));
+        assert_eq!(indices.len(), data.len() / world);
+        seen.extend(indices);
+    }
+    let mut unique = seen.clone();
+    unique.sort_unstable();
+    unique.dedup();
+    assert_eq!(unique.len(), seen.len(), "no triplet on two ranks");
+    assert_eq!(seen.len(), data.len() / world * world);
+    // A larger world still covers a permutation once per epoch.
+    for world in [3, 4] {
+        let mut all: Vec<usize> = (0..world)
+            .flat_map(|r| shard(1000, 9, 0, r, world))
+            .collect();
+        all.sort_unstable();
+        all.dedup();
+        assert_eq!(all.len(), 1000 / world * world);
+    }
+}
+
+/// A one-drive KITTI tree holding frames 0..3 of the shared dataset's first drive (left
+/// camera), for tests that break files.
+fn mini_tree(name: &str) -> (PathBuf, PathBuf) {
+    let root = scratch(name);
+    let src = KittiRaw::new(dataset());
+    let dst = KittiRaw::new(&root);
+    let folder = drive_folder("2011_09_26", 1);
+    for frame in 0..4 {
+        let from = src.image_path(&folder, frame, model::data::kitti::Side::Left, "png");
+        let to = dst.image_path(&folder, frame, model::data::kitti::Side::Left, "png");
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(from, to).unwrap();
+    }
+    for calib in ["calib_cam_to_cam.txt", "calib_velo_to_cam.txt"] {
+        std::fs::copy(
+            dataset().join("2011_09_26").join(calib),
+            root.join("2011_09_26").join(calib),
+        )
+        .unwrap();
+    }
+    let split = root.join("split.txt");
+    std::fs::write(&split, format!("{folder} 1 l\n{folder} 2 l\n")).unwrap();
+    (root, split)
+}
+
+fn frame_path(root: &Path, frame: u32, ext: &str) -> PathBuf {
+    KittiRaw::new(root).image_path(
+        &drive_folder("2011_09_26", 1),
+        frame,
+        model::data::kitti::Side::Left,
+        ext,
+    )
+}
+
+/// The error the loader reports for the mini tree's first batch.
+fn first_batch_error(root: &Path, split: &Path, skip_bad: bool) -> (Option<String>, usize, usize) {
+    let data = open(split, root, DatasetOptions::default());
+    let config = LoaderConfig {
+        batch_size: 2,
+        augment: false,
+        skip_bad,
+        ..loader_config()
+    };
+    let mut loader = EpochLoader::new(data, config, 0).unwrap();
+    match loader.next().unwrap() {
+        Ok(batch) => (None, batch.len(), loader.skipped_bad()),
+        Err(e) => (Some(e.to_string()), 0, 0),
+    }
+}
+
+#[test]
+fn missing_frames_name_the_line_and_files() {
+    let (root, split) = mini_tree("missing");
+    let folder = drive_folder("2011_09_26", 1);
+    // Line 3 needs frame 4, which does not exist; frame 0 has no predecessor.
+    std::fs::write(
+        &split,
+        format!("{folder} 1 l\n\n{folder} 3 l\n{folder} 0 l\n"),
+    )
+    .unwrap();
+    let err = TripletDataset::open(&root, &split, DatasetOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&format!("{}:3:", split.display())), "{err}");
+    assert!(
+        err.contains(&frame_path(&root, 4, "jpg").display().to_string()),
+        "{err}"
+    );
+    assert!(err.contains("--skip-missing"), "{err}");
+    let skipping = DatasetOptions {
+        skip_missing: true,
+        ..DatasetOptions::default()
+    };
+    let data = TripletDataset::open(&root, &split, skipping).unwrap();
+    assert_eq!((data.len(), data.skipped_missing), (1, 2));
+}
+
+#[test]
+fn corrupt_jpeg_names_the_file() {
+    let (root, split) = mini_tree("corrupt-jpeg");
+    let png = frame_path(&root, 2, "png");
+    let image = read_rgb(&png).unwrap();
+    std::fs::remove_file(&png).unwrap();
+    let jpg = frame_path(&root, 2, "jpg");
+    write_rgb(&jpg, &image, ImageFormat::Jpeg).unwrap();
+    let good = std::fs::read(&jpg).unwrap();
+    // A damaged file (JPEG magic, then garbage) and a truncated one.
+    let mut garbage = good[..2].to_vec();
+    garbage.extend((0..4000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8));
+    for broken in [garbage, good[..good.len() / 2].to_vec()] {
+        std::fs::write(&jpg, &broken).unwrap();
+        let (err, _, _) = first_batch_error(&root, &split, false);
+        let err = err.expect("a broken JPEG is an error");
+        assert!(err.contains(&jpg.display().to_string()), "{err}");
+        assert!(err.contains("cannot decode"), "{err}");
+        // With skip_bad both samples use frame 2, so both are dropped and counted.
+        let (err, len, skipped) = first_batch_error(&root, &split, true);
+        assert_eq!((err, len, skipped), (None, 0, 2));
+    }
+}
+
+#[test]
+fn truncated_png_names_the_file() {
+    let (root, split) = mini_tree("truncated-png");
+    let png = frame_path(&root, 3, "png");
+    let bytes = std::fs::read(&png).unwrap();
+    std::fs::write(&png, &bytes[..bytes.len() * 3 / 5]).unwrap();
+    let (err, _, _) = first_batch_error(&root, &split, false);
+    let err = err.expect("a truncated PNG is an error");
+    assert!(err.contains(&png.display().to_string()), "{err}");
+    // Only the triplet around frame 2 uses frame 3: one sample survives.
+    assert_eq!(first_batch_error(&root, &split, true), (None, 1, 1));
+}
+
+#[test]
+fn wrong_image_size_names_the_file() {
+    let (root, split) = mini_tree("wrong-size");
+    let png = frame_path(&root, 0, "png");
+    let small = image::imageops::resize(
+        &read_rgb(&png).unwrap(),
+        WIDTH / 2,
+        HEIGHT,
+        image::imageops::FilterType::Triangle,
+    );
+    write_rgb(&png, &small, ImageFormat::Png).unwrap();
+    let (err, _, _) = first_batch_error(&root, &split, false);
+    let err = err.expect("frames of different sizes are an error");
+    assert!(err.contains(&png.display().to_string()), "{err}");
+    assert!(
+        err.contains(&format!("{}x{}", WIDTH / 2, HEIGHT))
+            && err.contains(&format!("{WIDTH}x{HEIGHT}")),
+        "{err}"
+    );
+}
+
+#[test]
+fn malformed_calibration_names_the_file_and_line() {
+    let (root, split) = mini_tree("bad-calib");
+    let calib = root.join("2011_09_26/calib_cam_to_cam.txt");
+    let text = std::fs::read_to_string(&calib).unwrap();
+    let broken: Vec<String> = text
+        .lines()
+        .map(|l| {
+            if l.starts_with("P_rect_02:") {
+                "P_rect_02: 1.0 2.0 x".to_string()
+            } else {
+                l.to_string()
+            }
+        })
+        .collect();
+    let line = broken
+        .iter()
+        .position(|l| l.starts_with("P_rect_02:"))
+        .unwrap()
+        + 1;
+    std::fs::write(&calib, broken.join("\n")).unwrap();
+    let options = DatasetOptions {
+        intrinsics: IntrinsicsSource::Calibration,
+        ..DatasetOptions::default()
+    };
+    let err = TripletDataset::open(&root, &split, options)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&format!("{}:{line}", calib.display())),
+        "{err}"
+    );
+    assert!(err.contains("`x` is not a number"), "{err}");
+    let skipping = DatasetOptions {
+        skip_bad: true,
+        ..options
+    };
+    let data = TripletDataset::open(&root, &split, skipping).unwrap();
+    assert_eq!((data.len(), data.skipped_bad_calib), (0, 2));
+    // The fixed-K default never reads the calibration.
+    assert_eq!(
+        TripletDataset::open(&root, &split, DatasetOptions::default())
+            .unwrap()
+            .len(),
+        2
+    );
+}
+
+#[test]
+fn calibration_intrinsics_match_the_renderer() {
+    let data = open(
+        &split("train"),
+        dataset(),
+        DatasetOptions {
+            intrinsics: IntrinsicsSource::Calibration,
+            ..DatasetOptions::default()
+        },
+    );
+    let sample = data
+        .load_sample(
+            0,
+            &LoaderConfig {
+                augment: false,
+                ..loader_config()
+            },
+            0,
+        )
+        .unwrap();
+    // KITTI's fx = 721.5377 at 1242 px wide, scaled to the loader's 96 px.
+    let fx = 721.5377 * f64::from(WIDTH) / 1242.0 / f64::from(WIDTH) * 96.0;
+    assert!(
+        (f64::from(sample.k[0]) - fx).abs() < 1e-3,
+        "{}",
+        sample.k[0]
+    );
+}
+
+#[test]
+fn ground_truth_files_round_trip() {
+    let dir = scratch("gt-npz");
+    let raw = KittiRaw::new(dataset());
+    let entries: Vec<SplitEntry> = read_split(&split("test")).unwrap();
+    let gt = export_ground_truth(&raw, &entries, GroundTruthSource::Improved, &|| {}).unwrap();
+    let path = dir.join("gt_depths.npz");
+    write_ground_truth(&path, &gt).unwrap();
+    assert_eq!(read_ground_truth(&path).unwrap(), gt);
+}
+
+/// A deterministic imperfect prediction: the dense depth at half resolution, scaled and with
+/// multiplicative noise, as disparity (sky gets a far depth).
+fn imperfect_disparities(raw: &KittiRaw, entries: &[SplitEntry]) -> Array {
+    let mut shape = (0, 0);
+    let mut data = Vec::new();
+    for (i, e) in entries.iter().enumerate() {
+        let dense = read_depth_png(&raw.improved_depth_path(&e.folder, e.frame, e.side)).unwrap();
+        let (h, w) = (dense.height / 2, dense.width / 2);
+        shape = (h, w);
+        for y in 0..h {
+            for x in 0..w {
+                let d = dense.data[(2 * y) * dense.width + 2 * x];
+                let depth = if d > 0.0 { d } else { 150.0 };
+                let hash = (i * 7919 + y * 104_729 + x * 1_299_709) % 1000;
+                let noise = 1.0 + 0.2 * (hash as f32 / 1000.0 - 0.5);
+                data.push(0.37 / (depth * noise));
+            }
+        }
+    }
+    Array::new(vec![entries.len(), shape.0, shape.1], data)
+}
+
+#[test]
+#[ignore = "needs python3 with numpy and opencv-python (cv2)"]
+fn agrees_with_python_monodepth2_reference() {
+    let dir = scratch("python-reference");
+    let root = dir.join("data");
+    let mut config = synth_config(23);
+    config.drives = 3;
+    config.frames = 12;
+    config.width = 621;
+    config.height = 188;
+    generate(&root, &config, &|| {}).unwrap();
+    let split_file = root.join("splits/synth/test_files.txt");
+    let entries = read_split(&split_file).unwrap();
+    let raw = KittiRaw::new(&root);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/monodepth2_reference.py");
+    let python = |args: &[&str]| {
+        let status = Command::new("python3")
+            .arg(&script)
+            .args(args)
+            .status()
+            .expect("python3 runs");
+        assert!(status.success(), "python3 {args:?} failed");
+    };
+    let s = |p: &Path| p.display().to_string();
+
+    // export-gt: the reference's generate_depth_map gives the same maps.
+    let gt_path = dir.join("gt_velodyne.npz");
+    let ref_gt_path = dir.join("gt_velodyne_reference.npz");
+    let monodist = env!("CARGO_BIN_EXE_monodist");
+    let run = |args: &[&str]| {
+        let out = Command::new(monodist).args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "monodist {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    run(&[
+        "export-gt",
+        "--data-path",
+        &s(&root),
+        "--split-file",
+        &s(&split_file),
+        "--out",
+        &s(&gt_path),
+    ]);
+    python(&[
+        "export-gt",
+        "--data-path",
+        &s(&root),
+        "--split",
+        &s(&split_file),
+        "--out",
+        &s(&ref_gt_path),
+    ]);
+    assert_eq!(
+        read_ground_truth(&gt_path).unwrap(),
+        read_ground_truth(&ref_gt_path).unwrap()
+    );
+    let improved_path = dir.join("gt_improved.npz");
+    run(&[
+        "export-gt",
+        "--data-path",
+        &s(&root),
+        "--split-file",
+        &s(&split_file),
+        "--source",
+        "improved",
+        "--out",
+        &s(&improved_path),
+    ]);
+
+    let pred = dir.join("pred_disps.npy");
+    write_npy(&pred, &imperfect_disparities(&raw, &entries)).unwrap();
+    let mut worst: f64 = 0.0;
+    for (protocol, gt) in [("eigen", &gt_path), ("eigen_benchmark", &improved_path)] {
+        let ours = dir.join(format!("{protocol}.json"));
+        let reference = dir.join(format!("{protocol}_reference.json"));
+        let table = run(&[
+            "evaluate",
+            "--pred-disps",
+            &s(&pred),
+            "--gt",
+            &s(gt),
+            "--protocol",
+            &protocol.replace('_', "-"),
+            "--split-file",
+            &s(&split_file),
+            "--out",
+            &s(&ours),
+        ]);
+        println!("{protocol}:\n{table}");
+        python(&[
+            "evaluate",
+            "--pred-disps",
+            &s(&pred),
+            "--gt",
+            &s(gt),
+            "--protocol",
+            protocol,
+            "--out",
+            &s(&reference),
+        ]);
+        let read = |p: &Path| -> serde_json::Value {
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+        };
+        let (ours, reference) = (read(&ours), read(&reference));
+        for name in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"] {
+            let a = ours["metrics"][name].as_f64().unwrap();
+            let b = reference["metrics"][name].as_f64().unwrap();
+            println!(
+                "{protocol} {name}: monodist {a:.9} reference {b:.9} |diff| {:.2e}",
+                (a - b).abs()
+            );
+            assert!((a - b).abs() <= 1e-4, "{protocol} {name}: {a} vs {b}");
+            worst = worst.max((a - b).abs());
+        }
+        let (a, b) = (
+            ours["scale_ratio_median"].as_f64().unwrap(),
+            reference["scale_ratio_median"].as_f64().unwrap(),
+        );
+        assert!((a - b).abs() <= 1e-4 * b.abs(), "ratio {a} vs {b}");
+    }
+    println!("largest metric difference: {worst:.3e}");
+}
