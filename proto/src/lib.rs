@@ -5,6 +5,7 @@
 pub mod auth;
 pub mod blob;
 pub mod tls;
+pub mod transport;
 
 /// The generated code of package `monodist.v1`.
 pub mod v1 {

@@ -1,0 +1,154 @@
+//! Ring all-reduce bandwidth against raw loopback TCP, measured in the same run.
+//!
+//! ```text
+//! cargo bench -p allreduce -- [--megabytes 108] [--workers 2,4] [--rounds 3] [--piece-kib 1024]
+//! ```
+//!
+//! Every rank runs in this process with its own Peer server on 127.0.0.1, so the ring pays
+//! the whole gRPC path (encoding, HTTP/2, the token check, loopback TCP). Bus bandwidth is
+//! `2 (N - 1) / N * bytes / time`, the bytes each rank moves per second, comparable with a
+//! single raw TCP stream's bytes per second.
+
+use std::time::{Duration, Instant};
+
+use allreduce::RingOptions;
+use allreduce::local::local_ring;
+use anyhow::{Context, Result};
+use clap::Parser;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::Barrier;
+
+#[derive(Parser)]
+#[command(about = "Ring all-reduce bus bandwidth beside raw loopback TCP")]
+struct Args {
+    /// Buffer size in MB (10^6 bytes) of f32 values.
+    #[arg(long, default_value_t = 108)]
+    megabytes: usize,
+    /// Ring sizes to measure.
+    #[arg(long, value_delimiter = ',', default_value = "2,4")]
+    workers: Vec<usize>,
+    /// Timed repetitions per measurement (after one warm-up); the best is reported.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+    /// Payload of one ring chunk, KiB.
+    #[arg(long, default_value_t = 1024)]
+    piece_kib: usize,
+    /// Passed by `cargo bench`; ignored.
+    #[arg(long, hide = true)]
+    bench: bool,
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(run(args))
+}
+
+async fn run(args: Args) -> Result<()> {
+    let bytes = args.megabytes * 1_000_000;
+    let len = bytes / 4;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    println!(
+        "buffer: {} MB of f32 ({len} values), {} timed rounds (best kept), chunks of {} KiB, {cores} cores",
+        args.megabytes, args.rounds, args.piece_kib
+    );
+    let tcp = best(args.rounds, || raw_tcp(bytes)).await?;
+    let tcp_gbps = bytes as f64 / tcp.as_secs_f64() / 1e9;
+    println!();
+    println!("| transport | ranks | time per all-reduce | bus bandwidth | vs raw TCP |");
+    println!("| --- | --- | --- | --- | --- |");
+    println!(
+        "| raw loopback TCP, one stream | - | {:.1} ms per buffer | {tcp_gbps:.2} GB/s | 100% |",
+        tcp.as_secs_f64() * 1e3
+    );
+    for &world in &args.workers {
+        let options = RingOptions {
+            piece_bytes: args.piece_kib * 1024,
+            ..RingOptions::default()
+        };
+        let time = ring(world, len, args.rounds, &options).await?;
+        let bus = 2.0 * (world - 1) as f64 / world as f64 * bytes as f64 / time.as_secs_f64() / 1e9;
+        println!(
+            "| gRPC ring all-reduce | {world} | {:.1} ms | {bus:.2} GB/s | {:.0}% |",
+            time.as_secs_f64() * 1e3,
+            100.0 * bus / tcp_gbps
+        );
+    }
+    Ok(())
+}
+
+async fn best<F, Fut>(rounds: usize, mut measure: F) -> Result<Duration>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<Duration>>,
+{
+    measure().await?;
+    let mut best = Duration::MAX;
+    for _ in 0..rounds {
+        best = best.min(measure().await?);
+    }
+    Ok(best)
+}
+
+/// One stream of `bytes` from a writer to a reader over 127.0.0.1, until the reader has all.
+async fn raw_tcp(bytes: usize) -> Result<Duration> {
+    let listener = TcpListener::bind("127.0.0.1:0").await?;
+    let address = listener.local_addr()?;
+    let reader = tokio::spawn(async move {
+        let (mut socket, _) = listener.accept().await?;
+        let mut buffer = vec![0u8; 1 << 20];
+        let mut received = 0;
+        while received < bytes {
+            let n = socket.read(&mut buffer).await?;
+            anyhow::ensure!(n > 0, "the writer closed early");
+            received += n;
+        }
+        anyhow::Ok(Instant::now())
+    });
+    let mut socket = TcpStream::connect(address).await?;
+    socket.set_nodelay(true)?;
+    let payload = vec![7u8; bytes];
+    let start = Instant::now();
+    for piece in payload.chunks(1 << 20) {
+        socket.write_all(piece).await?;
+    }
+    let end = reader.await.context("reader task")??;
+    Ok(end - start)
+}
+
+/// The slowest rank's time for one all-reduce of `len` values, best of `rounds`.
+async fn ring(world: usize, len: usize, rounds: usize, options: &RingOptions) -> Result<Duration> {
+    let rings = local_ring(world, options).await?;
+    let barrier = std::sync::Arc::new(Barrier::new(world));
+    let tasks: Vec<_> = rings
+        .into_iter()
+        .map(|mut ring| {
+            let barrier = barrier.clone();
+            tokio::spawn(async move {
+                let mut data: Vec<f32> = (0..len).map(|i| (i % 1000) as f32).collect();
+                let mut times = Vec::with_capacity(rounds + 1);
+                for _ in 0..=rounds {
+                    barrier.wait().await;
+                    let start = Instant::now();
+                    ring.all_reduce_mean(&mut data).await?;
+                    times.push(start.elapsed());
+                }
+                anyhow::Ok(times)
+            })
+        })
+        .collect();
+    let mut slowest = vec![Duration::ZERO; rounds + 1];
+    for task in tasks {
+        for (s, t) in slowest.iter_mut().zip(task.await??) {
+            *s = (*s).max(t);
+        }
+    }
+    Ok(slowest[1..]
+        .iter()
+        .copied()
+        .min()
+        .expect("at least one round"))
+}

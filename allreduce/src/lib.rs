@@ -1,0 +1,25 @@
+//! Ring all-reduce of `f32` buffers between processes, over gRPC streams.
+//!
+//! Each of N ranks streams to its successor and receives from its predecessor (one
+//! long-lived [`proto::peer_server::Peer`] stream per link). A buffer is cut into N segments;
+//! in N - 1 reduce-scatter steps every segment travels once around the ring accumulating the
+//! sum, in N - 1 all-gather steps its final value travels on. Each rank sends and receives
+//! 2 (N - 1) / N of the buffer, the minimum for an all-reduce. Segments are cut into pieces so
+//! that receiving, reducing and forwarding overlap.
+//!
+//! The mean of a segment is computed (sum, then divided by N) on one rank only and copied
+//! everywhere else, so every rank ends with bit-identical values.
+//!
+//! This crate knows bytes and `f32` slices; nothing about what they mean.
+
+mod codec;
+mod error;
+mod layout;
+pub mod local;
+mod peer;
+mod ring;
+
+pub use error::RingError;
+pub use layout::Layout;
+pub use peer::{Inbox, PeerService};
+pub use ring::{Ring, RingOptions};

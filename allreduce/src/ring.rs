@@ -1,0 +1,275 @@
+//! The ring: connecting it, and the all-reduce itself.
+
+use std::time::Duration;
+
+use proto::RingChunk;
+use proto::auth::Token;
+use proto::peer_client::PeerClient;
+use proto::tls::TlsFiles;
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::UnboundedReceiverStream;
+use tonic::{Request, Status};
+
+use crate::RingError;
+use crate::codec::{add_into, copy_into, encode};
+use crate::layout::Layout;
+use crate::peer::{Inbox, Link, RANK_HEADER, RUN_HEADER};
+
+#[derive(Clone, Debug)]
+pub struct RingOptions {
+    /// Payload of one chunk on the wire.
+    pub piece_bytes: usize,
+    /// How long to wait for the predecessor to connect.
+    pub accept_timeout: Duration,
+}
+
+impl Default for RingOptions {
+    fn default() -> Self {
+        RingOptions {
+            piece_bytes: 1 << 20,
+            accept_timeout: Duration::from_secs(120),
+        }
+    }
+}
+
+/// One rank's place in the ring.
+pub struct Ring {
+    rank: usize,
+    world: usize,
+    piece_len: usize,
+    round: u64,
+    /// Absent for a ring of one.
+    links: Option<Links>,
+}
+
+struct Links {
+    next: usize,
+    to_next: mpsc::UnboundedSender<RingChunk>,
+    /// The outgoing call; taken when it has failed.
+    call: Option<JoinHandle<Result<(), Status>>>,
+    from_prev: Link,
+}
+
+impl Ring {
+    /// The trivial ring of a single rank: averaging is the identity.
+    pub fn single() -> Ring {
+        Ring {
+            rank: 0,
+            world: 1,
+            piece_len: 1,
+            round: 0,
+            links: None,
+        }
+    }
+
+    /// Opens the stream to `next_address` (rank + 1) and waits for the one from rank - 1.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn connect(
+        rank: usize,
+        world: usize,
+        run: &str,
+        next_address: &str,
+        inbox: &mut Inbox,
+        token: &Token,
+        tls: Option<&TlsFiles>,
+        options: &RingOptions,
+    ) -> Result<Ring, RingError> {
+        assert!(
+            rank < world,
+            "rank {rank} must be below the world size {world}"
+        );
+        if world == 1 {
+            return Ok(Ring::single());
+        }
+        let next = (rank + 1) % world;
+        let prev = (rank + world - 1) % world;
+        let endpoint = proto::transport::endpoint(next_address, tls)
+            .map_err(|source| RingError::Address { rank: next, source })?;
+        let channel = endpoint
+            .connect()
+            .await
+            .map_err(|source| RingError::Connect {
+                rank: next,
+                address: next_address.to_string(),
+                source,
+            })?;
+        let mut client = PeerClient::with_interceptor(channel, token.attach())
+            .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
+        let (to_next, outgoing) = mpsc::unbounded_channel();
+        let mut request = Request::new(UnboundedReceiverStream::new(outgoing));
+        let metadata = request.metadata_mut();
+        metadata.insert(RANK_HEADER, rank.to_string().parse().expect("digits"));
+        metadata.insert(
+            RUN_HEADER,
+            run.parse().map_err(|_| RingError::Protocol {
+                rank: next,
+                found: format!("run id `{run}`"),
+                expected: "a run id of visible ASCII".to_string(),
+            })?,
+        );
+        let call = tokio::spawn(async move { client.ring(request).await.map(|_| ()) });
+        let from_prev = inbox.accept(prev, run, options.accept_timeout).await?;
+        tracing::debug!(rank, next, prev, "ring connected");
+        Ok(Ring {
+            rank,
+            world,
+            piece_len: (options.piece_bytes / 4).max(1),
+            round: 0,
+            links: Some(Links {
+                to_next,
+                next,
+                call: Some(call),
+                from_prev,
+            }),
+        })
+    }
+
+    pub fn rank(&self) -> usize {
+        self.rank
+    }
+
+    pub fn world(&self) -> usize {
+        self.world
+    }
+
+    /// Replaces `data` by its mean over the ranks, bit-identical on every rank. Every rank
+    /// must call this the same number of times with buffers of the same length. Fails
+    /// (without a usable result) if a peer fails, sends something unexpected, or the mean is
+    /// not finite.
+    pub async fn all_reduce_mean(&mut self, data: &mut [f32]) -> Result<(), RingError> {
+        let (rank, world, round) = (self.rank, self.world, self.round);
+        self.round += 1;
+        let Some(links) = self.links.as_mut() else {
+            return check_finite(data);
+        };
+        let prev = (rank + world - 1) % world;
+        let layout = Layout::new(data.len(), world, self.piece_len);
+        let steps = 2 * (world - 1);
+        // At step t rank r sends segment r - t and receives segment r - t - 1, which it sends
+        // on at step t + 1: reduce-scatter for t < N - 1, all-gather after.
+        let first = rank;
+        for piece in 0..layout.num_pieces(first) {
+            let values = &data[layout.piece(first, piece)];
+            links
+                .send(chunk(round, 0, first, piece, encode(values)))
+                .await?;
+        }
+        for step in 0..steps {
+            let segment = (rank + 2 * world - step - 1) % world;
+            for piece in 0..layout.num_pieces(segment) {
+                let range = layout.piece(segment, piece);
+                let message = links.receive(prev).await?;
+                check_header(&message, prev, round, step, segment, piece)?;
+                if message.data.len() != range.len() * 4 {
+                    return Err(RingError::Size {
+                        rank: prev,
+                        segment,
+                        piece,
+                        found: message.data.len() / 4,
+                        expected: range.len(),
+                    });
+                }
+                let values = &mut data[range];
+                let forward = step + 1 < steps;
+                if step < world - 1 {
+                    add_into(values, &message.data);
+                    if step == world - 2 {
+                        // This rank owns the segment: the one place its mean is computed.
+                        let n = world as f32;
+                        values.iter_mut().for_each(|v| *v /= n);
+                    }
+                    if forward {
+                        links
+                            .send(chunk(round, step + 1, segment, piece, encode(values)))
+                            .await?;
+                    }
+                } else {
+                    copy_into(values, &message.data);
+                    if forward {
+                        links
+                            .send(chunk(round, step + 1, segment, piece, message.data))
+                            .await?;
+                    }
+                }
+            }
+        }
+        check_finite(data)
+    }
+}
+
+impl Links {
+    async fn send(&mut self, chunk: RingChunk) -> Result<(), RingError> {
+        if self.to_next.send(chunk).is_ok() {
+            return Ok(());
+        }
+        // The call ended, so it dropped its stream: its result says why.
+        let status = match self.call.take() {
+            Some(call) => match call.await {
+                Ok(Err(status)) => status,
+                Ok(Ok(())) => Status::aborted("the next rank ended the stream"),
+                Err(e) => Status::internal(format!("the sending task failed: {e}")),
+            },
+            None => Status::aborted("the stream failed earlier"),
+        };
+        Err(RingError::Send {
+            rank: self.next,
+            status: Box::new(status),
+        })
+    }
+
+    async fn receive(&mut self, prev: usize) -> Result<RingChunk, RingError> {
+        match self.from_prev.stream.message().await {
+            Ok(Some(message)) => Ok(message),
+            Ok(None) => Err(RingError::Closed { rank: prev }),
+            Err(status) => Err(RingError::Receive {
+                rank: prev,
+                status: Box::new(status),
+            }),
+        }
+    }
+}
+
+fn chunk(round: u64, step: usize, segment: usize, piece: usize, data: bytes::Bytes) -> RingChunk {
+    RingChunk {
+        round,
+        step: step as u32,
+        segment: segment as u32,
+        piece: piece as u32,
+        data,
+    }
+}
+
+fn check_header(
+    message: &RingChunk,
+    prev: usize,
+    round: u64,
+    step: usize,
+    segment: usize,
+    piece: usize,
+) -> Result<(), RingError> {
+    let found = (message.round, message.step, message.segment, message.piece);
+    let expected = (round, step as u32, segment as u32, piece as u32);
+    if found == expected {
+        return Ok(());
+    }
+    let describe =
+        |(r, t, s, p): (u64, u32, u32, u32)| format!("round {r} step {t} segment {s} piece {p}");
+    Err(RingError::Protocol {
+        rank: prev,
+        found: describe(found),
+        expected: describe(expected),
+    })
+}
+
+fn check_finite(data: &[f32]) -> Result<(), RingError> {
+    let mut bad = data.iter().enumerate().filter(|(_, v)| !v.is_finite());
+    match bad.next() {
+        None => Ok(()),
+        Some((first, _)) => Err(RingError::NonFinite {
+            count: 1 + bad.count(),
+            first,
+        }),
+    }
+}

@@ -1,0 +1,110 @@
+//! Rings of several ranks in one process, over real loopback gRPC streams.
+
+use allreduce::local::local_ring;
+use allreduce::{RingError, RingOptions};
+
+fn options(piece_bytes: usize) -> RingOptions {
+    RingOptions {
+        piece_bytes,
+        ..RingOptions::default()
+    }
+}
+
+/// Rank r's buffer: values that differ per rank and are not exactly representable sums.
+fn buffer(rank: usize, len: usize) -> Vec<f32> {
+    (0..len)
+        .map(|i| ((i * 7 + rank * 13) % 101) as f32 * 0.137 - 3.1 + rank as f32 * 1e-3)
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ranks_agree_bit_for_bit_on_the_mean() {
+    for (world, len, piece) in [
+        (2, 1000, 64),
+        (3, 1001, 40),
+        (4, 10, 4),
+        (3, 2, 8),
+        (2, 0, 8),
+    ] {
+        let rings = local_ring(world, &options(piece)).await.unwrap();
+        let tasks: Vec<_> = rings
+            .into_iter()
+            .map(|mut ring| {
+                tokio::spawn(async move {
+                    let mut results = Vec::new();
+                    // Several rounds over one connection.
+                    for round in 0..3 {
+                        let mut data = buffer(ring.rank() + round, len);
+                        ring.all_reduce_mean(&mut data).await.unwrap();
+                        results.push(data);
+                    }
+                    results
+                })
+            })
+            .collect();
+        let mut per_rank = Vec::new();
+        for t in tasks {
+            per_rank.push(t.await.unwrap());
+        }
+        for round in 0..3 {
+            let reference = &per_rank[0][round];
+            for other in &per_rank[1..] {
+                let bits = |v: &Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(reference),
+                    bits(&other[round]),
+                    "world {world} len {len}"
+                );
+            }
+            for (i, &got) in reference.iter().enumerate() {
+                let mean: f64 = (0..world)
+                    .map(|r| buffer(r + round, len)[i] as f64)
+                    .sum::<f64>()
+                    / world as f64;
+                assert!(
+                    (got as f64 - mean).abs() < 1e-5,
+                    "index {i}: {got} vs {mean}"
+                );
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_length_mismatch_is_refused() {
+    let mut rings = local_ring(2, &options(1024)).await.unwrap();
+    let mut second = rings.pop().unwrap();
+    let mut first = rings.pop().unwrap();
+    let a = tokio::spawn(async move { first.all_reduce_mean(&mut vec![1.0; 100]).await });
+    let b = tokio::spawn(async move { second.all_reduce_mean(&mut vec![1.0; 102]).await });
+    let (a, b) = (a.await.unwrap(), b.await.unwrap());
+    for result in [a, b] {
+        let error = result.unwrap_err();
+        assert!(matches!(error, RingError::Size { .. }), "{error}");
+        assert!(error.to_string().contains("same length"), "{error}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn non_finite_means_fail_everywhere() {
+    let rings = local_ring(3, &options(16)).await.unwrap();
+    let tasks: Vec<_> = rings
+        .into_iter()
+        .map(|mut ring| {
+            tokio::spawn(async move {
+                let mut data = vec![1.0f32; 50];
+                if ring.rank() == 1 {
+                    data[17] = f32::NAN;
+                }
+                ring.all_reduce_mean(&mut data).await
+            })
+        })
+        .collect();
+    for t in tasks {
+        let error = t.await.unwrap().unwrap_err();
+        assert_eq!(
+            error.to_string(),
+            "the averaged buffer has 1 non-finite values (first at index 17); it is not applied"
+        );
+    }
+}
