@@ -66,6 +66,32 @@ enum DecodeError {
     Dtype(String, Dtype),
 }
 
+/// Decode a safetensors blob received from elsewhere (a peer, a checkpoint).
+pub fn decode_named(bytes: &[u8]) -> Result<NamedTensors, WeightsError> {
+    Ok(decode_with_metadata(bytes)?.0)
+}
+
+/// Decode a safetensors blob and its string metadata.
+pub fn decode_with_metadata(
+    bytes: &[u8],
+) -> Result<(NamedTensors, std::collections::HashMap<String, String>), WeightsError> {
+    let path = PathBuf::from("<in-memory safetensors>");
+    let tensors = decode_safetensors(bytes).map_err(|e| match e {
+        DecodeError::Format(source) => WeightsError::Format {
+            path: path.clone(),
+            source,
+        },
+        DecodeError::Dtype(name, dtype) => WeightsError::Dtype {
+            path: path.clone(),
+            name,
+            dtype,
+        },
+    })?;
+    let (_, header) = SafeTensors::read_metadata(bytes)
+        .map_err(|source| WeightsError::Format { path, source })?;
+    Ok((tensors, header.metadata().clone().unwrap_or_default()))
+}
+
 fn decode_safetensors(bytes: &[u8]) -> Result<NamedTensors, DecodeError> {
     let file = SafeTensors::deserialize(bytes).map_err(DecodeError::Format)?;
     let mut out = NamedTensors::new();

@@ -1,0 +1,473 @@
+//! One training step, and the replica that repeats it.
+//!
+//! [`train_step`] is a plain function from (student, teacher, batch) to (loss terms, gradient).
+//! [`Replica`] owns what persists between steps (the student, the frozen teacher, AdamW's state)
+//! and exchanges only flat f32 vectors and safetensors blobs with the outside, so that the
+//! worker can all-reduce bytes without knowing what they mean.
+
+use std::collections::HashMap;
+use std::hash::Hasher;
+
+use burn::module::AutodiffModule;
+use burn::tensor::backend::{AutodiffBackend, Backend};
+use burn::tensor::{Tensor, TensorData};
+
+use crate::config::{MvcSources, TrainConfig};
+use crate::data::loader::Batch;
+use crate::distill::distillation_loss;
+use crate::geometry::transformation_from_parameters;
+use crate::loss::{LossInputs, full_resolution_depth, photometric_loss};
+use crate::mvc::{check_view, distillation_mask};
+use crate::nets::{Monodepth, PoseNet};
+use crate::optim::AdamW;
+use crate::params::{Select, flat_gradients, flatten, layout, require_grad, unflatten};
+use crate::weights::{
+    NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors,
+    load_imagenet_encoders, named_tensors, read_safetensors,
+};
+
+/// The loss and its parts for one (micro-)batch, as plain numbers.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LossTerms {
+    pub total: f32,
+    /// Monodepth2's loss: min-reprojection plus smoothness, mean over scales.
+    pub photometric: f32,
+    /// The masked depth L1 against the teacher (0 without a teacher).
+    pub distillation: f32,
+    /// Fraction of pixels the multiview check kept (1 without distillation).
+    pub mask_kept: f32,
+}
+
+impl LossTerms {
+    /// The mean of several micro-batches' terms.
+    pub fn mean(terms: &[LossTerms]) -> LossTerms {
+        let n = terms.len().max(1) as f32;
+        let sum = |f: fn(&LossTerms) -> f32| terms.iter().map(f).sum::<f32>() / n;
+        LossTerms {
+            total: sum(|t| t.total),
+            photometric: sum(|t| t.photometric),
+            distillation: sum(|t| t.distillation),
+            mask_kept: sum(|t| t.mask_kept),
+        }
+    }
+}
+
+/// A batch on the device, frames split out.
+pub struct BatchTensors<B: Backend> {
+    /// Un-jittered frames -1, 0, +1 `[B, 3, H, W]`: what the losses and the teacher see.
+    pub frames: [Tensor<B, 4>; 3],
+    /// Jittered frames: what the student sees.
+    pub frames_aug: [Tensor<B, 4>; 3],
+    /// The un-jittered target at scales 1..3.
+    pub target_scaled: Vec<Tensor<B, 4>>,
+    pub k: Tensor<B, 3>,
+    pub inv_k: Tensor<B, 3>,
+}
+
+impl<B: Backend> BatchTensors<B> {
+    pub fn from_batch(batch: &Batch, device: &B::Device) -> Self {
+        let [n, _, _, h, w] = batch.images_shape();
+        let split = |values: &[f32], h: usize, w: usize| {
+            let all = Tensor::<B, 5>::from_data(
+                TensorData::new(values.to_vec(), [n, 3, 3, h, w]),
+                device,
+            );
+            [0, 1, 2].map(|f| all.clone().narrow(1, f, 1).reshape([n, 3, h, w]))
+        };
+        let target_scaled = batch
+            .scaled
+            .iter()
+            .enumerate()
+            .map(|(i, values)| {
+                let [_, target, _] = split(values, h >> (i + 1), w >> (i + 1));
+                target
+            })
+            .collect();
+        let matrices =
+            |values: &[f32]| Tensor::from_data(TensorData::new(values.to_vec(), [n, 4, 4]), device);
+        Self {
+            frames: split(&batch.images, h, w),
+            frames_aug: split(&batch.images_aug, h, w),
+            target_scaled,
+            k: matrices(&batch.k),
+            inv_k: matrices(&batch.k_inv),
+        }
+    }
+
+    fn inner(&self) -> BatchTensors<B::InnerBackend>
+    where
+        B: AutodiffBackend,
+    {
+        BatchTensors {
+            frames: self.frames.clone().map(|t| t.inner()),
+            frames_aug: self.frames_aug.clone().map(|t| t.inner()),
+            target_scaled: self
+                .target_scaled
+                .iter()
+                .map(|t| t.clone().inner())
+                .collect(),
+            k: self.k.clone().inner(),
+            inv_k: self.inv_k.clone().inner(),
+        }
+    }
+}
+
+/// `T_target->source` for the previous and the next frame, from pairs in temporal order.
+pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [Tensor<B, 3>; 2] {
+    let [prev, target, next] = frames.clone();
+    let pose = |pair: Vec<Tensor<B, 4>>, invert: bool| {
+        let (axisangle, translation) = pose_net.forward(Tensor::cat(pair, 1));
+        let [b, _, _, _] = axisangle.dims();
+        let first = |t: Tensor<B, 4>| t.narrow(1, 0, 1).reshape([b, 1, 3]);
+        transformation_from_parameters(first(axisangle), first(translation), invert)
+    };
+    [
+        pose(vec![prev, target.clone()], true),
+        pose(vec![target, next], false),
+    ]
+}
+
+/// What the teacher contributes to a step: its depths (pseudo-labels) and the mask.
+struct TeacherTargets<B: Backend> {
+    depths: Vec<Tensor<B, 4>>,
+    mask: Tensor<B, 4>,
+}
+
+fn teacher_targets<B: Backend>(
+    teacher: &Monodepth<B>,
+    batch: &BatchTensors<B>,
+    student_poses: [Tensor<B, 3>; 2],
+    config: &TrainConfig,
+) -> TeacherTargets<B> {
+    let [_, _, h, w] = batch.frames[1].dims();
+    let size = [h, w];
+    let depths: Vec<_> = teacher
+        .depth
+        .forward(batch.frames[1].clone())
+        .disps
+        .into_iter()
+        .map(|d| full_resolution_depth(d, size))
+        .collect();
+    let method = &config.method;
+    let poses = if method.teacher_pose {
+        poses(&teacher.pose, &batch.frames)
+    } else {
+        student_poses
+    };
+    let sources: &[usize] = match method.sources {
+        MvcSources::Both => &[0, 2],
+        MvcSources::Next => &[2],
+    };
+    let views: Vec<_> = sources
+        .iter()
+        .map(|&frame| {
+            let source_disp = teacher
+                .depth
+                .forward(batch.frames[frame].clone())
+                .disps
+                .remove(0);
+            check_view(
+                depths[0].clone(),
+                full_resolution_depth(source_disp, size),
+                poses[frame / 2].clone(),
+                batch.k.clone(),
+                batch.inv_k.clone(),
+            )
+        })
+        .collect();
+    let mask = distillation_mask(&views, method.mask, method.alpha, method.beta);
+    TeacherTargets { depths, mask }
+}
+
+/// One step's loss and the gradient of every trainable parameter, flattened in parameter
+/// order. The teacher (if any) runs without autodiff on the un-augmented frames.
+pub fn train_step<B: AutodiffBackend>(
+    student: &Monodepth<B>,
+    teacher: Option<&Monodepth<B::InnerBackend>>,
+    batch: &BatchTensors<B>,
+    config: &TrainConfig,
+    epoch: usize,
+) -> (LossTerms, Tensor<B::InnerBackend, 1>) {
+    let disps = student.depth.forward(batch.frames_aug[1].clone()).disps;
+    let student_poses = poses(&student.pose, &batch.frames_aug);
+    let mut target = vec![batch.frames[1].clone()];
+    target.extend(batch.target_scaled.iter().cloned());
+    let inputs = LossInputs {
+        target,
+        sources: vec![batch.frames[0].clone(), batch.frames[2].clone()],
+        poses: student_poses.to_vec(),
+        k: batch.k.clone(),
+        inv_k: batch.inv_k.clone(),
+    };
+    let photometric = photometric_loss(&disps, &inputs, config.tie_break_noise);
+
+    let gamma = config.distillation_weight(epoch);
+    let (total, distillation, mask_kept) = match teacher.filter(|_| gamma > 0.0) {
+        Some(teacher) => {
+            let detached = student_poses.map(|p| p.detach().inner());
+            let targets = teacher_targets(teacher, &batch.inner(), detached, config);
+            let mask_kept: f32 = targets.mask.clone().mean().into_scalar().elem();
+            let depths = targets
+                .depths
+                .into_iter()
+                .map(Tensor::from_inner)
+                .collect::<Vec<_>>();
+            let loss = distillation_loss(
+                &depths,
+                &photometric.depths,
+                Tensor::from_inner(targets.mask),
+            );
+            (
+                photometric.total.clone() + loss.clone() * gamma,
+                Some(loss),
+                mask_kept,
+            )
+        }
+        None => (photometric.total.clone(), None, 1.0),
+    };
+    let grads = total.backward();
+    let scalar = |t: Tensor<B, 1>| -> f32 { t.into_scalar().elem() };
+    let terms = LossTerms {
+        total: scalar(total),
+        photometric: scalar(photometric.total),
+        distillation: distillation.map(scalar).unwrap_or(0.0),
+        mask_kept,
+    };
+    (terms, flat_gradients(student, &grads))
+}
+
+use burn::tensor::ElementConversion;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+    #[error("{what} has {actual} values; this network needs {expected}")]
+    Size {
+        what: &'static str,
+        actual: usize,
+        expected: usize,
+    },
+    #[error("{what} contains a non-finite value at index {index}")]
+    NonFinite { what: &'static str, index: usize },
+}
+
+/// A data-parallel replica: student, optional frozen teacher, optimiser state.
+pub struct Replica<B: AutodiffBackend> {
+    pub config: TrainConfig,
+    pub student: Monodepth<B>,
+    pub teacher: Option<Monodepth<B::InnerBackend>>,
+    optimizer: AdamW<B::InnerBackend>,
+    num_params: usize,
+    num_running_stats: usize,
+    device: B::Device,
+}
+
+impl<B: AutodiffBackend> Replica<B> {
+    /// A replica with freshly initialised networks (seeded by the config), ImageNet encoders if
+    /// configured.
+    pub fn new(config: &TrainConfig, device: &B::Device) -> Result<Self, TrainError> {
+        B::seed(device, config.seed);
+        let mut student = config.model.init::<B>(device);
+        if let Some(path) = &config.imagenet_weights {
+            load_imagenet_encoders(&mut student, read_safetensors(path)?)?;
+        }
+        let num_params = layout(&student, Select::Params)
+            .iter()
+            .map(|(_, n)| n)
+            .sum();
+        let num_running_stats = layout(&student, Select::RunningStats)
+            .iter()
+            .map(|(_, n)| n)
+            .sum();
+        Ok(Self {
+            config: config.clone(),
+            student,
+            teacher: None,
+            optimizer: AdamW::new(num_params, device),
+            num_params,
+            num_running_stats,
+            device: device.clone(),
+        })
+    }
+
+    pub fn num_params(&self) -> usize {
+        self.num_params
+    }
+
+    /// The gradient of the mean loss over `micro_batches`, each run separately (its own
+    /// BatchNorm statistics, as on separate workers). Running statistics end as the mean of
+    /// each micro-batch's update from the same start, which is what averaging across workers
+    /// gives: so k micro-batches on one worker equal k workers with one each.
+    pub fn gradients(
+        &mut self,
+        micro_batches: &[Batch],
+        epoch: usize,
+    ) -> (LossTerms, Tensor<B::InnerBackend, 1>) {
+        let start = self.running_stats();
+        let mut stats_sum: Option<Tensor<B::InnerBackend, 1>> = None;
+        let mut grad_sum: Option<Tensor<B::InnerBackend, 1>> = None;
+        let mut terms = Vec::with_capacity(micro_batches.len());
+        for batch in micro_batches {
+            self.set_running_stats_tensor(start.clone());
+            let tensors = BatchTensors::<B>::from_batch(batch, &self.device);
+            let (t, g) = train_step(
+                &self.student,
+                self.teacher.as_ref(),
+                &tensors,
+                &self.config,
+                epoch,
+            );
+            terms.push(t);
+            let stats = self.running_stats();
+            stats_sum = Some(stats_sum.map_or(stats.clone(), |s| s + stats));
+            grad_sum = Some(grad_sum.map_or(g.clone(), |s| s + g));
+        }
+        let k = micro_batches.len() as f64;
+        self.set_running_stats_tensor(stats_sum.expect("at least one micro-batch") / k);
+        (
+            LossTerms::mean(&terms),
+            grad_sum.expect("at least one micro-batch") / k,
+        )
+    }
+
+    /// Apply AdamW with the averaged gradient; identical inputs give identical replicas.
+    pub fn apply(&mut self, grads: Tensor<B::InnerBackend, 1>, epoch: usize) {
+        let lr = self
+            .config
+            .optimizer
+            .schedule
+            .lr(self.config.optimizer.lr, epoch);
+        let inner = self.student.valid();
+        let params = flatten(&inner, Select::Params);
+        let updated = self
+            .optimizer
+            .update(&self.config.optimizer, lr, params, grads);
+        self.set_student(unflatten(inner, Select::Params, updated));
+    }
+
+    /// A host gradient (e.g. from the all-reduce) on this replica's device, checked.
+    pub fn gradient_from_host(
+        &self,
+        values: &[f32],
+    ) -> Result<Tensor<B::InnerBackend, 1>, TrainError> {
+        check_vector("gradient", values, self.num_params)?;
+        Ok(Tensor::from_data(
+            TensorData::new(values.to_vec(), [values.len()]),
+            &self.device,
+        ))
+    }
+
+    /// Replace the student by a module built on the inner backend.
+    fn set_student(&mut self, inner: Monodepth<B::InnerBackend>) {
+        self.student = require_grad(Monodepth::from_inner(inner));
+    }
+
+    fn running_stats(&self) -> Tensor<B::InnerBackend, 1> {
+        flatten(&self.student.valid(), Select::RunningStats)
+    }
+
+    fn set_running_stats_tensor(&mut self, stats: Tensor<B::InnerBackend, 1>) {
+        self.set_student(unflatten(self.student.valid(), Select::RunningStats, stats));
+    }
+
+    /// BatchNorm running statistics, flattened, for averaging across workers.
+    pub fn running_stats_host(&self) -> Vec<f32> {
+        to_host(self.running_stats())
+    }
+
+    pub fn set_running_stats_host(&mut self, values: &[f32]) -> Result<(), TrainError> {
+        check_vector("BatchNorm statistics", values, self.num_running_stats)?;
+        let stats = Tensor::from_data(
+            TensorData::new(values.to_vec(), [values.len()]),
+            &self.device,
+        );
+        self.set_running_stats_tensor(stats);
+        Ok(())
+    }
+
+    /// Weights and BatchNorm statistics as safetensors, by parameter path.
+    pub fn state_bytes(&self) -> Vec<u8> {
+        encode_safetensors(&named_tensors(&self.student.valid()), None)
+            .expect("f32 tensors serialise")
+    }
+
+    pub fn load_state_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
+        let mut inner = self.student.valid();
+        apply_named(&mut inner, decode_named(bytes)?)?;
+        self.set_student(inner);
+        Ok(())
+    }
+
+    /// Make the teacher an exact copy of the given state (the epoch-end snapshot), frozen.
+    pub fn load_teacher_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
+        let mut teacher = self.config.model.init::<B::InnerBackend>(&self.device);
+        apply_named(&mut teacher, decode_named(bytes)?)?;
+        self.teacher = Some(teacher);
+        Ok(())
+    }
+
+    /// AdamW's step and moments as safetensors (`exp_avg`, `exp_avg_sq`, metadata `step`).
+    pub fn optimizer_bytes(&self) -> Vec<u8> {
+        let mut tensors = NamedTensors::new();
+        tensors.insert("exp_avg".into(), self.optimizer.exp_avg.to_data());
+        tensors.insert("exp_avg_sq".into(), self.optimizer.exp_avg_sq.to_data());
+        let metadata = HashMap::from([("step".to_string(), self.optimizer.step.to_string())]);
+        encode_safetensors(&tensors, Some(metadata)).expect("f32 tensors serialise")
+    }
+
+    pub fn load_optimizer_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
+        let (tensors, metadata) = crate::weights::decode_with_metadata(bytes)?;
+        let moment = |name: &'static str| -> Result<Tensor<B::InnerBackend, 1>, TrainError> {
+            let data = tensors.get(name).ok_or(WeightsError::Mismatch(format!(
+                "optimizer state lacks `{name}`"
+            )))?;
+            check_vector(name, data.as_slice::<f32>().unwrap(), self.num_params)?;
+            Ok(Tensor::from_data(data.clone(), &self.device))
+        };
+        let step =
+            metadata
+                .get("step")
+                .and_then(|s| s.parse().ok())
+                .ok_or(WeightsError::Mismatch(
+                    "optimizer state lacks its `step`".into(),
+                ))?;
+        self.optimizer = AdamW {
+            step,
+            exp_avg: moment("exp_avg")?,
+            exp_avg_sq: moment("exp_avg_sq")?,
+        };
+        Ok(())
+    }
+
+    /// A hash of every weight and statistic, bit for bit: replicas must agree exactly.
+    pub fn weights_hash(&self) -> u64 {
+        let mut hasher = std::collections::hash_map::DefaultHasher::new();
+        for v in to_host(flatten(&self.student.valid(), Select::Params)) {
+            hasher.write_u32(v.to_bits());
+        }
+        for v in self.running_stats_host() {
+            hasher.write_u32(v.to_bits());
+        }
+        hasher.finish()
+    }
+}
+
+/// A device vector on the host.
+pub fn to_host<B: Backend>(t: Tensor<B, 1>) -> Vec<f32> {
+    t.into_data().convert::<f32>().into_vec().expect("f32 data")
+}
+
+fn check_vector(what: &'static str, values: &[f32], expected: usize) -> Result<(), TrainError> {
+    if values.len() != expected {
+        return Err(TrainError::Size {
+            what,
+            actual: values.len(),
+            expected,
+        });
+    }
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(TrainError::NonFinite { what, index }),
+        None => Ok(()),
+    }
+}

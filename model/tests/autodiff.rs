@@ -1,0 +1,136 @@
+//! Gradient checks of the differentiable pieces written here (resize, warps, SSIM) against
+//! central finite differences, under burn's autodiff on the CPU backend.
+
+use burn::backend::Autodiff;
+use burn::tensor::backend::Backend;
+use burn::tensor::{Distribution, ElementConversion, Tensor};
+use model::backend::Cpu;
+use model::geometry::warp;
+use model::nets::offset::warp_by_offset;
+use model::resize::resize_bilinear;
+use model::ssim::ssim_loss;
+
+type B = Autodiff<Cpu>;
+
+/// Checks `d/dt f(x + t v)` at 0 against `<grad f(x), v>` for a random direction `v`, with
+/// `f(x) = sum(g(x) * w)` for a fixed random `w`.
+fn check_gradient<const D: usize>(
+    name: &str,
+    x: Tensor<B, D>,
+    g: impl Fn(Tensor<B, D>) -> Tensor<B, 4>,
+    step: f64,
+    tolerance: f64,
+) {
+    let device = Default::default();
+    let out_shape = g(x.clone()).shape();
+    let w = Tensor::<B, 4>::random(out_shape, Distribution::Uniform(-1.0, 1.0), &device);
+    let f = |x: Tensor<B, D>| (g(x) * w.clone()).sum();
+    let x = x.detach().require_grad();
+    let grads = f(x.clone()).backward();
+    let grad = x.grad(&grads).expect("input has a gradient");
+    let v = Tensor::<<B as burn::tensor::backend::AutodiffBackend>::InnerBackend, D>::random(
+        grad.shape(),
+        Distribution::Uniform(-1.0, 1.0),
+        &device,
+    );
+    let analytic: f32 = (grad * v.clone()).sum().into_scalar().elem();
+    let v = Tensor::<B, D>::from_inner(v);
+    let at = |t: f64| -> f64 {
+        let y: f32 = f(x.clone().detach() + v.clone() * t).into_scalar().elem();
+        y as f64
+    };
+    let numeric = (at(step) - at(-step)) / (2.0 * step);
+    let err = (analytic as f64 - numeric).abs() / numeric.abs().max(1e-3);
+    println!("{name}: analytic {analytic:.6} numeric {numeric:.6} relative error {err:.2e}");
+    assert!(
+        err < tolerance,
+        "{name}: analytic {analytic} numeric {numeric} ({err:.2e})"
+    );
+}
+
+fn uniform<const D: usize>(seed: u64, shape: [usize; D], low: f64, high: f64) -> Tensor<B, D> {
+    <B as Backend>::seed(&Default::default(), seed);
+    Tensor::random(shape, Distribution::Uniform(low, high), &Default::default())
+}
+
+#[test]
+fn bilinear_resize_gradient() {
+    for align_corners in [false, true] {
+        check_gradient(
+            &format!("resize up, align_corners={align_corners}"),
+            uniform(1, [2, 3, 5, 7], 0.0, 1.0),
+            |x| resize_bilinear(x, [12, 20], align_corners),
+            1e-2,
+            1e-3,
+        );
+        check_gradient(
+            &format!("resize down, align_corners={align_corners}"),
+            uniform(2, [1, 2, 16, 24], 0.0, 1.0),
+            |x| resize_bilinear(x, [6, 9], align_corners),
+            1e-2,
+            1e-3,
+        );
+    }
+}
+
+#[test]
+fn border_warp_gradient_wrt_image_and_grid() {
+    let grid = uniform(3, [2, 6, 8, 2], -1.2, 1.2);
+    let image = uniform(4, [2, 3, 6, 8], 0.0, 1.0);
+    check_gradient(
+        "warp wrt image",
+        image.clone(),
+        |x| warp(x, grid.clone()),
+        1e-2,
+        1e-3,
+    );
+    // Piecewise bilinear in the grid: a small step stays within one cell for most pixels.
+    check_gradient(
+        "warp wrt grid",
+        grid,
+        |g| warp(image.clone(), g),
+        1e-4,
+        2e-2,
+    );
+}
+
+#[test]
+fn offset_warp_gradient_wrt_offsets_and_disparity() {
+    let disp = uniform(5, [2, 1, 4, 5], 0.0, 1.0);
+    let offset = uniform(6, [2, 2, 8, 10], -0.7, 0.7);
+    check_gradient(
+        "offset warp wrt disparity",
+        disp.clone(),
+        |d| warp_by_offset(d, offset.clone()),
+        1e-2,
+        1e-3,
+    );
+    check_gradient(
+        "offset warp wrt offsets",
+        offset,
+        |o| warp_by_offset(disp.clone(), o),
+        1e-4,
+        2e-2,
+    );
+}
+
+#[test]
+fn ssim_gradient() {
+    let y = uniform(7, [1, 3, 7, 9], 0.0, 1.0);
+    let x = uniform(8, [1, 3, 7, 9], 0.0, 1.0) * 0.5 + y.clone() * 0.5;
+    check_gradient("ssim wrt x", x, |x| ssim_loss(x, y.clone()), 1e-3, 1e-2);
+}
+
+#[test]
+fn zero_offsets_warp_equals_align_corners_upsampling() {
+    let device = Default::default();
+    let disp = uniform(9, [2, 1, 6, 10], 0.0, 1.0).inner();
+    let offsets = Tensor::<Cpu, 4>::zeros([2, 2, 12, 20], &device);
+    let warped = warp_by_offset(disp.clone(), offsets);
+    let upsampled = resize_bilinear(disp, [12, 20], true);
+    let diff: f32 = (warped - upsampled).abs().max().into_scalar().elem();
+    assert!(
+        diff < 1e-6,
+        "zero-offset warp differs from bilinear upsampling by {diff}"
+    );
+}

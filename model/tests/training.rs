@@ -1,0 +1,188 @@
+//! The training step on CPU: it learns, micro-batch accumulation equals separate replicas, and
+//! state round-trips through its blobs.
+
+use burn::backend::Autodiff;
+use model::backend::Cpu;
+use model::config::TrainConfig;
+use model::data::calib::NormalizedIntrinsics;
+use model::data::loader::Batch;
+use model::train::{Replica, to_host};
+use rand::{Rng, SeedableRng};
+
+type B = Autodiff<Cpu>;
+
+const H: usize = 64;
+const W: usize = 96;
+
+/// A batch of random frames (smooth enough to have gradients) with KITTI's intrinsics.
+fn random_batch(seed: u64, n: usize) -> Batch {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut frame = |h: usize, w: usize, phase: f32| -> Vec<f32> {
+        let (a, b, c): (f32, f32, f32) = (rng.random(), rng.random(), rng.random());
+        (0..3 * h * w)
+            .map(|i| {
+                let (ch, y, x) = (i / (h * w), (i / w) % h, i % w);
+                let (x, y) = (x as f32 / w as f32, y as f32 / h as f32);
+                0.5 + 0.4 * ((7.0 * a + 3.0) * x + 5.0 * b * y + phase + ch as f32 + c).sin()
+            })
+            .collect()
+    };
+    let mut triplets = |h: usize, w: usize| -> Vec<f32> {
+        (0..n)
+            .flat_map(|_| {
+                (0..3)
+                    .flat_map(|f| frame(h, w, 0.3 * f as f32))
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    };
+    let images = triplets(H, W);
+    let scaled = (1..4).map(|s| triplets(H >> s, W >> s)).collect();
+    let k = NormalizedIntrinsics::MONODEPTH2_KITTI;
+    Batch {
+        indices: (0..n).collect(),
+        height: H,
+        width: W,
+        images_aug: images.clone(),
+        images,
+        scaled,
+        k: (0..n).flat_map(|_| k.k(W, H)).collect(),
+        k_inv: (0..n).flat_map(|_| k.k_inv(W, H)).collect(),
+        flipped: vec![false; n],
+    }
+}
+
+fn tiny_config() -> TrainConfig {
+    let mut config = TrainConfig::paper("unused".into(), "unused".into());
+    config.height = H;
+    config.width = W;
+    config.batch_size = 2;
+    config.tie_break_noise = false;
+    config
+}
+
+#[test]
+fn a_few_dozen_steps_overfit_one_triplet() {
+    let mut config = tiny_config();
+    config.optimizer.lr = 1e-3;
+    let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
+    let batch = random_batch(1, 2);
+    let mut losses = Vec::new();
+    for _ in 0..30 {
+        let (terms, grads) = replica.gradients(std::slice::from_ref(&batch), 0);
+        replica.apply(grads, 0);
+        losses.push(terms.total);
+    }
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    println!("loss {first:.4} -> {last:.4}: {losses:?}");
+    assert!(last < 0.7 * first, "loss went from {first} to {last}");
+}
+
+#[test]
+fn accumulating_two_micro_batches_equals_two_replicas() {
+    let config = tiny_config();
+    let device = Default::default();
+    let (a, b) = (random_batch(2, 2), random_batch(3, 2));
+
+    let mut single = Replica::<B>::new(&config, &device).unwrap();
+    let state = single.state_bytes();
+    let (_, accumulated) = single.gradients(&[a.clone(), b.clone()], 0);
+
+    let mut pair: Vec<_> = (0..2)
+        .map(|_| Replica::<B>::new(&config, &device).unwrap())
+        .collect();
+    let mut grads = Vec::new();
+    let mut stats = Vec::new();
+    for (replica, batch) in pair.iter_mut().zip([a, b]) {
+        replica.load_state_bytes(&state).unwrap();
+        grads.push(to_host(replica.gradients(&[batch], 0).1));
+        stats.push(replica.running_stats_host());
+    }
+    let mean = |x: &[Vec<f32>]| -> Vec<f32> {
+        x[0].iter().zip(&x[1]).map(|(p, q)| (p + q) / 2.0).collect()
+    };
+    let grad_error = relative_error(&to_host(accumulated), &mean(&grads));
+    let stats_error = relative_error(&single.running_stats_host(), &mean(&stats));
+    println!("gradient relative error {grad_error:.2e}, BatchNorm statistics {stats_error:.2e}");
+    assert!(
+        grads.iter().all(|g| g.iter().any(|v| *v != 0.0)),
+        "a replica got no gradient"
+    );
+    assert!(grad_error < 1e-6);
+    assert!(relative_error(&single.running_stats_host(), &mean(&stats)) < 1e-6);
+}
+
+#[test]
+fn state_and_optimizer_round_trip_through_bytes() {
+    let config = tiny_config();
+    let device = Default::default();
+    let mut trained = Replica::<B>::new(&config, &device).unwrap();
+    let (_, grads) = trained.gradients(&[random_batch(4, 2)], 0);
+    trained.apply(grads, 0);
+
+    let mut copy = Replica::<B>::new(&config, &device).unwrap();
+    assert_ne!(copy.weights_hash(), trained.weights_hash());
+    copy.load_state_bytes(&trained.state_bytes()).unwrap();
+    copy.load_optimizer_bytes(&trained.optimizer_bytes())
+        .unwrap();
+    assert_eq!(copy.weights_hash(), trained.weights_hash());
+
+    // The same next step on both gives the same weights: nothing was lost.
+    let batch = random_batch(5, 2);
+    for replica in [&mut trained, &mut copy] {
+        let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
+        replica.apply(g, 0);
+    }
+    assert_eq!(copy.weights_hash(), trained.weights_hash());
+}
+
+#[test]
+fn distillation_uses_the_teacher_from_the_second_epoch() {
+    let config = tiny_config();
+    let device = Default::default();
+    let mut replica = Replica::<B>::new(&config, &device).unwrap();
+    let batch = random_batch(6, 2);
+    let (epoch0, _) = replica.gradients(std::slice::from_ref(&batch), 0);
+    assert_eq!(epoch0.distillation, 0.0);
+    // A teacher that differs from the student: a step later.
+    let snapshot = replica.state_bytes();
+    let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
+    replica.apply(g, 0);
+    replica.load_teacher_bytes(&snapshot).unwrap();
+    let (epoch1, _) = replica.gradients(std::slice::from_ref(&batch), 1);
+    println!("{epoch1:?}");
+    assert!(epoch1.distillation > 0.0, "{epoch1:?}");
+    assert!(
+        epoch1.mask_kept > 0.0 && epoch1.mask_kept <= 1.0,
+        "{epoch1:?}"
+    );
+    assert!((epoch1.total - epoch1.photometric - 0.1 * epoch1.distillation).abs() < 1e-5);
+}
+
+#[test]
+fn non_finite_and_wrongly_sized_gradients_are_refused() {
+    let replica = Replica::<B>::new(&tiny_config(), &Default::default()).unwrap();
+    let n = replica.num_params();
+    let err = replica
+        .gradient_from_host(&vec![0.0; n - 1])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&format!("{}", n - 1)) && err.contains(&n.to_string()),
+        "{err}"
+    );
+    let mut bad = vec![0.0; n];
+    bad[17] = f32::NAN;
+    let err = replica.gradient_from_host(&bad).unwrap_err().to_string();
+    assert!(err.contains("non-finite") && err.contains("17"), "{err}");
+}
+
+fn relative_error(a: &[f32], b: &[f32]) -> f64 {
+    let diff: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum();
+    let norm: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (diff / norm.max(1e-30)).sqrt()
+}
