@@ -299,7 +299,7 @@ fn flip_mirrors_the_images() {
     };
     let flipped = (0..64)
         .map(|epoch| data.load_sample(0, &augmented, epoch).unwrap())
-        .find(|s| s.flipped)
+        .find(|s| s.flipped[0])
         .expect("a flip in 64 draws");
     let (h, w) = (config.height, config.width);
     for plane in 0..9 {
@@ -466,8 +466,26 @@ fn truncated_png_names_the_file() {
     let (err, _, _) = first_batch_error(&root, &split, false);
     let err = err.expect("a truncated PNG is an error");
     assert!(err.contains(&png.display().to_string()), "{err}");
-    // Only the triplet around frame 2 uses frame 3: one sample survives.
+    // Only the triplet around frame 2 uses frame 3: one sample survives, intact.
     assert_eq!(first_batch_error(&root, &split, true), (None, 1, 1));
+    let data = open(&split, &root, DatasetOptions::default());
+    let config = LoaderConfig {
+        batch_size: 2,
+        augment: false,
+        skip_bad: true,
+        ..loader_config()
+    };
+    let batch = EpochLoader::new(Arc::clone(&data), config.clone(), 0)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+    let alone = data.load_sample(0, &config, 0).unwrap();
+    assert_eq!(batch.indices, vec![0]);
+    assert_eq!(
+        (&batch.images, &batch.scaled, &batch.k),
+        (&alone.images, &alone.scaled, &alone.k)
+    );
 }
 
 #[test]

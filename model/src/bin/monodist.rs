@@ -427,6 +427,7 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
         if i >= args.warmup {
             timed_triplets += batch.len();
         }
+        loader.recycle(batch);
         bar.inc(1);
     }
     let seconds = start.elapsed().as_secs_f64();

@@ -57,38 +57,51 @@ impl ColorJitter {
     /// Adjusts one planar `[3, H, W]` image in [0, 1] in place.
     pub fn apply(&self, image: &mut [f32]) {
         let plane = image.len() / 3;
-        let (r, rest) = image.split_at_mut(plane);
-        let (g, b) = rest.split_at_mut(plane);
         for op in self.ops {
             match op {
                 ColorOp::Brightness(f) => {
-                    for v in r.iter_mut().chain(g.iter_mut()).chain(b.iter_mut()) {
+                    for v in image.iter_mut() {
                         *v = (*v * f).clamp(0.0, 1.0);
                     }
                 }
                 ColorOp::Contrast(f) => {
-                    let sum: f64 = (0..plane).map(|i| f64::from(gray(r[i], g[i], b[i]))).sum();
+                    let (r, g, b) = planes(image, plane);
+                    let sum: f64 = r
+                        .iter()
+                        .zip(g.iter())
+                        .zip(b.iter())
+                        .map(|((&r, &g), &b)| f64::from(gray(r, g, b)))
+                        .sum();
                     let mean = (sum / plane as f64) as f32;
-                    for v in r.iter_mut().chain(g.iter_mut()).chain(b.iter_mut()) {
+                    for v in image.iter_mut() {
                         *v = blend(*v, mean, f);
                     }
                 }
                 ColorOp::Saturation(f) => {
-                    for i in 0..plane {
-                        let y = gray(r[i], g[i], b[i]);
-                        r[i] = blend(r[i], y, f);
-                        g[i] = blend(g[i], y, f);
-                        b[i] = blend(b[i], y, f);
+                    let (r, g, b) = planes(image, plane);
+                    for ((r, g), b) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()) {
+                        let y = gray(*r, *g, *b);
+                        *r = blend(*r, y, f);
+                        *g = blend(*g, y, f);
+                        *b = blend(*b, y, f);
                     }
                 }
                 ColorOp::Hue(shift) => {
-                    for i in 0..plane {
-                        [r[i], g[i], b[i]] = shift_hue([r[i], g[i], b[i]], shift);
+                    let (r, g, b) = planes(image, plane);
+                    for ((r, g), b) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()) {
+                        [*r, *g, *b] = shift_hue([*r, *g, *b], shift);
                     }
                 }
             }
         }
     }
+}
+
+/// The red, green and blue planes of a planar image.
+fn planes(image: &mut [f32], plane: usize) -> (&mut [f32], &mut [f32], &mut [f32]) {
+    let (r, rest) = image.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
+    (r, g, b)
 }
 
 /// torchvision's `rgb_to_grayscale` weights.
@@ -102,39 +115,35 @@ fn blend(x: f32, other: f32, factor: f32) -> f32 {
 }
 
 /// Rotates the hue by `shift` turns through HSV, as torchvision's `adjust_hue` on tensors.
+/// Written without branches (selects only) so the per-pixel loop vectorises.
 fn shift_hue([r, g, b]: [f32; 3], shift: f32) -> [f32; 3] {
     let max = r.max(g).max(b);
     let min = r.min(g).min(b);
     let chroma = max - min;
-    if chroma == 0.0 {
-        return [r, g, b];
-    }
-    let s = chroma / max;
-    let rc = (max - r) / chroma;
-    let gc = (max - g) / chroma;
-    let bc = (max - b) / chroma;
+    let inv_chroma = if chroma > 0.0 { 1.0 / chroma } else { 0.0 };
+    let saturation = if max > 0.0 { chroma / max } else { 0.0 };
+    // Hue in sixths of a turn, in [-1, 5).
     let h6 = if max == r {
-        bc - gc
+        (g - b) * inv_chroma
     } else if max == g {
-        2.0 + rc - bc
+        2.0 + (b - r) * inv_chroma
     } else {
-        4.0 + gc - rc
+        4.0 + (r - g) * inv_chroma
     };
-    let h = ((h6 / 6.0 + 1.0) % 1.0 + shift).rem_euclid(1.0);
-    let sector = (h * 6.0).floor();
-    let f = h * 6.0 - sector;
-    let v = max;
-    let p = (v * (1.0 - s)).clamp(0.0, 1.0);
-    let q = (v * (1.0 - s * f)).clamp(0.0, 1.0);
-    let t = (v * (1.0 - s * (1.0 - f))).clamp(0.0, 1.0);
-    match (sector as i32).rem_euclid(6) {
-        0 => [v, t, p],
-        1 => [q, v, p],
-        2 => [p, v, t],
-        3 => [p, q, v],
-        4 => [t, p, v],
-        _ => [v, p, q],
-    }
+    // h6 / 6 + shift lies in [-1/6 - 0.1, 5/6 + 0.1]: one conditional add wraps it into
+    // [0, 1) (a `floor` would be a libm call here, and stop the loop vectorising).
+    let h = h6 / 6.0 + shift;
+    let h = if h < 0.0 { h + 1.0 } else { h };
+    let h6 = h * 6.0;
+    // HSV to RGB: channel n is v * (1 - s * clamp(min(k, 4 - k), 0, 1)), k = (n + h6) mod 6,
+    // which is torchvision's p / q / t table written per channel.
+    let channel = |n: f32| {
+        let k = n + h6;
+        let k = if k >= 6.0 { k - 6.0 } else { k };
+        let ramp = k.min(4.0 - k).clamp(0.0, 1.0);
+        (max * (1.0 - saturation * ramp)).clamp(0.0, 1.0)
+    };
+    [channel(5.0), channel(3.0), channel(1.0)]
 }
 
 #[cfg(test)]
@@ -189,6 +198,11 @@ mod tests {
         assert!((img[0] - y).abs() < 1e-6 && (img[2] - y).abs() < 1e-6);
         // A hue shift of one third of a turn maps pure red to pure green.
         assert_eq!(shift_hue([1.0, 0.0, 0.0], 1.0 / 3.0), [0.0, 1.0, 0.0]);
+        // Orange (30 degrees) turned half way round is azure (210 degrees).
+        let azure = shift_hue([1.0, 0.5, 0.0], 0.5);
+        for (a, b) in azure.iter().zip([0.0, 0.5, 1.0]) {
+            assert!((a - b).abs() < 1e-6, "{azure:?}");
+        }
         let back = shift_hue(shift_hue([0.9, 0.2, 0.1], 0.07), -0.07);
         for (a, b) in back.iter().zip([0.9, 0.2, 0.1]) {
             assert!((a - b).abs() < 1e-5, "{back:?}");

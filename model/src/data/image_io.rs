@@ -67,17 +67,23 @@ pub fn resize_rgb(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     RgbImage::from_raw(width, height, dst.into_vec()).expect("resizer output is width x height")
 }
 
-/// Appends the image as planar `[3, H, W]` floats in [0, 1] (what `ToTensor` produces).
-pub fn extend_planar(img: &RgbImage, out: &mut Vec<f32>) {
-    let start = out.len();
+/// Writes the image as planar `[3, H, W]` floats in [0, 1] (what `ToTensor` produces) into
+/// `out`, which holds exactly 3 x H x W values.
+pub fn write_planar(img: &RgbImage, out: &mut [f32]) {
     let plane = (img.width() * img.height()) as usize;
-    out.resize(start + 3 * plane, 0.0);
-    let (r, rest) = out[start..].split_at_mut(plane);
+    assert_eq!(
+        out.len(),
+        3 * plane,
+        "output is not 3 x {} x {}",
+        img.height(),
+        img.width()
+    );
+    let (r, rest) = out.split_at_mut(plane);
     let (g, b) = rest.split_at_mut(plane);
-    for (i, px) in img.as_raw().chunks_exact(3).enumerate() {
-        r[i] = f32::from(px[0]) / 255.0;
-        g[i] = f32::from(px[1]) / 255.0;
-        b[i] = f32::from(px[2]) / 255.0;
+    for (((px, r), g), b) in img.as_raw().chunks_exact(3).zip(r).zip(g).zip(b) {
+        *r = f32::from(px[0]) / 255.0;
+        *g = f32::from(px[1]) / 255.0;
+        *b = f32::from(px[2]) / 255.0;
     }
 }
 
@@ -180,9 +186,8 @@ mod tests {
         let img = RgbImage::from_pixel(40, 20, image::Rgb([10, 200, 51]));
         let small = resize_rgb(&img, 16, 8);
         assert!(small.pixels().all(|p| p.0 == [10, 200, 51]));
-        let mut planar = Vec::new();
-        extend_planar(&small, &mut planar);
-        assert_eq!(planar.len(), 3 * 16 * 8);
+        let mut planar = vec![0.0; 3 * 16 * 8];
+        write_planar(&small, &mut planar);
         assert_eq!(planar[0], 10.0 / 255.0);
         assert_eq!(planar[16 * 8], 200.0 / 255.0);
         assert_eq!(planar[2 * 16 * 8 + 5], 51.0 / 255.0);

@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::mpsc::{Receiver, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 
 use image::RgbImage;
@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::augment::Augmentation;
 use super::calib::{CameraCalib, IntrinsicsSource, NormalizedIntrinsics};
-use super::image_io::{extend_planar, read_rgb, resize_rgb};
+use super::image_io::{read_rgb, resize_rgb, write_planar};
 use super::kitti::{KittiRaw, Triplet, read_split, resolve_triplets};
 use super::{DataError, RngStream, stream_rng};
 
@@ -100,13 +100,28 @@ impl TripletDataset {
         self.triplets.is_empty()
     }
 
-    /// Decodes, checks, resizes and augments triplet `index`.
+    /// Triplet `index` decoded, checked, resized and augmented: a batch of one.
     pub fn load_sample(
         &self,
         index: usize,
         config: &LoaderConfig,
         epoch: u64,
-    ) -> Result<Sample, DataError> {
+    ) -> Result<Batch, DataError> {
+        let mut batch = Batch::with_samples(1, config);
+        let slot = batch.slots().pop().expect("a batch of one has one slot");
+        batch.flipped[0] = self.load_into(index, config, epoch, slot)?;
+        batch.indices[0] = index;
+        Ok(batch)
+    }
+
+    /// Loads triplet `index` into its place in a batch; returns whether it was flipped.
+    fn load_into(
+        &self,
+        index: usize,
+        config: &LoaderConfig,
+        epoch: u64,
+        slot: SampleSlot<'_>,
+    ) -> Result<bool, DataError> {
         let triplet = &self.triplets[index];
         let augmentation = if config.augment {
             Augmentation::sample(&mut sample_rng(config.seed, epoch, index))
@@ -129,87 +144,74 @@ impl TripletDataset {
                 });
             }
         }
-        let frames: Vec<FramePyramid> = decoded
-            .into_par_iter()
-            .map(|img| FramePyramid::build(&img, config, augmentation))
-            .collect();
+        let SampleSlot {
+            images,
+            images_aug,
+            scaled,
+            k,
+            k_inv,
+        } = slot;
         let (h, w) = (config.height, config.width);
-        let intrinsics = &self.intrinsics[index];
-        let mut sample = Sample {
-            index,
-            images: Vec::with_capacity(3 * 3 * h * w),
-            images_aug: Vec::with_capacity(3 * 3 * h * w),
-            scaled: vec![Vec::new(); config.num_scales - 1],
-            k: intrinsics.k(w, h),
-            k_inv: intrinsics.k_inv(w, h),
-            flipped: augmentation.flip,
-        };
-        for frame in frames {
-            sample.images.extend_from_slice(&frame.full);
-            sample.images_aug.extend_from_slice(&frame.augmented);
-            for (dst, src) in sample.scaled.iter_mut().zip(&frame.scaled) {
-                dst.extend_from_slice(src);
+        k.copy_from_slice(&self.intrinsics[index].k(w, h));
+        k_inv.copy_from_slice(&self.intrinsics[index].k_inv(w, h));
+        // Split every array of the sample into its three frames.
+        let mut frame_scaled: Vec<Vec<&mut [f32]>> = (0..3).map(|_| Vec::new()).collect();
+        for level in scaled {
+            let frame_len = level.len() / 3;
+            for (frame, chunk) in frame_scaled.iter_mut().zip(level.chunks_mut(frame_len)) {
+                frame.push(chunk);
             }
         }
-        Ok(sample)
+        let frame_len = 3 * h * w;
+        decoded
+            .into_par_iter()
+            .zip(images.par_chunks_mut(frame_len))
+            .zip(images_aug.par_chunks_mut(frame_len))
+            .zip(frame_scaled)
+            .for_each(|(((img, full), augmented), scaled)| {
+                write_frame(&img, config, augmentation, full, augmented, scaled)
+            });
+        Ok(augmentation.flip)
     }
 }
 
-/// One frame at every scale, planar `[3, h, w]` floats.
-struct FramePyramid {
-    full: Vec<f32>,
-    augmented: Vec<f32>,
-    /// Scales 1.. (the first is half size).
-    scaled: Vec<Vec<f32>>,
-}
-
-impl FramePyramid {
-    fn build(img: &RgbImage, config: &LoaderConfig, augmentation: Augmentation) -> Self {
-        let mut level = resize_rgb(img, config.width as u32, config.height as u32);
-        if augmentation.flip {
-            image::imageops::flip_horizontal_in_place(&mut level);
-        }
-        let mut full = Vec::new();
-        extend_planar(&level, &mut full);
-        let mut augmented = full.clone();
-        if let Some(jitter) = augmentation.jitter {
-            jitter.apply(&mut augmented);
-        }
-        // Each scale is resized from the one above it, as Monodepth2's `preprocess` does.
-        let scaled = (1..config.num_scales)
-            .map(|s| {
-                level = resize_rgb(
-                    &level,
-                    (config.width >> s) as u32,
-                    (config.height >> s) as u32,
-                );
-                let mut planar = Vec::new();
-                extend_planar(&level, &mut planar);
-                planar
-            })
-            .collect();
-        FramePyramid {
-            full,
-            augmented,
-            scaled,
-        }
+/// One frame at every scale into planar `[3, h, w]` floats: `full` (flipped if drawn),
+/// `augmented` (also jittered) and scales 1.. (`scaled[0]` is half size).
+fn write_frame(
+    img: &RgbImage,
+    config: &LoaderConfig,
+    augmentation: Augmentation,
+    full: &mut [f32],
+    augmented: &mut [f32],
+    scaled: Vec<&mut [f32]>,
+) {
+    let mut level = resize_rgb(img, config.width as u32, config.height as u32);
+    if augmentation.flip {
+        image::imageops::flip_horizontal_in_place(&mut level);
+    }
+    write_planar(&level, full);
+    augmented.copy_from_slice(full);
+    if let Some(jitter) = augmentation.jitter {
+        jitter.apply(augmented);
+    }
+    // Each scale is resized from the one above it, as Monodepth2's `preprocess` does.
+    for (s, out) in (1..config.num_scales).zip(scaled) {
+        level = resize_rgb(
+            &level,
+            (config.width >> s) as u32,
+            (config.height >> s) as u32,
+        );
+        write_planar(&level, out);
     }
 }
 
-/// One loaded triplet; frames in the order -1, 0, +1.
-#[derive(Clone, Debug)]
-pub struct Sample {
-    pub index: usize,
-    /// `[3 frames, 3, H, W]`, flipped if drawn, not colour-jittered: what the losses compare.
-    pub images: Vec<f32>,
-    /// `[3 frames, 3, H, W]`, flipped and colour-jittered: what the networks see.
-    pub images_aug: Vec<f32>,
-    /// `scaled[s - 1]`: `[3 frames, 3, H >> s, W >> s]` for s = 1..num_scales, not jittered.
-    pub scaled: Vec<Vec<f32>>,
-    /// Row-major 4x4 intrinsics at H x W (a flip leaves K unchanged, as in Monodepth2).
-    pub k: [f32; 16],
-    pub k_inv: [f32; 16],
-    pub flipped: bool,
+/// One sample's rows of every array of a batch.
+struct SampleSlot<'a> {
+    images: &'a mut [f32],
+    images_aug: &'a mut [f32],
+    scaled: Vec<&'a mut [f32]>,
+    k: &'a mut [f32],
+    k_inv: &'a mut [f32],
 }
 
 /// Loader settings; [`Default`] is Monodepth2's 640x192 training setup.
@@ -336,30 +338,97 @@ impl Batch {
         [self.len(), 3, 3, self.height, self.width]
     }
 
-    fn from_samples(samples: Vec<Sample>, config: &LoaderConfig) -> Self {
+    /// A zeroed batch of `n` samples.
+    fn with_samples(n: usize, config: &LoaderConfig) -> Self {
         let mut batch = Batch {
-            indices: Vec::with_capacity(samples.len()),
+            indices: Vec::new(),
             height: config.height,
             width: config.width,
             images: Vec::new(),
             images_aug: Vec::new(),
             scaled: vec![Vec::new(); config.num_scales - 1],
-            k: Vec::with_capacity(16 * samples.len()),
-            k_inv: Vec::with_capacity(16 * samples.len()),
-            flipped: Vec::with_capacity(samples.len()),
+            k: Vec::new(),
+            k_inv: Vec::new(),
+            flipped: Vec::new(),
         };
-        for sample in samples {
-            batch.indices.push(sample.index);
-            batch.images.extend_from_slice(&sample.images);
-            batch.images_aug.extend_from_slice(&sample.images_aug);
-            for (dst, src) in batch.scaled.iter_mut().zip(&sample.scaled) {
-                dst.extend_from_slice(src);
-            }
-            batch.k.extend_from_slice(&sample.k);
-            batch.k_inv.extend_from_slice(&sample.k_inv);
-            batch.flipped.push(sample.flipped);
-        }
+        batch.set_samples(n, config);
         batch
+    }
+
+    /// Sizes every array for `n` samples, keeping the allocations (for recycled batches).
+    fn set_samples(&mut self, n: usize, config: &LoaderConfig) {
+        let frames = 3 * 3;
+        self.indices.resize(n, 0);
+        self.flipped.resize(n, false);
+        self.images
+            .resize(n * frames * config.height * config.width, 0.0);
+        self.images_aug.resize(self.images.len(), 0.0);
+        for (level, (h, w)) in self.scaled.iter_mut().zip(&config.scale_sizes()[1..]) {
+            level.resize(n * frames * h * w, 0.0);
+        }
+        self.k.resize(n * 16, 0.0);
+        self.k_inv.resize(n * 16, 0.0);
+    }
+
+    /// Whether this (recycled) batch has the arrays `config` produces.
+    fn fits(&self, config: &LoaderConfig) -> bool {
+        self.height == config.height
+            && self.width == config.width
+            && self.scaled.len() + 1 == config.num_scales
+    }
+
+    /// Every sample's rows of every array, in order.
+    fn slots(&mut self) -> Vec<SampleSlot<'_>> {
+        fn per_sample(v: &mut [f32], n: usize) -> std::slice::ChunksMut<'_, f32> {
+            let len = v.len() / n;
+            v.chunks_mut(len)
+        }
+        let n = self.len();
+        let images = per_sample(&mut self.images, n);
+        let images_aug = per_sample(&mut self.images_aug, n);
+        let k = per_sample(&mut self.k, n);
+        let k_inv = per_sample(&mut self.k_inv, n);
+        let mut scaled: Vec<Vec<&mut [f32]>> = (0..n).map(|_| Vec::new()).collect();
+        for level in self.scaled.iter_mut() {
+            for (sample, chunk) in scaled.iter_mut().zip(per_sample(level, n)) {
+                sample.push(chunk);
+            }
+        }
+        images
+            .into_iter()
+            .zip(images_aug)
+            .zip(scaled)
+            .zip(k.into_iter().zip(k_inv))
+            .map(|(((images, images_aug), scaled), (k, k_inv))| SampleSlot {
+                images,
+                images_aug,
+                scaled,
+                k,
+                k_inv,
+            })
+            .collect()
+    }
+
+    /// Keeps only the samples whose `keep` is true, in order.
+    fn retain_samples(&mut self, keep: &[bool]) {
+        let n = self.len();
+        let kept: Vec<usize> = (0..n).filter(|&i| keep[i]).collect();
+        fn compact<T: Copy>(v: &mut Vec<T>, n: usize, kept: &[usize]) {
+            let len = v.len() / n;
+            for (dst, &src) in kept.iter().enumerate() {
+                v.copy_within(src * len..(src + 1) * len, dst * len);
+            }
+            v.truncate(kept.len() * len);
+        }
+        compact(&mut self.indices, n, &kept);
+        compact(&mut self.flipped, n, &kept);
+        compact(&mut self.images, n, &kept);
+        compact(&mut self.images_aug, n, &kept);
+        for level in self.scaled.iter_mut() {
+            compact(level, n, &kept);
+        }
+        compact(&mut self.k, n, &kept);
+        compact(&mut self.k_inv, n, &kept);
     }
 }
 
@@ -370,6 +439,7 @@ impl Batch {
 /// of batches) and counted in [`EpochLoader::skipped_bad`].
 pub struct EpochLoader {
     receiver: Option<Receiver<Result<Batch, DataError>>>,
+    recycled: SyncSender<Batch>,
     worker: Option<JoinHandle<()>>,
     skipped_bad: Arc<AtomicUsize>,
     num_batches: usize,
@@ -391,34 +461,16 @@ impl EpochLoader {
         );
         let num_batches = order.len() / config.batch_size;
         let (sender, receiver) = sync_channel(config.prefetch);
+        // Every batch in flight can come back: the queue, the one being filled, the consumer's.
+        let (recycled, recycled_rx) = sync_channel::<Batch>(config.prefetch + 2);
         let skipped_bad = Arc::new(AtomicUsize::new(0));
         let skipped = Arc::clone(&skipped_bad);
         let worker = std::thread::Builder::new()
             .name("monodist-loader".into())
             .spawn(move || {
                 for indices in order.chunks_exact(config.batch_size) {
-                    let loaded: Vec<Result<Sample, DataError>> = indices
-                        .par_iter()
-                        .map(|&i| dataset.load_sample(i, &config, epoch))
-                        .collect();
-                    let mut samples = Vec::with_capacity(loaded.len());
-                    let mut failure = None;
-                    for result in loaded {
-                        match result {
-                            Ok(sample) => samples.push(sample),
-                            Err(_) if config.skip_bad => {
-                                skipped.fetch_add(1, Ordering::Relaxed);
-                            }
-                            Err(e) => {
-                                failure = Some(e);
-                                break;
-                            }
-                        }
-                    }
-                    let message = match failure {
-                        Some(e) => Err(e),
-                        None => Ok(Batch::from_samples(samples, &config)),
-                    };
+                    let buffers = recycled_rx.try_recv().ok().filter(|b| b.fits(&config));
+                    let message = load_batch(&dataset, indices, &config, epoch, buffers, &skipped);
                     let stop = message.is_err();
                     // A closed channel means the consumer is gone: stop decoding.
                     if sender.send(message).is_err() || stop {
@@ -429,6 +481,7 @@ impl EpochLoader {
             .map_err(|e| DataError::Config(format!("cannot start the loader thread: {e}")))?;
         Ok(EpochLoader {
             receiver: Some(receiver),
+            recycled,
             worker: Some(worker),
             skipped_bad,
             num_batches,
@@ -444,6 +497,57 @@ impl EpochLoader {
     pub fn skipped_bad(&self) -> usize {
         self.skipped_bad.load(Ordering::Relaxed)
     }
+
+    /// Hands a consumed batch back so its buffers are refilled instead of freshly allocated:
+    /// optional, but it saves the page faults of ~10 MB a triplet at 1024 x 320.
+    pub fn recycle(&self, batch: Batch) {
+        // A full queue means enough buffers are in circulation; this one is simply freed.
+        let _ = self.recycled.try_send(batch);
+    }
+}
+
+/// Loads the samples `indices` in parallel into `buffers` (or a new batch). With `skip_bad`,
+/// failed samples are dropped and counted; otherwise the first failure is the result.
+fn load_batch(
+    dataset: &TripletDataset,
+    indices: &[usize],
+    config: &LoaderConfig,
+    epoch: u64,
+    buffers: Option<Batch>,
+    skipped: &AtomicUsize,
+) -> Result<Batch, DataError> {
+    let mut batch = match buffers {
+        Some(mut batch) => {
+            batch.set_samples(indices.len(), config);
+            batch
+        }
+        None => Batch::with_samples(indices.len(), config),
+    };
+    let results: Vec<Result<bool, DataError>> = batch
+        .slots()
+        .into_par_iter()
+        .zip(indices.par_iter())
+        .map(|(slot, &i)| dataset.load_into(i, config, epoch, slot))
+        .collect();
+    let mut keep = Vec::with_capacity(results.len());
+    for (position, result) in results.into_iter().enumerate() {
+        match result {
+            Ok(flipped) => {
+                batch.indices[position] = indices[position];
+                batch.flipped[position] = flipped;
+                keep.push(true);
+            }
+            Err(_) if config.skip_bad => {
+                skipped.fetch_add(1, Ordering::Relaxed);
+                keep.push(false);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    if keep.contains(&false) {
+        batch.retain_samples(&keep);
+    }
+    Ok(batch)
 }
 
 impl Iterator for EpochLoader {
