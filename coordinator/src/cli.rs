@@ -1,0 +1,301 @@
+//! Command-line interface.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use model::config::TrainConfig;
+
+use crate::presets::{Method, Preset};
+
+/// Coordinates a data-parallel monodist training run.
+///
+/// Workers (`worker --coordinator URL`) register, get a rank, the configuration and the
+/// initial weights, train on their share of every epoch and all-reduce gradients among
+/// themselves. The coordinator checks at every epoch end that the replicas agree bit for bit,
+/// writes the checkpoint, hands out the teacher and records metrics.
+///
+/// Quick start, everything on this machine (a synthetic dataset, tiny model input):
+///
+///     coordinator --spawn-local
+#[derive(Debug, Parser)]
+#[command(version, max_term_width = 100)]
+pub struct Args {
+    /// Number of workers to wait for (default: the preset's, 2 with --spawn-local's demo).
+    #[arg(long, help_heading = "Run")]
+    pub workers: Option<usize>,
+    /// Address to serve the Coordinator service on.
+    #[arg(long, default_value = "0.0.0.0:50051", help_heading = "Run")]
+    pub listen: SocketAddr,
+    /// Run folder: checkpoints, metrics.jsonl, worker logs.
+    #[arg(long, default_value = "monodist-out", help_heading = "Run")]
+    pub out: PathBuf,
+    /// Continue from the newest complete checkpoint in --out; the configuration comes from it
+    /// (only --epochs, --steps and --workers may change).
+    #[arg(long, help_heading = "Run")]
+    pub resume: bool,
+    /// Seconds to wait for all workers to register.
+    #[arg(long, default_value_t = 600, help_heading = "Run")]
+    pub register_timeout: u64,
+    /// Seconds without a heartbeat after which a worker counts as lost and the run stops.
+    #[arg(long, default_value_t = 60, help_heading = "Run")]
+    pub heartbeat_timeout: u64,
+
+    /// File holding the run's shared secret (else $MONODIST_TOKEN; --spawn-local makes one).
+    #[arg(long, help_heading = "Security")]
+    pub token_file: Option<PathBuf>,
+    /// PEM certificate of this server (TLS needs --tls-cert, --tls-key and --tls-ca).
+    #[arg(long, help_heading = "Security")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, help_heading = "Security")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate that signed every certificate of the run (passed to local workers).
+    #[arg(long, help_heading = "Security")]
+    pub tls_ca: Option<PathBuf>,
+
+    /// Start the workers on this machine (the `worker` binary next to this one).
+    #[arg(long, help_heading = "Local workers")]
+    pub spawn_local: bool,
+    /// Backend of the local workers.
+    #[arg(long, default_value = "cpu", help_heading = "Local workers")]
+    pub backend: String,
+    /// The worker binary (default: `worker` next to this executable).
+    #[arg(long, help_heading = "Local workers")]
+    pub worker_bin: Option<PathBuf>,
+
+    /// Starting point for the sizes below; with --spawn-local and no --data: demo.
+    #[arg(long, value_enum, help_heading = "Training")]
+    pub preset: Option<Preset>,
+    /// Baseline Monodepth2, or the paper's method.
+    #[arg(long, value_enum, default_value = "paper", help_heading = "Training")]
+    pub method: Method,
+    /// KITTI raw root, or a dataset made by `monodist synth` (with --spawn-local and no
+    /// --data: a synthetic dataset made once in the cache folder).
+    #[arg(long, help_heading = "Training")]
+    pub data: Option<PathBuf>,
+    /// Training split: a file, or NAME for DATA/splits/NAME/train_files.txt.
+    #[arg(long, help_heading = "Training")]
+    pub split: Option<String>,
+    #[arg(long, help_heading = "Training")]
+    pub height: Option<usize>,
+    #[arg(long, help_heading = "Training")]
+    pub width: Option<usize>,
+    /// Samples per worker per micro-batch.
+    #[arg(long, help_heading = "Training")]
+    pub batch_size: Option<usize>,
+    /// Micro-batches each worker accumulates per optimiser step.
+    #[arg(long, help_heading = "Training")]
+    pub grad_accum: Option<usize>,
+    #[arg(long, help_heading = "Training")]
+    pub epochs: Option<usize>,
+    /// Cap on optimiser steps per epoch.
+    #[arg(long, help_heading = "Training")]
+    pub steps: Option<usize>,
+    #[arg(long, help_heading = "Training")]
+    pub seed: Option<u64>,
+    /// Base learning rate of AdamW.
+    #[arg(long, help_heading = "Training")]
+    pub lr: Option<f64>,
+    /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
+    #[arg(long, help_heading = "Training")]
+    pub imagenet_weights: Option<PathBuf>,
+    /// No flips or colour jitter.
+    #[arg(long, help_heading = "Training")]
+    pub no_augment: bool,
+    /// No 1e-5 noise on the auto-mask's identity terms.
+    #[arg(long, help_heading = "Training")]
+    pub no_tie_break_noise: bool,
+    /// Skip split lines whose frames are missing.
+    #[arg(long, help_heading = "Training")]
+    pub skip_missing: bool,
+    /// Skip samples whose images cannot be decoded.
+    #[arg(long, help_heading = "Training")]
+    pub skip_bad: bool,
+}
+
+impl Args {
+    /// The configuration of a fresh run: method, then preset, then explicit flags.
+    /// `data` is --data or the demo dataset.
+    pub fn train_config(&self, data: &Path, demo: bool) -> Result<TrainConfig> {
+        let split = match (&self.split, demo) {
+            (Some(split), _) => resolve_split(data, split)?,
+            (None, true) => resolve_split(data, "synth")?,
+            (None, false) => bail!("--split is required with --data (e.g. --split eigen_zhou)"),
+        };
+        let mut config = self.method.config(data.to_path_buf(), split);
+        let preset = self.preset.or(demo.then_some(Preset::Demo));
+        if let Some(preset) = preset {
+            preset.apply(&mut config);
+        }
+        set(&mut config.height, self.height);
+        set(&mut config.width, self.width);
+        set(&mut config.batch_size, self.batch_size);
+        set(&mut config.grad_accum, self.grad_accum);
+        set(&mut config.seed, self.seed);
+        set(&mut config.optimizer.lr, self.lr);
+        config.imagenet_weights = self.imagenet_weights.clone();
+        config.augment = !self.no_augment;
+        config.tie_break_noise = !self.no_tie_break_noise;
+        config.skip_missing = self.skip_missing;
+        config.skip_bad = self.skip_bad;
+        self.apply_run_shape(&mut config);
+        validate(&config)?;
+        Ok(config)
+    }
+
+    /// On --resume: refuses flags that would change the checkpoint's configuration and
+    /// applies the ones that may.
+    pub fn resume_config(&self, mut config: TrainConfig) -> Result<TrainConfig> {
+        let fixed = [
+            ("--preset", self.preset.is_some()),
+            ("--data", self.data.is_some()),
+            ("--split", self.split.is_some()),
+            ("--height", self.height.is_some()),
+            ("--width", self.width.is_some()),
+            ("--batch-size", self.batch_size.is_some()),
+            ("--grad-accum", self.grad_accum.is_some()),
+            ("--seed", self.seed.is_some()),
+            ("--lr", self.lr.is_some()),
+            ("--imagenet-weights", self.imagenet_weights.is_some()),
+            ("--no-augment", self.no_augment),
+            ("--no-tie-break-noise", self.no_tie_break_noise),
+            ("--skip-missing", self.skip_missing),
+            ("--skip-bad", self.skip_bad),
+        ];
+        let given: Vec<&str> = fixed.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
+        if !given.is_empty() {
+            bail!(
+                "--resume continues the checkpoint's configuration; drop {} (only --epochs, --steps and --workers may change)",
+                given.join(", ")
+            );
+        }
+        self.apply_run_shape(&mut config);
+        validate(&config)?;
+        Ok(config)
+    }
+
+    fn apply_run_shape(&self, config: &mut TrainConfig) {
+        set(&mut config.workers, self.workers);
+        set(&mut config.epochs, self.epochs);
+        if self.steps.is_some() {
+            config.steps_per_epoch = self.steps;
+        }
+    }
+}
+
+fn set<T>(field: &mut T, value: Option<T>) {
+    if let Some(v) = value {
+        *field = v;
+    }
+}
+
+/// A split file, or a split name under `data/splits/`.
+fn resolve_split(data: &Path, split: &str) -> Result<PathBuf> {
+    let as_file = PathBuf::from(split);
+    if as_file.is_file() {
+        return Ok(as_file);
+    }
+    let named = data.join("splits").join(split).join("train_files.txt");
+    if named.is_file() {
+        return Ok(named);
+    }
+    bail!("split `{split}` is neither a file nor {}", named.display())
+}
+
+fn validate(config: &TrainConfig) -> Result<()> {
+    let positive = [
+        ("--workers", config.workers),
+        ("--batch-size", config.batch_size),
+        ("--grad-accum", config.grad_accum),
+        ("--epochs", config.epochs),
+        ("--steps", config.steps_per_epoch.unwrap_or(1)),
+    ];
+    for (name, value) in positive {
+        if value == 0 {
+            bail!("{name} must be at least 1");
+        }
+    }
+    // The encoder's 1/32 features need 32 | H and W, and reflection padding at least 2 rows.
+    if config.height % 32 != 0 || config.width % 32 != 0 || config.height < 64 || config.width < 64
+    {
+        bail!(
+            "--height and --width must be multiples of 32, at least 64 (got {}x{})",
+            config.width,
+            config.height
+        );
+    }
+    if let Some(path) = &config.imagenet_weights {
+        std::fs::metadata(path)
+            .with_context(|| format!("--imagenet-weights {}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> Args {
+        Args::try_parse_from(std::iter::once("coordinator").chain(args.iter().copied())).unwrap()
+    }
+
+    #[test]
+    fn flags_override_the_preset() {
+        let dir = tempfile::tempdir().unwrap();
+        let split = dir.path().join("train.txt");
+        std::fs::write(&split, "").unwrap();
+        let args = parse(&[
+            "--preset",
+            "paper-1024x320-4gpu",
+            "--split",
+            split.to_str().unwrap(),
+            "--batch-size",
+            "2",
+            "--grad-accum",
+            "3",
+            "--method",
+            "baseline",
+        ]);
+        let config = args.train_config(dir.path(), false).unwrap();
+        assert_eq!(
+            (config.width, config.height, config.workers),
+            (1024, 320, 4)
+        );
+        assert_eq!((config.batch_size, config.grad_accum), (2, 3));
+        assert!(!config.method.distillation);
+        assert_eq!(config.split, split);
+    }
+
+    #[test]
+    fn splits_resolve_by_name_and_errors_are_clear() {
+        let dir = tempfile::tempdir().unwrap();
+        let named = dir.path().join("splits/eigen_zhou/train_files.txt");
+        std::fs::create_dir_all(named.parent().unwrap()).unwrap();
+        std::fs::write(&named, "").unwrap();
+        assert_eq!(resolve_split(dir.path(), "eigen_zhou").unwrap(), named);
+        let err = resolve_split(dir.path(), "nope").unwrap_err().to_string();
+        assert!(err.contains("split `nope` is neither a file nor"), "{err}");
+        let args = parse(&["--split", "eigen_zhou", "--height", "100"]);
+        let err = args
+            .train_config(dir.path(), false)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("multiples of 32"), "{err}");
+    }
+
+    #[test]
+    fn resume_refuses_configuration_changes() {
+        let config = TrainConfig::paper("d".into(), "s".into());
+        let err = parse(&["--resume", "--height", "64"])
+            .resume_config(config.clone())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("drop --height"), "{err}");
+        let resumed = parse(&["--resume", "--epochs", "5"])
+            .resume_config(config)
+            .unwrap();
+        assert_eq!(resumed.epochs, 5);
+    }
+}

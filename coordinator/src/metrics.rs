@@ -1,0 +1,130 @@
+//! `OUT/metrics.jsonl` (one line per worker step and per epoch) and the progress bar.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use proto::StepReport;
+use serde_json::json;
+use tokio::sync::mpsc;
+
+pub enum Event {
+    /// The workers agreed on the epoch length.
+    Plan {
+        steps_per_epoch: u64,
+    },
+    Step(StepReport),
+    Epoch {
+        epoch: u32,
+        hash: u64,
+        checkpoint: PathBuf,
+        summary: serde_json::Value,
+    },
+}
+
+pub struct Metrics {
+    file: BufWriter<File>,
+    bar: ProgressBar,
+    epochs: usize,
+    start_epoch: usize,
+}
+
+impl Metrics {
+    /// Appends to `path` (a resumed run continues the file).
+    pub fn open(path: &Path, start_epoch: usize, epochs: usize) -> std::io::Result<Self> {
+        let file = OpenOptions::new().create(true).append(true).open(path)?;
+        let bar = ProgressBar::new(0);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps ({eta} left) {msg}",
+            )
+            .expect("valid template"),
+        );
+        bar.set_message("waiting for workers");
+        Ok(Metrics {
+            file: BufWriter::new(file),
+            bar,
+            epochs,
+            start_epoch,
+        })
+    }
+
+    /// Consumes events until every sender is gone.
+    pub async fn run(mut self, mut events: mpsc::UnboundedReceiver<Event>) -> std::io::Result<()> {
+        while let Some(event) = events.recv().await {
+            self.record(event)?;
+        }
+        self.file.flush()?;
+        self.bar.finish_and_clear();
+        Ok(())
+    }
+
+    fn record(&mut self, event: Event) -> std::io::Result<()> {
+        match event {
+            Event::Plan { steps_per_epoch } => {
+                let epochs = (self.epochs - self.start_epoch) as u64;
+                self.bar.set_length(steps_per_epoch * epochs);
+                self.bar.set_message("training");
+            }
+            Event::Step(r) => {
+                let line = json!({
+                    "kind": "step",
+                    "rank": r.rank,
+                    "epoch": r.epoch,
+                    "step": r.step,
+                    "global_step": r.global_step,
+                    "losses": r.losses,
+                    "learning_rate": r.learning_rate,
+                    "images": r.images,
+                    "images_per_second": f64::from(r.images) / r.step_seconds.max(1e-9),
+                    "step_seconds": r.step_seconds,
+                    "data_seconds": r.data_seconds,
+                    "compute_seconds": r.compute_seconds,
+                    "allreduce_seconds": r.allreduce_seconds,
+                });
+                writeln!(self.file, "{line}")?;
+                if r.rank == 0 {
+                    self.bar.inc(1);
+                    let loss = r.losses.get("total").copied().unwrap_or(f64::NAN);
+                    let share = |t: f64| 100.0 * t / r.step_seconds.max(1e-9);
+                    self.bar.set_message(format!(
+                        "epoch {}/{} loss {loss:.4} | step {:.2} s: data {:.0}% compute {:.0}% all-reduce {:.0}%",
+                        r.epoch + 1,
+                        self.epochs,
+                        r.step_seconds,
+                        share(r.data_seconds),
+                        share(r.compute_seconds),
+                        share(r.allreduce_seconds),
+                    ));
+                }
+            }
+            Event::Epoch {
+                epoch,
+                hash,
+                checkpoint,
+                summary,
+            } => {
+                let line = json!({
+                    "kind": "epoch",
+                    "epoch": epoch,
+                    "weights_hash": format!("{hash:016x}"),
+                    "checkpoint": checkpoint,
+                    "summary": summary,
+                });
+                writeln!(self.file, "{line}")?;
+                self.file.flush()?;
+                let losses = &summary["losses"];
+                self.bar.println(format!(
+                    "epoch {}/{}: loss {:.4}, {:.1} images/s, checkpoint {}",
+                    epoch + 1,
+                    self.epochs,
+                    losses["total"].as_f64().unwrap_or(f64::NAN),
+                    summary["images_per_second"].as_f64().unwrap_or(0.0),
+                    checkpoint.display()
+                ));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,83 @@
+//! The heartbeat: tells the coordinator where this worker is every few seconds, and turns its
+//! "stop" (or its silence) into an [`Abort`] that interrupts whatever the trainer waits on.
+
+use std::future::Future;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, anyhow};
+use proto::{HeartbeatRequest, Phase};
+use tokio::sync::watch;
+
+use crate::session::Session;
+
+const INTERVAL: Duration = Duration::from_secs(2);
+/// The coordinator counts as lost after this long without an answer.
+const PATIENCE: Duration = Duration::from_secs(60);
+
+/// Where training stands, for the heartbeat.
+#[derive(Clone, Copy)]
+pub struct Position {
+    pub phase: Phase,
+    pub epoch: u32,
+    pub step: u64,
+}
+
+#[derive(Clone)]
+pub struct Abort {
+    reason: watch::Receiver<Option<String>>,
+}
+
+impl Abort {
+    /// Fails when the run was stopped.
+    pub fn check(&self) -> Result<()> {
+        match &*self.reason.borrow() {
+            Some(reason) => Err(anyhow!("the run was stopped: {reason}")),
+            None => Ok(()),
+        }
+    }
+
+    /// Runs `work` unless the run is stopped first.
+    pub async fn guard<T>(&self, work: impl Future<Output = Result<T>>) -> Result<T> {
+        let mut reason = self.reason.clone();
+        tokio::select! {
+            result = work => result,
+            _ = reason.wait_for(Option::is_some) => Err(self.check().unwrap_err()),
+        }
+    }
+}
+
+/// Starts the heartbeat task of `rank`.
+pub fn start(mut session: Session, rank: u32, position: Arc<Mutex<Position>>) -> Abort {
+    let (stop, reason) = watch::channel(None);
+    tokio::spawn(async move {
+        let mut last_answer = Instant::now();
+        let mut tick = tokio::time::interval(INTERVAL);
+        loop {
+            tick.tick().await;
+            let now = *position.lock().expect("no panics under the lock");
+            let request = HeartbeatRequest {
+                rank,
+                phase: now.phase as i32,
+                epoch: now.epoch,
+                step: now.step,
+            };
+            match session.heartbeat(request).await {
+                Ok(reply) if reply.stop => {
+                    let _ = stop.send(Some(reply.reason));
+                    return;
+                }
+                Ok(_) => last_answer = Instant::now(),
+                Err(e) if last_answer.elapsed() > PATIENCE => {
+                    let _ = stop.send(Some(format!(
+                        "the coordinator did not answer for {} s: {e:#}",
+                        PATIENCE.as_secs()
+                    )));
+                    return;
+                }
+                Err(e) => tracing::warn!("heartbeat failed: {e:#}"),
+            }
+        }
+    });
+    Abort { reason }
+}
