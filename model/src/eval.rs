@@ -8,6 +8,7 @@
 
 pub mod make3d;
 mod opencv_resize;
+pub mod predict;
 
 use std::fmt::Write as _;
 

@@ -14,7 +14,8 @@ use model::data::kitti::{KittiRaw, SplitEntry, read_split};
 use model::data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset, shard};
 use model::data::npy::{Array, write_npy};
 use model::data::synth::{LidarModel, SynthConfig, drive_folder, generate};
-use model::eval::{KittiProtocol, Scaling, evaluate_kitti};
+use model::eval::predict::{MAX_DEPTH, MIN_DEPTH, load_input};
+use model::eval::{KittiProtocol, Scaling, disp_to_depth, evaluate_kitti, post_process_disparity};
 
 const WIDTH: u32 = 192;
 const HEIGHT: u32 = 64;
@@ -744,4 +745,122 @@ fn agrees_with_python_monodepth2_reference() {
         assert!((a - b).abs() <= 1e-4 * b.abs(), "ratio {a} vs {b}");
     }
     println!("largest metric difference: {worst:.3e}");
+}
+
+fn run_monodist(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_monodist"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "monodist {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn mirror_rows(data: &[f32], width: usize) -> Vec<f32> {
+    data.chunks_exact(width)
+        .flat_map(|row| row.iter().rev().copied())
+        .collect()
+}
+
+#[test]
+fn predict_runs_the_network_and_feeds_evaluate() {
+    use burn::config::Config;
+    use burn::tensor::{Tensor, TensorData};
+    use model::backend::Cpu;
+    use model::config::TrainConfig;
+    use model::nets::{Monodepth, MonodepthConfig};
+
+    let dir = scratch("predict");
+    // The encoder's 1/32 scale needs at least 2 x 2 for its reflection padding.
+    let (h, w) = (64, 192);
+    let device = Default::default();
+    let net: Monodepth<Cpu> = MonodepthConfig::new().init(&device);
+    // A checkpoint folder as the coordinator writes it.
+    let checkpoint = dir.join("epoch-0001");
+    std::fs::create_dir_all(&checkpoint).unwrap();
+    model::weights::save_module(&net, &checkpoint.join("weights.safetensors")).unwrap();
+    let mut config = TrainConfig::baseline(dataset().to_path_buf(), split("train"));
+    config.height = h;
+    config.width = w;
+    config.save(checkpoint.join("config.json")).unwrap();
+
+    let s = |p: &Path| p.display().to_string();
+    let test_split = split("test");
+    let common = [
+        "--weights",
+        &s(&checkpoint),
+        "--split-file",
+        &s(&test_split),
+        "--data-path",
+        &s(dataset()),
+    ];
+    let plain = dir.join("pred.npy");
+    let post = dir.join("pred_pp.npy");
+    run_monodist(&[&["predict"][..], &common, &["--out", &s(&plain)]].concat());
+    run_monodist(
+        &[
+            &["predict"][..],
+            &common,
+            &["--out", &s(&post), "--post-process"],
+        ]
+        .concat(),
+    );
+    let plain = model::data::npy::read_npy(&plain).unwrap();
+    let post = model::data::npy::read_npy(&post).unwrap();
+    let entries = read_split(&test_split).unwrap();
+    assert_eq!(plain.shape, vec![entries.len(), h, w]);
+
+    // The first line by hand: the image and its mirror through the network.
+    let input = load_input(&KittiRaw::new(dataset()), &entries[0], h, w).unwrap();
+    let both = [input.clone(), mirror_rows(&input, w)].concat();
+    let images = Tensor::<Cpu, 4>::from_data(TensorData::new(both, [2, 3, h, w]), &device);
+    let out: Vec<f32> = net.depth.forward(images).disps[0]
+        .clone()
+        .into_data()
+        .into_vec()
+        .unwrap();
+    let scaled: Vec<f32> = out
+        .iter()
+        .map(|&d| disp_to_depth(d, MIN_DEPTH, MAX_DEPTH).0)
+        .collect();
+    let (direct, mirrored) = scaled.split_at(h * w);
+    let expected_post = post_process_disparity(direct, &mirror_rows(mirrored, w), h, w);
+    for i in 0..h * w {
+        assert!((plain.data[i] - direct[i]).abs() < 1e-5, "pixel {i}");
+        assert!(
+            (post.data[i] - expected_post[i]).abs() < 1e-5,
+            "post-processed pixel {i}"
+        );
+        assert!((1.0 / MAX_DEPTH..=1.0 / MIN_DEPTH).contains(&plain.data[i]));
+    }
+
+    // `evaluate --weights` is `predict` then `evaluate --pred-disps`.
+    let gt = dir.join("gt.npz");
+    let raw = KittiRaw::new(dataset());
+    let depths = export_ground_truth(&raw, &entries, GroundTruthSource::Improved, &|| {}).unwrap();
+    write_ground_truth(&gt, &depths).unwrap();
+    let evaluate = ["evaluate", "--protocol", "eigen-benchmark", "--gt", &s(&gt)];
+    let from_file = dir.join("from_file.json");
+    let from_weights = dir.join("from_weights.json");
+    run_monodist(
+        &[
+            &evaluate[..],
+            &[
+                "--pred-disps",
+                &s(&dir.join("pred.npy")),
+                "--out",
+                &s(&from_file),
+            ],
+        ]
+        .concat(),
+    );
+    run_monodist(&[&evaluate[..], &common, &["--out", &s(&from_weights)]].concat());
+    assert_eq!(
+        std::fs::read_to_string(from_file).unwrap(),
+        std::fs::read_to_string(from_weights).unwrap()
+    );
 }

@@ -8,16 +8,20 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use model::backend::BackendKind;
 use model::data::calib::IntrinsicsSource;
 use model::data::gt::{
     GroundTruthSource, VelodyneDepth, export_ground_truth, read_ground_truth, write_ground_truth,
 };
 use model::data::image_io::ImageFormat;
+use model::data::kitti::SplitEntry;
 use model::data::kitti::{KittiRaw, read_split};
 use model::data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
-use model::data::npy::read_npy;
+use model::data::npy::{Array, read_npy, write_npy};
 use model::data::synth::{SynthConfig, generate};
+use model::eval::predict::{Checkpoint, predict_disparities};
 use model::eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
+use model::nets::MonodepthConfig;
 
 #[derive(Parser)]
 #[command(
@@ -38,8 +42,12 @@ enum Command {
     Synth(SynthArgs),
     /// Export ground-truth depth for a split's lines (Monodepth2's export_gt_depth.py).
     ExportGt(ExportGtArgs),
-    /// Evaluate predicted disparities against ground truth (Monodepth2's evaluate_depth.py).
+    /// Evaluate predicted disparities, from a file or a trained network, against ground truth
+    /// (Monodepth2's evaluate_depth.py).
     Evaluate(EvaluateArgs),
+    /// Predict disparities for a split's lines with a trained depth network, saved as an
+    /// N x H x W `.npy` (Monodepth2's --save_pred_disps).
+    Predict(PredictArgs),
     /// Measure the training loader's throughput in triplets per second.
     BenchLoader(BenchLoaderArgs),
 }
@@ -129,18 +137,73 @@ enum ProtocolArg {
     Make3d,
 }
 
+/// Running a trained depth network over a split.
+#[derive(Args)]
+struct InferenceArgs {
+    /// KITTI raw root holding the split's images.
+    #[arg(long)]
+    data_path: Option<PathBuf>,
+    /// Average with the prediction of the mirrored image (Monodepth2's --post_process).
+    #[arg(long)]
+    post_process: bool,
+    /// cpu, cuda or wgpu (those compiled into this binary).
+    #[arg(long, default_value = "cpu")]
+    backend: BackendKind,
+    /// Device index for GPU backends.
+    #[arg(long, default_value_t = 0)]
+    device: usize,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 16)]
+    batch_size: usize,
+    /// Input height for a bare safetensors file (a checkpoint folder records its own).
+    #[arg(long, default_value_t = 192)]
+    height: usize,
+    /// Input width for a bare safetensors file.
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    /// ResNet depth of the encoder, for a bare safetensors file.
+    #[arg(long, default_value_t = 18)]
+    depth_layers: usize,
+    /// The decoder has disparity offset refinement, for a bare safetensors file.
+    #[arg(long)]
+    offset_refinement: bool,
+}
+
+#[derive(Args)]
+struct PredictArgs {
+    /// A training checkpoint folder (weights.safetensors + config.json) or a safetensors file
+    /// (this project's parameter names or Monodepth2's).
+    #[arg(long)]
+    weights: PathBuf,
+    /// Split file whose lines to predict, in order.
+    #[arg(long)]
+    split_file: PathBuf,
+    /// Output `.npy` of scaled disparities, N x H x W float32.
+    #[arg(long, default_value = "pred_disps.npy")]
+    out: PathBuf,
+    #[command(flatten)]
+    inference: InferenceArgs,
+}
+
 #[derive(Args)]
 struct EvaluateArgs {
     /// Predicted disparities, an N x H x W float32 `.npy` in split order (Monodepth2's
     /// `--ext_disp_to_eval`; the scaled disparities its `--save_pred_disps` writes).
+    #[arg(long, required_unless_present = "weights", conflicts_with = "weights")]
+    pred_disps: Option<PathBuf>,
+    /// Predict with this checkpoint instead (a folder or safetensors file, as for `predict`);
+    /// needs --split-file and --data-path.
     #[arg(long)]
-    pred_disps: PathBuf,
+    weights: Option<PathBuf>,
+    #[command(flatten)]
+    inference: InferenceArgs,
     #[arg(long, value_enum, default_value_t = ProtocolArg::Eigen)]
     protocol: ProtocolArg,
     /// Ground truth from `export-gt` (KITTI protocols).
     #[arg(long, required_unless_present = "make3d_root")]
     gt: Option<PathBuf>,
-    /// The split the ground truth was exported from, to name split lines in errors.
+    /// The split the ground truth was exported from: names split lines in errors, and lists
+    /// the images to predict with --weights.
     #[arg(long)]
     split_file: Option<PathBuf>,
     /// Make3D root holding make3d_test_files.txt and Gridlaserdata/ (Make3D protocol).
@@ -205,6 +268,7 @@ fn main() -> Result<()> {
         Command::Synth(args) => synth(args),
         Command::ExportGt(args) => export_gt(args),
         Command::Evaluate(args) => evaluate(args),
+        Command::Predict(args) => predict(args),
         Command::BenchLoader(args) => bench_loader(args),
     }
 }
@@ -284,8 +348,27 @@ fn export_gt(args: ExportGtArgs) -> Result<()> {
 }
 
 fn evaluate(args: EvaluateArgs) -> Result<()> {
-    println!("-> Loading predictions from {}", args.pred_disps.display());
-    let pred = read_npy(&args.pred_disps)?;
+    let pred = match (&args.pred_disps, &args.weights) {
+        (Some(path), _) => {
+            println!("-> Loading predictions from {}", path.display());
+            read_npy(path)?
+        }
+        (None, Some(weights)) => {
+            if args.protocol == ProtocolArg::Make3d {
+                bail!("--weights evaluates KITTI splits; for Make3D pass --pred-disps");
+            }
+            let Some(split) = &args.split_file else {
+                bail!("--weights needs --split-file to know which images to predict");
+            };
+            run_network(weights, &read_split(split)?, &args.inference)?
+        }
+        (None, None) => unreachable!("clap requires --pred-disps or --weights"),
+    };
+    let source = args
+        .pred_disps
+        .clone()
+        .or(args.weights.clone())
+        .expect("one of the two");
     let scaling = Scaling {
         median: !args.disable_median_scaling,
         factor: args.pred_depth_scale_factor,
@@ -334,7 +417,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
             evaluate_kitti(&gt, &pred, &lines, protocol, scaling).with_context(|| {
                 format!(
                     "evaluating {} against {}",
-                    args.pred_disps.display(),
+                    source.display(),
                     gt_path.display()
                 )
             })?
@@ -345,6 +428,88 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         write_json(out, &report)?;
     }
     Ok(())
+}
+
+fn predict(args: PredictArgs) -> Result<()> {
+    let entries = read_split(&args.split_file)?;
+    let pred = run_network(&args.weights, &entries, &args.inference)?;
+    write_npy(&args.out, &pred)?;
+    println!(
+        "-> Saved {} disparity maps ({}x{}) to {}",
+        pred.shape[0],
+        pred.shape[2],
+        pred.shape[1],
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Loads the checkpoint and predicts every entry on the chosen backend.
+fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> Result<Array> {
+    let Some(data_path) = &args.data_path else {
+        bail!("predicting needs --data-path, the KITTI root holding the split's images");
+    };
+    let fallback = (
+        MonodepthConfig::new()
+            .with_depth_layers(args.depth_layers)
+            .with_offset_refinement(args.offset_refinement),
+        args.height,
+        args.width,
+    );
+    let checkpoint = Checkpoint::read(weights, fallback)
+        .with_context(|| format!("loading {}", weights.display()))?;
+    println!(
+        "-> Computing predictions with size {}x{} on {}",
+        checkpoint.width, checkpoint.height, args.backend
+    );
+    fn run<B: burn::tensor::backend::Backend>(
+        checkpoint: Checkpoint,
+        device: &B::Device,
+        raw: &KittiRaw,
+        entries: &[SplitEntry],
+        args: &InferenceArgs,
+    ) -> Result<Array> {
+        let size = (checkpoint.height, checkpoint.width);
+        let net = checkpoint.depth_net::<B>(device)?;
+        let bar = progress_bar(entries.len(), "predicting");
+        let pred = predict_disparities(
+            &net,
+            device,
+            raw,
+            entries,
+            size,
+            args.batch_size,
+            args.post_process,
+            &|n| bar.inc(n as u64),
+        )?;
+        bar.finish_and_clear();
+        Ok(pred)
+    }
+    let raw = KittiRaw::new(data_path);
+    match args.backend {
+        #[cfg(feature = "cpu")]
+        BackendKind::Cpu => {
+            run::<model::backend::Cpu>(checkpoint, &Default::default(), &raw, entries, args)
+        }
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => run::<model::backend::Cuda>(
+            checkpoint,
+            &burn::backend::cuda::CudaDevice::new(args.device),
+            &raw,
+            entries,
+            args,
+        ),
+        #[cfg(feature = "wgpu")]
+        BackendKind::Wgpu => run::<model::backend::Wgpu>(
+            checkpoint,
+            &burn::backend::wgpu::WgpuDevice::DiscreteGpu(args.device),
+            &raw,
+            entries,
+            args,
+        ),
+        #[allow(unreachable_patterns)]
+        other => bail!("backend {other} is not compiled into this binary"),
+    }
 }
 
 fn print_report(report: &EvalReport) {

@@ -1,0 +1,188 @@
+//! Disparities of a trained depth network for the lines of a split, as Monodepth2's
+//! `evaluate_depth.py` computes them: frame 0 of each line resized to the network's input
+//! (Lanczos, as the loader), the scale-0 sigmoid output turned into a scaled disparity by
+//! `disp_to_depth(min 0.1, max 100)`, optionally post-processed with the flipped image.
+
+use std::path::{Path, PathBuf};
+
+use burn::config::Config;
+use burn::tensor::backend::Backend;
+use burn::tensor::{Tensor, TensorData};
+use rayon::prelude::*;
+
+use super::{disp_to_depth, post_process_disparity};
+use crate::config::TrainConfig;
+use crate::data::DataError;
+use crate::data::image_io::{read_rgb, resize_rgb, write_planar};
+use crate::data::kitti::{KittiRaw, SplitEntry};
+use crate::data::npy::Array;
+use crate::nets::{DepthNet, Monodepth, MonodepthConfig};
+use crate::weights::{NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors};
+
+/// Monodepth2's depth range for turning the sigmoid output into disparity.
+pub const MIN_DEPTH: f32 = 0.1;
+pub const MAX_DEPTH: f32 = 100.0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PredictError {
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+    #[error("cannot read the training configuration {}: {message}", path.display())]
+    Config { path: PathBuf, message: String },
+    #[error(
+        "the depth network needs an input of at least 64 x 64 pixels, both multiples of 32 \
+         (its encoder halves the image 5 times), not {width} x {height}"
+    )]
+    InputSize { height: usize, width: usize },
+    #[error("{}: no frame {frame} of `{folder}/{camera}` as .jpg or .png", root.display())]
+    MissingImage {
+        root: PathBuf,
+        folder: String,
+        frame: u32,
+        camera: &'static str,
+    },
+}
+
+/// A trained network: its architecture, the input size it was trained at, and its weights.
+pub struct Checkpoint {
+    pub model: MonodepthConfig,
+    pub height: usize,
+    pub width: usize,
+    weights: NamedTensors,
+}
+
+/// Weight names of this project start with the network (`depth.encoder.`); Monodepth2's
+/// state dicts (as converted for its released models) with `encoder.` and `depth.decoder.`.
+fn has_project_names(weights: &NamedTensors) -> bool {
+    weights.keys().any(|k| k.starts_with("depth.encoder."))
+}
+
+impl Checkpoint {
+    /// `path` is a training checkpoint folder (`weights.safetensors` and `config.json`, as the
+    /// coordinator writes them) or a single safetensors file, in this project's names or
+    /// Monodepth2's, whose architecture and input size are then `fallback`.
+    pub fn read(
+        path: &Path,
+        fallback: (MonodepthConfig, usize, usize),
+    ) -> Result<Self, PredictError> {
+        if path.is_dir() {
+            let config_path = path.join("config.json");
+            let config = TrainConfig::load(&config_path).map_err(|e| PredictError::Config {
+                path: config_path,
+                message: e.to_string(),
+            })?;
+            return Ok(Checkpoint {
+                model: config.model,
+                height: config.height,
+                width: config.width,
+                weights: read_safetensors(&path.join("weights.safetensors"))?,
+            });
+        }
+        let (model, height, width) = fallback;
+        Ok(Checkpoint {
+            model,
+            height,
+            width,
+            weights: read_safetensors(path)?,
+        })
+    }
+
+    /// The depth network with these weights, for inference (BatchNorm uses its statistics on a
+    /// backend without autodiff).
+    pub fn depth_net<B: Backend>(self, device: &B::Device) -> Result<DepthNet<B>, PredictError> {
+        let mut model: Monodepth<B> = self.model.init(device);
+        if has_project_names(&self.weights) {
+            apply_named(&mut model, self.weights)?;
+        } else {
+            load_monodepth2(&mut model, self.weights)?;
+        }
+        Ok(model.depth)
+    }
+}
+
+/// The network input for one split line: planar `[3, height, width]` in [0, 1].
+pub fn load_input(
+    raw: &KittiRaw,
+    entry: &SplitEntry,
+    height: usize,
+    width: usize,
+) -> Result<Vec<f32>, PredictError> {
+    let path = raw
+        .find_image(&entry.folder, entry.frame.into(), entry.side)
+        .ok_or_else(|| PredictError::MissingImage {
+            root: raw.root.clone(),
+            folder: entry.folder.clone(),
+            frame: entry.frame,
+            camera: entry.side.image_dir(),
+        })?;
+    let image = resize_rgb(&read_rgb(&path)?, width as u32, height as u32);
+    let mut planar = vec![0.0; 3 * height * width];
+    write_planar(&image, &mut planar);
+    Ok(planar)
+}
+
+/// Mirrors each row of a stack of `h x w` planes.
+fn flip_planes(data: &mut [f32], w: usize) {
+    for row in data.chunks_exact_mut(w) {
+        row.reverse();
+    }
+}
+
+/// Scaled disparities `[N, height, width]` for every entry, in order, in batches of
+/// `batch_size`; `progress` is called once per batch with the number of lines done.
+#[allow(clippy::too_many_arguments)]
+pub fn predict_disparities<B: Backend>(
+    net: &DepthNet<B>,
+    device: &B::Device,
+    raw: &KittiRaw,
+    entries: &[SplitEntry],
+    (height, width): (usize, usize),
+    batch_size: usize,
+    post_process: bool,
+    progress: &dyn Fn(usize),
+) -> Result<Array, PredictError> {
+    if height < 64 || width < 64 || height % 32 != 0 || width % 32 != 0 {
+        return Err(PredictError::InputSize { height, width });
+    }
+    let plane = height * width;
+    let mut out = Vec::with_capacity(entries.len() * plane);
+    for chunk in entries.chunks(batch_size.max(1)) {
+        let inputs: Vec<Vec<f32>> = chunk
+            .par_iter()
+            .map(|e| load_input(raw, e, height, width))
+            .collect::<Result<_, _>>()?;
+        let mut batch: Vec<f32> = inputs.concat();
+        let n = chunk.len();
+        if post_process {
+            // Monodepth2 runs the batch and its mirror image together.
+            let mut mirrored = batch.clone();
+            flip_planes(&mut mirrored, width);
+            batch.extend(mirrored);
+        }
+        let rows = batch.len() / (3 * plane);
+        let images =
+            Tensor::<B, 4>::from_data(TensorData::new(batch, [rows, 3, height, width]), device);
+        let disp = net.forward(images).disps.swap_remove(0);
+        let mut disp: Vec<f32> = disp
+            .into_data()
+            .convert::<f32>()
+            .into_vec()
+            .expect("f32 disparities");
+        for d in disp.iter_mut() {
+            *d = disp_to_depth(*d, MIN_DEPTH, MAX_DEPTH).0;
+        }
+        if post_process {
+            let (left, right) = disp.split_at_mut(n * plane);
+            flip_planes(right, width);
+            for (l, r) in left.chunks_exact(plane).zip(right.chunks_exact(plane)) {
+                out.extend(post_process_disparity(l, r, height, width));
+            }
+        } else {
+            out.extend(disp);
+        }
+        progress(chunk.len());
+    }
+    Ok(Array::new(vec![entries.len(), height, width], out))
+}
