@@ -61,7 +61,7 @@ impl ColorJitter {
             match op {
                 ColorOp::Brightness(f) => {
                     for v in image.iter_mut() {
-                        *v = (*v * f).clamp(0.0, 1.0);
+                        *v = unit(*v * f);
                     }
                 }
                 ColorOp::Contrast(f) => {
@@ -104,6 +104,20 @@ fn planes(image: &mut [f32], plane: usize) -> (&mut [f32], &mut [f32], &mut [f32
     (r, g, b)
 }
 
+// Comparison-based min / max / clamp: `f32::max` and friends also order NaNs, which costs
+// extra instructions per lane in these hot loops; pixel values are never NaN.
+fn max(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
+fn min(a: f32, b: f32) -> f32 {
+    if a < b { a } else { b }
+}
+
+fn unit(v: f32) -> f32 {
+    min(max(v, 0.0), 1.0)
+}
+
 /// torchvision's `rgb_to_grayscale` weights.
 fn gray(r: f32, g: f32, b: f32) -> f32 {
     0.2989 * r + 0.587 * g + 0.114 * b
@@ -111,21 +125,20 @@ fn gray(r: f32, g: f32, b: f32) -> f32 {
 
 /// torchvision's `_blend`: `factor * x + (1 - factor) * other`, clamped to [0, 1].
 fn blend(x: f32, other: f32, factor: f32) -> f32 {
-    (factor * x + (1.0 - factor) * other).clamp(0.0, 1.0)
+    unit(factor * x + (1.0 - factor) * other)
 }
 
 /// Rotates the hue by `shift` turns through HSV, as torchvision's `adjust_hue` on tensors.
 /// Written without branches (selects only) so the per-pixel loop vectorises.
 fn shift_hue([r, g, b]: [f32; 3], shift: f32) -> [f32; 3] {
-    let max = r.max(g).max(b);
-    let min = r.min(g).min(b);
-    let chroma = max - min;
+    let value = max(max(r, g), b);
+    let chroma = value - min(min(r, g), b);
     let inv_chroma = if chroma > 0.0 { 1.0 / chroma } else { 0.0 };
-    let saturation = if max > 0.0 { chroma / max } else { 0.0 };
+    let saturation = if value > 0.0 { chroma / value } else { 0.0 };
     // Hue in sixths of a turn, in [-1, 5).
-    let h6 = if max == r {
+    let h6 = if value == r {
         (g - b) * inv_chroma
-    } else if max == g {
+    } else if value == g {
         2.0 + (b - r) * inv_chroma
     } else {
         4.0 + (r - g) * inv_chroma
@@ -140,8 +153,8 @@ fn shift_hue([r, g, b]: [f32; 3], shift: f32) -> [f32; 3] {
     let channel = |n: f32| {
         let k = n + h6;
         let k = if k >= 6.0 { k - 6.0 } else { k };
-        let ramp = k.min(4.0 - k).clamp(0.0, 1.0);
-        (max * (1.0 - saturation * ramp)).clamp(0.0, 1.0)
+        let ramp = unit(min(k, 4.0 - k));
+        unit(value * (1.0 - saturation * ramp))
     };
     [channel(5.0), channel(3.0), channel(1.0)]
 }

@@ -67,6 +67,18 @@ pub fn resize_rgb(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     RgbImage::from_raw(width, height, dst.into_vec()).expect("resizer output is width x height")
 }
 
+/// `v / 255` for every byte: the exact quotients `ToTensor` computes, without a division per
+/// value.
+const UNIT_FROM_BYTE: [f32; 256] = {
+    let mut table = [0.0; 256];
+    let mut i = 0;
+    while i < 256 {
+        table[i] = i as f32 / 255.0;
+        i += 1;
+    }
+    table
+};
+
 /// Writes the image as planar `[3, H, W]` floats in [0, 1] (what `ToTensor` produces) into
 /// `out`, which holds exactly 3 x H x W values.
 pub fn write_planar(img: &RgbImage, out: &mut [f32]) {
@@ -81,9 +93,9 @@ pub fn write_planar(img: &RgbImage, out: &mut [f32]) {
     let (r, rest) = out.split_at_mut(plane);
     let (g, b) = rest.split_at_mut(plane);
     for (((px, r), g), b) in img.as_raw().chunks_exact(3).zip(r).zip(g).zip(b) {
-        *r = f32::from(px[0]) / 255.0;
-        *g = f32::from(px[1]) / 255.0;
-        *b = f32::from(px[2]) / 255.0;
+        *r = UNIT_FROM_BYTE[usize::from(px[0])];
+        *g = UNIT_FROM_BYTE[usize::from(px[1])];
+        *b = UNIT_FROM_BYTE[usize::from(px[2])];
     }
 }
 
