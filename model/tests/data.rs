@@ -621,7 +621,7 @@ fn imperfect_disparities(raw: &KittiRaw, entries: &[SplitEntry]) -> Array {
 }
 
 #[test]
-#[ignore = "needs python3 with numpy and opencv-python (cv2)"]
+#[ignore = "needs python3 with numpy, opencv-python (cv2) and scipy"]
 fn agrees_with_python_monodepth2_reference() {
     let dir = scratch("python-reference");
     let root = dir.join("data");
@@ -744,6 +744,61 @@ fn agrees_with_python_monodepth2_reference() {
         );
         assert!((a - b).abs() <= 1e-4 * b.abs(), "ratio {a} vs {b}");
     }
+
+    // Make3D: MATLAB ground truth through scipy on the reference side.
+    let (make3d, cropped) = make3d_root("python-reference-make3d", 3);
+    let (h, w) = (64, 192);
+    let disps: Vec<f32> = cropped
+        .iter()
+        .enumerate()
+        .flat_map(|(i, c)| {
+            (0..h * w).map(move |p| {
+                let (y, x) = (p / w * 21 / h, p % w * 305 / w);
+                let noise = 1.0 + 0.3 * (((i * 31 + p * 7) % 101) as f32 / 101.0 - 0.5);
+                0.2 / (c[y * 305 + x] * noise)
+            })
+        })
+        .collect();
+    let pred = make3d.join("pred.npy");
+    write_npy(&pred, &Array::new(vec![3, h, w], disps)).unwrap();
+    let ours = make3d.join("ours.json");
+    let reference = make3d.join("reference.json");
+    run(&[
+        "evaluate",
+        "--protocol",
+        "make3d",
+        "--make3d-root",
+        &s(&make3d),
+        "--pred-disps",
+        &s(&pred),
+        "--out",
+        &s(&ours),
+    ]);
+    python(&[
+        "evaluate",
+        "--protocol",
+        "make3d",
+        "--make3d-root",
+        &s(&make3d),
+        "--pred-disps",
+        &s(&pred),
+        "--out",
+        &s(&reference),
+    ]);
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (ours, reference) = (read(&ours), read(&reference));
+    for name in ["abs_rel", "sq_rel", "rmse", "rmse_log10"] {
+        let a = ours["metrics"][name].as_f64().unwrap();
+        let b = reference["metrics"][name].as_f64().unwrap();
+        println!(
+            "make3d {name}: monodist {a:.9} reference {b:.9} |diff| {:.2e}",
+            (a - b).abs()
+        );
+        assert!((a - b).abs() <= 1e-4, "make3d {name}: {a} vs {b}");
+        worst = worst.max((a - b).abs());
+    }
     println!("largest metric difference: {worst:.3e}");
 }
 
@@ -863,4 +918,128 @@ fn predict_runs_the_network_and_feeds_evaluate() {
         std::fs::read_to_string(from_file).unwrap(),
         std::fs::read_to_string(from_weights).unwrap()
     );
+}
+
+/// A MATLAB level-5 file holding one double array (uncompressed), as Make3D's
+/// `depth_sph_corr-*.mat` files: `dims` in MATLAB order, `values` column-major.
+fn write_mat(path: &Path, name: &str, dims: &[u32], values: &[f64]) {
+    fn element(kind: u32, payload: &[u8]) -> Vec<u8> {
+        let mut out = kind.to_le_bytes().to_vec();
+        out.extend((payload.len() as u32).to_le_bytes());
+        out.extend(payload);
+        out.resize(out.len().next_multiple_of(8), 0);
+        out
+    }
+    const MI_INT8: u32 = 1;
+    const MI_INT32: u32 = 5;
+    const MI_UINT32: u32 = 6;
+    const MI_DOUBLE: u32 = 9;
+    const MI_MATRIX: u32 = 14;
+    const MX_DOUBLE_CLASS: u32 = 6;
+    let mut matrix = element(MI_UINT32, &[MX_DOUBLE_CLASS.to_le_bytes(), [0; 4]].concat());
+    matrix.extend(element(
+        MI_INT32,
+        &dims
+            .iter()
+            .flat_map(|d| d.to_le_bytes())
+            .collect::<Vec<_>>(),
+    ));
+    matrix.extend(element(MI_INT8, name.as_bytes()));
+    matrix.extend(element(
+        MI_DOUBLE,
+        &values
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect::<Vec<_>>(),
+    ));
+    let mut file = format!(
+        "{:<116}",
+        "MATLAB 5.0 MAT-file, written by monodist's tests"
+    )
+    .into_bytes();
+    file.extend([0u8; 8]);
+    file.extend(0x0100u16.to_le_bytes());
+    file.extend(b"IM");
+    file.extend(element(MI_MATRIX, &matrix));
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(path, file).unwrap();
+}
+
+/// A Make3D root with `n` test images: depth grids (55 x 305 x 4, depth in channel 4) and the
+/// list; returns the root and the cropped (rows 17..38) depths, row-major.
+fn make3d_root(name: &str, n: usize) -> (PathBuf, Vec<Vec<f32>>) {
+    let root = scratch(name);
+    let mut names = String::new();
+    let mut cropped = Vec::new();
+    for i in 0..n {
+        let image = format!("10.21op2-p-{i:03}t000");
+        names.push_str(&format!("img-{image}.jpg\n"));
+        let depth = |r: usize, c: usize| 1.0 + (r as f64) * 0.9 + (c / 61) as f64 * 7.0 + i as f64;
+        let (rows, cols) = (55, 305);
+        let mut values = vec![0.0; rows * cols * 4];
+        for k in 0..4 {
+            for c in 0..cols {
+                for r in 0..rows {
+                    // Channels 1-3 hold the 3-D position; channel 4 the depth.
+                    values[r + rows * (c + cols * k)] = if k == 3 { depth(r, c) } else { -1.0 };
+                }
+            }
+        }
+        let path = root
+            .join("Gridlaserdata")
+            .join(format!("depth_sph_corr-{image}.mat"));
+        write_mat(&path, "Position3DGrid", &[55, 305, 4], &values);
+        cropped.push(
+            (17..38)
+                .flat_map(|r| (0..cols).map(move |c| depth(r, c) as f32))
+                .collect(),
+        );
+    }
+    std::fs::write(root.join("make3d_test_files.txt"), names).unwrap();
+    (root, cropped)
+}
+
+#[test]
+fn make3d_reads_mat_ground_truth_and_scores_a_perfect_prediction() {
+    let (root, cropped) = make3d_root("make3d", 2);
+    let gt = model::eval::make3d::read_ground_truth(&root).unwrap();
+    assert_eq!(gt.len(), 2);
+    assert_eq!((gt[0].height, gt[0].width), (21, 305));
+    assert_eq!(gt[1].data, cropped[1]);
+    // Predicted at twice the resolution: nearest resizing picks exact values back.
+    let (h, w) = (42, 610);
+    let disps: Vec<f32> = cropped
+        .iter()
+        .flat_map(|c| (0..h * w).map(move |p| 1.0 / c[(p / w / 2) * 305 + p % w / 2]))
+        .collect();
+    let pred = root.join("pred.npy");
+    write_npy(&pred, &Array::new(vec![2, h, w], disps)).unwrap();
+    let json = root.join("make3d.json");
+    let s = |p: &Path| p.display().to_string();
+    let table = run_monodist(&[
+        "evaluate",
+        "--protocol",
+        "make3d",
+        "--make3d-root",
+        &s(&root),
+        "--pred-disps",
+        &s(&pred),
+        "--out",
+        &s(&json),
+    ]);
+    assert!(table.contains("rmse_log10"), "{table}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for name in ["abs_rel", "sq_rel", "rmse", "rmse_log10"] {
+        let v = report["metrics"][name].as_f64().unwrap();
+        // 1 / (1 / d) in f32 is exact to an ulp or so (4e-6 at 60 m).
+        assert!(v.abs() < 1e-5, "{name} = {v}");
+    }
+    // A file that is not a MAT file is an error naming it.
+    let broken = root.join("Gridlaserdata/depth_sph_corr-10.21op2-p-001t000.mat");
+    std::fs::write(&broken, b"not a mat file").unwrap();
+    let err = model::eval::make3d::read_ground_truth(&root)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&s(&broken)), "{err}");
 }

@@ -5,6 +5,9 @@ with numpy (and cv2 for the resize, as Monodepth2 uses it).
 
   monodepth2_reference.py export-gt --data-path ROOT --split FILE --out gt.npz
   monodepth2_reference.py evaluate --gt gt.npz --pred-disps pred.npy --protocol eigen --out m.json
+  monodepth2_reference.py evaluate --make3d-root DIR --pred-disps pred.npy --protocol make3d --out m.json
+
+Make3D follows the code Monodepth2's authors posted in its issue #89 (needs scipy for .mat).
 
 Ground-truth files hold one H x W float32 array per split line named 000000, 000001, ...
 (the layout `monodist export-gt` writes; Monodepth2 pickles a list instead).
@@ -110,7 +113,49 @@ def compute_errors(gt, pred):
     return abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3
 
 
+def compute_errors_make3d(gt, pred):
+    rmse = (gt - pred) ** 2
+    rmse = np.sqrt(rmse.mean())
+    rmse_log = (np.log10(gt) - np.log10(pred)) ** 2
+    rmse_log = np.sqrt(rmse_log.mean())
+    abs_rel = np.mean(np.abs(gt - pred) / gt)
+    sq_rel = np.mean(((gt - pred) ** 2) / gt)
+    return abs_rel, sq_rel, rmse, rmse_log
+
+
+def evaluate_make3d(args):
+    import scipy.io
+
+    main_path = args.make3d_root
+    with open(os.path.join(main_path, "make3d_test_files.txt")) as f:
+        test_filenames = f.read().splitlines()
+    test_filenames = [x[4:-4] for x in test_filenames]
+    depths_gt = []
+    for filename in test_filenames:
+        mat = scipy.io.loadmat(os.path.join(main_path, "Gridlaserdata", "depth_sph_corr-{}.mat".format(filename)))
+        depths_gt.append(mat["Position3DGrid"][:, :, 3])
+    depths_gt_cropped = [x[(55 - 21) // 2:(55 + 21) // 2, :] for x in depths_gt]
+    pred_disps = np.load(args.pred_disps)
+    errors = []
+    for i in range(len(test_filenames)):
+        depth_gt = depths_gt_cropped[i]
+        depth_pred = 1 / pred_disps[i]
+        depth_pred = cv2.resize(depth_pred, depth_gt.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        mask = np.logical_and(depth_gt > 0, depth_gt < 70)
+        depth_gt = depth_gt[mask]
+        depth_pred = depth_pred[mask]
+        depth_pred *= np.median(depth_gt) / np.median(depth_pred)
+        depth_pred[depth_pred > 70] = 70
+        errors.append(compute_errors_make3d(depth_gt, depth_pred))
+    mean_errors = np.mean(errors, 0)
+    names = ["abs_rel", "sq_rel", "rmse", "rmse_log10"]
+    with open(args.out, "w") as f:
+        json.dump({"images": len(errors), "metrics": {n: float(v) for n, v in zip(names, mean_errors)}}, f, indent=2)
+
+
 def evaluate(args):
+    if args.protocol == "make3d":
+        return evaluate_make3d(args)
     archive = np.load(args.gt)
     gt_depths = [archive["{:06d}".format(i)] for i in range(len(archive.files))]
     pred_disps = np.load(args.pred_disps)
@@ -162,9 +207,10 @@ def main():
     gt.add_argument("--split", required=True)
     gt.add_argument("--out", required=True)
     ev = commands.add_parser("evaluate")
-    ev.add_argument("--gt", required=True)
+    ev.add_argument("--gt")
+    ev.add_argument("--make3d-root")
     ev.add_argument("--pred-disps", required=True)
-    ev.add_argument("--protocol", choices=["eigen", "eigen_benchmark"], default="eigen")
+    ev.add_argument("--protocol", choices=["eigen", "eigen_benchmark", "make3d"], default="eigen")
     ev.add_argument("--pred-depth-scale-factor", type=float, default=1.0)
     ev.add_argument("--disable-median-scaling", action="store_true")
     ev.add_argument("--out", required=True)
