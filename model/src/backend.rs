@@ -86,3 +86,16 @@ impl FromStr for BackendKind {
         Ok(kind)
     }
 }
+
+/// Keep compiled kernels and autotune results in `dir`, so that later runs (and other
+/// machines sharing the folder) skip compilation and tuning. Must be called before the first
+/// GPU operation of the process; without it CubeCL caches under `target/`.
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+pub fn use_kernel_cache(dir: &std::path::Path) {
+    use cubecl::config::cache::CacheConfig;
+    use cubecl::config::{CubeClRuntimeConfig, RuntimeConfig};
+    let mut config = CubeClRuntimeConfig::default();
+    config.autotune.cache = CacheConfig::File(dir.join("autotune"));
+    config.compilation.cache = Some(CacheConfig::File(dir.join("kernels")));
+    CubeClRuntimeConfig::set(config.override_from_env());
+}

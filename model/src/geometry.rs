@@ -10,6 +10,19 @@ use crate::nets::layers::tensor_from;
 pub const MIN_DEPTH: f64 = 0.1;
 pub const MAX_DEPTH: f64 = 100.0;
 
+/// `a [B, M, K] x b [B, K, N]` for small `K` (3 or 4), written as `K` broadcast multiply-adds.
+///
+/// The camera maths goes through here rather than `matmul`: CubeCL runs f32 matmuls on TF32
+/// tensor cores (10-bit mantissa), which moves a pixel coordinate of 600 by a pixel's tenth.
+/// This form is exact f32 on every backend and cheap for such `K`.
+pub fn small_matmul<B: Backend>(a: Tensor<B, 3>, b: Tensor<B, 3>) -> Tensor<B, 3> {
+    let [_, _, k] = a.dims();
+    (0..k)
+        .map(|i| a.clone().narrow(2, i, 1) * b.clone().narrow(1, i, 1))
+        .reduce(|acc, term| acc + term)
+        .expect("K > 0")
+}
+
 /// Sigmoid disparity to (scaled disparity, depth) with depth in [min_depth, max_depth].
 pub fn disp_to_depth<B: Backend, const D: usize>(
     disp: Tensor<B, D>,
@@ -92,9 +105,9 @@ pub fn transformation_from_parameters<B: Backend>(
     let r = rot_from_axisangle(axisangle);
     if invert {
         let r = r.swap_dims(1, 2);
-        r.matmul(translation_matrix(translation.neg()))
+        small_matmul(r, translation_matrix(translation.neg()))
     } else {
-        translation_matrix(translation).matmul(r)
+        small_matmul(translation_matrix(translation), r)
     }
 }
 
@@ -103,7 +116,7 @@ pub fn backproject<B: Backend>(depth: Tensor<B, 4>, inv_k: Tensor<B, 3>) -> Tens
     let [b, _, h, w] = depth.dims();
     let device = depth.device();
     let pixels = pixel_grid::<B>(h, w, &device).repeat_dim(0, b);
-    let rays = inv_k.narrow(1, 0, 3).narrow(2, 0, 3).matmul(pixels);
+    let rays = small_matmul(inv_k.narrow(1, 0, 3).narrow(2, 0, 3), pixels);
     let points = rays * depth.reshape([b, 1, h * w]);
     Tensor::cat(vec![points, Tensor::ones([b, 1, h * w], &device)], 1)
 }
@@ -127,8 +140,8 @@ pub fn project<B: Backend>(
     [h, w]: [usize; 2],
 ) -> Tensor<B, 4> {
     let [b, _, _] = points.dims();
-    let p = k.matmul(t).narrow(1, 0, 3);
-    let cam = p.matmul(points);
+    let p = small_matmul(k, t).narrow(1, 0, 3);
+    let cam = small_matmul(p, points);
     let pix = cam.clone().narrow(1, 0, 2) / (cam.narrow(1, 2, 1) + 1e-7);
     let device = pix.device();
     let norm = tensor_from::<B, 3>(

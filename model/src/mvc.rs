@@ -10,7 +10,7 @@ use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMod
 use burn::tensor::{Bool, Tensor};
 
 use crate::config::MaskKind;
-use crate::geometry::{backproject, pixel_grid};
+use crate::geometry::{backproject, pixel_grid, small_matmul};
 
 /// One source view's round-trip errors, each `[B, 1, H, W]`, zero where invalid.
 #[derive(Clone, Debug)]
@@ -26,7 +26,7 @@ pub struct ViewCheck<B: Backend> {
 
 /// Pixel coordinates `[B, 2, N]` and camera depth `[B, 1, N]` of points `[B, 4, N]`.
 fn to_pixels<B: Backend>(k: Tensor<B, 3>, points: Tensor<B, 3>) -> (Tensor<B, 3>, Tensor<B, 3>) {
-    let cam = k.narrow(1, 0, 3).matmul(points);
+    let cam = small_matmul(k.narrow(1, 0, 3), points);
     let z = cam.clone().narrow(1, 2, 1);
     (cam.narrow(1, 0, 2) / z.clone(), z)
 }
@@ -49,10 +49,7 @@ pub fn check_view<B: Backend>(
     let n = h * w;
     let z0 = target_depth.clone().reshape([b, 1, n]);
 
-    let p1_cam = pose
-        .clone()
-        .matmul(backproject(target_depth, inv_k))
-        .narrow(1, 0, 3);
+    let p1_cam = small_matmul(pose.clone(), backproject(target_depth, inv_k)).narrow(1, 0, 3);
     let k3 = k.narrow(1, 0, 3).narrow(2, 0, 3);
     let (p1, z1) = to_pixels(k3.clone(), p1_cam.clone());
     let (x1, y1) = (p1.clone().narrow(1, 0, 1), p1.clone().narrow(1, 1, 1));
@@ -81,7 +78,7 @@ pub fn check_view<B: Backend>(
 
     let ratio = (zs - z1.clone()) / z1;
     let rotation_t = pose.narrow(1, 0, 3).narrow(2, 0, 3).swap_dims(1, 2);
-    let displacement = k3.matmul(rotation_t.matmul(p1_cam) * ratio); // K (P0' - P0)
+    let displacement = small_matmul(k3, small_matmul(rotation_t, p1_cam) * ratio); // K (P0' - P0)
     let dz = displacement.clone().narrow(1, 2, 1);
     let z0_back = z0.clone() + dz.clone();
     let valid = inside.bool_and(z0_back.clone().greater_elem(0.0)).float();

@@ -1,36 +1,68 @@
-//! Bilinear resizing as two matrix products, differentiable on every backend.
+//! Bilinear resizing, differentiable on every backend and exact in f32.
 //!
-//! burn's CubeCL backends have no backward for bilinear `interpolate`. Bilinear resizing is
-//! separable and linear, so `out = A_h x A_w^T` with fixed interpolation matrices is exact
-//! (PyTorch's `F.interpolate(mode="bilinear")` without antialiasing) and its backward is two
-//! more matrix products.
+//! burn's CubeCL backends have no backward for bilinear `interpolate`, and expressing the
+//! resize as matrix products would run on TF32 tensor cores there. Bilinear resizing is
+//! separable: along each axis every output is `(1 - l) x[i0] + l x[i1]`, two `select`s and a
+//! blend, whose backward (scatter-add) exists everywhere. The order of operations is
+//! PyTorch's (`F.interpolate(mode="bilinear")`, no antialiasing): width first, then height.
 
-use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
+use burn::tensor::{Int, Tensor, TensorData};
 
 use crate::nets::layers::tensor_from;
 
-/// The `[n_out, n_in]` matrix that resamples a line of `n_in` values to `n_out` with linear
-/// interpolation, using PyTorch's coordinate convention for `align_corners`.
-pub fn interpolation_matrix(n_in: usize, n_out: usize, align_corners: bool) -> Vec<f32> {
-    let mut m = vec![0f32; n_out * n_in];
-    for dst in 0..n_out {
-        let src = if align_corners {
-            if n_out > 1 {
-                dst as f64 * (n_in - 1) as f64 / (n_out - 1) as f64
+/// The two source taps and the weight of the second, for each of `n_out` outputs, using
+/// PyTorch's coordinate convention for `align_corners`.
+pub fn interpolation_taps(
+    n_in: usize,
+    n_out: usize,
+    align_corners: bool,
+) -> (Vec<i32>, Vec<i32>, Vec<f32>) {
+    (0..n_out)
+        .map(|dst| {
+            let src = if align_corners {
+                if n_out > 1 {
+                    dst as f64 * (n_in - 1) as f64 / (n_out - 1) as f64
+                } else {
+                    0.0
+                }
             } else {
-                0.0
-            }
-        } else {
-            ((dst as f64 + 0.5) * n_in as f64 / n_out as f64 - 0.5).max(0.0)
-        };
-        let i0 = (src.floor() as usize).min(n_in - 1);
-        let i1 = (i0 + 1).min(n_in - 1);
-        let lambda = (src - i0 as f64) as f32;
-        m[dst * n_in + i0] += 1.0 - lambda;
-        m[dst * n_in + i1] += lambda;
+                ((dst as f64 + 0.5) * n_in as f64 / n_out as f64 - 0.5).max(0.0)
+            };
+            let i0 = (src.floor() as usize).min(n_in - 1);
+            let i1 = (i0 + 1).min(n_in - 1);
+            (i0 as i32, i1 as i32, (src - i0 as f64) as f32)
+        })
+        .fold(
+            (Vec::new(), Vec::new(), Vec::new()),
+            |(mut a, mut b, mut l), (i0, i1, w)| {
+                a.push(i0);
+                b.push(i1);
+                l.push(w);
+                (a, b, l)
+            },
+        )
+}
+
+/// Resample dimension `dim` (2 = height, 3 = width) of `[B, C, H, W]` to `n_out`.
+fn resize_axis<B: Backend>(
+    x: Tensor<B, 4>,
+    dim: usize,
+    n_out: usize,
+    align_corners: bool,
+) -> Tensor<B, 4> {
+    let n_in = x.dims()[dim];
+    if n_in == n_out {
+        return x;
     }
-    m
+    let device = x.device();
+    let (i0, i1, lambda) = interpolation_taps(n_in, n_out, align_corners);
+    let index = |i: Vec<i32>| Tensor::<B, 1, Int>::from_data(TensorData::new(i, [n_out]), &device);
+    let mut shape = [1; 4];
+    shape[dim] = n_out;
+    let l1 = tensor_from::<B, 4>(lambda, shape, &device);
+    let l0 = l1.clone().neg() + 1.0;
+    x.clone().select(dim, index(i0)) * l0 + x.select(dim, index(i1)) * l1
 }
 
 /// Resize `[B, C, H, W]` to `[B, C, height, width]` bilinearly.
@@ -39,30 +71,10 @@ pub fn resize_bilinear<B: Backend>(
     [height, width]: [usize; 2],
     align_corners: bool,
 ) -> Tensor<B, 4> {
-    let [b, c, h, w] = x.dims();
-    if (h, w) == (height, width) {
-        return x;
-    }
-    let device = x.device();
-    // Along the width: [B*C*H, W] x [W, width].
-    let a_w = tensor_from::<B, 2>(
-        interpolation_matrix(w, width, align_corners),
-        [width, w],
-        &device,
-    );
-    let x = x.reshape([b * c * h, w]).matmul(a_w.transpose());
-    // Along the height, on the transposed image: [B*C*width, H] x [H, height].
-    let a_h = tensor_from::<B, 2>(
-        interpolation_matrix(h, height, align_corners),
-        [height, h],
-        &device,
-    );
-    let x = x
-        .reshape([b * c, h, width])
-        .swap_dims(1, 2)
-        .reshape([b * c * width, h]);
-    x.matmul(a_h.transpose())
-        .reshape([b * c, width, height])
-        .swap_dims(1, 2)
-        .reshape([b, c, height, width])
+    resize_axis(
+        resize_axis(x, 3, width, align_corners),
+        2,
+        height,
+        align_corners,
+    )
 }

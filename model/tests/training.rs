@@ -4,52 +4,16 @@
 use burn::backend::Autodiff;
 use model::backend::Cpu;
 use model::config::TrainConfig;
-use model::data::calib::NormalizedIntrinsics;
 use model::data::loader::Batch;
 use model::train::{Replica, to_host};
-use rand::{Rng, SeedableRng};
 
 type B = Autodiff<Cpu>;
 
 const H: usize = 64;
 const W: usize = 96;
 
-/// A batch of random frames (smooth enough to have gradients) with KITTI's intrinsics.
 fn random_batch(seed: u64, n: usize) -> Batch {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut frame = |h: usize, w: usize, phase: f32| -> Vec<f32> {
-        let (a, b, c): (f32, f32, f32) = (rng.random(), rng.random(), rng.random());
-        (0..3 * h * w)
-            .map(|i| {
-                let (ch, y, x) = (i / (h * w), (i / w) % h, i % w);
-                let (x, y) = (x as f32 / w as f32, y as f32 / h as f32);
-                0.5 + 0.4 * ((7.0 * a + 3.0) * x + 5.0 * b * y + phase + ch as f32 + c).sin()
-            })
-            .collect()
-    };
-    let mut triplets = |h: usize, w: usize| -> Vec<f32> {
-        (0..n)
-            .flat_map(|_| {
-                (0..3)
-                    .flat_map(|f| frame(h, w, 0.3 * f as f32))
-                    .collect::<Vec<_>>()
-            })
-            .collect()
-    };
-    let images = triplets(H, W);
-    let scaled = (1..4).map(|s| triplets(H >> s, W >> s)).collect();
-    let k = NormalizedIntrinsics::MONODEPTH2_KITTI;
-    Batch {
-        indices: (0..n).collect(),
-        height: H,
-        width: W,
-        images_aug: images.clone(),
-        images,
-        scaled,
-        k: (0..n).flat_map(|_| k.k(W, H)).collect(),
-        k_inv: (0..n).flat_map(|_| k.k_inv(W, H)).collect(),
-        flipped: vec![false; n],
-    }
+    model::bench::random_batch(seed, n, H, W)
 }
 
 fn tiny_config() -> TrainConfig {
@@ -64,7 +28,7 @@ fn tiny_config() -> TrainConfig {
 #[test]
 fn a_few_dozen_steps_overfit_one_triplet() {
     let mut config = tiny_config();
-    config.optimizer.lr = 1e-3;
+    config.optimizer.lr = 2e-4;
     let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
     let batch = random_batch(1, 2);
     let mut losses = Vec::new();

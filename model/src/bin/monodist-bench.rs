@@ -1,0 +1,122 @@
+//! `monodist-bench`: time warm training steps of the real model on random batches.
+//!
+//! Prints one table row per run: backend, resolution, batch, method, ms/step, images/s and
+//! the time to the first step (kernel compilation and autotuning on GPUs; run twice with the
+//! same `CUBECL` cache folder to see the warm figure).
+
+use anyhow::Result;
+use clap::Parser;
+use model::backend::BackendKind;
+use model::bench::{StepTiming, profile_phases, time_steps};
+use model::config::TrainConfig;
+
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// cpu, cuda or wgpu (those compiled into this binary).
+    #[arg(long, default_value = "cpu")]
+    backend: BackendKind,
+    /// Device index for GPU backends.
+    #[arg(long, default_value_t = 0)]
+    device: usize,
+    /// Resolutions to time, as WIDTHxHEIGHT.
+    #[arg(long, value_delimiter = ',', default_value = "640x192")]
+    size: Vec<String>,
+    /// Per-step batch, one per size (or one for all).
+    #[arg(long, value_delimiter = ',', default_value = "12")]
+    batch: Vec<usize>,
+    /// `baseline` (Monodepth2), `paper` (distillation + multiview check + offset refinement),
+    /// or both, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "baseline")]
+    method: Vec<String>,
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    /// Folder for compiled kernels and autotune results (GPU backends): a second run with the
+    /// same folder starts warm. Share it across a cluster to compile once.
+    #[arg(long, env = "MONODIST_KERNEL_CACHE")]
+    kernel_cache: Option<std::path::PathBuf>,
+    /// Also print where a baseline step's time goes, phase by phase.
+    #[arg(long)]
+    profile: bool,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize)> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| anyhow::anyhow!("size `{s}`: expected WIDTHxHEIGHT, e.g. 640x192"))?;
+    Ok((w.parse()?, h.parse()?))
+}
+
+fn run<B: burn::tensor::backend::AutodiffBackend>(
+    config: &TrainConfig,
+    device: &B::Device,
+    args: &Args,
+) -> Result<StepTiming> {
+    let timing = time_steps::<B>(config, device, args.warmup, args.steps)?;
+    if args.profile && !config.method.distillation {
+        for (phase, time) in profile_phases::<B>(config, device, args.steps.min(5))? {
+            eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
+        }
+    }
+    Ok(timing)
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    if let Some(dir) = &args.kernel_cache {
+        model::backend::use_kernel_cache(dir);
+    }
+    println!("| backend | resolution | batch | method | ms/step | images/s | first step (s) |");
+    println!("|---|---|---|---|---|---|---|");
+    for (i, size) in args.size.iter().enumerate() {
+        let (width, height) = parse_size(size)?;
+        let batch = *args
+            .batch
+            .get(i)
+            .or(args.batch.last())
+            .expect("a batch size");
+        for method in &args.method {
+            let mut config = match method.as_str() {
+                "baseline" => TrainConfig::baseline("-".into(), "-".into()),
+                "paper" => TrainConfig::paper("-".into(), "-".into()),
+                other => anyhow::bail!("method `{other}`: expected baseline or paper"),
+            };
+            config.width = width;
+            config.height = height;
+            config.batch_size = batch;
+            let timing = match args.backend {
+                #[cfg(feature = "cpu")]
+                BackendKind::Cpu => run::<burn::backend::Autodiff<model::backend::Cpu>>(
+                    &config,
+                    &Default::default(),
+                    &args,
+                )?,
+                #[cfg(feature = "cuda")]
+                BackendKind::Cuda => run::<burn::backend::Autodiff<model::backend::Cuda>>(
+                    &config,
+                    &burn::backend::cuda::CudaDevice::new(args.device),
+                    &args,
+                )?,
+                #[cfg(feature = "wgpu")]
+                BackendKind::Wgpu => run::<burn::backend::Autodiff<model::backend::Wgpu>>(
+                    &config,
+                    &burn::backend::wgpu::WgpuDevice::DiscreteGpu(args.device),
+                    &args,
+                )?,
+                #[allow(unreachable_patterns)]
+                other => anyhow::bail!("backend {other} is not compiled in"),
+            };
+            let ms = timing.per_step.as_secs_f64() * 1e3;
+            println!(
+                "| {} | {width}x{height} | {batch} | {method} | {ms:.1} | {:.1} | {:.1} |",
+                args.backend,
+                batch as f64 / timing.per_step.as_secs_f64(),
+                timing.first_step.as_secs_f64()
+            );
+        }
+    }
+    Ok(())
+}
