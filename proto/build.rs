@@ -8,6 +8,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         // Chunk payloads as `bytes::Bytes`: slices of the receive buffer instead of copies.
         .bytes(".monodist.v1")
+        .codec_path("crate::codec::ChunkCodec")
         .compile_fds(descriptors)?;
     Ok(())
 }

@@ -115,14 +115,16 @@ impl Metrics {
                 writeln!(self.file, "{line}")?;
                 self.file.flush()?;
                 let losses = &summary["losses"];
-                self.bar.println(format!(
-                    "epoch {}/{}: loss {:.4}, {:.1} images/s, checkpoint {}",
-                    epoch + 1,
-                    self.epochs,
-                    losses["total"].as_f64().unwrap_or(f64::NAN),
-                    summary["images_per_second"].as_f64().unwrap_or(0.0),
-                    checkpoint.display()
-                ));
+                self.bar.suspend(|| {
+                    tracing::info!(
+                        "epoch {}/{}: loss {:.4}, {:.2} images/s, checkpoint {}",
+                        epoch + 1,
+                        self.epochs,
+                        losses["total"].as_f64().unwrap_or(f64::NAN),
+                        summary["images_per_second"].as_f64().unwrap_or(0.0),
+                        checkpoint.display()
+                    )
+                });
             }
         }
         Ok(())

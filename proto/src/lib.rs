@@ -4,6 +4,7 @@
 
 pub mod auth;
 pub mod blob;
+pub mod codec;
 pub mod tls;
 pub mod transport;
 

@@ -9,6 +9,8 @@ use crate::tls::{TlsError, TlsFiles, scheme};
 
 /// HTTP/2 stream and connection windows.
 pub const WINDOW_BYTES: u32 = 32 << 20;
+/// Largest HTTP/2 frame (the default of 16 KiB means 64 frames per chunk).
+pub const FRAME_BYTES: u32 = 1 << 20;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
@@ -29,6 +31,7 @@ pub fn server(tls: Option<&TlsFiles>) -> Result<Server, TransportError> {
     let builder = Server::builder()
         .initial_stream_window_size(WINDOW_BYTES)
         .initial_connection_window_size(WINDOW_BYTES)
+        .max_frame_size(FRAME_BYTES)
         .tcp_nodelay(true);
     match tls {
         Some(files) => builder
@@ -53,6 +56,7 @@ pub fn endpoint(address: &str, tls: Option<&TlsFiles>) -> Result<Endpoint, Trans
         })?
         .initial_stream_window_size(WINDOW_BYTES)
         .initial_connection_window_size(WINDOW_BYTES)
+        .max_frame_size(FRAME_BYTES)
         .tcp_nodelay(true)
         .connect_timeout(Duration::from_secs(10));
     match tls {

@@ -1,0 +1,189 @@
+//! Harness for the end-to-end tests: builds the binaries, makes a tiny synthetic dataset, runs
+//! the coordinator (which starts its workers) and reads what a run leaves behind.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::{Mutex, MutexGuard, OnceLock};
+
+use model::data::synth::{SynthConfig, generate};
+
+pub struct Binaries {
+    pub coordinator: PathBuf,
+    pub worker: PathBuf,
+}
+
+/// `coordinator` and `worker`, built once per test process in the tests' profile; the
+/// coordinator finds the worker beside itself.
+pub fn binaries() -> &'static Binaries {
+    static BINARIES: OnceLock<Binaries> = OnceLock::new();
+    BINARIES.get_or_init(|| {
+        let build = |name: &str| {
+            escargot::CargoBuild::new()
+                .package(name)
+                .bin(name)
+                .current_release()
+                .run()
+                .unwrap_or_else(|e| panic!("building {name}: {e}"))
+                .path()
+                .to_path_buf()
+        };
+        let worker = build("worker");
+        let coordinator = build("coordinator");
+        assert_eq!(
+            worker.parent(),
+            coordinator.parent(),
+            "binaries side by side"
+        );
+        Binaries {
+            coordinator,
+            worker,
+        }
+    })
+}
+
+/// A synthetic KITTI-layout dataset of 8 training triplets, made once per test process.
+pub fn dataset() -> &'static Path {
+    static DATA: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let config = SynthConfig {
+            seed: 5,
+            drives: 1,
+            frames: 10,
+            width: 96,
+            height: 64,
+            val_fraction: 0.0,
+            test_fraction: 0.0,
+            ..SynthConfig::default()
+        };
+        generate(dir.path(), &config, &|| ()).expect("synthetic dataset");
+        dir
+    })
+    .path()
+}
+
+/// Runs share two cores: one at a time.
+pub fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// A fresh run: the coordinator with two-step epochs at 64x64 on the test dataset, its
+/// workers started by itself, plus `extra` flags.
+pub fn train(out: &Path, extra: &[&str]) -> Output {
+    let data = dataset().to_str().expect("a UTF-8 temporary path");
+    let mut args = vec!["--data", data, "--split", "synth"];
+    args.extend([
+        "--height",
+        "64",
+        "--width",
+        "64",
+        "--steps",
+        "2",
+        "--no-tie-break-noise",
+    ]);
+    args.extend(extra);
+    coordinator(out, &args)
+}
+
+/// `--resume` of the run in `out`, plus `extra` flags.
+pub fn resume(out: &Path, extra: &[&str]) -> Output {
+    coordinator(out, &[&["--resume"], extra].concat())
+}
+
+/// The coordinator with `--spawn-local` on `out`; panics with its output and the worker logs
+/// when it fails.
+fn coordinator(out: &Path, args: &[&str]) -> Output {
+    let output = Command::new(&binaries().coordinator)
+        .args([
+            "--spawn-local",
+            "--backend",
+            "cpu",
+            "--heartbeat-timeout",
+            "120",
+        ])
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .env_remove("MONODIST_TOKEN")
+        // One kernel thread per worker: the same float reduction order in every run.
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("the coordinator starts");
+    if !output.status.success() {
+        let mut logs = String::new();
+        for entry in std::fs::read_dir(out.join("logs"))
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            let text = std::fs::read_to_string(entry.path()).unwrap_or_default();
+            logs.push_str(&format!("--- {}\n{text}\n", entry.path().display()));
+        }
+        panic!(
+            "coordinator {args:?} failed ({}):\n{}\n{logs}",
+            output.status,
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+    output
+}
+
+/// The folder of the checkpoint after 0-based `epoch`.
+pub fn checkpoint(out: &Path, epoch: usize) -> PathBuf {
+    out.join("checkpoints")
+        .join(format!("epoch-{:04}", epoch + 1))
+}
+
+pub fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Every tensor of a safetensors file, as f32 values by name.
+pub fn read_tensors(path: &Path) -> BTreeMap<String, Vec<f32>> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let file = safetensors::SafeTensors::deserialize(&bytes).expect("valid safetensors");
+    file.tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            assert_eq!(view.dtype(), safetensors::Dtype::F32, "{name}");
+            let values = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            (name, values)
+        })
+        .collect()
+}
+
+/// The largest difference between two sets of tensors relative to the largest magnitude.
+pub fn relative_difference(a: &BTreeMap<String, Vec<f32>>, b: &BTreeMap<String, Vec<f32>>) -> f64 {
+    assert_eq!(
+        a.keys().collect::<Vec<_>>(),
+        b.keys().collect::<Vec<_>>(),
+        "same tensors"
+    );
+    let mut diff = 0f64;
+    let mut scale = 0f64;
+    for (name, x) in a {
+        let y = &b[name];
+        assert_eq!(x.len(), y.len(), "{name}");
+        for (p, q) in x.iter().zip(y) {
+            diff = diff.max((*p as f64 - *q as f64).abs());
+            scale = scale.max((*p as f64).abs());
+        }
+    }
+    diff / scale.max(f64::MIN_POSITIVE)
+}
+
+/// The metrics lines of `kind` (`step` or `epoch`).
+pub fn metrics(out: &Path, kind: &str) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).expect("metrics.jsonl");
+    text.lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("a JSON line"))
+        .filter(|v| v["kind"] == kind)
+        .collect()
+}

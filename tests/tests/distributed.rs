@@ -1,0 +1,198 @@
+//! The distributed trainer end to end: coordinator and CPU workers as separate processes on
+//! loopback, tiny synthetic data.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+
+use burn::backend::Autodiff;
+use integration::*;
+use model::config::TrainConfig;
+use model::train::Replica;
+
+type Backend = Autodiff<model::backend::Cpu>;
+
+#[test]
+fn training_checkpoints_and_resume_as_if_never_stopped() {
+    let _one_at_a_time = serial();
+    let straight = tempfile::tempdir().unwrap();
+    train(
+        straight.path(),
+        &["--workers", "2", "--batch-size", "1", "--epochs", "2"],
+    );
+
+    // Every worker reported every step; both epochs were checkpointed.
+    let steps = metrics(straight.path(), "step");
+    assert_eq!(steps.len(), 2 * 2 * 2, "2 workers x 2 epochs x 2 steps");
+    for step in &steps {
+        let total = step["losses"]["total"].as_f64().unwrap();
+        assert!(total.is_finite() && total > 0.0, "{step}");
+        let parts = ["data_seconds", "compute_seconds", "allreduce_seconds"]
+            .map(|k| step[k].as_f64().unwrap());
+        assert!(parts.iter().sum::<f64>() <= step["step_seconds"].as_f64().unwrap() + 1e-6);
+    }
+    assert_eq!(metrics(straight.path(), "epoch").len(), 2);
+    let last = checkpoint(straight.path(), 1);
+    let state = read_json(&last.join("state.json"));
+    assert_eq!(state["epoch"], 1);
+    assert_eq!(state["global_step"], 4);
+    // The second epoch distilled from the first epoch's snapshot.
+    let summary = read_json(&last.join("metrics.json"));
+    assert!(
+        summary["losses"]["distillation"].as_f64().unwrap() > 0.0,
+        "{summary}"
+    );
+
+    // The checkpoint loads into a replica that hashes as the workers' did.
+    let config: TrainConfig = serde_json::from_value(read_json(&last.join("config.json"))).unwrap();
+    let mut replica = Replica::<Backend>::new(&config, &Default::default()).unwrap();
+    replica
+        .load_state_bytes(&std::fs::read(last.join("weights.safetensors")).unwrap())
+        .unwrap();
+    replica
+        .load_optimizer_bytes(&std::fs::read(last.join("optimizer.safetensors")).unwrap())
+        .unwrap();
+    assert_eq!(
+        state["weights_hash"].as_u64().unwrap(),
+        replica.weights_hash()
+    );
+
+    // One epoch, stop, resume for the second: the same weights as straight through.
+    let stopped = tempfile::tempdir().unwrap();
+    train(
+        stopped.path(),
+        &["--workers", "2", "--batch-size", "1", "--epochs", "1"],
+    );
+    assert!(!checkpoint(stopped.path(), 1).exists());
+    resume(stopped.path(), &["--epochs", "2"]);
+    let resumed = read_json(&checkpoint(stopped.path(), 1).join("state.json"));
+    assert_eq!(resumed["global_step"], 4);
+    assert_eq!(
+        resumed["weights_hash"], state["weights_hash"],
+        "resumed run ends bit-identical to the straight one"
+    );
+    assert_eq!(
+        metrics(stopped.path(), "step").len(),
+        8,
+        "metrics continue the file"
+    );
+
+    // A finished run has nothing left to resume; a fresh run refuses an old --out.
+    let again = Command::new(&binaries().coordinator)
+        .args(["--spawn-local", "--resume"])
+        .arg("--out")
+        .arg(stopped.path())
+        .output()
+        .unwrap();
+    // (A run whose --out has checkpoints is refused without --resume.)
+    let fresh = Command::new(&binaries().coordinator)
+        .args(["--spawn-local", "--data"])
+        .arg(dataset())
+        .args(["--split", "synth", "--out"])
+        .arg(stopped.path())
+        .output()
+        .unwrap();
+    assert!(!fresh.status.success());
+    assert!(String::from_utf8_lossy(&fresh.stderr).contains("use --resume"));
+    assert!(!again.status.success());
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("nothing left to train"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+}
+
+#[test]
+fn two_workers_equal_one_worker_accumulating_two_micro_batches() {
+    let _one_at_a_time = serial();
+    let common = ["--batch-size", "1", "--epochs", "1", "--seed", "11"];
+    let parallel = tempfile::tempdir().unwrap();
+    train(
+        parallel.path(),
+        &[&common[..], &["--workers", "2"]].concat(),
+    );
+    let accumulated = tempfile::tempdir().unwrap();
+    train(
+        accumulated.path(),
+        &[&common[..], &["--workers", "1", "--grad-accum", "2"]].concat(),
+    );
+    let weights = |dir: &tempfile::TempDir| {
+        read_tensors(&checkpoint(dir.path(), 0).join("weights.safetensors"))
+    };
+    let (a, b) = (weights(&parallel), weights(&accumulated));
+    let error = relative_difference(&a, &b);
+    assert!(error < 1e-5, "relative difference {error}");
+    // And training did change the weights: the comparison is not between two initialisations.
+    let untrained = {
+        let config: TrainConfig = serde_json::from_value(read_json(
+            &checkpoint(parallel.path(), 0).join("config.json"),
+        ))
+        .unwrap();
+        let replica = Replica::<Backend>::new(&config, &Default::default()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("init.safetensors");
+        std::fs::write(&path, replica.state_bytes()).unwrap();
+        read_tensors(&path)
+    };
+    assert!(relative_difference(&a, &untrained) > 1e-6);
+}
+
+#[test]
+fn a_worker_with_the_wrong_token_is_refused() {
+    let _one_at_a_time = serial();
+    let out = tempfile::tempdir().unwrap();
+    let mut coordinator = Command::new(&binaries().coordinator)
+        .arg("--data")
+        .arg(dataset())
+        .args(["--split", "synth", "--height", "64", "--width", "64"])
+        .args([
+            "--workers",
+            "1",
+            "--listen",
+            "127.0.0.1:0",
+            "--register-timeout",
+            "60",
+        ])
+        .arg("--out")
+        .arg(out.path())
+        .env("MONODIST_TOKEN", "the-right-token")
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(coordinator.stderr.take().unwrap()).lines();
+    let url = loop {
+        let line = lines
+            .next()
+            .expect("the coordinator logs its address")
+            .unwrap();
+        if let Some(rest) = line.split("serving on ").nth(1) {
+            break rest.split(';').next().unwrap().to_string();
+        }
+    };
+    let worker = Command::new(&binaries().worker)
+        .args(["--coordinator", &url, "--listen", "127.0.0.1:0"])
+        .env("MONODIST_TOKEN", "a-wrong-token")
+        .output()
+        .unwrap();
+    let _ = coordinator.kill();
+    let _ = coordinator.wait();
+    assert!(!worker.status.success());
+    let stderr = String::from_utf8_lossy(&worker.stderr);
+    assert!(stderr.contains("wrong token"), "{stderr}");
+    assert!(
+        stderr.contains("registering with the coordinator"),
+        "{stderr}"
+    );
+
+    // And without any token the coordinator does not start at all.
+    let refused = Command::new(&binaries().coordinator)
+        .arg("--data")
+        .arg(dataset())
+        .args(["--split", "synth", "--listen", "127.0.0.1:0"])
+        .arg("--out")
+        .arg(out.path().join("none"))
+        .env_remove("MONODIST_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("no token"));
+}
