@@ -3,9 +3,19 @@
 //! The maths lives here, one concept per module; nothing in this crate knows about gRPC.
 
 pub mod backend;
+pub mod bench;
+pub mod config;
+pub mod data;
+pub mod distill;
+pub mod eval;
 pub mod geometry;
 pub mod loss;
+pub mod metrics;
+pub mod mvc;
 pub mod nets;
+pub mod optim;
+pub mod params;
 pub mod resize;
 pub mod ssim;
+pub mod train;
 pub mod weights;
