@@ -243,8 +243,9 @@ struct BenchLoaderArgs {
     /// Batches timed (after the warm-up); the split is reshuffled each epoch when it runs out.
     #[arg(long, default_value_t = 20)]
     batches: usize,
-    /// Batches loaded before timing starts (fills the prefetch queue and the page cache).
-    #[arg(long, default_value_t = 2)]
+    /// Batches loaded before timing starts: enough to fill the prefetch queue, the pool of
+    /// recycled batch buffers (prefetch + 2) and the page cache.
+    #[arg(long, default_value_t = 6)]
     warmup: usize,
     #[arg(long, default_value_t = 4)]
     prefetch: usize,

@@ -204,7 +204,9 @@ pub enum GroundTruthSource {
     Improved,
 }
 
-/// Ground truth for every entry, in split order; `progress` is called once per entry.
+/// Ground truth for every entry, in split order, in the camera of its side (Monodepth2 always
+/// uses camera 2; the Eigen test lines are all `l`, where the two agree); `progress` is called
+/// once per entry.
 pub fn export_ground_truth(
     raw: &KittiRaw,
     entries: &[SplitEntry],
