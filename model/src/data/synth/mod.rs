@@ -26,7 +26,6 @@ use rand::seq::SliceRandom;
 use rayon::prelude::*;
 
 pub use render::LidarModel;
-pub use rig::{BASELINE, FRAME_INTERVAL_S};
 
 use super::calib::{cam_to_cam_path, velo_to_cam_path};
 use super::gt::{write_depth_png, write_velodyne};

@@ -13,11 +13,11 @@ use crate::data::calib::format_calib;
 use crate::data::kitti::Side;
 
 /// KITTI's stereo baseline between the colour cameras.
-pub const BASELINE: f64 = 0.54;
+const BASELINE: f64 = 0.54;
 /// `P_rect_02`'s translation over fx in KITTI (camera 2 is 6 cm left of camera 0).
 const CAM2_OFFSET: f64 = 0.06;
 /// KITTI's frame rate.
-pub const FRAME_INTERVAL_S: f64 = 0.1;
+const FRAME_INTERVAL_S: f64 = 0.1;
 
 /// KITTI 2011_09_26's rectified intrinsics at 1242 x 375.
 const KITTI_SIZE: (f64, f64) = (1242.0, 375.0);
