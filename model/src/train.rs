@@ -113,17 +113,33 @@ impl<B: Backend> BatchTensors<B> {
 }
 
 /// `T_target->source` for the previous and the next frame, from pairs in temporal order.
+///
+/// In training each pair is its own forward pass (its own BatchNorm statistics, as
+/// Monodepth2); without autodiff (the frozen teacher, BatchNorm on running statistics) both
+/// pairs go through as one batch, which gives the same numbers in one pass.
 pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [Tensor<B, 3>; 2] {
     let [prev, target, next] = frames.clone();
-    let pose = |pair: Vec<Tensor<B, 4>>, invert: bool| {
-        let (axisangle, translation) = pose_net.forward(Tensor::cat(pair, 1));
-        let [b, _, _, _] = axisangle.dims();
-        let first = |t: Tensor<B, 4>| t.narrow(1, 0, 1).reshape([b, 1, 3]);
-        transformation_from_parameters(first(axisangle), first(translation), invert)
+    let [b, _, _, _] = target.dims();
+    let pairs = [
+        Tensor::cat(vec![prev, target.clone()], 1),
+        Tensor::cat(vec![target, next], 1),
+    ];
+    let first = |t: Tensor<B, 4>| t.narrow(1, 0, 1).reshape([b, 1, 3]);
+    let outputs = if B::ad_enabled(&pairs[0].device()) {
+        pairs.map(|pair| pose_net.forward(pair))
+    } else {
+        let (axisangle, translation) = pose_net.forward(Tensor::cat(pairs.to_vec(), 0));
+        [0, 1].map(|i| {
+            (
+                axisangle.clone().narrow(0, i * b, b),
+                translation.clone().narrow(0, i * b, b),
+            )
+        })
     };
+    let [(aa_prev, t_prev), (aa_next, t_next)] = outputs;
     [
-        pose(vec![prev, target.clone()], true),
-        pose(vec![target, next], false),
+        transformation_from_parameters(first(aa_prev), first(t_prev), true),
+        transformation_from_parameters(first(aa_next), first(t_next), false),
     ]
 }
 
@@ -139,33 +155,32 @@ fn teacher_targets<B: Backend>(
     student_poses: [Tensor<B, 3>; 2],
     config: &TrainConfig,
 ) -> TeacherTargets<B> {
-    let [_, _, h, w] = batch.frames[1].dims();
+    let [b, _, h, w] = batch.frames[1].dims();
     let size = [h, w];
-    let depths: Vec<_> = teacher
-        .depth
-        .forward(batch.frames[1].clone())
-        .disps
-        .into_iter()
-        .map(|d| full_resolution_depth(d, size))
-        .collect();
     let method = &config.method;
+    let sources: &[usize] = match method.sources {
+        MvcSources::Both => &[0, 2],
+        MvcSources::Next => &[2],
+    };
+    // The frozen teacher (BatchNorm in eval mode) sees the target and the sources as one
+    // batch: one forward instead of three, the same numbers.
+    let frames = std::iter::once(1).chain(sources.iter().copied());
+    let stacked = Tensor::cat(frames.map(|f| batch.frames[f].clone()).collect(), 0);
+    let disps = teacher.depth.forward(stacked).disps;
+    let depths: Vec<_> = disps
+        .iter()
+        .map(|d| full_resolution_depth(d.clone().narrow(0, 0, b), size))
+        .collect();
     let poses = if method.teacher_pose {
         poses(&teacher.pose, &batch.frames)
     } else {
         student_poses
     };
-    let sources: &[usize] = match method.sources {
-        MvcSources::Both => &[0, 2],
-        MvcSources::Next => &[2],
-    };
     let views: Vec<_> = sources
         .iter()
-        .map(|&frame| {
-            let source_disp = teacher
-                .depth
-                .forward(batch.frames[frame].clone())
-                .disps
-                .remove(0);
+        .enumerate()
+        .map(|(i, &frame)| {
+            let source_disp = disps[0].clone().narrow(0, (i + 1) * b, b);
             check_view(
                 depths[0].clone(),
                 full_resolution_depth(source_disp, size),
