@@ -6,8 +6,13 @@
 //!
 //! Every rank runs in this process with its own Peer server on 127.0.0.1, so the ring pays
 //! the whole gRPC path (encoding, HTTP/2, the token check, loopback TCP). Bus bandwidth is
-//! `2 (N - 1) / N * bytes / time`, the bytes each rank moves per second, comparable with a
-//! single raw TCP stream's bytes per second.
+//! `2 (N - 1) / N * bytes / time`, the bytes each rank moves per second.
+//!
+//! Two raw TCP baselines: one stream of `bytes` (what one link can do when it has the machine
+//! to itself), and N streams in a ring each carrying the `2 (N - 1) / N * bytes` a rank sends
+//! in an all-reduce, all at once (the same traffic as the all-reduce, with no protocol and no
+//! arithmetic: its bus bandwidth is the ceiling for this machine). On a machine whose cores
+//! all ranks share, the second is the fair comparison.
 
 use std::time::{Duration, Instant};
 
@@ -34,6 +39,7 @@ struct Args {
     /// Payload of one ring chunk, KiB.
     #[arg(long, default_value_t = 1024)]
     piece_kib: usize,
+
     /// Passed by `cargo bench`; ignored.
     #[arg(long, hide = true)]
     bench: bool,
@@ -55,26 +61,38 @@ async fn run(args: Args) -> Result<()> {
         "buffer: {} MB of f32 ({len} values), {} timed rounds (best kept), chunks of {} KiB, {cores} cores",
         args.megabytes, args.rounds, args.piece_kib
     );
-    let tcp = best(args.rounds, || raw_tcp(bytes)).await?;
+    let tcp = best(args.rounds, || raw_tcp_ring(1, bytes)).await?;
     let tcp_gbps = bytes as f64 / tcp.as_secs_f64() / 1e9;
     println!();
-    println!("| transport | ranks | time per all-reduce | bus bandwidth | vs raw TCP |");
-    println!("| --- | --- | --- | --- | --- |");
     println!(
-        "| raw loopback TCP, one stream | - | {:.1} ms per buffer | {tcp_gbps:.2} GB/s | 100% |",
+        "| transport | ranks | time | bus bandwidth | vs one raw TCP stream | vs raw TCP, same traffic |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- |");
+    println!(
+        "| raw loopback TCP, one stream | 1 | {:.1} ms | {tcp_gbps:.2} GB/s | 100% | |",
         tcp.as_secs_f64() * 1e3
     );
     for &world in &args.workers {
+        let share = 2.0 * (world - 1) as f64 / world as f64;
+        let per_rank = (share * bytes as f64) as usize;
+        let raw = best(args.rounds, || raw_tcp_ring(world, per_rank)).await?;
+        let raw_bus = per_rank as f64 / raw.as_secs_f64() / 1e9;
+        println!(
+            "| raw loopback TCP, {world} streams in a ring | {world} | {:.1} ms | {raw_bus:.2} GB/s | {:.0}% | 100% |",
+            raw.as_secs_f64() * 1e3,
+            100.0 * raw_bus / tcp_gbps
+        );
         let options = RingOptions {
             piece_bytes: args.piece_kib * 1024,
             ..RingOptions::default()
         };
         let time = ring(world, len, args.rounds, &options).await?;
-        let bus = 2.0 * (world - 1) as f64 / world as f64 * bytes as f64 / time.as_secs_f64() / 1e9;
+        let bus = share * bytes as f64 / time.as_secs_f64() / 1e9;
         println!(
-            "| gRPC ring all-reduce | {world} | {:.1} ms | {bus:.2} GB/s | {:.0}% |",
+            "| gRPC ring all-reduce | {world} | {:.1} ms | {bus:.2} GB/s | {:.0}% | {:.0}% |",
             time.as_secs_f64() * 1e3,
-            100.0 * bus / tcp_gbps
+            100.0 * bus / tcp_gbps,
+            100.0 * bus / raw_bus
         );
     }
     Ok(())
@@ -93,30 +111,55 @@ where
     Ok(best)
 }
 
-/// One stream of `bytes` from a writer to a reader over 127.0.0.1, until the reader has all.
-async fn raw_tcp(bytes: usize) -> Result<Duration> {
-    let listener = TcpListener::bind("127.0.0.1:0").await?;
-    let address = listener.local_addr()?;
-    let reader = tokio::spawn(async move {
-        let (mut socket, _) = listener.accept().await?;
-        let mut buffer = vec![0u8; 1 << 20];
-        let mut received = 0;
-        while received < bytes {
-            let n = socket.read(&mut buffer).await?;
-            anyhow::ensure!(n > 0, "the writer closed early");
-            received += n;
-        }
-        anyhow::Ok(Instant::now())
-    });
-    let mut socket = TcpStream::connect(address).await?;
-    socket.set_nodelay(true)?;
-    let payload = vec![7u8; bytes];
-    let start = Instant::now();
-    for piece in payload.chunks(1 << 20) {
-        socket.write_all(piece).await?;
+/// `world` streams over 127.0.0.1, stream i from writer i to reader i + 1 (one stream for a
+/// world of 1), each carrying `bytes`, all at once; the time until every reader has all.
+async fn raw_tcp_ring(world: usize, bytes: usize) -> Result<Duration> {
+    let mut listeners = Vec::with_capacity(world);
+    for _ in 0..world {
+        listeners.push(TcpListener::bind("127.0.0.1:0").await?);
     }
-    let end = reader.await.context("reader task")??;
-    Ok(end - start)
+    let addresses: Vec<_> = listeners
+        .iter()
+        .map(|l| l.local_addr())
+        .collect::<Result<_, _>>()?;
+    let start = Instant::now();
+    let readers: Vec<_> = listeners
+        .into_iter()
+        .map(|listener| {
+            tokio::spawn(async move {
+                let (mut socket, _) = listener.accept().await?;
+                let mut buffer = vec![0u8; 1 << 20];
+                let mut received = 0;
+                while received < bytes {
+                    let n = socket.read(&mut buffer).await?;
+                    anyhow::ensure!(n > 0, "the writer closed early");
+                    received += n;
+                }
+                anyhow::Ok(())
+            })
+        })
+        .collect();
+    let writers: Vec<_> = (0..world)
+        .map(|i| {
+            let to = addresses[(i + 1) % world];
+            tokio::spawn(async move {
+                let mut socket = TcpStream::connect(to).await?;
+                socket.set_nodelay(true)?;
+                let payload = vec![7u8; 1 << 20];
+                let mut sent = 0;
+                while sent < bytes {
+                    let n = (bytes - sent).min(payload.len());
+                    socket.write_all(&payload[..n]).await?;
+                    sent += n;
+                }
+                anyhow::Ok(())
+            })
+        })
+        .collect();
+    for task in readers.into_iter().chain(writers) {
+        task.await.context("raw TCP task")??;
+    }
+    Ok(start.elapsed())
 }
 
 /// The slowest rank's time for one all-reduce of `len` values, best of `rounds`.

@@ -12,7 +12,7 @@ use tokio_stream::wrappers::UnboundedReceiverStream;
 use tonic::{Request, Status};
 
 use crate::RingError;
-use crate::codec::{add_into, copy_into, encode};
+use crate::codec::{copy_into, encode, mean_encode, sum_encode};
 use crate::layout::Layout;
 use crate::peer::{Inbox, Link, RANK_HEADER, RUN_HEADER};
 
@@ -173,25 +173,20 @@ impl Ring {
                 }
                 let values = &mut data[range];
                 let forward = step + 1 < steps;
-                if step < world - 1 {
-                    add_into(values, &message.data);
-                    if step == world - 2 {
-                        // This rank owns the segment: the one place its mean is computed.
-                        let n = world as f32;
-                        values.iter_mut().for_each(|v| *v /= n);
-                    }
-                    if forward {
-                        links
-                            .send(chunk(round, step + 1, segment, piece, encode(values)))
-                            .await?;
-                    }
+                let outgoing = if step + 2 < world {
+                    // A partial sum, passed on and not needed here again.
+                    sum_encode(values, &message.data)
+                } else if step + 2 == world {
+                    // This rank owns the segment: the one place its mean is computed.
+                    mean_encode(values, &message.data, world as f32)
                 } else {
                     copy_into(values, &message.data);
-                    if forward {
-                        links
-                            .send(chunk(round, step + 1, segment, piece, message.data))
-                            .await?;
-                    }
+                    message.data
+                };
+                if forward {
+                    links
+                        .send(chunk(round, step + 1, segment, piece, outgoing))
+                        .await?;
                 }
             }
         }
