@@ -22,7 +22,7 @@ use crate::presets::{Method, Preset};
 #[derive(Debug, Parser)]
 #[command(version, max_term_width = 100)]
 pub struct Args {
-    /// Number of workers to wait for (default: the preset's, 2 with --spawn-local's demo).
+    /// Number of workers to wait for (default: the preset's; 1 without one, 2 in the demo).
     #[arg(long, help_heading = "Run")]
     pub workers: Option<usize>,
     /// Address to serve the Coordinator service on.
