@@ -89,13 +89,22 @@ impl FromStr for BackendKind {
 
 /// Keep compiled kernels and autotune results in `dir`, so that later runs (and other
 /// machines sharing the folder) skip compilation and tuning. Must be called before the first
-/// GPU operation of the process; without it CubeCL caches under `target/`.
-#[cfg(any(feature = "cuda", feature = "wgpu"))]
-pub fn use_kernel_cache(dir: &std::path::Path) {
-    use cubecl::config::cache::CacheConfig;
-    use cubecl::config::{CubeClRuntimeConfig, RuntimeConfig};
-    let mut config = CubeClRuntimeConfig::default();
-    config.autotune.cache = CacheConfig::File(dir.join("autotune"));
-    config.compilation.cache = Some(CacheConfig::File(dir.join("kernels")));
-    CubeClRuntimeConfig::set(config.override_from_env());
+/// GPU operation of the process; without it CubeCL caches under `target/`. Returns false
+/// (and does nothing) in a build without a GPU backend.
+pub fn use_kernel_cache(dir: &std::path::Path) -> bool {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    {
+        use cubecl::config::cache::CacheConfig;
+        use cubecl::config::{CubeClRuntimeConfig, RuntimeConfig};
+        let mut config = CubeClRuntimeConfig::default();
+        config.autotune.cache = CacheConfig::File(dir.join("autotune"));
+        config.compilation.cache = Some(CacheConfig::File(dir.join("kernels")));
+        CubeClRuntimeConfig::set(config.override_from_env());
+        true
+    }
+    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
+    {
+        let _ = dir;
+        false
+    }
 }

@@ -77,7 +77,7 @@ pub fn time_steps<B: AutodiffBackend>(
         0
     };
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
-    let mut step = |replica: &mut Replica<B>| {
+    let step = |replica: &mut Replica<B>| {
         let (_, grads) = replica.gradients(std::slice::from_ref(&batch), epoch);
         replica.apply(grads, epoch);
         // Reading a weight back waits for the device queue: the step is complete.
@@ -124,7 +124,7 @@ pub fn profile_phases<B: AutodiffBackend>(
     let mut totals = vec![Duration::ZERO; names.len()];
     for step in 0..steps + 1 {
         let mut marks = vec![Instant::now()];
-        let mut mark = |marks: &mut Vec<Instant>| {
+        let mark = |marks: &mut Vec<Instant>| {
             B::sync(device).expect("device sync");
             marks.push(Instant::now());
         };

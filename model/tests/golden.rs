@@ -324,3 +324,121 @@ fn depth_metrics_match_reference() {
         assert!(err < LAYER_TOLERANCE, "metric {i}: {a} vs {e}");
     }
 }
+
+/// Where a GPU backend departs from the CPU: intermediate tensors of the loss and of the
+/// multiview check, computed on both, compared by relative L2 error (printed, not asserted).
+#[cfg(feature = "cuda")]
+#[test]
+#[ignore = "needs MONODIST_GOLDEN and a CUDA device"]
+fn cuda_intermediates_against_cpu() {
+    use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+    use model::loss::{full_resolution_depth, min_reprojection};
+    use model::resize::resize_bilinear;
+    let tensors = golden("md2_golden.safetensors");
+    let mvc = golden("mvc_golden.safetensors");
+    let cpu = Golden::<model::backend::Cpu> {
+        tensors: &tensors,
+        device: Default::default(),
+        backend: "cpu".into(),
+    };
+    let gpu = Golden::<model::backend::Cuda> {
+        tensors: &tensors,
+        device: Default::default(),
+        backend: "cuda".into(),
+    };
+    let compare = |name: &str, a: TensorData, b: TensorData| {
+        println!(
+            "[cuda vs cpu] {name}: relative L2 error {:.3e}",
+            relative_l2(&b, &a)
+        );
+    };
+    let [_, _, h, w] = cpu.get::<4>("img.0").dims();
+    for s in 1..4 {
+        let key = format!("loss.disp.{s}");
+        compare(
+            &format!("resize {key}"),
+            resize_bilinear(cpu.get::<4>(&key), [h, w], false).into_data(),
+            resize_bilinear(gpu.get::<4>(&key), [h, w], false).into_data(),
+        );
+        compare(
+            &format!("depth {key}"),
+            full_resolution_depth(cpu.get::<4>(&key), [h, w]).into_data(),
+            full_resolution_depth(gpu.get::<4>(&key), [h, w]).into_data(),
+        );
+    }
+    let m_cpu = min_reprojection(
+        vec![cpu.get::<4>("reproj.map") * 0.9],
+        vec![cpu.get::<4>("reproj.map")],
+        false,
+    );
+    let m_gpu = min_reprojection(
+        vec![gpu.get::<4>("reproj.map") * 0.9],
+        vec![gpu.get::<4>("reproj.map")],
+        false,
+    );
+    compare("min_reprojection", m_cpu.into_data(), m_gpu.into_data());
+    let mean_cpu: Tensor<model::backend::Cpu, 1> = cpu.get::<4>("reproj.map").mean();
+    let mean_gpu: Tensor<model::backend::Cuda, 1> = gpu.get::<4>("reproj.map").mean();
+    compare("mean", mean_cpu.into_data(), mean_gpu.into_data());
+    // The multiview check's sampling: align_corners=true, border.
+    let options = GridSampleOptions::new(InterpolateMode::Bilinear)
+        .with_padding_mode(GridSamplePaddingMode::Border)
+        .with_align_corners(true);
+    let mc = Golden::<model::backend::Cpu> {
+        tensors: &mvc,
+        device: Default::default(),
+        backend: "cpu".into(),
+    };
+    let mg = Golden::<model::backend::Cuda> {
+        tensors: &mvc,
+        device: Default::default(),
+        backend: "cuda".into(),
+    };
+    let grid_c = cpu.get::<4>("project.pix");
+    let grid_g = gpu.get::<4>("project.pix");
+    let depth_c = mc.get::<4>("mvc.depth.1");
+    let depth_g = mg.get::<4>("mvc.depth.1");
+    compare(
+        "grid_sample align_corners=true",
+        depth_c
+            .clone()
+            .grid_sample_2d(grid_c.clone(), options.clone())
+            .into_data(),
+        depth_g
+            .clone()
+            .grid_sample_2d(grid_g.clone(), options)
+            .into_data(),
+    );
+    let view = |g: &Golden<model::backend::Cpu>| {
+        model::mvc::check_view(
+            g.get("mvc.depth.0"),
+            g.get("mvc.depth.1"),
+            g.get("mvc.T.1"),
+            g.get("mvc.K"),
+            inv_k(g, "mvc.K"),
+        )
+    };
+    let view_g = model::mvc::check_view(
+        mg.get("mvc.depth.0"),
+        mg.get("mvc.depth.1"),
+        mg.get("mvc.T.1"),
+        mg.get("mvc.K"),
+        inv_k(&mg, "mvc.K"),
+    );
+    let view_c = view(&mc);
+    compare(
+        "mvc valid",
+        view_c.valid.into_data(),
+        view_g.valid.into_data(),
+    );
+    compare(
+        "mvc e_reproj",
+        view_c.e_reproj.into_data(),
+        view_g.e_reproj.into_data(),
+    );
+    compare(
+        "mvc e_geo",
+        view_c.e_geo.into_data(),
+        view_g.e_geo.into_data(),
+    );
+}

@@ -44,6 +44,10 @@ struct Args {
     /// Device index on that backend.
     #[arg(long, default_value_t = 0)]
     device: usize,
+    /// Folder for compiled GPU kernels and autotune results: later runs (and every worker
+    /// sharing the folder) skip compilation and tuning.
+    #[arg(long, env = "MONODIST_KERNEL_CACHE")]
+    kernel_cache: Option<PathBuf>,
     /// Where to serve the ring's Peer service.
     #[arg(long, default_value = "0.0.0.0:50052")]
     listen: SocketAddr,
@@ -91,6 +95,11 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
+    if let Some(dir) = &args.kernel_cache
+        && !model::backend::use_kernel_cache(dir)
+    {
+        tracing::warn!("--kernel-cache ignored: no GPU backend in this build");
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

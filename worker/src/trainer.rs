@@ -157,6 +157,10 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
             let done = Instant::now();
             global_step += 1;
             let images = batches.iter().map(Batch::len).sum::<usize>() as u32;
+            // Hand the buffers back to be refilled: no page faults on fresh allocations.
+            for (loader, batch) in loaders.iter().zip(batches) {
+                loader.recycle(batch);
+            }
             let report = StepReport {
                 rank: rank as u32,
                 epoch: epoch as u32,

@@ -65,9 +65,10 @@ fn run<B: burn::tensor::backend::AutodiffBackend>(
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    #[cfg(any(feature = "cuda", feature = "wgpu"))]
-    if let Some(dir) = &args.kernel_cache {
-        model::backend::use_kernel_cache(dir);
+    if let Some(dir) = &args.kernel_cache
+        && !model::backend::use_kernel_cache(dir)
+    {
+        eprintln!("note: --kernel-cache ignored: no GPU backend in this build");
     }
     println!("| backend | resolution | batch | method | ms/step | images/s | first step (s) |");
     println!("|---|---|---|---|---|---|---|");
