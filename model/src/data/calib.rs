@@ -213,26 +213,7 @@ impl NormalizedIntrinsics {
 
     /// The exact inverse of [`Self::k`] (what Monodepth2 gets with `np.linalg.pinv`).
     pub fn k_inv(&self, width: usize, height: usize) -> [f32; 16] {
-        let (w, h) = (width as f64, height as f64);
-        let (fx, fy, cx, cy) = (self.fx * w, self.fy * h, self.cx * w, self.cy * h);
-        [
-            (1.0 / fx) as f32,
-            0.0,
-            (-cx / fx) as f32,
-            0.0,
-            0.0,
-            (1.0 / fy) as f32,
-            (-cy / fy) as f32,
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-        ]
+        crate::geometry::inverse_intrinsics(&self.k(width, height))
     }
 }
 
