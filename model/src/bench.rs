@@ -106,7 +106,7 @@ pub fn profile_phases<B: AutodiffBackend>(
     device: &B::Device,
     steps: usize,
 ) -> Result<Vec<(&'static str, Duration)>, crate::train::TrainError> {
-    use crate::loss::{LossInputs, photometric_loss};
+    use crate::loss::photometric_loss;
     use crate::params::flat_gradients;
     use crate::train::{BatchTensors, poses};
 
@@ -138,15 +138,7 @@ pub fn profile_phases<B: AutodiffBackend>(
         mark(&mut marks);
         let student_poses = poses(&replica.student.pose, &tensors.frames_aug);
         mark(&mut marks);
-        let mut target = vec![tensors.frames[1].clone()];
-        target.extend(tensors.target_scaled.iter().cloned());
-        let inputs = LossInputs {
-            target,
-            sources: vec![tensors.frames[0].clone(), tensors.frames[2].clone()],
-            poses: student_poses.to_vec(),
-            k: tensors.k.clone(),
-            inv_k: tensors.inv_k.clone(),
-        };
+        let inputs = tensors.loss_inputs(&student_poses);
         let loss = photometric_loss(&disps, &inputs, config.tie_break_noise).total;
         mark(&mut marks);
         let grads = loss.backward();

@@ -94,6 +94,20 @@ impl<B: Backend> BatchTensors<B> {
         }
     }
 
+    /// What the photometric loss compares: the un-jittered target at every scale, the
+    /// un-jittered sources and the poses that map the target to them.
+    pub fn loss_inputs(&self, poses: &[Tensor<B, 3>; 2]) -> LossInputs<B> {
+        let mut target = vec![self.frames[1].clone()];
+        target.extend(self.target_scaled.iter().cloned());
+        LossInputs {
+            target,
+            sources: vec![self.frames[0].clone(), self.frames[2].clone()],
+            poses: poses.to_vec(),
+            k: self.k.clone(),
+            inv_k: self.inv_k.clone(),
+        }
+    }
+
     fn inner(&self) -> BatchTensors<B::InnerBackend>
     where
         B: AutodiffBackend,
@@ -205,15 +219,7 @@ pub fn train_step<B: AutodiffBackend>(
 ) -> (LossTerms, Tensor<B::InnerBackend, 1>) {
     let disps = student.depth.forward(batch.frames_aug[1].clone()).disps;
     let student_poses = poses(&student.pose, &batch.frames_aug);
-    let mut target = vec![batch.frames[1].clone()];
-    target.extend(batch.target_scaled.iter().cloned());
-    let inputs = LossInputs {
-        target,
-        sources: vec![batch.frames[0].clone(), batch.frames[2].clone()],
-        poses: student_poses.to_vec(),
-        k: batch.k.clone(),
-        inv_k: batch.inv_k.clone(),
-    };
+    let inputs = batch.loss_inputs(&student_poses);
     let photometric = photometric_loss(&disps, &inputs, config.tie_break_noise);
 
     let gamma = config.distillation_weight(epoch);
