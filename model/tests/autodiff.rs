@@ -1,4 +1,4 @@
-//! Gradient checks of the differentiable pieces written here (resize, warps, SSIM) against
+//! Gradient checks of the differentiable pieces written here (resize, warps, SSIM, ELU) against
 //! central finite differences, under burn's autodiff on the CPU backend.
 
 use burn::backend::Autodiff;
@@ -6,6 +6,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Distribution, ElementConversion, Tensor};
 use model::backend::Cpu;
 use model::geometry::warp;
+use model::nets::layers::elu;
 use model::nets::offset::warp_by_offset;
 use model::resize::resize_bilinear;
 use model::ssim::ssim_loss;
@@ -119,6 +120,31 @@ fn ssim_gradient() {
     let y = uniform(7, [1, 3, 7, 9], 0.0, 1.0);
     let x = uniform(8, [1, 3, 7, 9], 0.0, 1.0) * 0.5 + y.clone() * 0.5;
     check_gradient("ssim wrt x", x, |x| ssim_loss(x, y.clone()), 1e-3, 1e-2);
+}
+
+#[test]
+fn elu_gradient() {
+    let x = uniform(5, [1, 2, 4, 4], -3.0, 3.0);
+    check_gradient("elu", x, elu, 1e-3, 1e-3);
+}
+
+/// burn's own ELU turns a large pre-activation into a NaN gradient (exp overflows in the
+/// masked-out branch); ours must stay equal to it in value and finite in gradient.
+#[test]
+fn elu_of_large_inputs_has_finite_gradient() {
+    let device = Default::default();
+    let values = vec![-100.0, -1.0, 0.0, 1.0, 100.0, 1000.0];
+    let x = Tensor::<B, 1>::from_floats(values.as_slice(), &device).require_grad();
+    let expected = burn::tensor::activation::elu(x.clone().detach(), 1.0);
+    let y = elu(x.clone());
+    let error: f32 = (y.clone() - expected).abs().max().into_scalar().elem();
+    assert!(error < 1e-6, "ELU differs from burn's by {error}");
+    let grads = y.sum().backward();
+    let grad = x.grad(&grads).unwrap().into_data().to_vec::<f32>().unwrap();
+    let expected_grad = values.iter().map(|&v: &f32| if v > 0.0 { 1.0 } else { v.exp() });
+    for ((g, e), v) in grad.iter().zip(expected_grad).zip(&values) {
+        assert!((g - e).abs() < 1e-6, "ELU gradient at {v} is {g}, expected {e}");
+    }
 }
 
 #[test]

@@ -3,7 +3,6 @@
 use burn::module::{Module, Param, RunningState};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::activation::elu;
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::PadMode;
 use burn::tensor::{Tensor, TensorData};
@@ -127,8 +126,19 @@ impl<B: Backend> ConvBlock<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        elu(self.conv.forward(x), 1.0)
+        elu(self.conv.forward(x))
     }
+}
+
+/// ELU with alpha 1, written so that its backward stays finite.
+///
+/// burn's `activation::elu` evaluates `exp(x)` everywhere and masks it afterwards: once a
+/// pre-activation passes 88, `exp` overflows and its backward multiplies the masked-out zero
+/// gradient by infinity, NaN. Exponentiating only the non-positive part avoids that.
+pub fn elu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    let positive = x.clone().greater_elem(0.0);
+    let exponential = x.clone().mask_fill(positive.clone(), 0.0).exp() - 1.0;
+    exponential.mask_where(positive, x)
 }
 
 /// Nearest-neighbour upsampling by two, as `F.interpolate(scale_factor=2, mode="nearest")`.

@@ -4,11 +4,10 @@
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
-use burn::tensor::activation::elu;
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 
-use super::layers::{BatchNorm2d, Conv3x3, conv2d, tensor_from};
+use super::layers::{BatchNorm2d, Conv3x3, conv2d, elu, tensor_from};
 use crate::resize::resize_bilinear;
 
 /// `OC_s`: 1x1 conv -> BatchNorm -> ELU -> reflection-padded 3x3 conv to (dx, dy).
@@ -38,7 +37,7 @@ impl<B: Backend> OffsetHead<B> {
         let up = resize_bilinear(coarse, [h, w], true);
         let x = Tensor::cat(vec![up, fine], 1);
         self.offset
-            .forward(elu(self.bn.forward(self.squeeze.forward(x)), 1.0))
+            .forward(elu(self.bn.forward(self.squeeze.forward(x))))
     }
 }
 
