@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use model::config::TrainConfig;
+use model::config::{MaskKind, MvcSources, TrainConfig};
 
-use crate::presets::{Method, Preset};
+use crate::presets::{Method, MvcPose, Preset, Switch};
 
 /// Coordinates a data-parallel monodist training run.
 ///
@@ -113,6 +113,31 @@ pub struct Args {
     /// Skip samples whose images cannot be decoded.
     #[arg(long, help_heading = "Training")]
     pub skip_bad: bool,
+
+    /// Self-reference distillation from the previous epoch's snapshot (default: --method's).
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    pub distillation: Option<Switch>,
+    /// Disparity offset refinement in the depth decoder (default: --method's).
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    pub offset_refinement: Option<Switch>,
+    /// Which teacher pixels the distillation trusts [default: hard].
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    pub mask: Option<MaskKind>,
+    /// Source frames of the multiview check [default: both].
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    pub mvc_sources: Option<MvcSources>,
+    /// Pose of the multiview check [default: teacher].
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    pub mvc_pose: Option<MvcPose>,
+    /// Hard mask: keep pixels whose reprojection error is below alpha x its image mean [default: 4].
+    #[arg(long, help_heading = "Method (ablations)")]
+    pub alpha: Option<f64>,
+    /// Hard mask: keep pixels whose geometric error is below beta x its image mean [default: 4].
+    #[arg(long, help_heading = "Method (ablations)")]
+    pub beta: Option<f64>,
+    /// Weight of the distillation loss from the second epoch on [default: 0.1].
+    #[arg(long, help_heading = "Method (ablations)")]
+    pub gamma: Option<f64>,
 }
 
 impl Args {
@@ -140,6 +165,7 @@ impl Args {
         config.tie_break_noise = !self.no_tie_break_noise;
         config.skip_missing = self.skip_missing;
         config.skip_bad = self.skip_bad;
+        self.apply_method_switches(&mut config);
         self.apply_run_shape(&mut config);
         validate(&config)?;
         Ok(config)
@@ -163,6 +189,14 @@ impl Args {
             ("--no-tie-break-noise", self.no_tie_break_noise),
             ("--skip-missing", self.skip_missing),
             ("--skip-bad", self.skip_bad),
+            ("--distillation", self.distillation.is_some()),
+            ("--offset-refinement", self.offset_refinement.is_some()),
+            ("--mask", self.mask.is_some()),
+            ("--mvc-sources", self.mvc_sources.is_some()),
+            ("--mvc-pose", self.mvc_pose.is_some()),
+            ("--alpha", self.alpha.is_some()),
+            ("--beta", self.beta.is_some()),
+            ("--gamma", self.gamma.is_some()),
         ];
         let given: Vec<&str> = fixed.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
         if !given.is_empty() {
@@ -174,6 +208,24 @@ impl Args {
         self.apply_run_shape(&mut config);
         validate(&config)?;
         Ok(config)
+    }
+
+    fn apply_method_switches(&self, config: &mut TrainConfig) {
+        let method = &mut config.method;
+        set(&mut method.distillation, self.distillation.map(Switch::on));
+        set(
+            &mut config.model.offset_refinement,
+            self.offset_refinement.map(Switch::on),
+        );
+        set(&mut method.mask, self.mask);
+        set(&mut method.sources, self.mvc_sources);
+        set(
+            &mut method.teacher_pose,
+            self.mvc_pose.map(|pose| pose == MvcPose::Teacher),
+        );
+        set(&mut method.alpha, self.alpha);
+        set(&mut method.beta, self.beta);
+        set(&mut method.gamma, self.gamma);
     }
 
     fn apply_run_shape(&self, config: &mut TrainConfig) {
@@ -266,6 +318,46 @@ mod tests {
         assert_eq!((config.batch_size, config.grad_accum), (2, 3));
         assert!(!config.method.distillation);
         assert_eq!(config.split, split);
+    }
+
+    #[test]
+    fn ablation_switches_override_the_method() {
+        let dir = tempfile::tempdir().unwrap();
+        let split = dir.path().join("train.txt");
+        std::fs::write(&split, "").unwrap();
+        let split = split.to_str().unwrap();
+        let config = parse(&[
+            "--split",
+            split,
+            "--offset-refinement",
+            "off",
+            "--mask",
+            "soft",
+            "--mvc-sources",
+            "next",
+            "--mvc-pose",
+            "student",
+            "--gamma",
+            "0.2",
+        ])
+        .train_config(dir.path(), false)
+        .unwrap();
+        assert!(config.method.distillation && !config.model.offset_refinement);
+        assert_eq!(config.method.mask, MaskKind::Soft);
+        assert_eq!(config.method.sources, MvcSources::Next);
+        assert!(!config.method.teacher_pose);
+        assert_eq!(config.method.gamma, 0.2);
+        let config = parse(&[
+            "--split",
+            split,
+            "--method",
+            "baseline",
+            "--distillation",
+            "on",
+        ])
+        .train_config(dir.path(), false)
+        .unwrap();
+        assert!(config.method.distillation && !config.model.offset_refinement);
     }
 
     #[test]

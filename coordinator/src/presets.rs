@@ -26,6 +26,28 @@ pub enum Method {
     Paper,
 }
 
+/// A part of the method turned on or off, whatever `--method` says.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Switch {
+    On,
+    Off,
+}
+
+impl Switch {
+    pub fn on(self) -> bool {
+        self == Switch::On
+    }
+}
+
+/// Whose pose the multiview check moves the teacher's depth with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum MvcPose {
+    /// The frozen teacher's (the paper).
+    Teacher,
+    /// The student's, detached.
+    Student,
+}
+
 impl Method {
     pub fn config(self, data: std::path::PathBuf, split: std::path::PathBuf) -> TrainConfig {
         match self {

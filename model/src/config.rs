@@ -34,7 +34,7 @@ impl LrSchedule {
 }
 
 /// Which teacher depths the multiview check trusts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 pub enum MaskKind {
     /// The paper: keep pixels whose reprojection and geometric errors are below alpha/beta
     /// times their image means, for every source.
@@ -46,7 +46,7 @@ pub enum MaskKind {
 }
 
 /// Which source frames the multiview check uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 pub enum MvcSources {
     /// Frames -1 and +1 (the paper).
     Both,

@@ -139,7 +139,6 @@ pub fn project<B: Backend>(
     t: Tensor<B, 3>,
     [h, w]: [usize; 2],
 ) -> Tensor<B, 4> {
-    let [b, _, _] = points.dims();
     let p = small_matmul(k, t).narrow(1, 0, 3);
     let cam = small_matmul(p, points);
     let pix = cam.clone().narrow(1, 0, 2) / (cam.narrow(1, 2, 1) + 1e-7);
@@ -149,9 +148,17 @@ pub fn project<B: Backend>(
         [1, 2, 1],
         &device,
     );
-    ((pix * norm - 0.5) * 2.0)
-        .reshape([b, 2, h, w])
-        .permute([0, 2, 3, 1])
+    sampling_grid((pix * norm - 0.5) * 2.0, [h, w])
+}
+
+/// A `grid_sample` grid `[B, H, W, 2]` from normalised coordinates `[B, 2, H*W]` (x then y),
+/// materialised by a concatenation rather than a permuted view: burn-cubecl 0.21's kernel reads
+/// y at x's address plus one whatever the grid's strides, so a permuted grid samples the wrong
+/// place on CUDA and wgpu.
+pub fn sampling_grid<B: Backend>(xy: Tensor<B, 3>, [h, w]: [usize; 2]) -> Tensor<B, 4> {
+    let [b, _, _] = xy.dims();
+    let coordinate = |i| xy.clone().narrow(1, i, 1).reshape([b, h, w, 1]);
+    Tensor::cat(vec![coordinate(0), coordinate(1)], 3)
 }
 
 /// Sample `image` at `grid` (bilinear, border padding, align_corners=false), as the loss does.

@@ -10,7 +10,7 @@ use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMod
 use burn::tensor::{Bool, Tensor};
 
 use crate::config::MaskKind;
-use crate::geometry::{backproject, pixel_grid, small_matmul};
+use crate::geometry::{backproject, pixel_grid, sampling_grid, small_matmul};
 
 /// One source view's round-trip errors, each `[B, 1, H, W]`, zero where invalid.
 #[derive(Clone, Debug)]
@@ -66,9 +66,7 @@ pub fn check_view<B: Backend>(
         [[[2.0 / (w - 1).max(1) as f32], [2.0 / (h - 1).max(1) as f32]]],
         &device,
     );
-    let grid = (p1 * norm - 1.0)
-        .reshape([b, 2, h, w])
-        .permute([0, 2, 3, 1]);
+    let grid = sampling_grid(p1 * norm - 1.0, [h, w]);
     let options = GridSampleOptions::new(InterpolateMode::Bilinear)
         .with_padding_mode(GridSamplePaddingMode::Border)
         .with_align_corners(true);

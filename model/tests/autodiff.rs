@@ -141,9 +141,14 @@ fn elu_of_large_inputs_has_finite_gradient() {
     assert!(error < 1e-6, "ELU differs from burn's by {error}");
     let grads = y.sum().backward();
     let grad = x.grad(&grads).unwrap().into_data().to_vec::<f32>().unwrap();
-    let expected_grad = values.iter().map(|&v: &f32| if v > 0.0 { 1.0 } else { v.exp() });
+    let expected_grad = values
+        .iter()
+        .map(|&v: &f32| if v > 0.0 { 1.0 } else { v.exp() });
     for ((g, e), v) in grad.iter().zip(expected_grad).zip(&values) {
-        assert!((g - e).abs() < 1e-6, "ELU gradient at {v} is {g}, expected {e}");
+        assert!(
+            (g - e).abs() < 1e-6,
+            "ELU gradient at {v} is {g}, expected {e}"
+        );
     }
 }
 

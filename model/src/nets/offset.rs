@@ -8,6 +8,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 
 use super::layers::{BatchNorm2d, Conv3x3, conv2d, elu, tensor_from};
+use crate::geometry::{pixel_grid, sampling_grid};
 use crate::resize::resize_bilinear;
 
 /// `OC_s`: 1x1 conv -> BatchNorm -> ELU -> reflection-padded 3x3 conv to (dx, dy).
@@ -41,38 +42,23 @@ impl<B: Backend> OffsetHead<B> {
     }
 }
 
-/// `Warp(O_s, d_{s+1})`: sample the coarser disparity at the identity grid of the fine scale
-/// moved by the offsets (bilinear, align_corners=true, zeros outside).
+/// `Warp(O_s, d_{s+1})`: sample the coarser disparity at the pixel grid of the fine scale moved
+/// by the offsets (bilinear, align_corners=true, zeros outside).
 pub fn warp_by_offset<B: Backend>(coarse_disp: Tensor<B, 4>, offset: Tensor<B, 4>) -> Tensor<B, 4> {
-    let [_, _, h, w] = offset.dims();
+    let [b, _, h, w] = offset.dims();
     let device = offset.device();
-    let identity = identity_grid::<B>(h, w, &device);
+    let pixels = pixel_grid::<B>(h, w, &device).narrow(1, 0, 2);
     // Pixels of the fine scale to normalised units of align_corners=true.
-    let scale = tensor_from::<B, 4>(
+    let scale = tensor_from::<B, 3>(
         vec![2.0 / (w.max(2) - 1) as f32, 2.0 / (h.max(2) - 1) as f32],
-        [1, 1, 1, 2],
+        [1, 2, 1],
         &device,
     );
-    let grid = identity + offset.permute([0, 2, 3, 1]) * scale;
+    let moved = (pixels + offset.reshape([b, 2, h * w])) * scale - 1.0;
     let options = GridSampleOptions::new(InterpolateMode::Bilinear)
         .with_padding_mode(GridSamplePaddingMode::Zeros)
         .with_align_corners(true);
-    coarse_disp.grid_sample_2d(grid, options)
-}
-
-/// `[1, H, W, 2]` of (x, y), each `linspace(-1, 1)`.
-fn identity_grid<B: Backend>(h: usize, w: usize, device: &B::Device) -> Tensor<B, 4> {
-    let lin = |n: usize, i: usize| {
-        if n > 1 {
-            -1.0 + 2.0 * i as f32 / (n - 1) as f32
-        } else {
-            0.0
-        }
-    };
-    let values = (0..h)
-        .flat_map(|y| (0..w).flat_map(move |x| [lin(w, x), lin(h, y)]))
-        .collect();
-    tensor_from(values, [1, h, w, 2], device)
+    coarse_disp.grid_sample_2d(sampling_grid(moved, [h, w]), options)
 }
 
 /// Build the offset heads and the fusion convolutions' input width for the three finest scales.
