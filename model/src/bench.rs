@@ -7,7 +7,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::config::TrainConfig;
 use crate::data::calib::NormalizedIntrinsics;
-use crate::data::loader::Batch;
+use crate::data::loader::{Batch, fill_standard_normal};
 use crate::train::Replica;
 
 /// A batch of smooth random frames (sinusoids, so the losses have gradients) with KITTI's
@@ -36,6 +36,8 @@ pub fn random_batch(seed: u64, n: usize, height: usize, width: usize) -> Batch {
     let images = triplets(height, width);
     let scaled = (1..4).map(|s| triplets(height >> s, width >> s)).collect();
     let k = NormalizedIntrinsics::MONODEPTH2_KITTI;
+    let mut identity_noise = vec![0.0; n * 2 * height * width];
+    fill_standard_normal(&mut rng, &mut identity_noise);
     Batch {
         indices: (0..n).collect(),
         height,
@@ -46,6 +48,7 @@ pub fn random_batch(seed: u64, n: usize, height: usize, width: usize) -> Batch {
         k: (0..n).flat_map(|_| k.k(width, height)).collect(),
         k_inv: (0..n).flat_map(|_| k.k_inv(width, height)).collect(),
         flipped: vec![false; n],
+        identity_noise,
     }
 }
 
@@ -139,7 +142,7 @@ pub fn profile_phases<B: AutodiffBackend>(
         let student_poses = poses(&replica.student.pose, &tensors.frames_aug);
         mark(&mut marks);
         let inputs = tensors.loss_inputs(&student_poses);
-        let loss = photometric_loss(&disps, &inputs, config.tie_break_noise).total;
+        let loss = photometric_loss(&disps, &inputs).total;
         mark(&mut marks);
         let grads = loss.backward();
         mark(&mut marks);

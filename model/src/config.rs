@@ -128,7 +128,8 @@ pub struct TrainConfig {
     /// Flip and colour-jitter augmentation.
     #[config(default = true)]
     pub augment: bool,
-    /// Monodepth2's 1e-5 noise on the auto-mask's identity terms.
+    /// Monodepth2's 1e-5 noise on the auto-mask's identity terms, drawn by the loader with
+    /// each sample.
     #[config(default = true)]
     pub tie_break_noise: bool,
     /// Skip split lines whose frames are missing instead of failing.

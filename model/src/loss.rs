@@ -1,8 +1,8 @@
 //! Monodepth2's self-supervised loss: photometric reprojection with per-pixel minimum and
 //! auto-masking, plus edge-aware smoothness, over four scales.
 
+use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
-use burn::tensor::{Distribution, Tensor};
 
 use crate::geometry::{MAX_DEPTH, MIN_DEPTH, backproject, disp_to_depth, project, warp};
 use crate::resize::resize_bilinear;
@@ -35,21 +35,20 @@ pub fn mean_normalised<B: Backend>(disp: Tensor<B, 4>) -> Tensor<B, 4> {
     disp / (mean + 1e-7)
 }
 
+/// Monodepth2's tie-break noise: standard normal draws scaled by this, added to the identity
+/// terms so that a static pixel does not tie between warped and unwarped sources.
+const TIE_BREAK_SCALE: f64 = 1e-5;
+
 /// Per-pixel minimum over the warped sources and, as the auto-mask, the unwarped sources.
-/// `tie_break_noise` adds Monodepth2's 1e-5 Gaussian noise to the identity terms.
+/// `identity_noise` (standard normal, one channel per source) breaks ties as Monodepth2's.
 pub fn min_reprojection<B: Backend>(
     warped_losses: Vec<Tensor<B, 4>>,
     identity_losses: Vec<Tensor<B, 4>>,
-    tie_break_noise: bool,
+    identity_noise: Option<Tensor<B, 4>>,
 ) -> Tensor<B, 4> {
     let mut identity = Tensor::cat(identity_losses, 1);
-    if tie_break_noise {
-        let noise = Tensor::random(
-            identity.shape(),
-            Distribution::Normal(0.0, 1.0),
-            &identity.device(),
-        );
-        identity = identity + noise * 1e-5;
+    if let Some(noise) = identity_noise {
+        identity = identity + noise * TIE_BREAK_SCALE;
     }
     Tensor::cat(vec![identity, Tensor::cat(warped_losses, 1)], 1).min_dim(1)
 }
@@ -64,6 +63,8 @@ pub struct LossInputs<B: Backend> {
     pub poses: Vec<Tensor<B, 3>>,
     pub k: Tensor<B, 3>,
     pub inv_k: Tensor<B, 3>,
+    /// Tie-break draws `[B, sources, H, W]`, standard normal; `None` for no noise.
+    pub identity_noise: Option<Tensor<B, 4>>,
 }
 
 /// Per-scale terms of the total loss.
@@ -83,7 +84,6 @@ pub fn full_resolution_depth<B: Backend>(disp: Tensor<B, 4>, size: [usize; 2]) -
 pub fn photometric_loss<B: Backend>(
     disps: &[Tensor<B, 4>],
     inputs: &LossInputs<B>,
-    tie_break_noise: bool,
 ) -> PhotometricLoss<B> {
     let target = inputs.target[0].clone();
     let [_, _, h, w] = target.dims();
@@ -106,7 +106,7 @@ pub fn photometric_loss<B: Backend>(
                 reprojection_loss(warp(source.clone(), grid), target.clone())
             })
             .collect();
-        let pe = min_reprojection(warped, identity.clone(), tie_break_noise).mean();
+        let pe = min_reprojection(warped, identity.clone(), inputs.identity_noise.clone()).mean();
         let smooth = smooth_loss(mean_normalised(disp.clone()), inputs.target[scale].clone());
         total = total + pe + smooth * (SMOOTHNESS_WEIGHT / (1 << scale) as f64);
         depths.push(depth);

@@ -28,34 +28,74 @@ impl Select {
     }
 }
 
-struct PathStack(Vec<String>);
+/// A traversal that sees each selected float tensor with its path: the module walk and path
+/// bookkeeping live in [`Walk`], what happens to a tensor in these two traits.
+trait VisitSelected<B: Backend> {
+    fn visit<const D: usize>(&mut self, path: &str, param: &Param<Tensor<B, D>>);
+}
 
-impl PathStack {
-    fn path(&self) -> String {
-        self.0.join(".")
+trait MapSelected<B: Backend> {
+    fn map<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>>;
+}
+
+/// Tracks the dotted path of the module being walked and hands selected tensors on.
+struct Walk<T> {
+    path: Vec<String>,
+    select: Select,
+    inner: T,
+}
+
+impl<T> Walk<T> {
+    fn new(select: Select, inner: T) -> Self {
+        Walk {
+            path: Vec::new(),
+            select,
+            inner,
+        }
+    }
+
+    fn selected(&self) -> Option<String> {
+        let path = self.path.join(".");
+        self.select.includes(&path).then_some(path)
     }
 }
 
-struct FlatVisitor<'a, F> {
-    stack: PathStack,
-    select: Select,
-    f: &'a mut F,
-}
-
-impl<B: Backend, F: FnMut(&str, Tensor<B, 1>)> ModuleVisitor<B> for FlatVisitor<'_, F> {
+impl<B: Backend, T: VisitSelected<B>> ModuleVisitor<B> for Walk<T> {
     fn enter_module(&mut self, name: &str, _: &str) {
-        self.stack.0.push(name.to_string());
+        self.path.push(name.to_string());
     }
     fn exit_module(&mut self, _: &str, _: &str) {
-        self.stack.0.pop();
+        self.path.pop();
     }
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
-        let path = self.stack.path();
-        if self.select.includes(&path) {
-            let value = param.val();
-            let n = value.shape().num_elements();
-            (self.f)(&path, value.reshape([n]));
+        if let Some(path) = self.selected() {
+            self.inner.visit(&path, param);
         }
+    }
+}
+
+impl<B: Backend, T: MapSelected<B>> ModuleMapper<B> for Walk<T> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        match self.selected() {
+            Some(_) => self.inner.map(param),
+            None => param,
+        }
+    }
+}
+
+struct Flat<F>(F);
+
+impl<B: Backend, F: FnMut(&str, Tensor<B, 1>)> VisitSelected<B> for Flat<F> {
+    fn visit<const D: usize>(&mut self, path: &str, param: &Param<Tensor<B, D>>) {
+        let value = param.val();
+        let n = value.shape().num_elements();
+        (self.0)(path, value.reshape([n]));
     }
 }
 
@@ -63,13 +103,9 @@ impl<B: Backend, F: FnMut(&str, Tensor<B, 1>)> ModuleVisitor<B> for FlatVisitor<
 pub fn visit_flat<B: Backend, M: Module<B>>(
     module: &M,
     select: Select,
-    mut f: impl FnMut(&str, Tensor<B, 1>),
+    f: impl FnMut(&str, Tensor<B, 1>),
 ) {
-    module.visit(&mut FlatVisitor {
-        stack: PathStack(Vec::new()),
-        select,
-        f: &mut f,
-    });
+    module.visit(&mut Walk::new(select, Flat(f)));
 }
 
 /// All selected tensors concatenated, `[total]`.
@@ -88,70 +124,41 @@ pub fn layout<B: Backend, M: Module<B>>(module: &M, select: Select) -> Vec<(Stri
     entries
 }
 
-struct FlatMapper<'a, F> {
-    stack: PathStack,
-    select: Select,
+/// Replaces each selected tensor by the next slice of a flat tensor.
+struct FromFlat<B: Backend> {
+    flat: Tensor<B, 1>,
     offset: usize,
-    f: &'a mut F,
 }
 
-impl<B: Backend, F: FnMut(std::ops::Range<usize>) -> Tensor<B, 1>> ModuleMapper<B>
-    for FlatMapper<'_, F>
-{
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.stack.0.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.stack.0.pop();
-    }
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
-        if !self.select.includes(&self.stack.path()) {
-            return param;
-        }
+impl<B: Backend> MapSelected<B> for FromFlat<B> {
+    fn map<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
         let (id, value, mapper) = param.consume();
         let shape = value.shape();
-        let n = shape.num_elements();
-        let replacement = (self.f)(self.offset..self.offset + n).reshape(shape);
-        self.offset += n;
-        Param::from_mapped_value(id, replacement, mapper)
+        let range = self.offset..self.offset + shape.num_elements();
+        self.offset = range.end;
+        Param::from_mapped_value(id, self.flat.clone().slice(range).reshape(shape), mapper)
     }
 }
 
 /// Replace the selected tensors, in order, by consecutive slices of `flat`.
 pub fn unflatten<B: Backend, M: Module<B>>(module: M, select: Select, flat: Tensor<B, 1>) -> M {
-    let mut take = |range: std::ops::Range<usize>| flat.clone().slice(range);
-    let mut mapper = FlatMapper {
-        stack: PathStack(Vec::new()),
-        select,
-        offset: 0,
-        f: &mut take,
-    };
-    let module = module.map(&mut mapper);
+    let mut walk = Walk::new(select, FromFlat { flat, offset: 0 });
+    let module = module.map(&mut walk);
     assert_eq!(
-        mapper.offset,
-        flat.dims()[0],
+        walk.inner.offset,
+        walk.inner.flat.dims()[0],
         "flat tensor does not match the module's size"
     );
     module
 }
 
-struct GradientVisitor<'a, B: AutodiffBackend> {
-    stack: PathStack,
+struct Gradients<'a, B: AutodiffBackend> {
     grads: &'a B::Gradients,
     parts: Vec<Tensor<B::InnerBackend, 1>>,
 }
 
-impl<B: AutodiffBackend> ModuleVisitor<B> for GradientVisitor<'_, B> {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.stack.0.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.stack.0.pop();
-    }
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
-        if !Select::Params.includes(&self.stack.path()) {
-            return;
-        }
+impl<B: AutodiffBackend> VisitSelected<B> for Gradients<'_, B> {
+    fn visit<const D: usize>(&mut self, _: &str, param: &Param<Tensor<B, D>>) {
         let value = param.val();
         let n = value.shape().num_elements();
         // A parameter the loss does not reach has no gradient: it contributes zeros.
@@ -168,35 +175,27 @@ pub fn flat_gradients<B: AutodiffBackend, M: AutodiffModule<B>>(
     module: &M,
     grads: &B::Gradients,
 ) -> Tensor<B::InnerBackend, 1> {
-    let mut visitor = GradientVisitor::<B> {
-        stack: PathStack(Vec::new()),
-        grads,
-        parts: Vec::new(),
-    };
-    module.visit(&mut visitor);
-    Tensor::cat(visitor.parts, 0)
+    let mut walk = Walk::new(
+        Select::Params,
+        Gradients::<B> {
+            grads,
+            parts: Vec::new(),
+        },
+    );
+    module.visit(&mut walk);
+    Tensor::cat(walk.inner.parts, 0)
 }
 
-struct RequireGrad(PathStack);
+struct RequireGrad;
 
-impl<B: AutodiffBackend> ModuleMapper<B> for RequireGrad {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.0.0.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.0.0.pop();
-    }
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
-        if Select::Params.includes(&self.0.path()) {
-            param.set_require_grad(true)
-        } else {
-            param
-        }
+impl<B: AutodiffBackend> MapSelected<B> for RequireGrad {
+    fn map<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        param.set_require_grad(true)
     }
 }
 
 /// Mark every trainable parameter as requiring a gradient. A module rebuilt from its inner
 /// (non-autodiff) form loses that flag wherever a tensor was replaced on the inner side.
 pub fn require_grad<B: AutodiffBackend, M: Module<B>>(module: M) -> M {
-    module.map(&mut RequireGrad(PathStack(Vec::new())))
+    module.map(&mut Walk::new(Select::Params, RequireGrad))
 }

@@ -62,6 +62,8 @@ pub struct BatchTensors<B: Backend> {
     pub target_scaled: Vec<Tensor<B, 4>>,
     pub k: Tensor<B, 3>,
     pub inv_k: Tensor<B, 3>,
+    /// The batch's tie-break draws `[B, 2, H, W]`, if it carries them.
+    pub identity_noise: Option<Tensor<B, 4>>,
 }
 
 impl<B: Backend> BatchTensors<B> {
@@ -91,6 +93,12 @@ impl<B: Backend> BatchTensors<B> {
             target_scaled,
             k: matrices(&batch.k),
             inv_k: matrices(&batch.k_inv),
+            identity_noise: (!batch.identity_noise.is_empty()).then(|| {
+                Tensor::from_data(
+                    TensorData::new(batch.identity_noise.clone(), [n, 2, h, w]),
+                    device,
+                )
+            }),
         }
     }
 
@@ -105,6 +113,7 @@ impl<B: Backend> BatchTensors<B> {
             poses: poses.to_vec(),
             k: self.k.clone(),
             inv_k: self.inv_k.clone(),
+            identity_noise: self.identity_noise.clone(),
         }
     }
 
@@ -122,6 +131,7 @@ impl<B: Backend> BatchTensors<B> {
                 .collect(),
             k: self.k.clone().inner(),
             inv_k: self.inv_k.clone().inner(),
+            identity_noise: self.identity_noise.clone().map(|t| t.inner()),
         }
     }
 }
@@ -220,7 +230,7 @@ pub fn train_step<B: AutodiffBackend>(
     let disps = student.depth.forward(batch.frames_aug[1].clone()).disps;
     let student_poses = poses(&student.pose, &batch.frames_aug);
     let inputs = batch.loss_inputs(&student_poses);
-    let photometric = photometric_loss(&disps, &inputs, config.tie_break_noise);
+    let photometric = photometric_loss(&disps, &inputs);
 
     let gamma = config.distillation_weight(epoch);
     let (total, distillation, mask_kept) = match teacher.filter(|_| gamma > 0.0) {

@@ -247,8 +247,17 @@ fn loader_is_deterministic_and_shapes_are_as_documented() {
         assert_eq!(a.flipped, b.flipped);
         assert_eq!(a.images, b.images);
         assert_eq!(a.images_aug, b.images_aug);
+        assert_eq!(a.identity_noise, b.identity_noise);
     }
     let batch = &first[0];
+    assert_eq!(batch.identity_noise.len(), 2 * 2 * 32 * 96);
+    let noise = &batch.identity_noise;
+    let mean = noise.iter().sum::<f32>() / noise.len() as f32;
+    let var = noise.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / noise.len() as f32;
+    assert!(
+        mean.abs() < 0.05 && (var - 1.0).abs() < 0.05,
+        "noise mean {mean}, variance {var}"
+    );
     assert_eq!(batch.images_shape(), [2, 3, 3, 32, 96]);
     assert_eq!(batch.images.len(), 2 * 3 * 3 * 32 * 96);
     assert_eq!(batch.scaled.len(), 3);

@@ -185,10 +185,11 @@ fn losses<B: Backend>(g: &Golden<B>) {
         poses: vec![g.get("pose.T_inv"), g.get("pose.T")],
         k: g.get("K"),
         inv_k: inv_k(g, "K"),
+        identity_noise: None,
     };
     g.check(
         "loss.total",
-        photometric_loss(&disps, &inputs, false).total,
+        photometric_loss(&disps, &inputs).total,
         LAYER_TOLERANCE,
     );
 }
@@ -369,12 +370,12 @@ fn cuda_intermediates_against_cpu() {
     let m_cpu = min_reprojection(
         vec![cpu.get::<4>("reproj.map") * 0.9],
         vec![cpu.get::<4>("reproj.map")],
-        false,
+        None,
     );
     let m_gpu = min_reprojection(
         vec![gpu.get::<4>("reproj.map") * 0.9],
         vec![gpu.get::<4>("reproj.map")],
-        false,
+        None,
     );
     compare("min_reprojection", m_cpu.into_data(), m_gpu.into_data());
     let mean_cpu: Tensor<model::backend::Cpu, 1> = cpu.get::<4>("reproj.map").mean();

@@ -21,7 +21,6 @@ fn tiny_config() -> TrainConfig {
     config.height = H;
     config.width = W;
     config.batch_size = 2;
-    config.tie_break_noise = false;
     config
 }
 
@@ -98,6 +97,38 @@ fn state_and_optimizer_round_trip_through_bytes() {
         replica.apply(g, 0);
     }
     assert_eq!(copy.weights_hash(), trained.weights_hash());
+}
+
+/// The tie-break noise travels with the batch: on a static scene (sources equal to the
+/// target) the auto-mask picks the identity terms, so the noise moves the loss; and a batch
+/// gives the same loss and gradient whatever ran before, as a resumed run needs.
+#[test]
+fn tie_break_noise_comes_with_the_batch() {
+    let mut replica = Replica::<B>::new(&tiny_config(), &Default::default()).unwrap();
+    let mut batch = random_batch(7, 2);
+    let frame = 3 * H * W;
+    for sample in batch.images.chunks_mut(3 * frame) {
+        let (prev, rest) = sample.split_at_mut(frame);
+        let (target, next) = rest.split_at_mut(frame);
+        prev.copy_from_slice(target);
+        next.copy_from_slice(target);
+    }
+    let state = replica.state_bytes();
+    let (noisy, grads) = replica.gradients(std::slice::from_ref(&batch), 0);
+    replica.gradients(&[random_batch(8, 2)], 0);
+    replica.load_state_bytes(&state).unwrap();
+    let (again, regrads) = replica.gradients(std::slice::from_ref(&batch), 0);
+    assert_eq!(noisy.total.to_bits(), again.total.to_bits());
+    assert_eq!(to_host(grads), to_host(regrads));
+
+    batch.identity_noise.clear();
+    replica.load_state_bytes(&state).unwrap();
+    let (quiet, _) = replica.gradients(&[batch], 0);
+    println!("with noise {noisy:?}, without {quiet:?}");
+    assert!(
+        noisy.photometric < quiet.photometric,
+        "{noisy:?} vs {quiet:?}"
+    );
 }
 
 #[test]

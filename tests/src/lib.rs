@@ -74,15 +74,7 @@ pub fn serial() -> MutexGuard<'static, ()> {
 pub fn train(out: &Path, extra: &[&str]) -> Output {
     let data = dataset().to_str().expect("a UTF-8 temporary path");
     let mut args = vec!["--data", data, "--split", "synth"];
-    args.extend([
-        "--height",
-        "64",
-        "--width",
-        "64",
-        "--steps",
-        "2",
-        "--no-tie-break-noise",
-    ]);
+    args.extend(["--height", "64", "--width", "64", "--steps", "2"]);
     args.extend(extra);
     coordinator(out, &args)
 }

@@ -115,6 +115,7 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
                     world_size: world * k,
                     prefetch: 2,
                     skip_bad: config.skip_bad,
+                    tie_break_noise: config.tie_break_noise,
                     ..LoaderConfig::default()
                 };
                 EpochLoader::new(Arc::clone(&dataset), loader, epoch as u64)

@@ -14,6 +14,7 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 
 use image::RgbImage;
+use rand::Rng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -150,7 +151,12 @@ impl TripletDataset {
             scaled,
             k,
             k_inv,
+            identity_noise,
         } = slot;
+        fill_standard_normal(
+            &mut stream_rng(RngStream::TieBreakNoise, config.seed, epoch, index as u64),
+            identity_noise,
+        );
         let (h, w) = (config.height, config.width);
         k.copy_from_slice(&self.intrinsics[index].k(w, h));
         k_inv.copy_from_slice(&self.intrinsics[index].k_inv(w, h));
@@ -212,6 +218,7 @@ struct SampleSlot<'a> {
     scaled: Vec<&'a mut [f32]>,
     k: &'a mut [f32],
     k_inv: &'a mut [f32],
+    identity_noise: &'a mut [f32],
 }
 
 /// Loader settings; [`Default`] is Monodepth2's 640x192 training setup.
@@ -231,6 +238,8 @@ pub struct LoaderConfig {
     pub prefetch: usize,
     /// Drop (and count) samples with unreadable or inconsistent images instead of failing.
     pub skip_bad: bool,
+    /// Draw the auto-mask's tie-break noise with each sample (training).
+    pub tie_break_noise: bool,
 }
 
 impl Default for LoaderConfig {
@@ -246,6 +255,7 @@ impl Default for LoaderConfig {
             world_size: 1,
             prefetch: 4,
             skip_bad: false,
+            tie_break_noise: true,
         }
     }
 }
@@ -287,6 +297,19 @@ fn sample_rng(seed: u64, epoch: u64, index: usize) -> ChaCha8Rng {
     stream_rng(RngStream::Augmentation, seed, epoch, index as u64)
 }
 
+/// Standard normal draws (Box-Muller) into `out`.
+pub fn fill_standard_normal(rng: &mut impl Rng, out: &mut [f32]) {
+    for pair in out.chunks_mut(2) {
+        // 1 - u lies in (0, 1], so the logarithm is finite.
+        let radius = (-2.0 * (1.0 - rng.random::<f64>()).ln()).sqrt();
+        let angle = std::f64::consts::TAU * rng.random::<f64>();
+        pair[0] = (radius * angle.cos()) as f32;
+        if let Some(second) = pair.get_mut(1) {
+            *second = (radius * angle.sin()) as f32;
+        }
+    }
+}
+
 /// The samples rank `rank` of `world` visits in `epoch`, in order: every rank shuffles all
 /// `num_samples` with the same (seed, epoch) permutation, and takes every `world`-th entry
 /// from position `rank` (as PyTorch's `DistributedSampler`), the tail that does not divide
@@ -322,6 +345,10 @@ pub struct Batch {
     pub k: Vec<f32>,
     pub k_inv: Vec<f32>,
     pub flipped: Vec<bool>,
+    /// `[B, 2 sources, H, W]` standard normal draws for the auto-mask's tie-break noise, drawn
+    /// from (seed, epoch, sample) like the augmentation, so that every rank, an accumulating
+    /// worker and a resumed run use the same noise; empty when the noise is off.
+    pub identity_noise: Vec<f32>,
 }
 
 impl Batch {
@@ -350,6 +377,7 @@ impl Batch {
             k: Vec::new(),
             k_inv: Vec::new(),
             flipped: Vec::new(),
+            identity_noise: Vec::new(),
         };
         batch.set_samples(n, config);
         batch
@@ -368,6 +396,9 @@ impl Batch {
         }
         self.k.resize(n * 16, 0.0);
         self.k_inv.resize(n * 16, 0.0);
+        let noise_per_sample = 2 * config.height * config.width;
+        self.identity_noise
+            .resize(n * noise_per_sample * config.tie_break_noise as usize, 0.0);
     }
 
     /// Whether this (recycled) batch has the arrays `config` produces.
@@ -388,6 +419,11 @@ impl Batch {
         let images_aug = per_sample(&mut self.images_aug, n);
         let k = per_sample(&mut self.k, n);
         let k_inv = per_sample(&mut self.k_inv, n);
+        let identity_noise: Vec<&mut [f32]> = if self.identity_noise.is_empty() {
+            (0..n).map(|_| Default::default()).collect()
+        } else {
+            per_sample(&mut self.identity_noise, n).collect()
+        };
         let mut scaled: Vec<Vec<&mut [f32]>> = (0..n).map(|_| Vec::new()).collect();
         for level in self.scaled.iter_mut() {
             for (sample, chunk) in scaled.iter_mut().zip(per_sample(level, n)) {
@@ -399,13 +435,17 @@ impl Batch {
             .zip(images_aug)
             .zip(scaled)
             .zip(k.into_iter().zip(k_inv))
-            .map(|(((images, images_aug), scaled), (k, k_inv))| SampleSlot {
-                images,
-                images_aug,
-                scaled,
-                k,
-                k_inv,
-            })
+            .zip(identity_noise)
+            .map(
+                |((((images, images_aug), scaled), (k, k_inv)), identity_noise)| SampleSlot {
+                    images,
+                    images_aug,
+                    scaled,
+                    k,
+                    k_inv,
+                    identity_noise,
+                },
+            )
             .collect()
     }
 
@@ -429,6 +469,7 @@ impl Batch {
         }
         compact(&mut self.k, n, &kept);
         compact(&mut self.k_inv, n, &kept);
+        compact(&mut self.identity_noise, n, &kept);
     }
 }
 

@@ -121,6 +121,7 @@ pub(crate) enum RngStream {
     Augmentation = 1,
     SynthDrive = 2,
     SynthSplit = 3,
+    TieBreakNoise = 4,
 }
 
 /// A deterministic generator for one stream and three counters (e.g. seed, epoch, sample):

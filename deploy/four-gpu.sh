@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The paper's headline run on one host with 4 GPUs: the coordinator and 4 CUDA workers, one per
+# GPU, with the paper-1024x320-4gpu preset, on synthetic KITTI-size data unless DATA is given.
+#
+#   deploy/four-gpu.sh                        4 workers, GPUs 0..3
+#   GPUS="0 0 0 0" deploy/four-gpu.sh         4 workers sharing GPU 0 (what a 1-GPU host allows)
+#   GPUS=0 deploy/four-gpu.sh                 1 worker: the baseline of the scaling figure
+#
+# Environment: BIN (folder with coordinator, worker and monodist built with --features cuda;
+# default target/release), OUT (run folder), DATA and SPLIT (KITTI raw root and split; default a
+# `monodist synth` dataset at 1242x375 in OUT/data), EPOCHS, STEPS (per epoch), KERNEL_CACHE
+# (shared by the workers so only the first compiles), and any extra coordinator flags as
+# arguments. A run folder with checkpoints resumes.
+set -euo pipefail
+bin="${BIN:-target/release}"
+out="${OUT:-four-gpu-out}"
+gpus=(${GPUS:-0 1 2 3})
+cache="${KERNEL_CACHE:-$out/kernel-cache}"
+port=${PORT:-50051}
+mkdir -p "$out" "$cache"
+
+if [ -z "${DATA:-}" ]; then
+  DATA="$out/data"
+  [ -d "$DATA/splits/synth" ] || "$bin/monodist" synth --out "$DATA" --seed 3 --drives 4 \
+    --frames 120 --image-format jpg
+  SPLIT=synth
+fi
+token="$out/token"
+[ -s "$token" ] || (umask 077 && head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > "$token")
+
+if compgen -G "$out/checkpoints/epoch-*" > /dev/null; then
+  run=(--resume)
+else
+  run=(--preset paper-1024x320-4gpu --data "$DATA" --split "${SPLIT:?set SPLIT with DATA}"
+    ${EPOCHS:+--epochs $EPOCHS} ${STEPS:+--steps $STEPS})
+fi
+"$bin/coordinator" "${run[@]}" --workers "${#gpus[@]}" --out "$out" \
+  --listen "127.0.0.1:$port" --token-file "$token" "$@" &
+coordinator=$!
+trap 'kill $coordinator ${workers[*]:-} 2>/dev/null || true' EXIT
+
+workers=()
+mkdir -p "$out/logs"
+for rank in "${!gpus[@]}"; do
+  "$bin/worker" --coordinator "http://127.0.0.1:$port" --backend cuda --device "${gpus[$rank]}" \
+    --listen "127.0.0.1:$((port + 1 + rank))" --token-file "$token" --kernel-cache "$cache" \
+    > "$out/logs/worker-$rank.log" 2>&1 &
+  workers+=($!)
+done
+wait "$coordinator"
