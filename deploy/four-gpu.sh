@@ -9,8 +9,8 @@
 # Environment: BIN (folder with coordinator, worker and monodist built with --features cuda;
 # default target/release), OUT (run folder), DATA and SPLIT (KITTI raw root and split; default a
 # `monodist synth` dataset at 1242x375 in OUT/data), EPOCHS, STEPS (per epoch), KERNEL_CACHE
-# (shared by the workers so only the first compiles), and any extra coordinator flags as
-# arguments. A run folder with checkpoints resumes.
+# (shared by the workers so only the first compiles), BACKEND (default cuda; cpu for a smoke
+# test), and any extra coordinator flags as arguments. A run folder with checkpoints resumes.
 set -euo pipefail
 bin="${BIN:-target/release}"
 out="${OUT:-four-gpu-out}"
@@ -42,7 +42,7 @@ trap 'kill $coordinator ${workers[*]:-} 2>/dev/null || true' EXIT
 workers=()
 mkdir -p "$out/logs"
 for rank in "${!gpus[@]}"; do
-  "$bin/worker" --coordinator "http://127.0.0.1:$port" --backend cuda --device "${gpus[$rank]}" \
+  "$bin/worker" --coordinator "http://127.0.0.1:$port" --backend "${BACKEND:-cuda}" --device "${gpus[$rank]}" \
     --listen "127.0.0.1:$((port + 1 + rank))" --token-file "$token" --kernel-cache "$cache" \
     > "$out/logs/worker-$rank.log" 2>&1 &
   workers+=($!)
