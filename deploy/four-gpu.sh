@@ -19,18 +19,18 @@ cache="${KERNEL_CACHE:-$out/kernel-cache}"
 port=${PORT:-50051}
 mkdir -p "$out" "$cache"
 
-if [ -z "${DATA:-}" ]; then
-  DATA="$out/data"
-  [ -d "$DATA/splits/synth" ] || "$bin/monodist" synth --out "$DATA" --seed 3 --drives 4 \
-    --frames 120 --image-format jpg
-  SPLIT=synth
-fi
 token="$out/token"
 [ -s "$token" ] || (umask 077 && head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > "$token")
 
 if compgen -G "$out/checkpoints/epoch-*" > /dev/null; then
-  run=(--resume)
+  run=(--resume ${EPOCHS:+--epochs $EPOCHS} ${STEPS:+--steps $STEPS})
 else
+  if [ -z "${DATA:-}" ]; then
+    DATA="$out/data"
+    [ -d "$DATA/splits/synth" ] || "$bin/monodist" synth --out "$DATA" --seed 3 --drives 4 \
+      --frames 120 --image-format jpg
+    SPLIT=synth
+  fi
   run=(--preset paper-1024x320-4gpu --data "$DATA" --split "${SPLIT:?set SPLIT with DATA}"
     ${EPOCHS:+--epochs $EPOCHS} ${STEPS:+--steps $STEPS})
 fi

@@ -252,6 +252,9 @@ struct BenchLoaderArgs {
     /// Turn off flips and colour jitter.
     #[arg(long)]
     no_augment: bool,
+    /// Do not draw the auto-mask's tie-break noise with each sample.
+    #[arg(long)]
+    no_tie_break_noise: bool,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[arg(long, value_enum, default_value_t = IntrinsicsArg::Monodepth2)]
@@ -550,6 +553,7 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
         width: args.width,
         batch_size: args.batch_size,
         augment: !args.no_augment,
+        tie_break_noise: !args.no_tie_break_noise,
         seed: args.seed,
         prefetch: args.prefetch,
         skip_bad: args.skip_bad,

@@ -17,6 +17,7 @@ use image::RgbImage;
 use rand::Rng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
 use super::augment::Augmentation;
@@ -297,16 +298,11 @@ fn sample_rng(seed: u64, epoch: u64, index: usize) -> ChaCha8Rng {
     stream_rng(RngStream::Augmentation, seed, epoch, index as u64)
 }
 
-/// Standard normal draws (Box-Muller) into `out`.
+/// Standard normal draws into `out` (ziggurat: a few nanoseconds a value, which matters at
+/// 2 x H x W values a sample).
 pub fn fill_standard_normal(rng: &mut impl Rng, out: &mut [f32]) {
-    for pair in out.chunks_mut(2) {
-        // 1 - u lies in (0, 1], so the logarithm is finite.
-        let radius = (-2.0 * (1.0 - rng.random::<f64>()).ln()).sqrt();
-        let angle = std::f64::consts::TAU * rng.random::<f64>();
-        pair[0] = (radius * angle.cos()) as f32;
-        if let Some(second) = pair.get_mut(1) {
-            *second = (radius * angle.sin()) as f32;
-        }
+    for value in out {
+        *value = rng.sample(StandardNormal);
     }
 }
 
