@@ -189,3 +189,27 @@ pub fn inverse_intrinsics(k: &[f32; 16]) -> [f32; 16] {
     inv[15] = 1.0;
     inv
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+
+    /// The grid holds (x, y) of every pixel in row-major order, as the permuted view did.
+    #[test]
+    fn sampling_grid_is_the_row_major_interleaving_of_x_and_y() {
+        let device = Default::default();
+        let (b, h, w) = (2, 3, 4);
+        let values: Vec<f32> = (0..b * 2 * h * w).map(|i| i as f32).collect();
+        let xy = tensor_from::<Cpu, 3>(values, [b, 2, h * w], &device);
+        let permuted = xy.clone().reshape([b, 2, h, w]).permute([0, 2, 3, 1]);
+        let grid = sampling_grid(xy, [h, w]);
+        assert_eq!(grid.dims(), [b, h, w, 2]);
+        let as_vec = |t: Tensor<Cpu, 4>| t.into_data().to_vec::<f32>().unwrap();
+        let grid = as_vec(grid);
+        assert_eq!(grid, as_vec(permuted));
+        // Pixel (row 1, column 2) of image 1: x at index 1*2*12 + 1*4 + 2, y 12 further.
+        let at = ((h + 1) * w + 2) * 2;
+        assert_eq!(&grid[at..at + 2], &[30.0, 42.0]);
+    }
+}
