@@ -657,17 +657,7 @@ fn agrees_with_python_monodepth2_reference() {
     // export-gt: the reference's generate_depth_map gives the same maps.
     let gt_path = dir.join("gt_velodyne.npz");
     let ref_gt_path = dir.join("gt_velodyne_reference.npz");
-    let monodist = env!("CARGO_BIN_EXE_monodist");
-    let run = |args: &[&str]| {
-        let out = Command::new(monodist).args(args).output().unwrap();
-        assert!(
-            out.status.success(),
-            "monodist {args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
-    };
-    run(&[
+    run_monodist(&[
         "export-gt",
         "--data-path",
         &s(&root),
@@ -690,7 +680,7 @@ fn agrees_with_python_monodepth2_reference() {
         read_ground_truth(&ref_gt_path).unwrap()
     );
     let improved_path = dir.join("gt_improved.npz");
-    run(&[
+    run_monodist(&[
         "export-gt",
         "--data-path",
         &s(&root),
@@ -708,7 +698,7 @@ fn agrees_with_python_monodepth2_reference() {
     for (protocol, gt) in [("eigen", &gt_path), ("eigen_benchmark", &improved_path)] {
         let ours = dir.join(format!("{protocol}.json"));
         let reference = dir.join(format!("{protocol}_reference.json"));
-        let table = run(&[
+        let table = run_monodist(&[
             "evaluate",
             "--pred-disps",
             &s(&pred),
@@ -733,20 +723,11 @@ fn agrees_with_python_monodepth2_reference() {
             "--out",
             &s(&reference),
         ]);
-        let read = |p: &Path| -> serde_json::Value {
-            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-        };
-        let (ours, reference) = (read(&ours), read(&reference));
-        for name in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"] {
-            let a = ours["metrics"][name].as_f64().unwrap();
-            let b = reference["metrics"][name].as_f64().unwrap();
-            println!(
-                "{protocol} {name}: monodist {a:.9} reference {b:.9} |diff| {:.2e}",
-                (a - b).abs()
-            );
-            assert!((a - b).abs() <= 1e-4, "{protocol} {name}: {a} vs {b}");
-            worst = worst.max((a - b).abs());
-        }
+        let (ours, reference) = (read_json(&ours), read_json(&reference));
+        let names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
+        worst = worst.max(largest_metric_difference(
+            protocol, &names, &ours, &reference,
+        ));
         let (a, b) = (
             ours["scale_ratio_median"].as_f64().unwrap(),
             reference["scale_ratio_median"].as_f64().unwrap(),
@@ -772,43 +753,52 @@ fn agrees_with_python_monodepth2_reference() {
     write_npy(&pred, &Array::new(vec![3, h, w], disps)).unwrap();
     let ours = make3d.join("ours.json");
     let reference = make3d.join("reference.json");
-    run(&[
+    // The two command lines take the same arguments.
+    let (make3d_root, pred_path) = (s(&make3d), s(&pred));
+    let evaluate = [
         "evaluate",
         "--protocol",
         "make3d",
         "--make3d-root",
-        &s(&make3d),
+        &make3d_root,
         "--pred-disps",
-        &s(&pred),
+        &pred_path,
         "--out",
-        &s(&ours),
-    ]);
-    python(&[
-        "evaluate",
-        "--protocol",
-        "make3d",
-        "--make3d-root",
-        &s(&make3d),
-        "--pred-disps",
-        &s(&pred),
-        "--out",
-        &s(&reference),
-    ]);
-    let read = |p: &Path| -> serde_json::Value {
-        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-    };
-    let (ours, reference) = (read(&ours), read(&reference));
-    for name in ["abs_rel", "sq_rel", "rmse", "rmse_log10"] {
+    ];
+    run_monodist(&[&evaluate[..], &[&s(&ours)]].concat());
+    python(&[&evaluate[..], &[&s(&reference)]].concat());
+    let (ours, reference) = (read_json(&ours), read_json(&reference));
+    let names = ["abs_rel", "sq_rel", "rmse", "rmse_log10"];
+    worst = worst.max(largest_metric_difference(
+        "make3d", &names, &ours, &reference,
+    ));
+    println!("largest metric difference: {worst:.3e}");
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Asserts that every named metric of two evaluation reports agrees to 1e-4 and returns the
+/// largest difference.
+fn largest_metric_difference(
+    protocol: &str,
+    names: &[&str],
+    ours: &serde_json::Value,
+    reference: &serde_json::Value,
+) -> f64 {
+    let mut worst: f64 = 0.0;
+    for name in names {
         let a = ours["metrics"][name].as_f64().unwrap();
         let b = reference["metrics"][name].as_f64().unwrap();
         println!(
-            "make3d {name}: monodist {a:.9} reference {b:.9} |diff| {:.2e}",
+            "{protocol} {name}: monodist {a:.9} reference {b:.9} |diff| {:.2e}",
             (a - b).abs()
         );
-        assert!((a - b).abs() <= 1e-4, "make3d {name}: {a} vs {b}");
+        assert!((a - b).abs() <= 1e-4, "{protocol} {name}: {a} vs {b}");
         worst = worst.max((a - b).abs());
     }
-    println!("largest metric difference: {worst:.3e}");
+    worst
 }
 
 fn run_monodist(args: &[&str]) -> String {
