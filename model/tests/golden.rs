@@ -63,7 +63,16 @@ struct Golden<'a, B: Backend> {
     backend: String,
 }
 
-impl<B: Backend> Golden<'_, B> {
+impl<'a, B: Backend> Golden<'a, B> {
+    /// The golden tensors on `backend`'s default device.
+    fn on(tensors: &'a NamedTensors, backend: &str) -> Self {
+        Golden {
+            tensors,
+            device: Default::default(),
+            backend: backend.into(),
+        }
+    }
+
     fn get<const D: usize>(&self, name: &str) -> Tensor<B, D> {
         let data = self
             .tensors
@@ -102,11 +111,11 @@ fn relative_l2(actual: &TensorData, expected: &TensorData) -> f64 {
 macro_rules! for_each_backend {
     ($tensors:expr, $check:ident $(, $arg:expr)*) => {{
         #[cfg(feature = "cpu")]
-        $check(&Golden::<model::backend::Cpu> { tensors: $tensors, device: Default::default(), backend: "cpu".into() } $(, $arg)*);
+        $check(&Golden::<model::backend::Cpu>::on($tensors, "cpu") $(, $arg)*);
         #[cfg(feature = "cuda")]
-        $check(&Golden::<model::backend::Cuda> { tensors: $tensors, device: Default::default(), backend: "cuda".into() } $(, $arg)*);
+        $check(&Golden::<model::backend::Cuda>::on($tensors, "cuda") $(, $arg)*);
         #[cfg(feature = "wgpu")]
-        $check(&Golden::<model::backend::Wgpu> { tensors: $tensors, device: Default::default(), backend: "wgpu".into() } $(, $arg)*);
+        $check(&Golden::<model::backend::Wgpu>::on($tensors, "wgpu") $(, $arg)*);
     }};
 }
 
@@ -337,16 +346,8 @@ fn cuda_intermediates_against_cpu() {
     use model::resize::resize_bilinear;
     let tensors = golden("md2_golden.safetensors");
     let mvc = golden("mvc_golden.safetensors");
-    let cpu = Golden::<model::backend::Cpu> {
-        tensors: &tensors,
-        device: Default::default(),
-        backend: "cpu".into(),
-    };
-    let gpu = Golden::<model::backend::Cuda> {
-        tensors: &tensors,
-        device: Default::default(),
-        backend: "cuda".into(),
-    };
+    let cpu = Golden::<model::backend::Cpu>::on(&tensors, "cpu");
+    let gpu = Golden::<model::backend::Cuda>::on(&tensors, "cuda");
     let compare = |name: &str, a: TensorData, b: TensorData| {
         println!(
             "[cuda vs cpu] {name}: relative L2 error {:.3e}",
@@ -385,16 +386,8 @@ fn cuda_intermediates_against_cpu() {
     let options = GridSampleOptions::new(InterpolateMode::Bilinear)
         .with_padding_mode(GridSamplePaddingMode::Border)
         .with_align_corners(true);
-    let mc = Golden::<model::backend::Cpu> {
-        tensors: &mvc,
-        device: Default::default(),
-        backend: "cpu".into(),
-    };
-    let mg = Golden::<model::backend::Cuda> {
-        tensors: &mvc,
-        device: Default::default(),
-        backend: "cuda".into(),
-    };
+    let mc = Golden::<model::backend::Cpu>::on(&mvc, "cpu");
+    let mg = Golden::<model::backend::Cuda>::on(&mvc, "cuda");
     let grid_c = cpu.get::<4>("project.pix");
     let grid_g = gpu.get::<4>("project.pix");
     let depth_c = mc.get::<4>("mvc.depth.1");
