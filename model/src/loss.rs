@@ -106,6 +106,9 @@ pub fn photometric_loss<B: Backend>(
                 reprojection_loss(warp(source.clone(), grid), target.clone())
             })
             .collect();
+        // One draw serves the four scales (Monodepth2 draws anew at each): every scale's
+        // identity terms compare the same full-resolution frames, and four draws would
+        // quadruple the loader's cost of the noise.
         let pe = min_reprojection(warped, identity.clone(), inputs.identity_noise.clone()).mean();
         let smooth = smooth_loss(mean_normalised(disp.clone()), inputs.target[scale].clone());
         total = total + pe + smooth * (SMOOTHNESS_WEIGHT / (1 << scale) as f64);

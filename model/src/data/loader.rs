@@ -392,9 +392,12 @@ impl Batch {
         }
         self.k.resize(n * 16, 0.0);
         self.k_inv.resize(n * 16, 0.0);
-        let noise_per_sample = 2 * config.height * config.width;
-        self.identity_noise
-            .resize(n * noise_per_sample * config.tie_break_noise as usize, 0.0);
+        let noise_len = if config.tie_break_noise {
+            n * 2 * config.height * config.width
+        } else {
+            0
+        };
+        self.identity_noise.resize(noise_len, 0.0);
     }
 
     /// Whether this (recycled) batch has the arrays `config` produces.
