@@ -87,24 +87,87 @@ impl FromStr for BackendKind {
     }
 }
 
-/// Keep compiled kernels and autotune results in `dir`, so that later runs (and other
-/// machines sharing the folder) skip compilation and tuning. Must be called before the first
-/// GPU operation of the process; without it CubeCL caches under `target/`. Returns false
-/// (and does nothing) in a build without a GPU backend.
-pub fn use_kernel_cache(dir: &std::path::Path) -> bool {
-    #[cfg(any(feature = "cuda", feature = "wgpu"))]
-    {
-        use cubecl::config::cache::CacheConfig;
-        use cubecl::config::{CubeClRuntimeConfig, RuntimeConfig};
-        let mut config = CubeClRuntimeConfig::default();
-        config.autotune.cache = CacheConfig::File(dir.join("autotune"));
-        config.compilation.cache = Some(CacheConfig::File(dir.join("kernels")));
-        CubeClRuntimeConfig::set(config.override_from_env());
-        true
+/// How the GPU runtime is set up for this process. Must be applied before the first GPU
+/// operation: CubeCL reads its configuration once.
+#[derive(Clone, Debug, Default)]
+pub struct GpuRuntimeOptions {
+    /// Keep compiled kernels and autotune results here, so that later runs (and other machines
+    /// sharing the folder) skip compilation and tuning. Without it CubeCL caches under
+    /// `target/`.
+    pub kernel_cache: Option<std::path::PathBuf>,
+    /// Time every kernel and write a table of the time per kernel name to this file at each
+    /// device sync (CubeCL's profiling log). Slows the run: for finding where time goes.
+    pub kernel_profile: Option<std::path::PathBuf>,
+}
+
+impl GpuRuntimeOptions {
+    /// Apply the options; returns false (and does nothing) in a build without a GPU backend.
+    /// Environment variables such as `CUBECL_AUTOTUNE_LEVEL` still override.
+    pub fn apply(&self) -> bool {
+        #[cfg(any(feature = "cuda", feature = "wgpu"))]
+        {
+            use cubecl::config::cache::CacheConfig;
+            use cubecl::config::profiling::ProfilingLogLevel;
+            use cubecl::config::{CubeClRuntimeConfig, RuntimeConfig};
+            let mut config = CubeClRuntimeConfig::default();
+            if let Some(dir) = &self.kernel_cache {
+                config.autotune.cache = CacheConfig::File(dir.join("autotune"));
+                config.compilation.cache = Some(CacheConfig::File(dir.join("kernels")));
+            }
+            if let Some(file) = &self.kernel_profile {
+                config.profiling.logger.level = ProfilingLogLevel::Basic;
+                config.profiling.logger.file = Some(file.clone());
+                config.profiling.logger.append = false;
+            }
+            CubeClRuntimeConfig::set(config.override_from_env());
+            true
+        }
+        #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
+        {
+            false
+        }
     }
-    #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
-    {
-        let _ = dir;
-        false
+}
+
+/// What a device is, for benchmark tables.
+#[derive(Clone, Debug)]
+pub struct DeviceReport {
+    /// The card's name as the driver reports it (the backend's name where it has none).
+    pub name: String,
+    /// Bytes the backend's memory pool holds on the device. Pools keep what they once
+    /// allocated, so after a run this is its peak (comparable with PyTorch's
+    /// `max_memory_reserved`, not with `max_memory_allocated`).
+    pub memory_reserved: Option<u64>,
+}
+
+/// Describe device `index` of backend `kind`.
+pub fn device_report(kind: BackendKind, index: usize) -> DeviceReport {
+    let _ = index;
+    match kind {
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => {
+            use cubecl::Runtime;
+            let client = cubecl::cuda::CudaRuntime::client(&cubecl::cuda::CudaDevice::new(index));
+            DeviceReport {
+                name: cudarc::driver::CudaContext::new(index)
+                    .and_then(|context| context.name())
+                    .unwrap_or_else(|_| format!("cuda:{index}")),
+                memory_reserved: client.memory_usage().ok().map(|usage| usage.bytes_reserved),
+            }
+        }
+        #[cfg(feature = "wgpu")]
+        BackendKind::Wgpu => {
+            use cubecl::Runtime;
+            let client =
+                cubecl::wgpu::WgpuRuntime::client(&cubecl::wgpu::WgpuDevice::DiscreteGpu(index));
+            DeviceReport {
+                name: format!("wgpu:{index}"),
+                memory_reserved: client.memory_usage().ok().map(|usage| usage.bytes_reserved),
+            }
+        }
+        _ => DeviceReport {
+            name: kind.name().to_string(),
+            memory_reserved: None,
+        },
     }
 }

@@ -95,9 +95,11 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
-    if let Some(dir) = &args.kernel_cache
-        && !model::backend::use_kernel_cache(dir)
-    {
+    let gpu_runtime = model::backend::GpuRuntimeOptions {
+        kernel_cache: args.kernel_cache.clone(),
+        kernel_profile: None,
+    };
+    if gpu_runtime.kernel_cache.is_some() && !gpu_runtime.apply() {
         tracing::warn!("--kernel-cache ignored: no GPU backend in this build");
     }
     let runtime = tokio::runtime::Builder::new_multi_thread()

@@ -1,12 +1,13 @@
 //! `monodist-bench`: time warm training steps of the real model on random batches.
 //!
-//! Prints one table row per run: backend, resolution, batch, method, ms/step, images/s and
-//! the time to the first step (kernel compilation and autotuning on GPUs; run twice with the
-//! same `CUBECL` cache folder to see the warm figure).
+//! Prints one table row per run: backend, card, resolution, batch, method, ms/step, images/s,
+//! the device memory the backend's pool holds afterwards and the time to the first step
+//! (kernel compilation and autotuning on GPUs; run twice with the same `--kernel-cache` to see
+//! the warm figure).
 
 use anyhow::Result;
 use clap::Parser;
-use model::backend::BackendKind;
+use model::backend::{BackendKind, GpuRuntimeOptions, device_report};
 use model::bench::{StepTiming, profile_phases, time_steps};
 use model::config::TrainConfig;
 
@@ -37,6 +38,10 @@ struct Args {
     /// same folder starts warm. Share it across a cluster to compile once.
     #[arg(long, env = "MONODIST_KERNEL_CACHE")]
     kernel_cache: Option<std::path::PathBuf>,
+    /// Time every GPU kernel and write the time per kernel name to this file at each device
+    /// sync (the last table is the last step). Slows the steps down.
+    #[arg(long)]
+    kernel_profile: Option<std::path::PathBuf>,
     /// Also print where a baseline step's time goes, phase by phase.
     #[arg(long)]
     profile: bool,
@@ -65,13 +70,23 @@ fn run<B: burn::tensor::backend::AutodiffBackend>(
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    if let Some(dir) = &args.kernel_cache
-        && !model::backend::use_kernel_cache(dir)
+    let gpu_runtime = GpuRuntimeOptions {
+        kernel_cache: args.kernel_cache.clone(),
+        kernel_profile: args.kernel_profile.clone(),
+    };
+    if (gpu_runtime.kernel_cache.is_some() || gpu_runtime.kernel_profile.is_some())
+        && !gpu_runtime.apply()
     {
-        eprintln!("note: --kernel-cache ignored: no GPU backend in this build");
+        eprintln!(
+            "note: --kernel-cache and --kernel-profile ignored: no GPU backend in this build"
+        );
     }
-    println!("| backend | resolution | batch | method | ms/step | images/s | first step (s) |");
-    println!("|---|---|---|---|---|---|---|");
+    // The pool only grows, so the memory column of a later row includes earlier rows' peaks:
+    // run one size and method per invocation for memory figures.
+    println!(
+        "| backend | card | resolution | batch | method | ms/step | images/s | pool memory (GiB) | first step (s) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
     for (i, size) in args.size.iter().enumerate() {
         let (width, height) = parse_size(size)?;
         let batch = *args
@@ -111,9 +126,14 @@ fn main() -> Result<()> {
                 other => anyhow::bail!("backend {other} is not compiled in"),
             };
             let ms = timing.per_step.as_secs_f64() * 1e3;
+            let device = device_report(args.backend, args.device);
+            let memory = device.memory_reserved.map_or("-".to_string(), |bytes| {
+                format!("{:.2}", bytes as f64 / (1u64 << 30) as f64)
+            });
             println!(
-                "| {} | {width}x{height} | {batch} | {method} | {ms:.1} | {:.1} | {:.1} |",
+                "| {} | {} | {width}x{height} | {batch} | {method} | {ms:.1} | {:.1} | {memory} | {:.1} |",
                 args.backend,
+                device.name,
                 batch as f64 / timing.per_step.as_secs_f64(),
                 timing.first_step.as_secs_f64()
             );
