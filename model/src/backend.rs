@@ -1,7 +1,7 @@
 //! The backends this build was compiled with, and the runtime choice among them.
 //!
 //! Code is generic over `burn::tensor::backend::Backend`; binaries turn a `--backend` value
-//! into one of the concrete types below with [`BackendKind`] and a `match`.
+//! into one of the concrete types below with [`BackendKind`] and [`run_on`].
 
 use std::fmt;
 use std::str::FromStr;
@@ -64,6 +64,49 @@ pub enum BackendError {
          rebuild with `--features {requested}`"
     )]
     NotCompiled { requested: String, enabled: String },
+    #[error("the cpu backend has one device, 0 (got device {0})")]
+    NoSuchDevice(usize),
+}
+
+/// Work to run on the backend a `--backend` value names. Generic functions cannot be passed
+/// as values, so callers implement this (training uses `B`, inference `B::InnerBackend`).
+pub trait BackendTask {
+    type Output;
+    fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> Self::Output;
+}
+
+/// Run `task` on device `index` of backend `kind`, under autodiff.
+pub fn run_on<T: BackendTask>(
+    kind: BackendKind,
+    index: usize,
+    task: T,
+) -> Result<T::Output, BackendError> {
+    use burn::backend::Autodiff;
+    let _ = (&task, index);
+    match kind {
+        #[cfg(feature = "cpu")]
+        BackendKind::Cpu if index == 0 => Ok(task.run::<Autodiff<Cpu>>(Default::default())),
+        #[cfg(feature = "cpu")]
+        BackendKind::Cpu => Err(BackendError::NoSuchDevice(index)),
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => {
+            Ok(task.run::<Autodiff<Cuda>>(burn::backend::cuda::CudaDevice::new(index)))
+        }
+        #[cfg(feature = "wgpu")]
+        BackendKind::Wgpu => {
+            Ok(task.run::<Autodiff<Wgpu>>(burn::backend::wgpu::WgpuDevice::DiscreteGpu(index)))
+        }
+        #[allow(unreachable_patterns)]
+        other => Err(BackendError::NotCompiled {
+            requested: other.name().to_string(),
+            enabled: enabled_names(),
+        }),
+    }
+}
+
+fn enabled_names() -> String {
+    let names: Vec<_> = BackendKind::enabled().iter().map(|k| k.name()).collect();
+    names.join(", ")
 }
 
 impl FromStr for BackendKind {
@@ -77,10 +120,9 @@ impl FromStr for BackendKind {
             _ => return Err(BackendError::Unknown(s.to_string())),
         };
         if !BackendKind::enabled().contains(&kind) {
-            let enabled: Vec<_> = BackendKind::enabled().iter().map(|k| k.name()).collect();
             return Err(BackendError::NotCompiled {
                 requested: kind.name().to_string(),
-                enabled: enabled.join(", "),
+                enabled: enabled_names(),
             });
         }
         Ok(kind)

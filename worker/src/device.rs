@@ -1,32 +1,19 @@
 //! `--backend` and `--device` to a concrete burn backend and device.
 
-use anyhow::{Result, bail};
-use burn::backend::Autodiff;
-use model::backend::BackendKind;
+use anyhow::Result;
+use burn::tensor::backend::AutodiffBackend;
+use model::backend::{BackendKind, BackendTask, run_on};
 
 use crate::trainer::{Setup, train};
 
 /// Trains on the chosen backend.
 pub fn train_on(kind: BackendKind, device: usize, setup: Setup) -> Result<()> {
-    match kind {
-        #[cfg(feature = "cpu")]
-        BackendKind::Cpu => {
-            if device != 0 {
-                bail!("the cpu backend has one device, 0 (got --device {device})");
-            }
-            train::<Autodiff<model::backend::Cpu>>(Default::default(), setup)
+    struct Train<'a>(Setup<'a>);
+    impl BackendTask for Train<'_> {
+        type Output = Result<()>;
+        fn run<B: AutodiffBackend>(self, device: B::Device) -> Result<()> {
+            train::<B>(device, self.0)
         }
-        #[cfg(feature = "cuda")]
-        BackendKind::Cuda => train::<Autodiff<model::backend::Cuda>>(
-            burn::backend::cuda::CudaDevice::new(device),
-            setup,
-        ),
-        #[cfg(feature = "wgpu")]
-        BackendKind::Wgpu => train::<Autodiff<model::backend::Wgpu>>(
-            burn::backend::wgpu::WgpuDevice::DiscreteGpu(device),
-            setup,
-        ),
-        #[allow(unreachable_patterns)]
-        other => bail!("backend {other} is not compiled into this worker"),
     }
+    run_on(kind, device, Train(setup))?
 }

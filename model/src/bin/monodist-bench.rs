@@ -7,7 +7,7 @@
 
 use anyhow::Result;
 use clap::Parser;
-use model::backend::{BackendKind, GpuRuntimeOptions, device_report};
+use model::backend::{BackendKind, BackendTask, GpuRuntimeOptions, device_report, run_on};
 use model::bench::{StepTiming, profile_phases, time_steps};
 use model::config::TrainConfig;
 
@@ -54,18 +54,24 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     Ok((w.parse()?, h.parse()?))
 }
 
-fn run<B: burn::tensor::backend::AutodiffBackend>(
-    config: &TrainConfig,
-    device: &B::Device,
-    args: &Args,
-) -> Result<StepTiming> {
-    let timing = time_steps::<B>(config, device, args.warmup, args.steps)?;
-    if args.profile && !config.method.distillation {
-        for (phase, time) in profile_phases::<B>(config, device, args.steps.min(5))? {
-            eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
+/// One benchmark run: warm step time, then (baseline, `--profile`) the phase split.
+struct Bench<'a> {
+    config: &'a TrainConfig,
+    args: &'a Args,
+}
+
+impl BackendTask for Bench<'_> {
+    type Output = Result<StepTiming>;
+    fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> Self::Output {
+        let (config, args) = (self.config, self.args);
+        let timing = time_steps::<B>(config, &device, args.warmup, args.steps)?;
+        if args.profile && !config.method.distillation {
+            for (phase, time) in profile_phases::<B>(config, &device, args.steps.min(5))? {
+                eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
+            }
         }
+        Ok(timing)
     }
-    Ok(timing)
 }
 
 fn main() -> Result<()> {
@@ -103,28 +109,14 @@ fn main() -> Result<()> {
             config.width = width;
             config.height = height;
             config.batch_size = batch;
-            let timing = match args.backend {
-                #[cfg(feature = "cpu")]
-                BackendKind::Cpu => run::<burn::backend::Autodiff<model::backend::Cpu>>(
-                    &config,
-                    &Default::default(),
-                    &args,
-                )?,
-                #[cfg(feature = "cuda")]
-                BackendKind::Cuda => run::<burn::backend::Autodiff<model::backend::Cuda>>(
-                    &config,
-                    &burn::backend::cuda::CudaDevice::new(args.device),
-                    &args,
-                )?,
-                #[cfg(feature = "wgpu")]
-                BackendKind::Wgpu => run::<burn::backend::Autodiff<model::backend::Wgpu>>(
-                    &config,
-                    &burn::backend::wgpu::WgpuDevice::DiscreteGpu(args.device),
-                    &args,
-                )?,
-                #[allow(unreachable_patterns)]
-                other => anyhow::bail!("backend {other} is not compiled in"),
-            };
+            let timing = run_on(
+                args.backend,
+                args.device,
+                Bench {
+                    config: &config,
+                    args: &args,
+                },
+            )??;
             let ms = timing.per_step.as_secs_f64() * 1e3;
             let device = device_report(args.backend, args.device);
             let memory = device.memory_reserved.map_or("-".to_string(), |bytes| {

@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use model::backend::BackendKind;
+use model::backend::{BackendKind, BackendTask, run_on};
 use model::data::calib::IntrinsicsSource;
 use model::data::gt::{
     GroundTruthSource, VelodyneDepth, export_ground_truth, read_ground_truth, write_ground_truth,
@@ -466,54 +466,43 @@ fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> 
         "-> Computing predictions with size {}x{} on {}",
         checkpoint.width, checkpoint.height, args.backend
     );
-    fn run<B: burn::tensor::backend::Backend>(
+    struct Predict<'a> {
         checkpoint: Checkpoint,
-        device: &B::Device,
-        raw: &KittiRaw,
-        entries: &[SplitEntry],
-        args: &InferenceArgs,
-    ) -> Result<Array> {
-        let size = (checkpoint.height, checkpoint.width);
-        let net = checkpoint.depth_net::<B>(device)?;
-        let bar = progress_bar(entries.len(), "predicting");
-        let pred = predict_disparities(
-            &net,
-            device,
-            raw,
-            entries,
-            size,
-            args.batch_size,
-            args.post_process,
-            &|n| bar.inc(n as u64),
-        )?;
-        bar.finish_and_clear();
-        Ok(pred)
+        raw: KittiRaw,
+        entries: &'a [SplitEntry],
+        args: &'a InferenceArgs,
     }
-    let raw = KittiRaw::new(data_path);
-    match args.backend {
-        #[cfg(feature = "cpu")]
-        BackendKind::Cpu => {
-            run::<model::backend::Cpu>(checkpoint, &Default::default(), &raw, entries, args)
+    impl BackendTask for Predict<'_> {
+        type Output = Result<Array>;
+        // Inference needs no autodiff: the inner backend runs it.
+        fn run<B: burn::tensor::backend::AutodiffBackend>(
+            self,
+            device: B::Device,
+        ) -> Result<Array> {
+            let size = (self.checkpoint.height, self.checkpoint.width);
+            let net = self.checkpoint.depth_net::<B::InnerBackend>(&device)?;
+            let bar = progress_bar(self.entries.len(), "predicting");
+            let pred = predict_disparities(
+                &net,
+                &device,
+                &self.raw,
+                self.entries,
+                size,
+                self.args.batch_size,
+                self.args.post_process,
+                &|n| bar.inc(n as u64),
+            )?;
+            bar.finish_and_clear();
+            Ok(pred)
         }
-        #[cfg(feature = "cuda")]
-        BackendKind::Cuda => run::<model::backend::Cuda>(
-            checkpoint,
-            &burn::backend::cuda::CudaDevice::new(args.device),
-            &raw,
-            entries,
-            args,
-        ),
-        #[cfg(feature = "wgpu")]
-        BackendKind::Wgpu => run::<model::backend::Wgpu>(
-            checkpoint,
-            &burn::backend::wgpu::WgpuDevice::DiscreteGpu(args.device),
-            &raw,
-            entries,
-            args,
-        ),
-        #[allow(unreachable_patterns)]
-        other => bail!("backend {other} is not compiled into this binary"),
     }
+    let task = Predict {
+        checkpoint,
+        raw: KittiRaw::new(data_path),
+        entries,
+        args,
+    };
+    run_on(args.backend, args.device, task)?
 }
 
 fn print_report(report: &EvalReport) {
