@@ -8,9 +8,10 @@
 #
 # Environment: BIN (folder with coordinator, worker and monodist built with --features cuda;
 # default target/release), OUT (run folder), DATA and SPLIT (KITTI raw root and split; default a
-# `monodist synth` dataset at 1242x375 in OUT/data), EPOCHS, STEPS (per epoch), KERNEL_CACHE
-# (shared by the workers so only the first compiles), BACKEND (default cuda; cpu for a smoke
-# test), and any extra coordinator flags as arguments. A run folder with checkpoints resumes.
+# `monodist synth` dataset at 1242x375 in OUT/data of SYNTH_DRIVES drives x SYNTH_FRAMES frames,
+# default 4 x 120), EPOCHS, STEPS (per epoch), KERNEL_CACHE (shared by the workers so only the
+# first compiles), BACKEND (default cuda; cpu for a smoke test), and any extra coordinator flags
+# as arguments. A run folder with checkpoints resumes.
 set -euo pipefail
 bin="${BIN:-target/release}"
 out="${OUT:-four-gpu-out}"
@@ -27,8 +28,8 @@ if compgen -G "$out/checkpoints/epoch-*" > /dev/null; then
 else
   if [ -z "${DATA:-}" ]; then
     DATA="$out/data"
-    [ -d "$DATA/splits/synth" ] || "$bin/monodist" synth --out "$DATA" --seed 3 --drives 4 \
-      --frames 120 --image-format jpg
+    [ -d "$DATA/splits/synth" ] || "$bin/monodist" synth --out "$DATA" --seed 3 \
+      --drives "${SYNTH_DRIVES:-4}" --frames "${SYNTH_FRAMES:-120}" --image-format jpg
     SPLIT=synth
   fi
   run=(--preset paper-1024x320-4gpu --data "$DATA" --split "${SPLIT:?set SPLIT with DATA}"
