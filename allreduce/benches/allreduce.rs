@@ -4,8 +4,9 @@
 //! cargo bench -p allreduce -- [--megabytes 108] [--workers 2,4] [--rounds 3] [--piece-kib 1024]
 //! ```
 //!
-//! Every rank runs in this process with its own Peer server on 127.0.0.1, so the ring pays
-//! the whole gRPC path (encoding, HTTP/2, the token check, loopback TCP). Bus bandwidth is
+//! The ring runs twice: every rank in this process with its own Peer server on 127.0.0.1, and
+//! one process per rank (as deployed: this program started N times), so the ring pays the
+//! whole gRPC path (encoding, HTTP/2, the token check, loopback TCP). Bus bandwidth is
 //! `2 (N - 1) / N * bytes / time`, the bytes each rank moves per second.
 //!
 //! Two raw TCP baselines: one stream of `bytes` (what one link can do when it has the machine
@@ -16,10 +17,13 @@
 
 use std::time::{Duration, Instant};
 
-use allreduce::RingOptions;
-use allreduce::local::local_ring;
+use std::net::SocketAddr;
+
+use allreduce::local::{local_ring, start_peer};
+use allreduce::{Ring, RingOptions};
 use anyhow::{Context, Result};
 use clap::Parser;
+use proto::auth::Token;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::Barrier;
@@ -43,6 +47,10 @@ struct Args {
     /// Passed by `cargo bench`; ignored.
     #[arg(long, hide = true)]
     bench: bool,
+    /// Internal: run as rank `RANK` of a ring of processes (`RANK,WORLD,PORT,TOKEN`, the ranks
+    /// listening on consecutive ports from PORT) and print each round's time.
+    #[arg(long, hide = true)]
+    child: Option<String>,
 }
 
 fn main() -> Result<()> {
@@ -50,7 +58,10 @@ fn main() -> Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    runtime.block_on(run(args))
+    match args.child.clone() {
+        None => runtime.block_on(run(args)),
+        Some(spec) => runtime.block_on(child(&spec, args)),
+    }
 }
 
 async fn run(args: Args) -> Result<()> {
@@ -86,14 +97,100 @@ async fn run(args: Args) -> Result<()> {
             piece_bytes: args.piece_kib * 1024,
             ..RingOptions::default()
         };
-        let time = ring(world, len, args.rounds, &options).await?;
-        let bus = share * bytes as f64 / time.as_secs_f64() / 1e9;
-        println!(
-            "| gRPC ring all-reduce | {world} | {:.1} ms | {bus:.2} GB/s | {:.0}% | {:.0}% |",
-            time.as_secs_f64() * 1e3,
-            100.0 * bus / tcp_gbps,
-            100.0 * bus / raw_bus
+        let in_process = ring(world, len, args.rounds, &options).await?;
+        let processes = ring_of_processes(world, &args)?;
+        for (how, time) in [
+            ("one process", in_process),
+            ("a process per rank", processes),
+        ] {
+            let bus = share * bytes as f64 / time.as_secs_f64() / 1e9;
+            println!(
+                "| gRPC ring all-reduce, {how} | {world} | {:.1} ms | {bus:.2} GB/s | {:.0}% | {:.0}% |",
+                time.as_secs_f64() * 1e3,
+                100.0 * bus / tcp_gbps,
+                100.0 * bus / raw_bus
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Starts this program once per rank (`--child`) and returns the slowest rank's time of the
+/// best round.
+fn ring_of_processes(world: usize, args: &Args) -> Result<Duration> {
+    let port = 20_000 + (std::process::id() % 20_000) as u16;
+    let token = Token::generate();
+    let children: Vec<_> = (0..world)
+        .map(|rank| {
+            std::process::Command::new(std::env::current_exe()?)
+                .arg("--child")
+                .arg(format!("{rank},{world},{port},{}", token.secret()))
+                .args(["--megabytes", &args.megabytes.to_string()])
+                .args(["--rounds", &args.rounds.to_string()])
+                .args(["--piece-kib", &args.piece_kib.to_string()])
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+                .context("starting a rank process")
+        })
+        .collect::<Result<_>>()?;
+    let mut slowest = vec![Duration::ZERO; args.rounds + 1];
+    for child in children {
+        let output = child.wait_with_output()?;
+        anyhow::ensure!(output.status.success(), "a rank process failed");
+        for (s, line) in slowest
+            .iter_mut()
+            .zip(String::from_utf8(output.stdout)?.lines())
+        {
+            *s = (*s).max(Duration::from_nanos(line.trim().parse()?));
+        }
+    }
+    Ok(slowest[1..]
+        .iter()
+        .copied()
+        .min()
+        .expect("at least one round"))
+}
+
+/// One rank of [`ring_of_processes`]: prints the time of each round (the first a warm-up) in
+/// nanoseconds, one per line.
+async fn child(spec: &str, args: Args) -> Result<()> {
+    let fields: Vec<&str> = spec.split(',').collect();
+    anyhow::ensure!(
+        fields.len() == 4,
+        "--child {spec}: expected RANK,WORLD,PORT,TOKEN"
+    );
+    let [rank, world, port] = [0, 1, 2].map(|i| fields[i].parse::<usize>());
+    let (rank, world, port) = (rank?, world?, port?);
+    let token = Token::new(fields[3], "--child")?;
+    let address = |rank: usize| SocketAddr::from(([127, 0, 0, 1], (port + rank % world) as u16));
+    let (_, mut inbox) = start_peer(address(rank), &token)?;
+    // The next rank's process may not be listening yet.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while TcpStream::connect(address(rank + 1)).await.is_err() {
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "rank {} never listened",
+            (rank + 1) % world
         );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let options = RingOptions {
+        piece_bytes: args.piece_kib * 1024,
+        ..RingOptions::default()
+    };
+    let next = address(rank + 1).to_string();
+    let mut ring = Ring::connect(
+        rank, world, "bench", &next, &mut inbox, &token, None, &options,
+    )
+    .await?;
+    let len = args.megabytes * 1_000_000 / 4;
+    let mut data: Vec<f32> = (0..len).map(|i| (i % 1000) as f32).collect();
+    for _ in 0..=args.rounds {
+        // A one-value all-reduce lines the ranks up, as the barrier does in one process.
+        ring.all_reduce_mean(&mut [0.0]).await?;
+        let start = Instant::now();
+        ring.all_reduce_mean(&mut data).await?;
+        println!("{}", start.elapsed().as_nanos());
     }
     Ok(())
 }

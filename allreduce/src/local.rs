@@ -1,12 +1,27 @@
-//! A whole ring inside one process, each rank with its own Peer server on loopback: what the
-//! tests and the benchmark run.
+//! Rings on loopback: a whole ring inside one process (what the tests and the benchmark run),
+//! and the Peer server one rank of a ring starts.
 
 use std::net::SocketAddr;
 
 use proto::auth::Token;
 use tonic::transport::server::TcpIncoming;
 
-use crate::{PeerService, Ring, RingError, RingOptions};
+use crate::{Inbox, PeerService, Ring, RingError, RingOptions};
+
+/// Starts a Peer server on `address` (port 0 picks a free one) checking `token`; returns the
+/// address it listens on and the inbox its incoming ring stream arrives in.
+pub fn start_peer(address: SocketAddr, token: &Token) -> Result<(SocketAddr, Inbox), RingError> {
+    let incoming = TcpIncoming::bind(address)
+        .map_err(RingError::Listen)?
+        .with_nodelay(Some(true));
+    let address = incoming.local_addr().map_err(RingError::Listen)?;
+    let (service, inbox) = PeerService::new();
+    let server = proto::transport::server(None)
+        .map_err(|source| RingError::Address { rank: 0, source })?
+        .add_service(service.into_server(token));
+    tokio::spawn(server.serve_with_incoming(incoming));
+    Ok((address, inbox))
+}
 
 /// Starts `world` Peer servers on 127.0.0.1 and connects them into a ring; ranks in order.
 pub async fn local_ring(world: usize, options: &RingOptions) -> Result<Vec<Ring>, RingError> {
@@ -15,16 +30,9 @@ pub async fn local_ring(world: usize, options: &RingOptions) -> Result<Vec<Ring>
     let mut addresses = Vec::with_capacity(world);
     let mut inboxes = Vec::with_capacity(world);
     for _ in 0..world {
-        let incoming = TcpIncoming::bind(SocketAddr::from(([127, 0, 0, 1], 0)))
-            .map_err(RingError::Listen)?
-            .with_nodelay(Some(true));
-        addresses.push(incoming.local_addr().map_err(RingError::Listen)?);
-        let (service, inbox) = PeerService::new();
+        let (address, inbox) = start_peer(SocketAddr::from(([127, 0, 0, 1], 0)), &token)?;
+        addresses.push(address);
         inboxes.push(inbox);
-        let server = proto::transport::server(None)
-            .map_err(|source| RingError::Address { rank: 0, source })?
-            .add_service(service.into_server(&token));
-        tokio::spawn(server.serve_with_incoming(incoming));
     }
     let connecting: Vec<_> = inboxes
         .into_iter()
