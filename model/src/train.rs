@@ -38,16 +38,44 @@ pub struct LossTerms {
     pub mask_kept: f32,
 }
 
-impl LossTerms {
+/// A step's loss terms still on the device, `[total, photometric, distillation, mask_kept]`.
+/// Reading them waits for the device, so a step queues all its work (backward, flattening,
+/// the optimiser) before anything reads them: a read in the middle would leave the GPU idle
+/// while the host queues the rest.
+pub struct PendingLossTerms<B: Backend>(Tensor<B, 1>);
+
+impl<B: Backend> PendingLossTerms<B> {
+    fn new(
+        total: Tensor<B, 1>,
+        photometric: Tensor<B, 1>,
+        distillation: Tensor<B, 1>,
+        mask_kept: Tensor<B, 1>,
+    ) -> Self {
+        PendingLossTerms(Tensor::cat(
+            vec![total, photometric, distillation, mask_kept],
+            0,
+        ))
+    }
+
     /// The mean of several micro-batches' terms.
-    pub fn mean(terms: &[LossTerms]) -> LossTerms {
-        let n = terms.len().max(1) as f32;
-        let sum = |f: fn(&LossTerms) -> f32| terms.iter().map(f).sum::<f32>() / n;
+    fn mean(terms: Vec<Self>) -> Self {
+        let n = terms.len().max(1) as f64;
+        PendingLossTerms(
+            Tensor::stack::<2>(terms.into_iter().map(|t| t.0).collect(), 0)
+                .sum_dim(0)
+                .reshape([4])
+                / n,
+        )
+    }
+
+    /// Wait for the device and read the terms.
+    pub fn read(self) -> LossTerms {
+        let values = to_host(self.0);
         LossTerms {
-            total: sum(|t| t.total),
-            photometric: sum(|t| t.photometric),
-            distillation: sum(|t| t.distillation),
-            mask_kept: sum(|t| t.mask_kept),
+            total: values[0],
+            photometric: values[1],
+            distillation: values[2],
+            mask_kept: values[3],
         }
     }
 }
@@ -226,18 +254,22 @@ pub fn train_step<B: AutodiffBackend>(
     batch: &BatchTensors<B>,
     config: &TrainConfig,
     epoch: usize,
-) -> (LossTerms, Tensor<B::InnerBackend, 1>) {
+) -> (
+    PendingLossTerms<B::InnerBackend>,
+    Tensor<B::InnerBackend, 1>,
+) {
     let disps = student.depth.forward(batch.frames_aug[1].clone()).disps;
     let student_poses = poses(&student.pose, &batch.frames_aug);
     let inputs = batch.loss_inputs(&student_poses);
     let photometric = photometric_loss(&disps, &inputs);
 
     let gamma = config.distillation_weight(epoch);
+    let device = photometric.total.device();
     let (total, distillation, mask_kept) = match teacher.filter(|_| gamma > 0.0) {
         Some(teacher) => {
             let detached = student_poses.map(|p| p.detach().inner());
             let targets = teacher_targets(teacher, &batch.inner(), detached, config);
-            let mask_kept: f32 = targets.mask.clone().mean().into_scalar().elem();
+            let mask_kept = targets.mask.clone().mean();
             let depths = targets
                 .depths
                 .into_iter()
@@ -250,24 +282,25 @@ pub fn train_step<B: AutodiffBackend>(
             );
             (
                 photometric.total.clone() + loss.clone() * gamma,
-                Some(loss),
+                loss.inner(),
                 mask_kept,
             )
         }
-        None => (photometric.total.clone(), None, 1.0),
+        None => (
+            photometric.total.clone(),
+            Tensor::zeros([1], &device.clone()),
+            Tensor::ones([1], &device),
+        ),
     };
     let grads = total.backward();
-    let scalar = |t: Tensor<B, 1>| -> f32 { t.into_scalar().elem() };
-    let terms = LossTerms {
-        total: scalar(total),
-        photometric: scalar(photometric.total),
-        distillation: distillation.map(scalar).unwrap_or(0.0),
+    let terms = PendingLossTerms::new(
+        total.inner(),
+        photometric.total.inner(),
+        distillation,
         mask_kept,
-    };
+    );
     (terms, flat_gradients(student, &grads))
 }
-
-use burn::tensor::ElementConversion;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -334,7 +367,10 @@ impl<B: AutodiffBackend> Replica<B> {
         &mut self,
         micro_batches: &[Batch],
         epoch: usize,
-    ) -> (LossTerms, Tensor<B::InnerBackend, 1>) {
+    ) -> (
+        PendingLossTerms<B::InnerBackend>,
+        Tensor<B::InnerBackend, 1>,
+    ) {
         let start = self.running_stats();
         let mut stats_sum: Option<Tensor<B::InnerBackend, 1>> = None;
         let mut grad_sum: Option<Tensor<B::InnerBackend, 1>> = None;
@@ -357,7 +393,7 @@ impl<B: AutodiffBackend> Replica<B> {
         let k = micro_batches.len() as f64;
         self.set_running_stats_tensor(stats_sum.expect("at least one micro-batch") / k);
         (
-            LossTerms::mean(&terms),
+            PendingLossTerms::mean(terms),
             grad_sum.expect("at least one micro-batch") / k,
         )
     }

@@ -33,6 +33,7 @@ fn a_few_dozen_steps_overfit_one_triplet() {
     let mut losses = Vec::new();
     for _ in 0..30 {
         let (terms, grads) = replica.gradients(std::slice::from_ref(&batch), 0);
+        let terms = terms.read();
         replica.apply(grads, 0);
         losses.push(terms.total);
     }
@@ -115,15 +116,17 @@ fn tie_break_noise_comes_with_the_batch() {
     }
     let state = replica.state_bytes();
     let (noisy, grads) = replica.gradients(std::slice::from_ref(&batch), 0);
+    let noisy = noisy.read();
     replica.gradients(&[random_batch(8, 2)], 0);
     replica.load_state_bytes(&state).unwrap();
     let (again, regrads) = replica.gradients(std::slice::from_ref(&batch), 0);
+    let again = again.read();
     assert_eq!(noisy.total.to_bits(), again.total.to_bits());
     assert_eq!(to_host(grads), to_host(regrads));
 
     batch.identity_noise.clear();
     replica.load_state_bytes(&state).unwrap();
-    let (quiet, _) = replica.gradients(&[batch], 0);
+    let quiet = replica.gradients(&[batch], 0).0.read();
     println!("with noise {noisy:?}, without {quiet:?}");
     assert!(
         noisy.photometric < quiet.photometric,
@@ -137,14 +140,14 @@ fn distillation_uses_the_teacher_from_the_second_epoch() {
     let device = Default::default();
     let mut replica = Replica::<B>::new(&config, &device).unwrap();
     let batch = random_batch(6, 2);
-    let (epoch0, _) = replica.gradients(std::slice::from_ref(&batch), 0);
+    let epoch0 = replica.gradients(std::slice::from_ref(&batch), 0).0.read();
     assert_eq!(epoch0.distillation, 0.0);
     // A teacher that differs from the student: a step later.
     let snapshot = replica.state_bytes();
     let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
     replica.apply(g, 0);
     replica.load_teacher_bytes(&snapshot).unwrap();
-    let (epoch1, _) = replica.gradients(std::slice::from_ref(&batch), 1);
+    let epoch1 = replica.gradients(std::slice::from_ref(&batch), 1).0.read();
     println!("{epoch1:?}");
     assert!(epoch1.distillation > 0.0, "{epoch1:?}");
     assert!(

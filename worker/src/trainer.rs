@@ -141,6 +141,7 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
             let loaded = Instant::now();
             let (terms, gradient) = replica.gradients(&batches, epoch);
             let mut gradient = to_host(gradient);
+            let terms = terms.read();
             let computed = Instant::now();
             if let Some(i) = gradient.iter().position(|v| !v.is_finite()) {
                 // Reduce anyway: every rank then sees the non-finite mean and stops alike.
