@@ -186,6 +186,7 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
             epoch: epoch as u32,
             step: steps as u64,
         };
+        let epoch_end = Instant::now();
         let mut stats = replica.running_stats_host();
         block
             .on(async { Ok(ring.all_reduce_mean(&mut stats).await?) })
@@ -212,6 +213,12 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
                 .load_teacher_bytes(&teacher)
                 .context("loading the teacher")?;
         }
+        // Statistics averaged, weights uploaded (rank 0), checkpoint written, hashes compared,
+        // teacher downloaded and loaded: the pause between two epochs.
+        tracing::info!(
+            "rank {rank}: epoch end (statistics, checkpoint, teacher broadcast) took {:.2} s",
+            epoch_end.elapsed().as_secs_f64()
+        );
         if end.finished {
             return Ok(());
         }
