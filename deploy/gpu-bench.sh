@@ -10,8 +10,9 @@
 #   TORCH_SIZES   reference runs, WIDTHxHEIGHT:BATCH, space-separated   [640x192:12 1024x320:4]
 #   RUNS          our runs, WIDTHxHEIGHT:BATCH:METHOD:WARMUP:STEPS[:profile], space-separated
 #                 (":profile" writes a per-kernel time table)  [640x192:12:baseline:3:20 1024x320:4:baseline:3:20]
-#   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR, when it exists, is unpacked into it
-#                 first and the cache is packed back into OUT/kernel-cache.tar at the end
+#   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (a .tar.gz), when it exists, is unpacked
+#                 into it first, and the cache is packed into OUT/kernel-cache.tar.gz at the end
+#                 (gzipped: a tuned cache is tens of MB)
 #   OUT           where log.txt, the kernel profiles and the cache go                       [.]
 #   DEADLINE      seconds this script may take in all; each run gets what is left    [570]
 set -u
@@ -29,9 +30,9 @@ say() { echo "$@" | tee -a "$log"; }
 
 mkdir -p "$KERNEL_CACHE"
 if [ -n "${KERNEL_CACHE_TAR:-}" ] && [ -f "$KERNEL_CACHE_TAR" ]; then
-  tar -xf "$KERNEL_CACHE_TAR" -C "$KERNEL_CACHE" && say "kernel cache restored from $KERNEL_CACHE_TAR"
+  tar -xzf "$KERNEL_CACHE_TAR" -C "$KERNEL_CACHE" && say "kernel cache restored from $KERNEL_CACHE_TAR"
 fi
-trap 'tar -cf "$OUT/kernel-cache.tar" -C "$KERNEL_CACHE" . ; say "kernel cache: $(du -sh "$KERNEL_CACHE" | cut -f1)"' EXIT
+trap 'tar -czf "$OUT/kernel-cache.tar.gz" -C "$KERNEL_CACHE" . ; say "kernel cache: $(du -sh "$KERNEL_CACHE" | cut -f1)"' EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee -a "$log"
 
 if [ -f "$TORCH_REF" ]; then
