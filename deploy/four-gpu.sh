@@ -6,6 +6,11 @@
 #   GPUS="0 0 0 0" deploy/four-gpu.sh         4 workers sharing GPU 0 (what a 1-GPU host allows)
 #   GPUS=0 deploy/four-gpu.sh                 1 worker: the baseline of the scaling figure
 #
+# The first run on a card autotunes every kernel shape (minutes; see BENCHMARKS.md) and keeps
+# the results in KERNEL_CACHE. CubeCL files tuning results per device index, so on one shared
+# GPU run GPUS=0 first (one process tunes, undisturbed) and GPUS="0 0 0 0" after; on 4 GPUs
+# each worker tunes its own GPU at the same time.
+#
 # Environment: BIN (folder with coordinator, worker and monodist built with --features cuda;
 # default target/release), OUT (run folder), DATA and SPLIT (KITTI raw root and split; default a
 # `monodist synth` dataset at 1242x375 in OUT/data of SYNTH_DRIVES drives x SYNTH_FRAMES frames,
