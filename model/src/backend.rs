@@ -213,3 +213,26 @@ pub fn device_report(kind: BackendKind, index: usize) -> DeviceReport {
         },
     }
 }
+
+#[cfg(all(test, feature = "cpu"))]
+mod tests {
+    use super::*;
+
+    struct DeviceName;
+    impl BackendTask for DeviceName {
+        type Output = String;
+        fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> String {
+            format!("{device:?}")
+        }
+    }
+
+    #[test]
+    fn run_on_dispatches_and_refuses_a_missing_device() {
+        assert!(run_on(BackendKind::Cpu, 0, DeviceName).is_ok());
+        let refused = run_on(BackendKind::Cpu, 1, DeviceName).unwrap_err();
+        assert_eq!(
+            refused.to_string(),
+            "the cpu backend has one device, 0 (got device 1)"
+        );
+    }
+}

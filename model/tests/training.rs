@@ -50,18 +50,32 @@ fn accumulating_two_micro_batches_equals_two_replicas() {
 
     let mut single = Replica::<B>::new(&config, &device).unwrap();
     let state = single.state_bytes();
-    let (_, accumulated) = single.gradients(&[a.clone(), b.clone()], 0);
+    let (accumulated_terms, accumulated) = single.gradients(&[a.clone(), b.clone()], 0);
+    let accumulated_terms = accumulated_terms.read();
 
     let mut pair: Vec<_> = (0..2)
         .map(|_| Replica::<B>::new(&config, &device).unwrap())
         .collect();
     let mut grads = Vec::new();
     let mut stats = Vec::new();
+    let mut totals = Vec::new();
     for (replica, batch) in pair.iter_mut().zip([a, b]) {
         replica.load_state_bytes(&state).unwrap();
-        grads.push(to_host(replica.gradients(&[batch], 0).1));
+        let (terms, grad) = replica.gradients(&[batch], 0);
+        grads.push(to_host(grad));
+        totals.push(terms.read().total);
         stats.push(replica.running_stats_host());
     }
+    let mean_total = (totals[0] + totals[1]) / 2.0;
+    assert!(
+        (accumulated_terms.total - mean_total).abs() <= 1e-6 * mean_total.abs(),
+        "accumulated loss {} against the micro-batches' mean {mean_total}",
+        accumulated_terms.total
+    );
+    assert_eq!(
+        accumulated_terms.mask_kept, 1.0,
+        "no teacher: every pixel kept"
+    );
     let mean = |x: &[Vec<f32>]| -> Vec<f32> {
         x[0].iter().zip(&x[1]).map(|(p, q)| (p + q) / 2.0).collect()
     };
