@@ -1,15 +1,19 @@
 //! Gradient checks of the differentiable pieces written here (resize, warps, SSIM, ELU) against
 //! central finite differences, under burn's autodiff on the CPU backend.
+//!
+//! Every random tensor comes from a local seeded generator: the backend's generator is shared
+//! by the tests running in parallel, which would make the draws, and so the checks, vary from
+//! run to run.
 
 use burn::backend::Autodiff;
-use burn::tensor::backend::Backend;
-use burn::tensor::{Distribution, ElementConversion, Tensor};
+use burn::tensor::{ElementConversion, Tensor, TensorData};
 use model::backend::Cpu;
 use model::geometry::warp;
 use model::nets::layers::elu;
 use model::nets::offset::warp_by_offset;
 use model::resize::resize_bilinear;
 use model::ssim::ssim_loss;
+use rand::{Rng, SeedableRng};
 
 type B = Autodiff<Cpu>;
 
@@ -22,20 +26,16 @@ fn check_gradient<const D: usize>(
     step: f64,
     tolerance: f64,
 ) {
-    let device = Default::default();
-    let out_shape = g(x.clone()).shape();
-    let w = Tensor::<B, 4>::random(out_shape, Distribution::Uniform(-1.0, 1.0), &device);
+    let seed = name
+        .bytes()
+        .fold(17u64, |h, b| h.wrapping_mul(31).wrapping_add(b as u64));
+    let w: Tensor<B, 4> = uniform(seed, g(x.clone()).dims(), -1.0, 1.0);
     let f = |x: Tensor<B, D>| (g(x) * w.clone()).sum();
     let x = x.detach().require_grad();
     let grads = f(x.clone()).backward();
     let grad = x.grad(&grads).expect("input has a gradient");
-    let v = Tensor::<<B as burn::tensor::backend::AutodiffBackend>::InnerBackend, D>::random(
-        grad.shape(),
-        Distribution::Uniform(-1.0, 1.0),
-        &device,
-    );
-    let analytic: f32 = (grad * v.clone()).sum().into_scalar().elem();
-    let v = Tensor::<B, D>::from_inner(v);
+    let v: Tensor<B, D> = uniform(seed + 1, grad.dims(), -1.0, 1.0);
+    let analytic: f32 = (grad * v.clone().inner()).sum().into_scalar().elem();
     let at = |t: f64| -> f64 {
         let y: f32 = f(x.clone().detach() + v.clone() * t).into_scalar().elem();
         y as f64
@@ -49,9 +49,12 @@ fn check_gradient<const D: usize>(
     );
 }
 
-fn uniform<const D: usize>(seed: u64, shape: [usize; D], low: f64, high: f64) -> Tensor<B, D> {
-    <B as Backend>::seed(&Default::default(), seed);
-    Tensor::random(shape, Distribution::Uniform(low, high), &Default::default())
+fn uniform<const D: usize>(seed: u64, shape: [usize; D], low: f32, high: f32) -> Tensor<B, D> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let values: Vec<f32> = (0..shape.iter().product())
+        .map(|_| rng.random_range(low..high))
+        .collect();
+    Tensor::from_data(TensorData::new(values, shape), &Default::default())
 }
 
 #[test]
