@@ -99,6 +99,7 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
 
     let k = config.grad_accum;
     let mut global_step = reg.global_step;
+    let first_step_of_process = global_step;
     for epoch in reg.start_epoch as usize..config.epochs {
         // Micro-batch j of rank r reads virtual shard r * k + j of N * k: the same samples
         // land in the same (step, micro-batch) whatever the split between workers and
@@ -157,6 +158,14 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
             let gradient = replica.gradient_from_host(&gradient)?;
             replica.apply(gradient, epoch);
             let done = Instant::now();
+            if global_step == first_step_of_process {
+                // On a GPU the first step compiles and autotunes every kernel shape.
+                tracing::info!(
+                    "rank {rank}: first step took {:.1} s (kernels compiled and tuned on a GPU's \
+                     first run are kept in --kernel-cache)",
+                    (done - started).as_secs_f64()
+                );
+            }
             global_step += 1;
             let images = batches.iter().map(Batch::len).sum::<usize>() as u32;
             // Hand the buffers back to be refilled: no page faults on fresh allocations.
