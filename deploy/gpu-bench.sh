@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Times `monodist-bench --backend cuda` beside PyTorch's reference Monodepth2 step on one GPU,
 # in one go, so that both figures come from the same card. Each run is its own process (the
-# memory pool only grows) and all share one kernel cache, so the first run of a shape shows the
+# memory pool keeps what earlier runs allocated) and all share one kernel cache, so the first run of a shape shows the
 # cold time to first step and later runs the warm one.
 #
 # Environment:

@@ -176,9 +176,10 @@ impl GpuRuntimeOptions {
 pub struct DeviceReport {
     /// The card's name as the driver reports it (the backend's name where it has none).
     pub name: String,
-    /// Bytes the backend's memory pool holds on the device. Pools keep what they once
-    /// allocated, so after a run this is its peak (comparable with PyTorch's
-    /// `max_memory_reserved`, not with `max_memory_allocated`).
+    /// Bytes the backend's memory pool holds on the device, what PyTorch calls reserved
+    /// (compare with `max_memory_reserved`, not `max_memory_allocated`). Read after a run it
+    /// is close to the run's peak but may be below it: some of CubeCL's pools release pages
+    /// that stay idle.
     pub memory_reserved: Option<u64>,
 }
 

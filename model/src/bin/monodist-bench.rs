@@ -87,8 +87,8 @@ fn main() -> Result<()> {
             "note: --kernel-cache and --kernel-profile ignored: no GPU backend in this build"
         );
     }
-    // The pool only grows, so the memory column of a later row includes earlier rows' peaks:
-    // run one size and method per invocation for memory figures.
+    // The pool keeps most of what earlier rows allocated, so the memory column of a later row
+    // includes theirs: run one size and method per invocation for memory figures.
     println!(
         "| backend | card | resolution | batch | method | ms/step | images/s | pool memory (GiB) | first step (s) |"
     );
