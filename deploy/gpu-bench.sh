@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Times `monodist-bench --backend cuda` beside PyTorch's reference Monodepth2 step on one GPU,
-# in one go, so that both figures come from the same card. Each run is its own process (the
-# memory pool keeps what earlier runs allocated) and all share one kernel cache, so the first run of a shape shows the
-# cold time to first step and later runs the warm one.
+# in one go, so that both figures come from the same card. Each run is its own process (a
+# memory pool keeps what earlier runs allocated) and all share one kernel cache, so the first
+# run of a shape shows the cold time to first step and later runs the warm one.
 #
 # Environment:
 #   BIN           folder holding monodist-bench (built with --features cuda)      [dist]
