@@ -118,7 +118,8 @@ async fn run(args: Args) -> Result<()> {
 /// Starts this program once per rank (`--child`) and returns the slowest rank's time of the
 /// best round.
 fn ring_of_processes(world: usize, args: &Args) -> Result<Duration> {
-    let port = 20_000 + (std::process::id() % 20_000) as u16;
+    // A fresh range per ring size: the last ring's ports may still be in TIME_WAIT.
+    let port = 20_000 + (std::process::id() % 2_000) as u16 * 16 + world as u16;
     let token = Token::generate();
     let children: Vec<_> = (0..world)
         .map(|rank| {
@@ -192,6 +193,7 @@ async fn child(spec: &str, args: Args) -> Result<()> {
         ring.all_reduce_mean(&mut data).await?;
         println!("{}", start.elapsed().as_nanos());
     }
+    ring.close().await;
     Ok(())
 }
 

@@ -130,6 +130,24 @@ impl Ring {
         self.rank
     }
 
+    /// Ends this rank's part of the ring once the next rank has ended its own: what this rank
+    /// sent last may still be in flight when its last all-reduce returns, so a process that
+    /// exits right after one must close first.
+    pub async fn close(self) {
+        let Some(links) = self.links else { return };
+        let Links {
+            to_next,
+            call,
+            from_prev,
+            ..
+        } = links;
+        drop((to_next, from_prev));
+        if let Some(call) = call {
+            // The next rank answers the call when it drops its end of the stream.
+            let _ = call.await;
+        }
+    }
+
     pub fn world(&self) -> usize {
         self.world
     }
@@ -147,6 +165,9 @@ impl Ring {
         let prev = (rank + world - 1) % world;
         let layout = Layout::new(data.len(), world, self.piece_len);
         let steps = 2 * (world - 1);
+        // Every final value passes through `mean_encode` (this rank's segment) or `copy_into`
+        // (the others), which say whether they were finite.
+        let mut finite = true;
         // At step t rank r sends segment r - t and receives segment r - t - 1, which it sends
         // on at step t + 1: reduce-scatter for t < N - 1, all-gather after.
         let first = rank;
@@ -178,9 +199,11 @@ impl Ring {
                     sum_encode(values, &message.data)
                 } else if step + 2 == world {
                     // This rank owns the segment: the one place its mean is computed.
-                    mean_encode(values, &message.data, world as f32)
+                    let (wire, segment_finite) = mean_encode(values, &message.data, world as f32);
+                    finite &= segment_finite;
+                    wire
                 } else {
-                    copy_into(values, &message.data);
+                    finite &= copy_into(values, &message.data);
                     message.data
                 };
                 if forward {
@@ -190,7 +213,7 @@ impl Ring {
                 }
             }
         }
-        check_finite(data)
+        if finite { Ok(()) } else { check_finite(data) }
     }
 }
 
