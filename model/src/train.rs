@@ -288,7 +288,7 @@ pub fn train_step<B: AutodiffBackend>(
         }
         None => (
             photometric.total.clone(),
-            Tensor::zeros([1], &device.clone()),
+            Tensor::zeros([1], &device),
             Tensor::ones([1], &device),
         ),
     };

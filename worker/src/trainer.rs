@@ -99,7 +99,6 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
 
     let k = config.grad_accum;
     let mut global_step = reg.global_step;
-    let first_step_of_process = global_step;
     for epoch in reg.start_epoch as usize..config.epochs {
         // Micro-batch j of rank r reads virtual shard r * k + j of N * k: the same samples
         // land in the same (step, micro-batch) whatever the split between workers and
@@ -158,7 +157,7 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
             let gradient = replica.gradient_from_host(&gradient)?;
             replica.apply(gradient, epoch);
             let done = Instant::now();
-            if global_step == first_step_of_process {
+            if global_step == reg.global_step {
                 // On a GPU the first step compiles and autotunes every kernel shape.
                 tracing::info!(
                     "rank {rank}: first step took {:.1} s (kernels compiled and tuned on a GPU's \
