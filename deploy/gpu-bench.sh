@@ -10,9 +10,13 @@
 #   TORCH_SIZES   reference runs, WIDTHxHEIGHT:BATCH, space-separated   [640x192:12 1024x320:4]
 #   RUNS          our runs, WIDTHxHEIGHT:BATCH:METHOD:WARMUP:STEPS[:profile], space-separated
 #                 (":profile" writes a per-kernel time table)  [640x192:12:baseline:3:20 1024x320:4:baseline:3:20]
-#   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (a .tar.gz), when it exists, is unpacked
-#                 into it first, and the cache is packed into OUT/kernel-cache.tar.gz at the end
-#                 (gzipped: a tuned cache is tens of MB)
+#                 "|" splits them into lanes that run at the same time, each in order, sharing
+#                 the kernel cache: a cold cache tunes sooner so (the compiler runs on the CPU),
+#                 but the lanes disturb each other's timings, so measure with one lane
+#   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (a .tar.gz, or the prefix of its parts
+#                 PREFIX.00, PREFIX.01, ...), when it exists, is unpacked into it first, and the
+#                 cache is packed into OUT/kernel-cache.tar.gz at the end, split into parts of
+#                 15 MiB when larger (what a device call brings back per file)
 #   OUT           where log.txt, the kernel profiles and the cache go                       [.]
 #   DEADLINE      seconds this script may take in all; each run gets what is left    [570]
 set -u
@@ -28,11 +32,20 @@ start=$(date +%s)
 left() { echo $((DEADLINE - ($(date +%s) - start))); }
 say() { echo "$@" | tee -a "$log"; }
 
-mkdir -p "$KERNEL_CACHE"
-if [ -n "${KERNEL_CACHE_TAR:-}" ] && [ -f "$KERNEL_CACHE_TAR" ]; then
-  tar -xzf "$KERNEL_CACHE_TAR" -C "$KERNEL_CACHE" && say "kernel cache restored from $KERNEL_CACHE_TAR"
+mkdir -p "$KERNEL_CACHE" "$OUT"
+if [ -n "${KERNEL_CACHE_TAR:-}" ] && compgen -G "$KERNEL_CACHE_TAR*" >/dev/null; then
+  if [ -f "$KERNEL_CACHE_TAR" ]; then cat "$KERNEL_CACHE_TAR"; else cat "$KERNEL_CACHE_TAR".[0-9]*; fi |
+    tar -xz -C "$KERNEL_CACHE" && say "kernel cache restored from $KERNEL_CACHE_TAR"
 fi
-trap 'tar -czf "$OUT/kernel-cache.tar.gz" -C "$KERNEL_CACHE" . ; say "kernel cache: $(du -sh "$KERNEL_CACHE" | cut -f1)"' EXIT
+pack_cache() {
+  local tarball=$OUT/kernel-cache.tar.gz
+  tar -czf "$tarball" -C "$KERNEL_CACHE" .
+  if [ "$(stat -c %s "$tarball")" -gt $((15 << 20)) ]; then
+    split -b 15M -d "$tarball" "$tarball." && rm "$tarball"
+  fi
+  say "kernel cache: $(du -sh "$KERNEL_CACHE" | cut -f1), packed $(du -ch "$tarball"* | tail -1 | cut -f1)"
+}
+trap pack_cache EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee -a "$log"
 
 if [ -f "$TORCH_REF" ]; then
@@ -49,22 +62,37 @@ print(f'  torch max_memory_reserved {torch.cuda.max_memory_reserved() / 2**30:.2
   done
 fi
 
-for spec in $RUNS; do
-  IFS=: read -r size batch method warmup steps profile <<<"$spec"
-  budget=$(left)
-  if [ "$budget" -lt 20 ]; then say "== $spec: skipped, ${budget} s left"; continue; fi
-  # A profiled run times each kernel (the file's last table is the last step); the others
-  # print the phase split.
-  extra=(--profile)
-  [ "${profile:-}" = profile ] && extra=(--kernel-profile "$OUT/kernels-$size-$method.txt")
-  say "== monodist-bench $size b$batch $method (${budget} s left)"
-  nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits -lms 200 >"$OUT/smi.txt" &
-  smi=$!
-  t0=$(date +%s)
-  timeout "$budget" "$BIN/monodist-bench" --backend cuda --kernel-cache "$KERNEL_CACHE" \
-    --size "$size" --batch "$batch" --method "$method" --warmup "$warmup" --steps "$steps" \
-    "${extra[@]}" 2>&1 | grep -v '^\s*$' | tee -a "$log"
-  kill $smi
-  say "   wall $(( $(date +%s) - t0 )) s, peak nvidia-smi memory.used $(sort -n "$OUT/smi.txt" | tail -1) MiB"
-done
+# One lane: its runs in order, each its own process. Memory is sampled per run only when a
+# lane has the GPU to itself.
+run_lane() {
+  local lane=$1 sample=$2 spec size batch method warmup steps profile budget extra t0 smi
+  for spec in $3; do
+    IFS=: read -r size batch method warmup steps profile <<<"$spec"
+    budget=$(left)
+    if [ "$budget" -lt 20 ]; then say "== $spec: skipped, ${budget} s left"; continue; fi
+    # A profiled run times each kernel (the file's last table is the last step); the others
+    # print the phase split.
+    extra=(--profile)
+    [ "${profile:-}" = profile ] && extra=(--kernel-profile "$OUT/kernels-$size-$method.txt")
+    say "== monodist-bench $size b$batch $method, lane $lane (${budget} s left)"
+    [ "$sample" = yes ] && { nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits \
+      -lms 200 >"$OUT/smi.txt" & smi=$!; }
+    t0=$(date +%s)
+    timeout "$budget" "$BIN/monodist-bench" --backend cuda --kernel-cache "$KERNEL_CACHE" \
+      --size "$size" --batch "$batch" --method "$method" --warmup "$warmup" --steps "$steps" \
+      "${extra[@]}" 2>&1 | grep -v '^\s*$' | sed "s/^/[$lane] /" | tee -a "$log"
+    if [ "$sample" = yes ]; then
+      kill $smi
+      say "   [$lane] wall $(( $(date +%s) - t0 )) s, peak nvidia-smi memory.used $(sort -n "$OUT/smi.txt" | tail -1) MiB"
+    else
+      say "   [$lane] wall $(( $(date +%s) - t0 )) s"
+    fi
+  done
+}
+
+IFS='|' read -ra lanes <<<"$RUNS"
+sample=yes
+[ "${#lanes[@]}" -gt 1 ] && sample=no
+for i in "${!lanes[@]}"; do run_lane "$i" "$sample" "${lanes[$i]}" & done
+wait
 rm -f "$OUT/smi.txt"
