@@ -16,7 +16,8 @@
 #   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (a .tar.gz, or the prefix of its parts
 #                 PREFIX.00, PREFIX.01, ...), when it exists, is unpacked into it first, and the
 #                 cache is packed into OUT/kernel-cache.tar.gz at the end, split into parts of
-#                 15 MiB when larger (what a device call brings back per file)
+#                 15 MiB when larger (what a device call brings back per file); PACK=no skips
+#                 the packing, for a run that another one follows
 #   OUT           where log.txt, the kernel profiles and the cache go                       [.]
 #   DEADLINE      seconds this script may take in all; each run gets what is left    [570]
 set -u
@@ -45,7 +46,7 @@ pack_cache() {
   fi
   say "kernel cache: $(du -sh "$KERNEL_CACHE" | cut -f1), packed $(du -ch "$tarball"* | tail -1 | cut -f1)"
 }
-trap pack_cache EXIT
+[ "${PACK:-yes}" = no ] || trap pack_cache EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee -a "$log"
 
 if [ -f "$TORCH_REF" ]; then
