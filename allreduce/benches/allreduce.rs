@@ -55,6 +55,8 @@ struct Args {
 
 fn main() -> Result<()> {
     let args = Args::parse();
+    // As the worker does.
+    allreduce::keep_freed_memory();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;

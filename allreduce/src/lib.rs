@@ -1,7 +1,8 @@
 //! Ring all-reduce of `f32` buffers between processes, over gRPC streams.
 //!
 //! Each of N ranks streams to its successor and receives from its predecessor (one
-//! long-lived [`proto::peer_server::Peer`] stream per link). A buffer is cut into N segments;
+//! long-lived `Peer.Ring` stream per link, framed by hand so that payloads are never
+//! copied: [`wire`]). A buffer is cut into N segments;
 //! in N - 1 reduce-scatter steps every segment travels once around the ring accumulating the
 //! sum, in N - 1 all-gather steps its final value travels on. Each rank sends and receives
 //! 2 (N - 1) / N of the buffer, the minimum for an all-reduce. Segments are cut into pieces so
@@ -16,10 +17,13 @@ mod codec;
 mod error;
 mod layout;
 pub mod local;
+mod memory;
 mod peer;
 mod ring;
+mod wire;
 
 pub use error::RingError;
 pub use layout::Layout;
+pub use memory::keep_freed_memory;
 pub use peer::{Inbox, PeerService};
 pub use ring::{Ring, RingOptions};

@@ -1,16 +1,24 @@
-//! The receiving end of a ring link: the [`Peer`] service hands each incoming stream to the
+//! The receiving end of a ring link: the `Peer` service hands each incoming stream to the
 //! [`Inbox`] of this rank, which accepts the one from its predecessor and refuses the rest.
 
+use std::convert::Infallible;
+use std::future::Future;
+use std::pin::Pin;
+use std::task::{Context, Poll};
 use std::time::Duration;
 
+use bytes::Bytes;
+use http_body::Frame;
 use proto::auth::{CheckToken, Token};
-use proto::peer_server::{Peer, PeerServer};
-use proto::{RingAck, RingChunk};
 use tokio::sync::{mpsc, oneshot};
+use tonic::body::Body;
+use tonic::codegen::Service;
+use tonic::server::NamedService;
 use tonic::service::interceptor::InterceptedService;
-use tonic::{Request, Response, Status, Streaming};
+use tonic::{Code, Status};
 
 use crate::RingError;
+use crate::wire::{ChunkReader, RING_PATH};
 
 /// Metadata entries naming the caller of `Peer.Ring`.
 pub const RANK_HEADER: &str = "x-monodist-rank";
@@ -18,7 +26,7 @@ pub const RUN_HEADER: &str = "x-monodist-run";
 
 /// A stream from a predecessor, and how to answer its call.
 pub(crate) struct Link {
-    pub stream: Streaming<RingChunk>,
+    pub stream: ChunkReader,
     /// Ends the call; dropping it ends the call successfully.
     pub verdict: oneshot::Sender<Status>,
 }
@@ -29,7 +37,8 @@ struct Offer {
     link: Link,
 }
 
-/// Serves `Peer`; wrap it in `PeerServer` (with the token check) and serve it.
+/// Serves `Peer` (written by hand over HTTP/2, see [`crate::wire`]); serve it through
+/// [`PeerService::into_server`].
 #[derive(Clone)]
 pub struct PeerService {
     offers: mpsc::Sender<Offer>,
@@ -46,44 +55,100 @@ impl PeerService {
         (PeerService { offers }, Inbox { offers: receiver })
     }
 
-    /// The service to serve: large messages allowed, every call's token checked.
-    pub fn into_server(self, token: &Token) -> InterceptedService<PeerServer<Self>, CheckToken> {
-        let server = PeerServer::new(self)
-            .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
-        InterceptedService::new(server, token.check())
+    /// The service to serve, every call's token checked.
+    pub fn into_server(self, token: &Token) -> InterceptedService<PeerService, CheckToken> {
+        InterceptedService::new(self, token.check())
     }
-}
 
-#[tonic::async_trait]
-impl Peer for PeerService {
-    async fn ring(
-        &self,
-        request: Request<Streaming<RingChunk>>,
-    ) -> Result<Response<RingAck>, Status> {
-        let header = |name: &str| {
-            request
-                .metadata()
-                .get(name)
-                .and_then(|v| v.to_str().ok())
-                .map(str::to_string)
-        };
-        let rank = header(RANK_HEADER).and_then(|r| r.parse().ok());
-        let run = header(RUN_HEADER);
+    /// Hands the stream to the inbox and answers once the inbox has ruled on it.
+    async fn ring(self, caller: Caller, stream: ChunkReader) -> Result<(), Status> {
         let (verdict, answer) = oneshot::channel();
-        let link = Link {
-            stream: request.into_inner(),
-            verdict,
+        let offer = Offer {
+            rank: caller.rank,
+            run: caller.run,
+            link: Link { stream, verdict },
         };
         self.offers
-            .send(Offer { rank, run, link })
+            .send(offer)
             .await
             .map_err(|_| Status::unavailable("this worker no longer accepts ring connections"))?;
         match answer.await {
             Ok(refusal) => Err(refusal),
-            Err(_) => Ok(Response::new(RingAck {})),
+            Err(_) => Ok(()),
         }
     }
+}
+
+/// Who says they are calling, from the call's metadata.
+struct Caller {
+    rank: Option<u32>,
+    run: Option<String>,
+}
+
+impl Caller {
+    fn of(headers: &http::HeaderMap) -> Caller {
+        let header = |name: &str| {
+            headers
+                .get(name)
+                .and_then(|v| v.to_str().ok())
+                .map(str::to_string)
+        };
+        Caller {
+            rank: header(RANK_HEADER).and_then(|r| r.parse().ok()),
+            run: header(RUN_HEADER),
+        }
+    }
+}
+
+impl NamedService for PeerService {
+    const NAME: &'static str = "monodist.v1.Peer";
+}
+
+impl Service<http::Request<Body>> for PeerService {
+    type Response = http::Response<Body>;
+    type Error = Infallible;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Infallible>> + Send>>;
+
+    fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
+        Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, request: http::Request<Body>) -> Self::Future {
+        if request.uri().path() != RING_PATH {
+            let status = Status::unimplemented(format!(
+                "no method {} on a monodist worker",
+                request.uri().path()
+            ));
+            return Box::pin(std::future::ready(Ok(status.into_http())));
+        }
+        let caller = Caller::of(request.headers());
+        let stream = ChunkReader::new(request.into_body());
+        let service = self.clone();
+        Box::pin(async move {
+            Ok(match service.ring(caller, stream).await {
+                Ok(()) => acknowledged(),
+                Err(status) => status.into_http(),
+            })
+        })
+    }
+}
+
+/// A successful answer: the empty `RingAck` and status OK in the trailers.
+fn acknowledged() -> http::Response<Body> {
+    let mut trailers = http::HeaderMap::new();
+    Status::new(Code::Ok, "")
+        .add_header(&mut trailers)
+        .expect("an empty message is a valid header");
+    let frames: [Result<Frame<Bytes>, Status>; 2] = [
+        Ok(Frame::data(Bytes::from_static(&[0; 5]))),
+        Ok(Frame::trailers(trailers)),
+    ];
+    http::Response::builder()
+        .header(http::header::CONTENT_TYPE, "application/grpc")
+        .body(Body::new(http_body_util::StreamBody::new(
+            tokio_stream::iter(frames),
+        )))
+        .expect("a valid response")
 }
 
 impl Inbox {

@@ -2,19 +2,20 @@
 
 use std::time::Duration;
 
+use bytes::Bytes;
 use proto::RingChunk;
 use proto::auth::Token;
-use proto::peer_client::PeerClient;
 use proto::tls::TlsFiles;
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::UnboundedReceiverStream;
-use tonic::{Request, Status};
+use tonic::Status;
+use tonic::metadata::MetadataMap;
 
 use crate::RingError;
 use crate::codec::{copy_into, encode, mean_encode, sum_encode};
 use crate::layout::Layout;
 use crate::peer::{Inbox, Link, RANK_HEADER, RUN_HEADER};
+use crate::wire;
 
 #[derive(Clone, Debug)]
 pub struct RingOptions {
@@ -45,7 +46,8 @@ pub struct Ring {
 
 struct Links {
     next: usize,
-    to_next: mpsc::UnboundedSender<RingChunk>,
+    /// The frames of the outgoing stream.
+    to_next: mpsc::UnboundedSender<Bytes>,
     /// The outgoing call; taken when it has failed.
     call: Option<JoinHandle<Result<(), Status>>>,
     from_prev: Link,
@@ -94,12 +96,7 @@ impl Ring {
                 address: next_address.to_string(),
                 source,
             })?;
-        let mut client = PeerClient::with_interceptor(channel, token.attach())
-            .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
-        let (to_next, outgoing) = mpsc::unbounded_channel();
-        let mut request = Request::new(UnboundedReceiverStream::new(outgoing));
-        let metadata = request.metadata_mut();
+        let mut metadata = MetadataMap::new();
         metadata.insert(RANK_HEADER, rank.to_string().parse().expect("digits"));
         metadata.insert(
             RUN_HEADER,
@@ -109,7 +106,9 @@ impl Ring {
                 expected: "a run id of visible ASCII".to_string(),
             })?,
         );
-        let call = tokio::spawn(async move { client.ring(request).await.map(|_| ()) });
+        token.attach_to(&mut metadata);
+        let (to_next, outgoing) = mpsc::unbounded_channel();
+        let call = tokio::spawn(wire::call(channel, metadata, outgoing));
         let from_prev = inbox.accept(prev, run, options.accept_timeout).await?;
         tracing::debug!(rank, next, prev, "ring connected");
         Ok(Ring {
@@ -219,7 +218,10 @@ impl Ring {
 
 impl Links {
     async fn send(&mut self, chunk: RingChunk) -> Result<(), RingError> {
-        if self.to_next.send(chunk).is_ok() {
+        if wire::encode(chunk)
+            .into_iter()
+            .all(|frame| self.to_next.send(frame).is_ok())
+        {
             return Ok(());
         }
         // The call ended, so it dropped its stream: its result says why.

@@ -5,9 +5,12 @@ use std::fmt;
 use std::path::Path;
 
 use rand::Rng;
-use tonic::metadata::{Ascii, MetadataValue};
+use tonic::metadata::{Ascii, MetadataMap, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::{Request, Status};
+
+/// The metadata entry carrying the token.
+const AUTHORIZATION: &str = "authorization";
 
 /// Environment variable holding the token when no token file is given.
 pub const TOKEN_ENV: &str = "MONODIST_TOKEN";
@@ -87,6 +90,11 @@ impl Token {
             .expect("built with the prefix")
     }
 
+    /// Adds the token to the metadata of one call (what [`Token::attach`] does to every call).
+    pub fn attach_to(&self, metadata: &mut MetadataMap) {
+        metadata.insert(AUTHORIZATION, self.header.clone());
+    }
+
     /// The client side: adds the token to every call.
     pub fn attach(&self) -> AttachToken {
         AttachToken(self.header.clone())
@@ -104,9 +112,7 @@ pub struct AttachToken(MetadataValue<Ascii>);
 
 impl Interceptor for AttachToken {
     fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
-        request
-            .metadata_mut()
-            .insert("authorization", self.0.clone());
+        request.metadata_mut().insert(AUTHORIZATION, self.0.clone());
         Ok(request)
     }
 }
@@ -117,7 +123,7 @@ pub struct CheckToken(MetadataValue<Ascii>);
 
 impl Interceptor for CheckToken {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        match request.metadata().get("authorization") {
+        match request.metadata().get(AUTHORIZATION) {
             Some(given) if constant_time_eq(given.as_bytes(), self.0.as_bytes()) => Ok(request),
             Some(_) => Err(Status::unauthenticated(
                 "wrong token: every process of a run must use the same --token-file or $MONODIST_TOKEN",

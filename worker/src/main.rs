@@ -78,6 +78,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    allreduce::keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
