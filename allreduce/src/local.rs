@@ -37,11 +37,11 @@ pub async fn local_ring(world: usize, options: &RingOptions) -> Result<Vec<Ring>
     let connecting: Vec<_> = inboxes
         .into_iter()
         .enumerate()
-        .map(|(rank, mut inbox)| {
+        .map(|(rank, inbox)| {
             let next = addresses[(rank + 1) % world].to_string();
             let (run, token, options) = (run.clone(), token.clone(), options.clone());
             tokio::spawn(async move {
-                Ring::connect(rank, world, &run, &next, &mut inbox, &token, None, &options).await
+                Ring::connect(rank, world, &run, &next, inbox, &token, None, &options).await
             })
         })
         .collect();

@@ -183,4 +183,22 @@ impl Inbox {
             let _ = offer.link.verdict.send(Status::permission_denied(refusal));
         }
     }
+
+    /// Refuses every later stream: once the ring is connected a caller would otherwise wait
+    /// for an answer forever.
+    pub(crate) fn refuse_the_rest(mut self) {
+        tokio::spawn(async move {
+            while let Some(offer) = self.offers.recv().await {
+                let refusal = format!(
+                    "this worker's ring is connected; the stream of rank {} is refused",
+                    offer.rank.map_or("?".to_string(), |r| r.to_string()),
+                );
+                tracing::warn!("{refusal}");
+                let _ = offer
+                    .link
+                    .verdict
+                    .send(Status::failed_precondition(refusal));
+            }
+        });
+    }
 }

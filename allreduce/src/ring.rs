@@ -72,7 +72,7 @@ impl Ring {
         world: usize,
         run: &str,
         next_address: &str,
-        inbox: &mut Inbox,
+        mut inbox: Inbox,
         token: &Token,
         tls: Option<&TlsFiles>,
         options: &RingOptions,
@@ -82,6 +82,7 @@ impl Ring {
             "rank {rank} must be below the world size {world}"
         );
         if world == 1 {
+            inbox.refuse_the_rest();
             return Ok(Ring::single());
         }
         let next = (rank + 1) % world;
@@ -110,6 +111,7 @@ impl Ring {
         let (to_next, outgoing) = mpsc::unbounded_channel();
         let call = tokio::spawn(wire::call(channel, metadata, outgoing));
         let from_prev = inbox.accept(prev, run, options.accept_timeout).await?;
+        inbox.refuse_the_rest();
         tracing::debug!(rank, next, prev, "ring connected");
         Ok(Ring {
             rank,

@@ -371,8 +371,10 @@ mod tests {
                 let request = ring_request(tokio_stream::iter(messages), rank);
                 tokio::spawn(async move { client.ring(request).await })
             };
-            let accepting =
-                tokio::spawn(async move { inbox.accept(0, "run", Duration::from_secs(10)).await });
+            let accepting = tokio::spawn(async move {
+                let link = inbox.accept(0, "run", Duration::from_secs(10)).await;
+                (inbox, link)
+            });
             // The inbox refuses a caller that is not its predecessor ...
             let refusal = ring("1", Vec::new()).await.unwrap().unwrap_err();
             assert_eq!(refusal.code(), Code::PermissionDenied);
@@ -384,7 +386,13 @@ mod tests {
             );
             // ... and takes the stream of the one that is.
             let accepted = ring("0", messages());
-            let mut link = accepting.await.unwrap().unwrap();
+            let (inbox, link) = accepting.await.unwrap();
+            let mut link = link.unwrap();
+            // Once connected, any other caller is answered too, not left waiting.
+            inbox.refuse_the_rest();
+            let late = ring("0", Vec::new()).await.unwrap().unwrap_err();
+            assert_eq!(late.code(), Code::FailedPrecondition);
+            assert!(late.message().contains("ring is connected"), "{late}");
             for expected in messages() {
                 assert_eq!(link.stream.message().await.unwrap().unwrap(), expected);
             }

@@ -116,7 +116,7 @@ fn run(args: Args) -> Result<()> {
     )?;
 
     // The Peer service is up before registering, so that its address is real.
-    let (peer_service, mut inbox) = PeerService::new();
+    let (peer_service, inbox) = PeerService::new();
     let (incoming, advertised) = runtime.block_on(async {
         let incoming = TcpIncoming::bind(args.listen)
             .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", args.listen))?
@@ -179,7 +179,7 @@ fn run(args: Args) -> Result<()> {
                 world,
                 &run_id,
                 &next,
-                &mut inbox,
+                inbox,
                 &token,
                 tls.as_ref(),
                 &RingOptions::default(),
