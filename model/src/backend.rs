@@ -93,14 +93,24 @@ pub fn run_on<T: BackendTask>(
             Ok(task.run::<Autodiff<Cuda>>(burn::backend::cuda::CudaDevice::new(index)))
         }
         #[cfg(feature = "wgpu")]
-        BackendKind::Wgpu => {
-            Ok(task.run::<Autodiff<Wgpu>>(burn::backend::wgpu::WgpuDevice::DiscreteGpu(index)))
-        }
+        BackendKind::Wgpu => Ok(task.run::<Autodiff<Wgpu>>(wgpu_device(index))),
         #[allow(unreachable_patterns)]
         other => Err(BackendError::NotCompiled {
             requested: other.name().to_string(),
             enabled: enabled_names(),
         }),
+    }
+}
+
+/// Device `index` of the wgpu backend: the `index`-th discrete GPU, unless
+/// `CUBECL_WGPU_DEFAULT_DEVICE` names another kind, which CubeCL then picks (`IntegratedGpu(0)`
+/// for a laptop's GPU, `Cpu` for a software Vulkan such as Mesa's lavapipe).
+#[cfg(feature = "wgpu")]
+pub fn wgpu_device(index: usize) -> cubecl::wgpu::WgpuDevice {
+    use cubecl::wgpu::WgpuDevice;
+    match std::env::var_os("CUBECL_WGPU_DEFAULT_DEVICE") {
+        Some(_) => WgpuDevice::DefaultDevice,
+        None => WgpuDevice::DiscreteGpu(index),
     }
 }
 
@@ -201,8 +211,7 @@ pub fn device_report(kind: BackendKind, index: usize) -> DeviceReport {
         #[cfg(feature = "wgpu")]
         BackendKind::Wgpu => {
             use cubecl::Runtime;
-            let client =
-                cubecl::wgpu::WgpuRuntime::client(&cubecl::wgpu::WgpuDevice::DiscreteGpu(index));
+            let client = cubecl::wgpu::WgpuRuntime::client(&wgpu_device(index));
             DeviceReport {
                 name: format!("wgpu:{index}"),
                 memory_reserved: client.memory_usage().ok().map(|usage| usage.bytes_reserved),
