@@ -97,7 +97,7 @@ impl Token {
 
     /// The client side: adds the token to every call.
     pub fn attach(&self) -> AttachToken {
-        AttachToken(self.header.clone())
+        AttachToken(self.clone())
     }
 
     /// The server side: refuses every call without this token.
@@ -108,11 +108,11 @@ impl Token {
 
 /// Adds `authorization: Bearer <token>` to every outgoing call.
 #[derive(Clone)]
-pub struct AttachToken(MetadataValue<Ascii>);
+pub struct AttachToken(Token);
 
 impl Interceptor for AttachToken {
     fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
-        request.metadata_mut().insert(AUTHORIZATION, self.0.clone());
+        self.0.attach_to(request.metadata_mut());
         Ok(request)
     }
 }
