@@ -32,9 +32,16 @@ pub(crate) struct Link {
 }
 
 struct Offer {
-    rank: Option<u32>,
-    run: Option<String>,
+    caller: Caller,
     link: Link,
+}
+
+impl Offer {
+    /// Ends the call with `refusal`, logged here as well.
+    fn refuse(self, refusal: Status) {
+        tracing::warn!("{}", refusal.message());
+        let _ = self.link.verdict.send(refusal);
+    }
 }
 
 /// Serves `Peer` (written by hand over HTTP/2, see [`crate::wire`]); serve it through
@@ -64,8 +71,7 @@ impl PeerService {
     async fn ring(self, caller: Caller, stream: ChunkReader) -> Result<(), Status> {
         let (verdict, answer) = oneshot::channel();
         let offer = Offer {
-            rank: caller.rank,
-            run: caller.run,
+            caller,
             link: Link { stream, verdict },
         };
         self.offers
@@ -97,6 +103,11 @@ impl Caller {
             rank: header(RANK_HEADER).and_then(|r| r.parse().ok()),
             run: header(RUN_HEADER),
         }
+    }
+
+    /// The rank as the caller gave it, `?` where it did not.
+    fn rank_name(&self) -> String {
+        self.rank.map_or("?".to_string(), |r| r.to_string())
     }
 }
 
@@ -171,16 +182,16 @@ impl Inbox {
                     });
                 }
             };
-            if offer.rank == Some(from as u32) && offer.run.as_deref() == Some(run) {
+            let caller = &offer.caller;
+            if caller.rank == Some(from as u32) && caller.run.as_deref() == Some(run) {
                 return Ok(offer.link);
             }
             let refusal = format!(
                 "this worker takes the ring stream of rank {from} of run {run}, not of rank {} of run {}",
-                offer.rank.map_or("?".to_string(), |r| r.to_string()),
-                offer.run.as_deref().unwrap_or("?"),
+                caller.rank_name(),
+                caller.run.as_deref().unwrap_or("?"),
             );
-            tracing::warn!("{refusal}");
-            let _ = offer.link.verdict.send(Status::permission_denied(refusal));
+            offer.refuse(Status::permission_denied(refusal));
         }
     }
 
@@ -191,13 +202,9 @@ impl Inbox {
             while let Some(offer) = self.offers.recv().await {
                 let refusal = format!(
                     "this worker's ring is connected; the stream of rank {} is refused",
-                    offer.rank.map_or("?".to_string(), |r| r.to_string()),
+                    offer.caller.rank_name(),
                 );
-                tracing::warn!("{refusal}");
-                let _ = offer
-                    .link
-                    .verdict
-                    .send(Status::failed_precondition(refusal));
+                offer.refuse(Status::failed_precondition(refusal));
             }
         });
     }
