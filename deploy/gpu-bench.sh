@@ -13,11 +13,13 @@
 #                 "|" splits them into lanes that run at the same time, each in order, sharing
 #                 the kernel cache: a cold cache tunes sooner so (the compiler runs on the CPU),
 #                 but the lanes disturb each other's timings, so measure with one lane
-#   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (a .tar.gz, or the prefix of its parts
-#                 PREFIX.00, PREFIX.01, ...), when it exists, is unpacked into it first, and the
-#                 cache is packed into OUT/kernel-cache.tar.gz at the end, split into parts of
-#                 15 MiB when larger (what a device call brings back per file); PACK=no skips
-#                 the packing, for a run that another one follows
+#   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (space-separated .tar.gz files, or the
+#                 prefixes of their parts PREFIX.00, PREFIX.01, ...), where they exist, are
+#                 unpacked into it first. At the end the autotune results (small, the minutes
+#                 of a cold start) go to OUT/autotune-cache.tar.gz and the compiled kernels to
+#                 OUT/kernels-cache.tar.gz, each split into parts of 15 MiB when larger (what a
+#                 device call brings back per file); PACK=no skips the packing, for a run that
+#                 another one follows
 #   OUT           where log.txt, the kernel profiles and the cache go                       [.]
 #   DEADLINE      seconds this script may take in all; each run gets what is left    [570]
 set -u
@@ -34,17 +36,22 @@ left() { echo $((DEADLINE - ($(date +%s) - start))); }
 say() { echo "$@" | tee -a "$log"; }
 
 mkdir -p "$KERNEL_CACHE" "$OUT"
-if [ -n "${KERNEL_CACHE_TAR:-}" ] && compgen -G "$KERNEL_CACHE_TAR*" >/dev/null; then
-  if [ -f "$KERNEL_CACHE_TAR" ]; then cat "$KERNEL_CACHE_TAR"; else cat "$KERNEL_CACHE_TAR".[0-9]*; fi |
-    tar -xz -C "$KERNEL_CACHE" && say "kernel cache restored from $KERNEL_CACHE_TAR"
-fi
+for tarball in ${KERNEL_CACHE_TAR:-}; do
+  compgen -G "$tarball*" >/dev/null || continue
+  if [ -f "$tarball" ]; then cat "$tarball"; else cat "$tarball".[0-9]*; fi |
+    tar -xz -C "$KERNEL_CACHE" && say "kernel cache restored from $tarball"
+done
 pack_cache() {
-  local tarball=$OUT/kernel-cache.tar.gz
-  tar -czf "$tarball" -C "$KERNEL_CACHE" .
-  if [ "$(stat -c %s "$tarball")" -gt $((15 << 20)) ]; then
-    split -b 15M -d "$tarball" "$tarball." && rm "$tarball"
-  fi
-  say "kernel cache: $(du -sh "$KERNEL_CACHE" | cut -f1), packed $(du -ch "$tarball"* | tail -1 | cut -f1)"
+  local part tarball
+  for part in autotune kernels; do
+    [ -d "$KERNEL_CACHE/$part" ] || continue
+    tarball=$OUT/$part-cache.tar.gz
+    tar -czf "$tarball" -C "$KERNEL_CACHE" "$part"
+    if [ "$(stat -c %s "$tarball")" -gt $((15 << 20)) ]; then
+      split -b 15M -d "$tarball" "$tarball." && rm "$tarball"
+    fi
+    say "$part cache: $(du -sh "$KERNEL_CACHE/$part" | cut -f1), packed $(du -ch "$tarball"* | tail -1 | cut -f1)"
+  done
 }
 [ "${PACK:-yes}" = no ] || trap pack_cache EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee -a "$log"
@@ -81,7 +88,7 @@ run_lane() {
     t0=$(date +%s)
     timeout "$budget" "$BIN/monodist-bench" --backend cuda --kernel-cache "$KERNEL_CACHE" \
       --size "$size" --batch "$batch" --method "$method" --warmup "$warmup" --steps "$steps" \
-      "${extra[@]}" 2>&1 | grep -v '^\s*$' | sed "s/^/[$lane] /" | tee -a "$log"
+      --autotune-log "$OUT/autotune-$size-$method-lane$lane.txt" "${extra[@]}" 2>&1 | grep -v '^\s*$' | sed "s/^/[$lane] /" | tee -a "$log"
     if [ "$sample" = yes ]; then
       kill $smi
       say "   [$lane] wall $(( $(date +%s) - t0 )) s, peak nvidia-smi memory.used $(sort -n "$OUT/smi.txt" | tail -1) MiB"

@@ -150,6 +150,9 @@ pub struct GpuRuntimeOptions {
     /// Time every kernel and write a table of the time per kernel name to this file at each
     /// device sync (CubeCL's profiling log). Slows the run: for finding where time goes.
     pub kernel_profile: Option<std::path::PathBuf>,
+    /// Log every autotuned key (its candidates' times and the winner) to this file: where a
+    /// cold start spends its minutes.
+    pub autotune_log: Option<std::path::PathBuf>,
 }
 
 impl GpuRuntimeOptions {
@@ -170,6 +173,10 @@ impl GpuRuntimeOptions {
                 config.profiling.logger.level = ProfilingLogLevel::Basic;
                 config.profiling.logger.file = Some(file.clone());
                 config.profiling.logger.append = false;
+            }
+            if let Some(file) = &self.autotune_log {
+                config.autotune.logger.file = Some(file.clone());
+                config.autotune.logger.append = false;
             }
             CubeClRuntimeConfig::set(config.override_from_env());
             true

@@ -65,11 +65,13 @@ pub struct StepTiming {
 
 /// Run `warmup` + `steps` full training steps (forward, backward, AdamW) and time them. With
 /// `teacher`, the replica distils from a copy of itself (the paper's epoch ≥ 2 step).
+/// `on_step(index, time)` hears of every step as it ends, warm-up ones included.
 pub fn time_steps<B: AutodiffBackend>(
     config: &TrainConfig,
     device: &B::Device,
     warmup: usize,
     steps: usize,
+    mut on_step: impl FnMut(usize, Duration),
 ) -> Result<StepTiming, crate::train::TrainError> {
     let start = Instant::now();
     let mut replica = Replica::<B>::new(config, device)?;
@@ -80,20 +82,22 @@ pub fn time_steps<B: AutodiffBackend>(
         0
     };
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
-    let step = |replica: &mut Replica<B>| {
+    let mut step = |replica: &mut Replica<B>, index: usize| {
+        let began = Instant::now();
         let (_, grads) = replica.gradients(std::slice::from_ref(&batch), epoch);
         replica.apply(grads, epoch);
         // Reading a weight back waits for the device queue: the step is complete.
         B::sync(device).expect("device sync");
+        on_step(index, began.elapsed());
     };
-    step(&mut replica);
+    step(&mut replica, 0);
     let first_step = start.elapsed();
-    for _ in 1..warmup.max(1) {
-        step(&mut replica);
+    for index in 1..warmup.max(1) {
+        step(&mut replica, index);
     }
     let warm = Instant::now();
-    for _ in 0..steps {
-        step(&mut replica);
+    for index in 0..steps {
+        step(&mut replica, warmup.max(1) + index);
     }
     Ok(StepTiming {
         first_step,

@@ -98,7 +98,7 @@ fn main() -> ExitCode {
 fn run(args: Args) -> Result<()> {
     let gpu_runtime = model::backend::GpuRuntimeOptions {
         kernel_cache: args.kernel_cache.clone(),
-        kernel_profile: None,
+        ..Default::default()
     };
     if gpu_runtime.kernel_cache.is_some() && !gpu_runtime.apply() {
         tracing::warn!("--kernel-cache ignored: no GPU backend in this build");

@@ -42,6 +42,9 @@ struct Args {
     /// sync (the last table is the last step). Slows the steps down.
     #[arg(long)]
     kernel_profile: Option<std::path::PathBuf>,
+    /// Log every autotuned kernel key (candidates' times, the winner) to this file.
+    #[arg(long)]
+    autotune_log: Option<std::path::PathBuf>,
     /// Also print where a baseline step's time goes, phase by phase.
     #[arg(long)]
     profile: bool,
@@ -64,7 +67,10 @@ impl BackendTask for Bench<'_> {
     type Output = Result<StepTiming>;
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> Self::Output {
         let (config, args) = (self.config, self.args);
-        let timing = time_steps::<B>(config, &device, args.warmup, args.steps)?;
+        // Each step's time as it ends, so that a run cut short still tells how far it got.
+        let timing = time_steps::<B>(config, &device, args.warmup, args.steps, |step, time| {
+            eprintln!("    step {step}: {:.1} ms", time.as_secs_f64() * 1e3)
+        })?;
         if args.profile && !config.method.distillation {
             for (phase, time) in profile_phases::<B>(config, &device, args.steps.min(5))? {
                 eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
@@ -79,13 +85,14 @@ fn main() -> Result<()> {
     let gpu_runtime = GpuRuntimeOptions {
         kernel_cache: args.kernel_cache.clone(),
         kernel_profile: args.kernel_profile.clone(),
+        autotune_log: args.autotune_log.clone(),
     };
-    if (gpu_runtime.kernel_cache.is_some() || gpu_runtime.kernel_profile.is_some())
+    if (gpu_runtime.kernel_cache.is_some()
+        || gpu_runtime.kernel_profile.is_some()
+        || gpu_runtime.autotune_log.is_some())
         && !gpu_runtime.apply()
     {
-        eprintln!(
-            "note: --kernel-cache and --kernel-profile ignored: no GPU backend in this build"
-        );
+        eprintln!("note: the GPU runtime options are ignored: no GPU backend in this build");
     }
     // The pool keeps most of what earlier rows allocated, so the memory column of a later row
     // includes theirs: run one size and method per invocation for memory figures.
