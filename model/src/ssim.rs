@@ -1,25 +1,19 @@
 //! The SSIM loss map of Monodepth2: 3x3 average pooling over a reflection-padded input.
 
-use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
 use burn::tensor::module::avg_pool2d;
-use burn::tensor::ops::PadMode;
+use burn::tensor::{Int, Tensor, TensorData};
 
 const C1: f64 = 0.01 * 0.01;
 const C2: f64 = 0.03 * 0.03;
 
 /// `(1 - SSIM(x, y)) / 2` per pixel and channel, clamped to [0, 1].
 pub fn ssim_loss<B: Backend>(x: Tensor<B, 4>, y: Tensor<B, 4>) -> Tensor<B, 4> {
-    let pool = |t: Tensor<B, 4>| {
-        avg_pool2d(
-            t.pad((1, 1, 1, 1), PadMode::Reflect),
-            [3, 3],
-            [1, 1],
-            [0, 0],
-            true,
-            false,
-        )
-    };
+    // Padding commutes with the elementwise products, so x and y are padded once and the
+    // squares and the cross term are taken of the padded maps: the same values as padding
+    // each of the five pooled maps, for two pads instead of five.
+    let (x, y) = (reflect_pad_one(x), reflect_pad_one(y));
+    let pool = |t: Tensor<B, 4>| avg_pool2d(t, [3, 3], [1, 1], [0, 0], true, false);
     let mu_x = pool(x.clone());
     let mu_y = pool(y.clone());
     let sigma_x = pool(x.clone().square()) - mu_x.clone().square();
@@ -30,4 +24,45 @@ pub fn ssim_loss<B: Backend>(x: Tensor<B, 4>, y: Tensor<B, 4>) -> Tensor<B, 4> {
     ((numerator / denominator).neg() + 1.0)
         .div_scalar(2.0)
         .clamp(0.0, 1.0)
+}
+
+/// Reflection padding by one pixel on each side of H and W (`nn.ReflectionPad2d(1)`), as one
+/// gather per axis. burn's `pad(.., PadMode::Reflect)` assembles the same result from flips,
+/// slices and concatenations: some twenty GPU kernels a call forward and as many backward,
+/// against two gathers and their two scatter-adds here (an SSIM step pads ten times).
+fn reflect_pad_one<B: Backend>(x: Tensor<B, 4>) -> Tensor<B, 4> {
+    let [_, _, h, w] = x.dims();
+    let device = x.device();
+    let reflected = |n: usize| {
+        assert!(
+            n >= 2,
+            "reflection padding needs at least 2 pixels, got {n}"
+        );
+        let index: Vec<i32> = std::iter::once(1)
+            .chain(0..n as i32)
+            .chain(std::iter::once(n as i32 - 2))
+            .collect();
+        Tensor::<B, 1, Int>::from_data(TensorData::new(index, [n + 2]), &device)
+    };
+    x.select(2, reflected(h)).select(3, reflected(w))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+    use burn::tensor::ops::PadMode;
+
+    #[test]
+    fn reflect_pad_one_equals_burns_reflection_pad() {
+        let device = Default::default();
+        for [h, w] in [[2, 2], [3, 5], [6, 4]] {
+            let values: Vec<f32> = (0..2 * 3 * h * w).map(|i| (i * 7 % 13) as f32).collect();
+            let x = Tensor::<Cpu, 4>::from_data(TensorData::new(values, [2, 3, h, w]), &device);
+            let expected = x.clone().pad((1, 1, 1, 1), PadMode::Reflect);
+            reflect_pad_one(x)
+                .into_data()
+                .assert_eq(&expected.into_data(), true);
+        }
+    }
 }

@@ -371,12 +371,16 @@ impl<B: AutodiffBackend> Replica<B> {
         PendingLossTerms<B::InnerBackend>,
         Tensor<B::InnerBackend, 1>,
     ) {
-        let start = self.running_stats();
+        // One micro-batch keeps its own update: no snapshot to restore, no mean to take (each
+        // costs a kernel per BatchNorm tensor on a GPU).
+        let start = (micro_batches.len() > 1).then(|| self.running_stats());
         let mut stats_sum: Option<Tensor<B::InnerBackend, 1>> = None;
         let mut grad_sum: Option<Tensor<B::InnerBackend, 1>> = None;
         let mut terms = Vec::with_capacity(micro_batches.len());
         for batch in micro_batches {
-            self.set_running_stats_tensor(start.clone());
+            if let Some(start) = &start {
+                self.set_running_stats_tensor(start.clone());
+            }
             let tensors = BatchTensors::<B>::from_batch(batch, &self.device);
             let (t, g) = train_step(
                 &self.student,
@@ -386,12 +390,16 @@ impl<B: AutodiffBackend> Replica<B> {
                 epoch,
             );
             terms.push(t);
-            let stats = self.running_stats();
-            stats_sum = Some(stats_sum.map_or(stats.clone(), |s| s + stats));
+            if start.is_some() {
+                let stats = self.running_stats();
+                stats_sum = Some(stats_sum.map_or(stats.clone(), |s| s + stats));
+            }
             grad_sum = Some(grad_sum.map_or(g.clone(), |s| s + g));
         }
         let k = micro_batches.len() as f64;
-        self.set_running_stats_tensor(stats_sum.expect("at least one micro-batch") / k);
+        if let Some(sum) = stats_sum {
+            self.set_running_stats_tensor(sum / k);
+        }
         (
             PendingLossTerms::mean(terms),
             grad_sum.expect("at least one micro-batch") / k,
