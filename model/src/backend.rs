@@ -156,6 +156,12 @@ pub struct GpuRuntimeOptions {
 }
 
 impl GpuRuntimeOptions {
+    /// Whether any option is set (so that a build without a GPU backend should say it ignores
+    /// them).
+    pub fn any(&self) -> bool {
+        self.kernel_cache.is_some() || self.kernel_profile.is_some() || self.autotune_log.is_some()
+    }
+
     /// Apply the options; returns false (and does nothing) in a build without a GPU backend.
     /// Environment variables such as `CUBECL_AUTOTUNE_LEVEL` still override.
     pub fn apply(&self) -> bool {

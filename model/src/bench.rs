@@ -90,14 +90,16 @@ pub fn time_steps<B: AutodiffBackend>(
         B::sync(device).expect("device sync");
         on_step(index, began.elapsed());
     };
+    // The first step is always run, and counts as warm-up.
+    let warmup = warmup.max(1);
     step(&mut replica, 0);
     let first_step = start.elapsed();
-    for index in 1..warmup.max(1) {
+    for index in 1..warmup {
         step(&mut replica, index);
     }
     let warm = Instant::now();
-    for index in 0..steps {
-        step(&mut replica, warmup.max(1) + index);
+    for index in warmup..warmup + steps {
+        step(&mut replica, index);
     }
     Ok(StepTiming {
         first_step,

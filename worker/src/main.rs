@@ -100,7 +100,7 @@ fn run(args: Args) -> Result<()> {
         kernel_cache: args.kernel_cache.clone(),
         ..Default::default()
     };
-    if gpu_runtime.kernel_cache.is_some() && !gpu_runtime.apply() {
+    if gpu_runtime.any() && !gpu_runtime.apply() {
         tracing::warn!("--kernel-cache ignored: no GPU backend in this build");
     }
     let runtime = tokio::runtime::Builder::new_multi_thread()

@@ -87,11 +87,7 @@ fn main() -> Result<()> {
         kernel_profile: args.kernel_profile.clone(),
         autotune_log: args.autotune_log.clone(),
     };
-    if (gpu_runtime.kernel_cache.is_some()
-        || gpu_runtime.kernel_profile.is_some()
-        || gpu_runtime.autotune_log.is_some())
-        && !gpu_runtime.apply()
-    {
+    if gpu_runtime.any() && !gpu_runtime.apply() {
         eprintln!("note: the GPU runtime options are ignored: no GPU backend in this build");
     }
     // The pool keeps most of what earlier rows allocated, so the memory column of a later row
