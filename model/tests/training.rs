@@ -25,13 +25,13 @@ fn tiny_config() -> TrainConfig {
 }
 
 #[test]
-fn a_few_dozen_steps_overfit_one_triplet() {
+fn twenty_adamw_steps_overfit_one_triplet() {
     let mut config = tiny_config();
     config.optimizer.lr = 2e-4;
     let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
     let batch = random_batch(1, 2);
     let mut losses = Vec::new();
-    for _ in 0..30 {
+    for _ in 0..20 {
         let (terms, grads) = replica.gradients(std::slice::from_ref(&batch), 0);
         let terms = terms.read();
         replica.apply(grads, 0);
@@ -39,7 +39,7 @@ fn a_few_dozen_steps_overfit_one_triplet() {
     }
     let (first, last) = (losses[0], *losses.last().unwrap());
     println!("loss {first:.4} -> {last:.4}: {losses:?}");
-    assert!(last < 0.7 * first, "loss went from {first} to {last}");
+    assert!(last < 0.5 * first, "loss went from {first} to {last}");
 }
 
 #[test]

@@ -19,8 +19,11 @@ pub fn binaries() -> &'static Binaries {
     static BINARIES: OnceLock<Binaries> = OnceLock::new();
     BINARIES.get_or_init(|| {
         let build = |name: &str| {
+            // `--workspace` resolves features as `cargo test --workspace` did, so the
+            // dependencies it built are reused; `-p NAME` resolves them for NAME alone and
+            // rebuilds every crate whose features differ (the model crate among them).
             escargot::CargoBuild::new()
-                .package(name)
+                .arg("--workspace")
                 .bin(name)
                 .current_release()
                 .run()
