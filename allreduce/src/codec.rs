@@ -42,18 +42,15 @@ pub fn sum_encode(local: &[f32], bytes: &[u8]) -> Bytes {
     )
 }
 
-/// `dst = (dst + bytes) / n`, the result on the wire, and whether every value is finite. The
-/// wire copy is written in the same pass as `dst`, not read back from it afterwards.
+/// `dst = (dst + bytes) / n`, the result on the wire, and whether every value is finite.
 pub fn mean_encode(dst: &mut [f32], bytes: &[u8], n: f32) -> (Bytes, bool) {
     debug_assert_eq!(bytes.len(), dst.len() * 4);
     let mut finite = true;
-    let mut out = Vec::with_capacity(dst.len());
     for (d, b) in dst.iter_mut().zip(bytes.chunks_exact(4)) {
         *d = (*d + read(b)) / n;
         finite &= d.is_finite();
-        out.push(*d);
     }
-    (wire(out), finite)
+    (encode(dst), finite)
 }
 
 /// `dst = bytes` (`bytes` holds exactly `dst.len()` values); whether every value is finite.
