@@ -14,6 +14,7 @@ pub mod metrics;
 pub mod mvc;
 pub mod nets;
 pub mod optim;
+pub mod pad;
 pub mod params;
 pub mod resize;
 pub mod ssim;

@@ -22,7 +22,8 @@ pub fn binaries() -> &'static Binaries {
             // `--workspace` resolves features as `cargo test --workspace` did, so the
             // dependencies it built are reused; `-p NAME` resolves them for NAME alone and
             // rebuilds every crate whose features differ (the model crate among them).
-            escargot::CargoBuild::new()
+            package_env()
+                .fold(escargot::CargoBuild::new(), |build, key| build.env_remove(key))
                 .arg("--workspace")
                 .bin(name)
                 .current_release()
@@ -43,6 +44,24 @@ pub fn binaries() -> &'static Binaries {
             worker,
         }
     })
+}
+
+/// What cargo tells this test process about the package under test. A cargo started from here
+/// must not inherit it: `ring`'s build script watches CARGO_PKG_NAME and CARGO_MANIFEST_DIR,
+/// and their values here rebuilt ring, rustls and tonic, and again in the next `cargo test`.
+fn package_env() -> impl Iterator<Item = String> {
+    const SET_BY_CARGO: [&str; 7] = [
+        "CARGO_PKG_",
+        "CARGO_MANIFEST_",
+        "CARGO_CRATE_",
+        "CARGO_BIN_",
+        "CARGO_PRIMARY_PACKAGE",
+        "CARGO_TARGET_TMPDIR",
+        "CARGO_RUSTC_CURRENT_DIR",
+    ];
+    std::env::vars_os()
+        .filter_map(|(key, _)| key.into_string().ok())
+        .filter(|key| SET_BY_CARGO.iter().any(|prefix| key.starts_with(prefix)))
 }
 
 /// A synthetic KITTI-layout dataset of 8 training triplets, made once per test process.

@@ -4,8 +4,9 @@ use burn::module::{Module, Param, RunningState};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::backend::Backend;
-use burn::tensor::ops::PadMode;
 use burn::tensor::{Tensor, TensorData};
+
+use crate::pad::reflection_pad;
 
 /// A 2-D convolution with symmetric zero padding.
 pub fn conv2d<B: Backend>(
@@ -108,7 +109,7 @@ impl<B: Backend> Conv3x3<B> {
     }
 
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        self.conv.forward(x.pad((1, 1, 1, 1), PadMode::Reflect))
+        self.conv.forward(reflection_pad(x))
     }
 }
 
