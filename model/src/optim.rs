@@ -83,13 +83,16 @@ mod tests {
                 m[i] = 0.9 * m[i] + 0.1 * g;
                 v[i] = 0.999 * v[i] + 0.001 * g * g;
                 let denom = (v[i] / (1.0 - 0.999f64.powi(t))).sqrt() + 1e-8;
-                expected[i] = expected[i] * (1.0 - lr * 1e-2)
-                    - lr / (1.0 - 0.9f64.powi(t)) * m[i] / denom;
+                expected[i] =
+                    expected[i] * (1.0 - lr * 1e-2) - lr / (1.0 - 0.9f64.powi(t)) * m[i] / denom;
             }
         }
         let found = params.into_data().to_vec::<f32>().unwrap();
         for (f, e) in found.iter().zip(expected) {
-            assert!((*f as f64 - e).abs() < 1e-6, "{found:?} against {expected:?}");
+            assert!(
+                (*f as f64 - e).abs() < 1e-6,
+                "{found:?} against {expected:?}"
+            );
         }
         assert_eq!(adamw.step, 3);
     }

@@ -23,7 +23,9 @@ pub fn binaries() -> &'static Binaries {
             // dependencies it built are reused; `-p NAME` resolves them for NAME alone and
             // rebuilds every crate whose features differ (the model crate among them).
             package_env()
-                .fold(escargot::CargoBuild::new(), |build, key| build.env_remove(key))
+                .fold(escargot::CargoBuild::new(), |build, key| {
+                    build.env_remove(key)
+                })
                 .arg("--workspace")
                 .bin(name)
                 .current_release()
