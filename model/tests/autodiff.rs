@@ -1,4 +1,5 @@
-//! Gradient checks of the differentiable pieces written here (resize, warps, SSIM, ELU) against
+//! Gradient checks of the differentiable pieces written here (resize, warps, SSIM, ELU,
+//! BatchNorm) against
 //! central finite differences, under burn's autodiff on the CPU backend.
 //!
 //! Every random tensor comes from a local seeded generator: the backend's generator is shared
@@ -9,7 +10,7 @@ use burn::backend::Autodiff;
 use burn::tensor::{ElementConversion, Tensor, TensorData};
 use model::backend::Cpu;
 use model::geometry::warp;
-use model::nets::layers::elu;
+use model::nets::layers::{BatchNorm2d, elu};
 use model::nets::offset::warp_by_offset;
 use model::resize::resize_bilinear;
 use model::ssim::ssim_loss;
@@ -123,6 +124,15 @@ fn ssim_gradient() {
     let y = uniform(7, [1, 3, 7, 9], 0.0, 1.0);
     let x = uniform(8, [1, 3, 7, 9], 0.0, 1.0) * 0.5 + y.clone() * 0.5;
     check_gradient("ssim wrt x", x, |x| ssim_loss(x, y.clone()), 1e-3, 1e-2);
+}
+
+/// Training-mode BatchNorm, whose variance centres on a detached mean: the gradient must still
+/// be the full one, through the batch statistics.
+#[test]
+fn batchnorm_training_gradient() {
+    let x = uniform(11, [3, 2, 3, 4], -1.0, 2.0);
+    let bn = BatchNorm2d::<B>::new(2, &Default::default());
+    check_gradient("batchnorm wrt x", x, |x| bn.forward(x), 1e-2, 1e-2);
 }
 
 #[test]

@@ -53,34 +53,42 @@ impl<B: Backend> BatchNorm2d<B> {
         }
     }
 
+    /// Normalises as the affine map `x * a + b` per channel. In training the statistics are
+    /// reduced over the free view `[batch, channels, height * width]` (no transposed copy),
+    /// and the variance centres on a *detached* mean: its gradient through the mean is
+    /// `sum(x - mean) = 0` anyway, so detaching is exact and spares the backward pass the
+    /// reductions of a broadcast subtraction. What is left to reduce backward is the
+    /// gradient of `a` and of `b`: four reductions per layer instead of ten, which on the
+    /// GPU backends is four kernels instead of ten.
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         let [batch, channels, height, width] = x.dims();
+        let x = x.reshape([batch, channels, height * width]);
         let (mean, var) = if B::ad_enabled(&x.device()) {
+            let mean = x.clone().mean_dim(2).mean_dim(0);
+            let var = (x.clone() - mean.clone().detach())
+                .square()
+                .mean_dim(2)
+                .mean_dim(0);
             let count = batch * height * width;
-            let per_channel = x.clone().swap_dims(0, 1).reshape([channels, count]);
-            let mean = per_channel.clone().mean_dim(1);
-            let var = (per_channel - mean.clone()).square().mean_dim(1);
             let unbiased = var.clone().detach() * (count as f64 / (count.max(2) - 1) as f64);
-            let mean_flat = mean.clone().detach().reshape([channels]);
             self.running_mean.update(
-                self.running_mean.value_sync() * (1.0 - BN_MOMENTUM) + mean_flat * BN_MOMENTUM,
+                self.running_mean.value_sync() * (1.0 - BN_MOMENTUM)
+                    + mean.clone().detach().reshape([channels]) * BN_MOMENTUM,
             );
             self.running_var.update(
                 self.running_var.value_sync() * (1.0 - BN_MOMENTUM)
                     + unbiased.reshape([channels]) * BN_MOMENTUM,
             );
-            (
-                mean.reshape([1, channels, 1, 1]),
-                var.reshape([1, channels, 1, 1]),
-            )
+            (mean, var)
         } else {
             (
-                self.running_mean.value().reshape([1, channels, 1, 1]),
-                self.running_var.value().reshape([1, channels, 1, 1]),
+                self.running_mean.value().reshape([1, channels, 1]),
+                self.running_var.value().reshape([1, channels, 1]),
             )
         };
-        let scale = self.weight.val().reshape([1, channels, 1, 1]) / (var + BN_EPSILON).sqrt();
-        (x - mean) * scale + self.bias.val().reshape([1, channels, 1, 1])
+        let a = self.weight.val().reshape([1, channels, 1]) / (var + BN_EPSILON).sqrt();
+        let b = self.bias.val().reshape([1, channels, 1]) - mean * a.clone();
+        (x * a + b).reshape([batch, channels, height, width])
     }
 }
 
@@ -158,4 +166,73 @@ pub fn tensor_from<B: Backend, const D: usize>(
     device: &B::Device,
 ) -> Tensor<B, D> {
     Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+    use burn::backend::Autodiff;
+    use burn::module::AutodiffModule;
+
+    /// Training mode normalises by the batch's per-channel mean and biased variance and moves
+    /// the running variance towards the unbiased one (PyTorch's semantics); eval mode uses
+    /// the running statistics.
+    #[test]
+    fn batchnorm_matches_the_per_channel_formula() {
+        type A = Autodiff<Cpu>;
+        let device = Default::default();
+        let (n, c, h, w) = (2, 3, 2, 5);
+        let values: Vec<f32> = (0..n * c * h * w)
+            .map(|i| ((i * 37 % 23) as f32 - 9.0) * 0.3 + (i / (h * w) % c) as f32)
+            .collect();
+        let mut bn = BatchNorm2d::<A>::new(c, &device);
+        bn.weight = Param::from_tensor(tensor_from(vec![1.5, -0.5, 2.0], [c], &device));
+        bn.bias = Param::from_tensor(tensor_from(vec![0.1, 0.2, -0.3], [c], &device));
+        let x = tensor_from::<A, 4>(values.clone(), [n, c, h, w], &device);
+        let y = bn.forward(x.clone()).into_data().to_vec::<f32>().unwrap();
+
+        let (gamma, beta) = ([1.5f64, -0.5, 2.0], [0.1f64, 0.2, -0.3]);
+        for ch in 0..c {
+            let idx: Vec<usize> = (0..n)
+                .flat_map(|b| (0..h * w).map(move |p| (b * c + ch) * h * w + p))
+                .collect();
+            let count = idx.len() as f64;
+            let mean = idx.iter().map(|&i| values[i] as f64).sum::<f64>() / count;
+            let var = idx
+                .iter()
+                .map(|&i| (values[i] as f64 - mean).powi(2))
+                .sum::<f64>()
+                / count;
+            for &i in &idx {
+                let expected = (values[i] as f64 - mean) / (var + BN_EPSILON).sqrt() * gamma[ch]
+                    + beta[ch];
+                assert!((y[i] as f64 - expected).abs() < 1e-5, "{} vs {expected}", y[i]);
+            }
+            let running_mean = bn.running_mean.value_sync().into_data().to_vec::<f32>().unwrap();
+            let running_var = bn.running_var.value_sync().into_data().to_vec::<f32>().unwrap();
+            assert!((running_mean[ch] as f64 - BN_MOMENTUM * mean).abs() < 1e-5);
+            let unbiased = var * count / (count - 1.0);
+            let expected = 1.0 - BN_MOMENTUM + BN_MOMENTUM * unbiased;
+            assert!((running_var[ch] as f64 - expected).abs() < 1e-5);
+        }
+
+        // Without autodiff: the running statistics.
+        let eval = bn.valid();
+        let y = eval
+            .forward(x.inner())
+            .into_data()
+            .to_vec::<f32>()
+            .unwrap();
+        let running_mean = eval.running_mean.value().into_data().to_vec::<f32>().unwrap();
+        let running_var = eval.running_var.value().into_data().to_vec::<f32>().unwrap();
+        for (i, &v) in values.iter().enumerate() {
+            let ch = i / (h * w) % c;
+            let expected = (v as f64 - running_mean[ch] as f64)
+                / (running_var[ch] as f64 + BN_EPSILON).sqrt()
+                * gamma[ch]
+                + beta[ch];
+            assert!((y[i] as f64 - expected).abs() < 1e-5);
+        }
+    }
 }
