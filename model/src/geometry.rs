@@ -10,17 +10,18 @@ use crate::nets::layers::tensor_from;
 pub const MIN_DEPTH: f64 = 0.1;
 pub const MAX_DEPTH: f64 = 100.0;
 
-/// `a [B, M, K] x b [B, K, N]` for small `K` (3 or 4), written as `K` broadcast multiply-adds.
+/// `a [B, M, K] x b [B, K, N]` for small `K` (3 or 4), as a broadcast product summed over `K`.
 ///
 /// The camera maths goes through here rather than `matmul`: CubeCL runs f32 matmuls on TF32
 /// tensor cores (10-bit mantissa), which moves a pixel coordinate of 600 by a pixel's tenth.
-/// This form is exact f32 on every backend and cheap for such `K`.
+/// This form is exact f32 on every backend. It is one product and one reduction forward and
+/// two reductions backward (the broadcast gradients), where `K` slices and multiply-adds
+/// would cost a zero-fill and a slice-assign per slice in the backward pass.
 pub fn small_matmul<B: Backend>(a: Tensor<B, 3>, b: Tensor<B, 3>) -> Tensor<B, 3> {
-    let [_, _, k] = a.dims();
-    (0..k)
-        .map(|i| a.clone().narrow(2, i, 1) * b.clone().narrow(1, i, 1))
-        .reduce(|acc, term| acc + term)
-        .expect("K > 0")
+    let ([batch_a, m, k], [batch_b, _, n]) = (a.dims(), b.dims());
+    (a.reshape([batch_a, m, k, 1]) * b.reshape([batch_b, 1, k, n]))
+        .sum_dim(2)
+        .reshape([batch_a.max(batch_b), m, n])
 }
 
 /// Sigmoid disparity to (scaled disparity, depth) with depth in [min_depth, max_depth].
@@ -194,6 +195,54 @@ pub fn inverse_intrinsics(k: &[f32; 16]) -> [f32; 16] {
 mod tests {
     use super::*;
     use crate::backend::Cpu;
+    use burn::backend::Autodiff;
+
+    /// Values and both gradients equal burn's `matmul` (exact f32 on the CPU backend), with
+    /// a batch of one broadcast against a batch of two.
+    #[test]
+    fn small_matmul_equals_matmul_with_gradients() {
+        type A = Autodiff<Cpu>;
+        let device = Default::default();
+        let values = |n: usize, seed: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i * 7 + seed) % 11) as f32 * 0.25 - 1.0)
+                .collect()
+        };
+        let a = tensor_from::<A, 3>(values(2 * 3 * 4, 1), [2, 3, 4], &device).require_grad();
+        let b = tensor_from::<A, 3>(values(4 * 5, 2), [1, 4, 5], &device).require_grad();
+        let weights = tensor_from::<A, 3>(values(2 * 3 * 5, 3), [2, 3, 5], &device);
+        let run = |product: fn(Tensor<A, 3>, Tensor<A, 3>) -> Tensor<A, 3>| {
+            let out = product(a.clone(), b.clone());
+            let grads = (out.clone() * weights.clone()).sum().backward();
+            let data = |t: Tensor<Cpu, 3>| t.into_data().to_vec::<f32>().unwrap();
+            (
+                data(out.inner()),
+                data(a.grad(&grads).unwrap()),
+                data(b.grad(&grads).unwrap()),
+            )
+        };
+        let ours = run(small_matmul);
+        let reference = run(|a, b| a.matmul(b));
+        let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert!(
+            close(&ours.0, &reference.0),
+            "{:?} vs {:?}",
+            ours.0,
+            reference.0
+        );
+        assert!(
+            close(&ours.1, &reference.1),
+            "{:?} vs {:?}",
+            ours.1,
+            reference.1
+        );
+        assert!(
+            close(&ours.2, &reference.2),
+            "{:?} vs {:?}",
+            ours.2,
+            reference.2
+        );
+    }
 
     /// The grid holds (x, y) of every pixel in row-major order, as the permuted view did.
     #[test]

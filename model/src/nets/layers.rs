@@ -205,12 +205,26 @@ mod tests {
                 .sum::<f64>()
                 / count;
             for &i in &idx {
-                let expected = (values[i] as f64 - mean) / (var + BN_EPSILON).sqrt() * gamma[ch]
-                    + beta[ch];
-                assert!((y[i] as f64 - expected).abs() < 1e-5, "{} vs {expected}", y[i]);
+                let expected =
+                    (values[i] as f64 - mean) / (var + BN_EPSILON).sqrt() * gamma[ch] + beta[ch];
+                assert!(
+                    (y[i] as f64 - expected).abs() < 1e-5,
+                    "{} vs {expected}",
+                    y[i]
+                );
             }
-            let running_mean = bn.running_mean.value_sync().into_data().to_vec::<f32>().unwrap();
-            let running_var = bn.running_var.value_sync().into_data().to_vec::<f32>().unwrap();
+            let running_mean = bn
+                .running_mean
+                .value_sync()
+                .into_data()
+                .to_vec::<f32>()
+                .unwrap();
+            let running_var = bn
+                .running_var
+                .value_sync()
+                .into_data()
+                .to_vec::<f32>()
+                .unwrap();
             assert!((running_mean[ch] as f64 - BN_MOMENTUM * mean).abs() < 1e-5);
             let unbiased = var * count / (count - 1.0);
             let expected = 1.0 - BN_MOMENTUM + BN_MOMENTUM * unbiased;
@@ -219,13 +233,19 @@ mod tests {
 
         // Without autodiff: the running statistics.
         let eval = bn.valid();
-        let y = eval
-            .forward(x.inner())
+        let y = eval.forward(x.inner()).into_data().to_vec::<f32>().unwrap();
+        let running_mean = eval
+            .running_mean
+            .value()
             .into_data()
             .to_vec::<f32>()
             .unwrap();
-        let running_mean = eval.running_mean.value().into_data().to_vec::<f32>().unwrap();
-        let running_var = eval.running_var.value().into_data().to_vec::<f32>().unwrap();
+        let running_var = eval
+            .running_var
+            .value()
+            .into_data()
+            .to_vec::<f32>()
+            .unwrap();
         for (i, &v) in values.iter().enumerate() {
             let ch = i / (h * w) % c;
             let expected = (v as f64 - running_mean[ch] as f64)
