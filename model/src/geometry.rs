@@ -224,24 +224,13 @@ mod tests {
         let ours = run(small_matmul);
         let reference = run(|a, b| a.matmul(b));
         let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(x, y)| (x - y).abs() < 1e-5);
-        assert!(
-            close(&ours.0, &reference.0),
-            "{:?} vs {:?}",
-            ours.0,
-            reference.0
-        );
-        assert!(
-            close(&ours.1, &reference.1),
-            "{:?} vs {:?}",
-            ours.1,
-            reference.1
-        );
-        assert!(
-            close(&ours.2, &reference.2),
-            "{:?} vs {:?}",
-            ours.2,
-            reference.2
-        );
+        for (what, ours, reference) in [
+            ("product", &ours.0, &reference.0),
+            ("gradient of a", &ours.1, &reference.1),
+            ("gradient of b", &ours.2, &reference.2),
+        ] {
+            assert!(close(ours, reference), "{what}: {ours:?} vs {reference:?}");
+        }
     }
 
     /// The grid holds (x, y) of every pixel in row-major order, as the permuted view did.

@@ -1,6 +1,5 @@
 //! Gradient checks of the differentiable pieces written here (resize, warps, SSIM, ELU,
-//! BatchNorm) against
-//! central finite differences, under burn's autodiff on the CPU backend.
+//! BatchNorm) against central finite differences, under burn's autodiff on the CPU backend.
 //!
 //! Every random tensor comes from a local seeded generator: the backend's generator is shared
 //! by the tests running in parallel, which would make the draws, and so the checks, vary from

@@ -183,16 +183,24 @@ mod tests {
         type A = Autodiff<Cpu>;
         let device = Default::default();
         let (n, c, h, w) = (2, 3, 2, 5);
+        let (gamma, beta) = ([1.5f32, -0.5, 2.0], [0.1f32, 0.2, -0.3]);
         let values: Vec<f32> = (0..n * c * h * w)
             .map(|i| ((i * 37 % 23) as f32 - 9.0) * 0.3 + (i / (h * w) % c) as f32)
             .collect();
+        let host = |t: Tensor<Cpu, 1>| t.into_data().to_vec::<f32>().unwrap();
+        // Element `v` of channel `ch` normalised by `mean` and `var`, to within 1e-5.
+        let assert_normalised = |y: f32, v: f32, ch: usize, mean: f64, var: f64| {
+            let expected =
+                (v as f64 - mean) / (var + BN_EPSILON).sqrt() * gamma[ch] as f64 + beta[ch] as f64;
+            assert!((y as f64 - expected).abs() < 1e-5, "{y} vs {expected}");
+        };
         let mut bn = BatchNorm2d::<A>::new(c, &device);
-        bn.weight = Param::from_tensor(tensor_from(vec![1.5, -0.5, 2.0], [c], &device));
-        bn.bias = Param::from_tensor(tensor_from(vec![0.1, 0.2, -0.3], [c], &device));
+        bn.weight = Param::from_tensor(tensor_from(gamma.to_vec(), [c], &device));
+        bn.bias = Param::from_tensor(tensor_from(beta.to_vec(), [c], &device));
         let x = tensor_from::<A, 4>(values.clone(), [n, c, h, w], &device);
         let y = bn.forward(x.clone()).into_data().to_vec::<f32>().unwrap();
-
-        let (gamma, beta) = ([1.5f64, -0.5, 2.0], [0.1f64, 0.2, -0.3]);
+        let running_mean = host(bn.running_mean.value_sync().inner());
+        let running_var = host(bn.running_var.value_sync().inner());
         for ch in 0..c {
             let idx: Vec<usize> = (0..n)
                 .flat_map(|b| (0..h * w).map(move |p| (b * c + ch) * h * w + p))
@@ -205,26 +213,8 @@ mod tests {
                 .sum::<f64>()
                 / count;
             for &i in &idx {
-                let expected =
-                    (values[i] as f64 - mean) / (var + BN_EPSILON).sqrt() * gamma[ch] + beta[ch];
-                assert!(
-                    (y[i] as f64 - expected).abs() < 1e-5,
-                    "{} vs {expected}",
-                    y[i]
-                );
+                assert_normalised(y[i], values[i], ch, mean, var);
             }
-            let running_mean = bn
-                .running_mean
-                .value_sync()
-                .into_data()
-                .to_vec::<f32>()
-                .unwrap();
-            let running_var = bn
-                .running_var
-                .value_sync()
-                .into_data()
-                .to_vec::<f32>()
-                .unwrap();
             assert!((running_mean[ch] as f64 - BN_MOMENTUM * mean).abs() < 1e-5);
             let unbiased = var * count / (count - 1.0);
             let expected = 1.0 - BN_MOMENTUM + BN_MOMENTUM * unbiased;
@@ -234,25 +224,11 @@ mod tests {
         // Without autodiff: the running statistics.
         let eval = bn.valid();
         let y = eval.forward(x.inner()).into_data().to_vec::<f32>().unwrap();
-        let running_mean = eval
-            .running_mean
-            .value()
-            .into_data()
-            .to_vec::<f32>()
-            .unwrap();
-        let running_var = eval
-            .running_var
-            .value()
-            .into_data()
-            .to_vec::<f32>()
-            .unwrap();
+        let running_mean = host(eval.running_mean.value());
+        let running_var = host(eval.running_var.value());
         for (i, &v) in values.iter().enumerate() {
             let ch = i / (h * w) % c;
-            let expected = (v as f64 - running_mean[ch] as f64)
-                / (running_var[ch] as f64 + BN_EPSILON).sqrt()
-                * gamma[ch]
-                + beta[ch];
-            assert!((y[i] as f64 - expected).abs() < 1e-5);
+            assert_normalised(y[i], v, ch, running_mean[ch] as f64, running_var[ch] as f64);
         }
     }
 }
