@@ -140,19 +140,19 @@ pub fn profile_phases<B: AutodiffBackend>(
         let tensors = BatchTensors::<B>::from_batch(&batch, device);
         mark(&mut marks);
         let disps = replica
-            .student
+            .student()
             .depth
             .forward(tensors.frames_aug[1].clone())
             .disps;
         mark(&mut marks);
-        let student_poses = poses(&replica.student.pose, &tensors.frames_aug);
+        let student_poses = poses(&replica.student().pose, &tensors.frames_aug);
         mark(&mut marks);
         let inputs = tensors.loss_inputs(&student_poses);
         let loss = photometric_loss(&disps, &inputs).total;
         mark(&mut marks);
         let grads = loss.backward();
         mark(&mut marks);
-        let flat = flat_gradients(&replica.student, &grads);
+        let flat = flat_gradients(replica.student(), &grads);
         mark(&mut marks);
         replica.apply(flat, 0);
         mark(&mut marks);

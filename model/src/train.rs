@@ -319,9 +319,12 @@ pub enum TrainError {
 /// A data-parallel replica: student, optional frozen teacher, optimiser state.
 pub struct Replica<B: AutodiffBackend> {
     pub config: TrainConfig,
-    pub student: Monodepth<B>,
+    student: Monodepth<B>,
     pub teacher: Option<Monodepth<B::InnerBackend>>,
     optimizer: AdamW<B::InnerBackend>,
+    /// The flat vector whose slices the student's parameters are, since the last update: the
+    /// next update starts from it instead of concatenating every parameter again.
+    flat_params: Option<Tensor<B::InnerBackend, 1>>,
     num_params: usize,
     num_running_stats: usize,
     device: B::Device,
@@ -349,10 +352,17 @@ impl<B: AutodiffBackend> Replica<B> {
             student,
             teacher: None,
             optimizer: AdamW::new(num_params, device),
+            flat_params: None,
             num_params,
             num_running_stats,
             device: device.clone(),
         })
+    }
+
+    /// The networks being trained. Read-only: [`Replica::apply`] keeps their parameters as
+    /// slices of one flat vector.
+    pub fn student(&self) -> &Monodepth<B> {
+        &self.student
     }
 
     pub fn num_params(&self) -> usize {
@@ -414,11 +424,15 @@ impl<B: AutodiffBackend> Replica<B> {
             .schedule
             .lr(self.config.optimizer.lr, epoch);
         let inner = self.student.valid();
-        let params = flatten(&inner, Select::Params);
+        let params = self
+            .flat_params
+            .take()
+            .unwrap_or_else(|| flatten(&inner, Select::Params));
         let updated = self
             .optimizer
             .update(&self.config.optimizer, lr, params, grads);
-        self.set_student(unflatten(inner, Select::Params, updated));
+        self.set_student(unflatten(inner, Select::Params, updated.clone()));
+        self.flat_params = Some(updated);
     }
 
     /// A host gradient (e.g. from the all-reduce) on this replica's device, checked.
@@ -471,6 +485,7 @@ impl<B: AutodiffBackend> Replica<B> {
         let mut inner = self.student.valid();
         apply_named(&mut inner, decode_named(bytes)?)?;
         self.set_student(inner);
+        self.flat_params = None;
         Ok(())
     }
 

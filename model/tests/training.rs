@@ -99,6 +99,9 @@ fn state_and_optimizer_round_trip_through_bytes() {
     trained.apply(grads, 0);
 
     let mut copy = Replica::<B>::new(&config, &device).unwrap();
+    // A step of its own first: loading must replace everything that step left behind.
+    let (_, grads) = copy.gradients(&[random_batch(6, 2)], 0);
+    copy.apply(grads, 0);
     assert_ne!(copy.weights_hash(), trained.weights_hash());
     copy.load_state_bytes(&trained.state_bytes()).unwrap();
     copy.load_optimizer_bytes(&trained.optimizer_bytes())
