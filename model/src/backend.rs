@@ -66,6 +66,40 @@ pub enum BackendError {
     NotCompiled { requested: String, enabled: String },
     #[error("the cpu backend has one device, 0 (got device {0})")]
     NoSuchDevice(usize),
+    #[error(
+        "no CUDA driver: libcuda.so was not found (is the NVIDIA driver installed, and its \
+         library on LD_LIBRARY_PATH or mounted into the container?)"
+    )]
+    NoCudaDriver,
+    #[error("the CUDA driver did not start: {0}")]
+    CudaDriver(String),
+    #[error(
+        "CUDA device {index} does not exist: the driver sees {count} (CUDA_VISIBLE_DEVICES may hide some)"
+    )]
+    NoSuchGpu { index: usize, count: usize },
+}
+
+/// Whether device `index` of backend `kind` can be used, asked before any work is queued on
+/// it: CubeCL meets a missing CUDA driver or device with a panic in its device thread.
+pub fn check_device(kind: BackendKind, index: usize) -> Result<(), BackendError> {
+    match kind {
+        BackendKind::Cpu if index != 0 => Err(BackendError::NoSuchDevice(index)),
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => {
+            // SAFETY: this loads the driver library, as CubeCL's first CUDA call would.
+            if !unsafe { cudarc::driver::sys::is_culib_present() } {
+                return Err(BackendError::NoCudaDriver);
+            }
+            let count = cudarc::driver::CudaContext::device_count()
+                .map_err(|e| BackendError::CudaDriver(e.to_string()))?;
+            let count = count.max(0) as usize;
+            if index >= count {
+                return Err(BackendError::NoSuchGpu { index, count });
+            }
+            Ok(())
+        }
+        _ => Ok(()),
+    }
 }
 
 /// Work to run on the backend a `--backend` value names. Generic functions cannot be passed
@@ -83,11 +117,10 @@ pub fn run_on<T: BackendTask>(
 ) -> Result<T::Output, BackendError> {
     use burn::backend::Autodiff;
     let _ = (&task, index);
+    check_device(kind, index)?;
     match kind {
         #[cfg(feature = "cpu")]
-        BackendKind::Cpu if index == 0 => Ok(task.run::<Autodiff<Cpu>>(Default::default())),
-        #[cfg(feature = "cpu")]
-        BackendKind::Cpu => Err(BackendError::NoSuchDevice(index)),
+        BackendKind::Cpu => Ok(task.run::<Autodiff<Cpu>>(Default::default())),
         #[cfg(feature = "cuda")]
         BackendKind::Cuda => {
             Ok(task.run::<Autodiff<Cuda>>(burn::backend::cuda::CudaDevice::new(index)))

@@ -103,6 +103,9 @@ fn run(args: Args) -> Result<()> {
     if gpu_runtime.any() && !gpu_runtime.apply() {
         tracing::warn!("--kernel-cache ignored: no GPU backend in this build");
     }
+    // A worker that cannot train must not take a rank: the others would wait for it.
+    model::backend::check_device(args.backend, args.device)
+        .with_context(|| format!("--backend {} --device {}", args.backend, args.device))?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

@@ -7,7 +7,9 @@
 
 use anyhow::Result;
 use clap::Parser;
-use model::backend::{BackendKind, BackendTask, GpuRuntimeOptions, device_report, run_on};
+use model::backend::{
+    BackendKind, BackendTask, GpuRuntimeOptions, check_device, device_report, run_on,
+};
 use model::bench::{StepTiming, profile_phases, time_steps};
 use model::config::TrainConfig;
 
@@ -90,6 +92,7 @@ fn main() -> Result<()> {
     if gpu_runtime.any() && !gpu_runtime.apply() {
         eprintln!("note: the GPU runtime options are ignored: no GPU backend in this build");
     }
+    check_device(args.backend, args.device)?;
     // The pool keeps most of what earlier rows allocated, so the memory column of a later row
     // includes theirs: run one size and method per invocation for memory figures.
     println!(
