@@ -177,17 +177,16 @@ pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [
         Tensor::cat(vec![target, next], 1),
     ];
     let first = |t: Tensor<B, 4>| t.narrow(1, 0, 1).reshape([b, 1, 3]);
-    let outputs = if B::ad_enabled(&pairs[0].device()) {
-        pairs.map(|pair| pose_net.forward(pair))
-    } else {
-        let (axisangle, translation) = pose_net.forward(Tensor::cat(pairs.to_vec(), 0));
-        [0, 1].map(|i| {
-            (
-                axisangle.clone().narrow(0, i * b, b),
-                translation.clone().narrow(0, i * b, b),
-            )
-        })
-    };
+    // Both pairs in one pass, each with its own BatchNorm statistics as in Monodepth2, which
+    // runs the pose network once per pair: half the kernel launches, convolutions twice as
+    // large.
+    let (axisangle, translation) = pose_net.forward(Tensor::cat(pairs.to_vec(), 0), 2);
+    let outputs = [0, 1].map(|i| {
+        (
+            axisangle.clone().narrow(0, i * b, b),
+            translation.clone().narrow(0, i * b, b),
+        )
+    });
     let [(aa_prev, t_prev), (aa_next, t_next)] = outputs;
     [
         transformation_from_parameters(first(aa_prev), first(t_prev), true),

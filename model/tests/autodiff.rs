@@ -126,12 +126,16 @@ fn ssim_gradient() {
 }
 
 /// Training-mode BatchNorm, whose variance centres on a detached mean: the gradient must still
-/// be the full one, through the batch statistics.
+/// be the full one, through the batch statistics, of each group of the batch on its own.
 #[test]
 fn batchnorm_training_gradient() {
-    let x = uniform(11, [3, 2, 3, 4], -1.0, 2.0);
     let bn = BatchNorm2d::<B>::new(2, &Default::default());
-    check_gradient("batchnorm wrt x", x, |x| bn.forward(x), 1e-2, 1e-2);
+    for (groups, x) in [
+        (1, uniform(11, [3, 2, 3, 4], -1.0, 2.0)),
+        (2, uniform(12, [4, 2, 3, 4], -1.0, 2.0)),
+    ] {
+        check_gradient("batchnorm wrt x", x, |x| bn.forward(x, groups), 1e-2, 1e-2);
+    }
 }
 
 #[test]

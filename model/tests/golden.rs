@@ -207,7 +207,7 @@ fn networks<B: Backend>(g: &Golden<B>, weights: &NamedTensors) {
     let mut net = MonodepthConfig::new().init::<B>(&g.device);
     load_monodepth2(&mut net, weights.clone()).expect("golden weights load");
 
-    let features = net.depth.encoder.forward(g.get("net.input"));
+    let features = net.depth.encoder.forward(g.get("net.input"), 1);
     for (i, f) in features.iter().enumerate() {
         g.check(&format!("net.features.{i}"), f.clone(), NETWORK_TOLERANCE);
     }
@@ -215,7 +215,7 @@ fn networks<B: Backend>(g: &Golden<B>, weights: &NamedTensors) {
     for (s, d) in out.disps.into_iter().enumerate() {
         g.check(&format!("net.disp.{s}"), d, NETWORK_TOLERANCE);
     }
-    let (axisangle, translation) = net.pose.forward(g.get("net.pose_input"));
+    let (axisangle, translation) = net.pose.forward(g.get("net.pose_input"), 1);
     g.check("net.pose.axisangle", axisangle, NETWORK_TOLERANCE);
     g.check("net.pose.translation", translation, NETWORK_TOLERANCE);
 }

@@ -54,41 +54,55 @@ impl<B: Backend> BatchNorm2d<B> {
     }
 
     /// Normalises as the affine map `x * a + b` per channel. In training the statistics are
-    /// reduced over the free view `[batch, channels, height * width]` (no transposed copy),
-    /// and the variance centres on a *detached* mean: its gradient through the mean is
+    /// reduced over the free view `[groups, batch, channels, height * width]` (no transposed
+    /// copy), and the variance centres on a *detached* mean: its gradient through the mean is
     /// `sum(x - mean) = 0` anyway, so detaching is exact and spares the backward pass the
     /// reductions of a broadcast subtraction. What is left to reduce backward is the
     /// gradient of `a` and of `b`: four reductions per layer instead of ten, which on the
     /// GPU backends is four kernels instead of ten.
-    pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        let [batch, channels, height, width] = x.dims();
-        let x = x.reshape([batch, channels, height * width]);
+    ///
+    /// `x` holds `groups` batches stacked along its first axis, each normalised with its own
+    /// statistics and updating the running ones in turn, exactly as `groups` separate calls
+    /// would, in one pass: its kernels are launched once, not once per group.
+    pub fn forward(&self, x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
+        let [stacked, channels, height, width] = x.dims();
+        let batch = stacked / groups;
+        assert_eq!(
+            batch * groups,
+            stacked,
+            "{stacked} samples in {groups} groups"
+        );
+        let x = x.reshape([groups, batch, channels, height * width]);
         let (mean, var) = if B::ad_enabled(&x.device()) {
-            let mean = x.clone().mean_dim(2).mean_dim(0);
+            let mean = x.clone().mean_dim(3).mean_dim(1);
             let var = (x.clone() - mean.clone().detach())
                 .square()
-                .mean_dim(2)
-                .mean_dim(0);
+                .mean_dim(3)
+                .mean_dim(1);
             let count = batch * height * width;
             let unbiased = var.clone().detach() * (count as f64 / (count.max(2) - 1) as f64);
-            self.running_mean.update(
-                self.running_mean.value_sync() * (1.0 - BN_MOMENTUM)
-                    + mean.clone().detach().reshape([channels]) * BN_MOMENTUM,
+            let (mut running_mean, mut running_var) = (
+                self.running_mean.value_sync(),
+                self.running_var.value_sync(),
             );
-            self.running_var.update(
-                self.running_var.value_sync() * (1.0 - BN_MOMENTUM)
-                    + unbiased.reshape([channels]) * BN_MOMENTUM,
-            );
+            for group in 0..groups {
+                let of_group = |t: &Tensor<B, 4>| t.clone().narrow(0, group, 1).reshape([channels]);
+                running_mean = running_mean * (1.0 - BN_MOMENTUM)
+                    + of_group(&mean.clone().detach()) * BN_MOMENTUM;
+                running_var = running_var * (1.0 - BN_MOMENTUM) + of_group(&unbiased) * BN_MOMENTUM;
+            }
+            self.running_mean.update(running_mean);
+            self.running_var.update(running_var);
             (mean, var)
         } else {
             (
-                self.running_mean.value().reshape([1, channels, 1]),
-                self.running_var.value().reshape([1, channels, 1]),
+                self.running_mean.value().reshape([1, 1, channels, 1]),
+                self.running_var.value().reshape([1, 1, channels, 1]),
             )
         };
-        let a = self.weight.val().reshape([1, channels, 1]) / (var + BN_EPSILON).sqrt();
-        let b = self.bias.val().reshape([1, channels, 1]) - mean * a.clone();
-        (x * a + b).reshape([batch, channels, height, width])
+        let a = self.weight.val().reshape([1, 1, channels, 1]) / (var + BN_EPSILON).sqrt();
+        let b = self.bias.val().reshape([1, 1, channels, 1]) - mean * a.clone();
+        (x * a + b).reshape([stacked, channels, height, width])
     }
 }
 
@@ -175,14 +189,15 @@ mod tests {
     use burn::backend::Autodiff;
     use burn::module::AutodiffModule;
 
-    /// Training mode normalises by the batch's per-channel mean and biased variance and moves
-    /// the running variance towards the unbiased one (PyTorch's semantics); eval mode uses
-    /// the running statistics.
+    /// Training mode normalises each group of the batch by its per-channel mean and biased
+    /// variance and moves the running variance towards the unbiased one (PyTorch's
+    /// semantics), group after group as separate calls would; eval mode uses the running
+    /// statistics.
     #[test]
     fn batchnorm_matches_the_per_channel_formula() {
         type A = Autodiff<Cpu>;
         let device = Default::default();
-        let (n, c, h, w) = (2, 3, 2, 5);
+        let (groups, n, c, h, w) = (2, 4, 3, 2, 5);
         let (gamma, beta) = ([1.5f32, -0.5, 2.0], [0.1f32, 0.2, -0.3]);
         let values: Vec<f32> = (0..n * c * h * w)
             .map(|i| ((i * 37 % 23) as f32 - 9.0) * 0.3 + (i / (h * w) % c) as f32)
@@ -198,32 +213,45 @@ mod tests {
         bn.weight = Param::from_tensor(tensor_from(gamma.to_vec(), [c], &device));
         bn.bias = Param::from_tensor(tensor_from(beta.to_vec(), [c], &device));
         let x = tensor_from::<A, 4>(values.clone(), [n, c, h, w], &device);
-        let y = bn.forward(x.clone()).into_data().to_vec::<f32>().unwrap();
+        let y = bn
+            .forward(x.clone(), groups)
+            .into_data()
+            .to_vec::<f32>()
+            .unwrap();
         let running_mean = host(bn.running_mean.value_sync().inner());
         let running_var = host(bn.running_var.value_sync().inner());
+        let per_group = n / groups;
         for ch in 0..c {
-            let idx: Vec<usize> = (0..n)
-                .flat_map(|b| (0..h * w).map(move |p| (b * c + ch) * h * w + p))
-                .collect();
-            let count = idx.len() as f64;
-            let mean = idx.iter().map(|&i| values[i] as f64).sum::<f64>() / count;
-            let var = idx
-                .iter()
-                .map(|&i| (values[i] as f64 - mean).powi(2))
-                .sum::<f64>()
-                / count;
-            for &i in &idx {
-                assert_normalised(y[i], values[i], ch, mean, var);
+            let (mut expected_mean, mut expected_var) = (0.0, 1.0);
+            for group in 0..groups {
+                let idx: Vec<usize> = (group * per_group..(group + 1) * per_group)
+                    .flat_map(|b| (0..h * w).map(move |p| (b * c + ch) * h * w + p))
+                    .collect();
+                let count = idx.len() as f64;
+                let mean = idx.iter().map(|&i| values[i] as f64).sum::<f64>() / count;
+                let var = idx
+                    .iter()
+                    .map(|&i| (values[i] as f64 - mean).powi(2))
+                    .sum::<f64>()
+                    / count;
+                for &i in &idx {
+                    assert_normalised(y[i], values[i], ch, mean, var);
+                }
+                let unbiased = var * count / (count - 1.0);
+                expected_mean = (1.0 - BN_MOMENTUM) * expected_mean + BN_MOMENTUM * mean;
+                expected_var = (1.0 - BN_MOMENTUM) * expected_var + BN_MOMENTUM * unbiased;
             }
-            assert!((running_mean[ch] as f64 - BN_MOMENTUM * mean).abs() < 1e-5);
-            let unbiased = var * count / (count - 1.0);
-            let expected = 1.0 - BN_MOMENTUM + BN_MOMENTUM * unbiased;
-            assert!((running_var[ch] as f64 - expected).abs() < 1e-5);
+            assert!((running_mean[ch] as f64 - expected_mean).abs() < 1e-5);
+            assert!((running_var[ch] as f64 - expected_var).abs() < 1e-5);
         }
 
         // Without autodiff: the running statistics.
         let eval = bn.valid();
-        let y = eval.forward(x.inner()).into_data().to_vec::<f32>().unwrap();
+        let y = eval
+            .forward(x.inner(), groups)
+            .into_data()
+            .to_vec::<f32>()
+            .unwrap();
         let running_mean = host(eval.running_mean.value());
         let running_var = host(eval.running_var.value());
         for (i, &v) in values.iter().enumerate() {

@@ -60,7 +60,7 @@ pub struct DepthNet<B: Backend> {
 impl<B: Backend> DepthNet<B> {
     /// Disparities in (0, 1) at scales 0..3 for images `[B, 3, H, W]` in [0, 1].
     pub fn forward(&self, images: Tensor<B, 4>) -> DepthOutput<B> {
-        self.decoder.forward(self.encoder.forward(images))
+        self.decoder.forward(self.encoder.forward(images, 1))
     }
 }
 
@@ -72,9 +72,10 @@ pub struct PoseNet<B: Backend> {
 
 impl<B: Backend> PoseNet<B> {
     /// Axis-angle and translation `[B, 2, 1, 3]` for a pair stacked in temporal order
-    /// `[B, 6, H, W]`.
-    pub fn forward(&self, pair: Tensor<B, 4>) -> (Tensor<B, 4>, Tensor<B, 4>) {
-        let features = self.encoder.forward(pair);
+    /// `[B, 6, H, W]`: `groups` batches of pairs stacked, each with BatchNorm statistics of its
+    /// own in training, as if each ran alone.
+    pub fn forward(&self, pairs: Tensor<B, 4>, groups: usize) -> (Tensor<B, 4>, Tensor<B, 4>) {
+        let features = self.encoder.forward(pairs, groups);
         self.decoder.forward(features[4].clone())
     }
 }
@@ -84,4 +85,71 @@ impl<B: Backend> PoseNet<B> {
 pub struct Monodepth<B: Backend> {
     pub depth: DepthNet<B>,
     pub pose: PoseNet<B>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+    use crate::params::{Select, flatten};
+    use crate::weights::{apply_named, named_tensors};
+    use burn::backend::Autodiff;
+    use burn::module::AutodiffModule;
+    use burn::tensor::Distribution;
+
+    /// Two batches of pairs in one training pass give what two passes give: the same poses,
+    /// the same gradients and the same running statistics (updated in the same order).
+    #[test]
+    fn pose_pairs_in_one_pass_equal_one_pass_each() {
+        type A = Autodiff<Cpu>;
+        let device = Default::default();
+        let config = ResnetEncoderConfig::new().with_num_input_images(2);
+        let init = || PoseNet::<A> {
+            encoder: config.init(&device),
+            decoder: PoseDecoder::new(config.num_ch_enc()[4], &device),
+        };
+        // Two nets with equal weights and statistics of their own (a clone would share its
+        // running statistics, and parameters initialise lazily, on first use).
+        let weights = named_tensors(&init());
+        let nets = [0, 1].map(|_| {
+            let mut net = init();
+            apply_named(&mut net, weights.clone()).unwrap();
+            net
+        });
+        let pairs: Vec<Tensor<A, 4>> = (0..2)
+            .map(|_| Tensor::random([2, 6, 64, 96], Distribution::Uniform(0.0, 1.0), &device))
+            .collect();
+        let host = |t: Tensor<Cpu, 1>| t.into_data().to_vec::<f32>().unwrap();
+        let run = |net: &PoseNet<A>, stacked: bool| {
+            let (axisangle, translation) = if stacked {
+                net.forward(Tensor::cat(pairs.clone(), 0), 2)
+            } else {
+                let outputs: Vec<_> = pairs.iter().map(|p| net.forward(p.clone(), 1)).collect();
+                let (a, t): (Vec<_>, Vec<_>) = outputs.into_iter().unzip();
+                (Tensor::cat(a, 0), Tensor::cat(t, 0))
+            };
+            let poses = Tensor::cat(vec![axisangle, translation], 3);
+            let grads = (poses.clone() * poses.clone()).sum().backward();
+            let grad = net.encoder.conv1.weight.grad(&grads).unwrap();
+            let n = grad.shape().num_elements();
+            (
+                host(poses.inner().flatten(0, 3)),
+                host(grad.reshape([n])),
+                host(flatten(&net.valid(), Select::RunningStats)),
+            )
+        };
+        let (one, each) = (run(&nets[0], true), run(&nets[1], false));
+        for (what, a, b) in [
+            ("poses", &one.0, &each.0),
+            ("conv1 gradient", &one.1, &each.1),
+            ("running statistics", &one.2, &each.2),
+        ] {
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let error = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(
+                error <= 1e-5 * scale,
+                "{what}: max error {error} of {scale}"
+            );
+        }
+    }
 }

@@ -38,7 +38,7 @@ impl<B: Backend> OffsetHead<B> {
         let up = resize_bilinear(coarse, [h, w], true);
         let x = Tensor::cat(vec![up, fine], 1);
         self.offset
-            .forward(elu(self.bn.forward(self.squeeze.forward(x))))
+            .forward(elu(self.bn.forward(self.squeeze.forward(x), 1)))
     }
 }
 

@@ -90,22 +90,23 @@ pub struct ResnetEncoder<B: Backend> {
 }
 
 impl<B: Backend> ResnetEncoder<B> {
-    /// `images` in [0, 1], `[B, 3 * num_input_images, H, W]`.
-    pub fn forward(&self, images: Tensor<B, 4>) -> Vec<Tensor<B, 4>> {
+    /// `images` in [0, 1], `[B, 3 * num_input_images, H, W]`: `groups` batches stacked, whose
+    /// BatchNorm statistics in training are their own (see [`BatchNorm2d::forward`]).
+    pub fn forward(&self, images: Tensor<B, 4>, groups: usize) -> Vec<Tensor<B, 4>> {
         // Monodepth2 normalises with one mean and std for all channels, not ImageNet's three.
         let x = (images - 0.45) / 0.225;
-        let f0 = relu(self.bn1.forward(self.conv1.forward(x)));
+        let f0 = relu(self.bn1.forward(self.conv1.forward(x), groups));
         let pooled = max_pool2d(f0.clone(), [3, 3], [2, 2], [1, 1], [1, 1], false);
-        let f1 = run_stage(&self.layer1, pooled);
-        let f2 = run_stage(&self.layer2, f1.clone());
-        let f3 = run_stage(&self.layer3, f2.clone());
-        let f4 = run_stage(&self.layer4, f3.clone());
+        let f1 = run_stage(&self.layer1, pooled, groups);
+        let f2 = run_stage(&self.layer2, f1.clone(), groups);
+        let f3 = run_stage(&self.layer3, f2.clone(), groups);
+        let f4 = run_stage(&self.layer4, f3.clone(), groups);
         vec![f0, f1, f2, f3, f4]
     }
 }
 
-fn run_stage<B: Backend>(blocks: &[Block<B>], x: Tensor<B, 4>) -> Tensor<B, 4> {
-    blocks.iter().fold(x, |x, block| block.forward(x))
+fn run_stage<B: Backend>(blocks: &[Block<B>], x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
+    blocks.iter().fold(x, |x, block| block.forward(x, groups))
 }
 
 /// A residual block: torchvision's `BasicBlock` (two 3x3 convolutions) or, with `conv3`, its
@@ -164,17 +165,15 @@ impl<B: Backend> Block<B> {
         }
     }
 
-    fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
+    fn forward(&self, x: Tensor<B, 4>, groups: usize) -> Tensor<B, 4> {
         let identity = match &self.downsample {
-            Some(down) => down.bn.forward(down.conv.forward(x.clone())),
+            Some(down) => down.bn.forward(down.conv.forward(x.clone()), groups),
             None => x.clone(),
         };
-        let mut out = self.bn2.forward(
-            self.conv2
-                .forward(relu(self.bn1.forward(self.conv1.forward(x)))),
-        );
+        let out = relu(self.bn1.forward(self.conv1.forward(x), groups));
+        let mut out = self.bn2.forward(self.conv2.forward(out), groups);
         if let (Some(conv3), Some(bn3)) = (&self.conv3, &self.bn3) {
-            out = bn3.forward(conv3.forward(relu(out)));
+            out = bn3.forward(conv3.forward(relu(out)), groups);
         }
         relu(out + identity)
     }
