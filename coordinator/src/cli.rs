@@ -270,7 +270,10 @@ fn validate(config: &TrainConfig) -> Result<()> {
         }
     }
     // The encoder's 1/32 features need 32 | H and W, and reflection padding at least 2 rows.
-    if config.height % 32 != 0 || config.width % 32 != 0 || config.height < 64 || config.width < 64
+    if !config.height.is_multiple_of(32)
+        || !config.width.is_multiple_of(32)
+        || config.height < 64
+        || config.width < 64
     {
         bail!(
             "--height and --width must be multiples of 32, at least 64 (got {}x{})",

@@ -168,7 +168,7 @@ fn velodyne_ground_truth_agrees_with_dense_depth() {
                     .flat_map(|dy| (0..3).map(move |dx| (dx, dy)))
                     .map(|(dx, dy)| at(dx, dy))
                     .collect();
-                if neighbourhood.iter().any(|&v| v == 0.0) {
+                if neighbourhood.contains(&0.0) {
                     continue;
                 }
                 let lo = neighbourhood.iter().copied().fold(f32::INFINITY, f32::min);

@@ -249,7 +249,7 @@ fn multiview_check<B: Backend>(g: &Golden<B>) {
         .iter()
         .map(|s| {
             let view = check_view(
-                g.get(&"mvc.depth.0".to_string()),
+                g.get("mvc.depth.0"),
                 g.get(&format!("mvc.depth.{s}")),
                 g.get(&format!("mvc.T.{s}")),
                 g.get("mvc.K"),

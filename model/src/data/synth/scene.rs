@@ -167,15 +167,15 @@ pub fn trace(blocks: &[Block], origin: Vec3, dir: Vec3) -> Option<Hit> {
                 break;
             }
         }
-        if let Some((t, normal)) = intersect_box(block, origin, dir) {
-            if best.as_ref().is_none_or(|h| t < h.t) {
-                best = Some(Hit {
-                    t,
-                    point: origin + dir * t,
-                    normal,
-                    material: block.material,
-                });
-            }
+        if let Some((t, normal)) = intersect_box(block, origin, dir)
+            && best.as_ref().is_none_or(|h| t < h.t)
+        {
+            best = Some(Hit {
+                t,
+                point: origin + dir * t,
+                normal,
+                material: block.material,
+            });
         }
     }
     best

@@ -169,7 +169,7 @@ const FACADE_COLOURS: [Rgb; 5] = [
 
 fn facade(style: u32, along: f64, up: f64, p: Vec3, footprint: f64, seed: u64) -> Rgb {
     let base = FACADE_COLOURS[style as usize % FACADE_COLOURS.len()];
-    let wall = if (style / 8) % 2 == 0 {
+    let wall = if (style / 8).is_multiple_of(2) {
         // Running-bond bricks: 25 cm x 8 cm, odd rows offset by half a brick.
         let (brick_w, brick_h) = (0.25, 0.08);
         let row = (up / brick_h).floor() as i64;
