@@ -116,7 +116,7 @@ pub fn run_on<T: BackendTask>(
     task: T,
 ) -> Result<T::Output, BackendError> {
     use burn::backend::Autodiff;
-    let _ = (&task, index);
+    let _ = &task;
     check_device(kind, index)?;
     match kind {
         #[cfg(feature = "cpu")]

@@ -140,40 +140,33 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
                 .collect::<Result<_>>()?;
             let loaded = Instant::now();
             let (terms, gradient) = replica.gradients(&batches, epoch);
-            // Alone there is nothing to average: the gradient stays on the device, sparing a
-            // round trip of every parameter through host memory each step (twice 100 MB for
-            // the ResNet18 pair), and only its sum comes back, finite exactly when every
-            // element is (or when the sum overflows, which is as fatal).
-            let host_gradient = if world == 1 {
+            let (terms, computed, gradient) = if world == 1 {
+                // Alone there is nothing to average: the gradient stays on the device, sparing
+                // a round trip of every parameter through host memory each step (twice 100 MB
+                // for the ResNet18 pair), and only its sum comes back, finite exactly when
+                // every element is (or when the sum overflows, which is as fatal).
                 let sum = to_host(gradient.clone().sum())[0];
                 ensure!(
                     sum.is_finite(),
                     "the gradient of epoch {} step {step} is not finite",
                     epoch + 1
                 );
-                None
+                (terms.read(), Instant::now(), gradient)
             } else {
-                Some(to_host(gradient.clone()))
-            };
-            let terms = terms.read();
-            let computed = Instant::now();
-            let gradient = match host_gradient {
-                None => gradient,
-                Some(mut gradient) => {
-                    if let Some(i) = gradient.iter().position(|v| !v.is_finite()) {
-                        // Reduce anyway: every rank then sees the non-finite mean and stops
-                        // alike.
-                        tracing::error!(
-                            "rank {rank}: the gradient of epoch {} step {step} is not finite \
-                             (index {i})",
-                            epoch + 1
-                        );
-                    }
-                    block
-                        .on(async { Ok(ring.all_reduce_mean(&mut gradient).await?) })
-                        .with_context(|| format!("all-reducing the gradient of step {step}"))?;
-                    replica.gradient_from_host(&gradient)?
+                let mut gradient = to_host(gradient);
+                let terms = terms.read();
+                let computed = Instant::now();
+                if let Some(i) = gradient.iter().position(|v| !v.is_finite()) {
+                    // Reduce anyway: every rank then sees the non-finite mean and stops alike.
+                    tracing::error!(
+                        "rank {rank}: the gradient of epoch {} step {step} is not finite (index {i})",
+                        epoch + 1
+                    );
                 }
+                block
+                    .on(async { Ok(ring.all_reduce_mean(&mut gradient).await?) })
+                    .with_context(|| format!("all-reducing the gradient of step {step}"))?;
+                (terms, computed, replica.gradient_from_host(&gradient)?)
             };
             let reduced = Instant::now();
             replica.apply(gradient, epoch);

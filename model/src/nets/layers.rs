@@ -85,10 +85,11 @@ impl<B: Backend> BatchNorm2d<B> {
                 self.running_mean.value_sync(),
                 self.running_var.value_sync(),
             );
+            let batch_mean = mean.clone().detach();
             for group in 0..groups {
                 let of_group = |t: &Tensor<B, 4>| t.clone().narrow(0, group, 1).reshape([channels]);
-                running_mean = running_mean * (1.0 - BN_MOMENTUM)
-                    + of_group(&mean.clone().detach()) * BN_MOMENTUM;
+                running_mean =
+                    running_mean * (1.0 - BN_MOMENTUM) + of_group(&batch_mean) * BN_MOMENTUM;
                 running_var = running_var * (1.0 - BN_MOMENTUM) + of_group(&unbiased) * BN_MOMENTUM;
             }
             self.running_mean.update(running_mean);
@@ -186,6 +187,7 @@ pub fn tensor_from<B: Backend, const D: usize>(
 mod tests {
     use super::*;
     use crate::backend::Cpu;
+    use crate::train::to_host;
     use burn::backend::Autodiff;
     use burn::module::AutodiffModule;
 
@@ -202,7 +204,6 @@ mod tests {
         let values: Vec<f32> = (0..n * c * h * w)
             .map(|i| ((i * 37 % 23) as f32 - 9.0) * 0.3 + (i / (h * w) % c) as f32)
             .collect();
-        let host = |t: Tensor<Cpu, 1>| t.into_data().to_vec::<f32>().unwrap();
         // Element `v` of channel `ch` normalised by `mean` and `var`, to within 1e-5.
         let assert_normalised = |y: f32, v: f32, ch: usize, mean: f64, var: f64| {
             let expected =
@@ -218,8 +219,8 @@ mod tests {
             .into_data()
             .to_vec::<f32>()
             .unwrap();
-        let running_mean = host(bn.running_mean.value_sync().inner());
-        let running_var = host(bn.running_var.value_sync().inner());
+        let running_mean = to_host(bn.running_mean.value_sync().inner());
+        let running_var = to_host(bn.running_var.value_sync().inner());
         let per_group = n / groups;
         for ch in 0..c {
             let (mut expected_mean, mut expected_var) = (0.0, 1.0);
@@ -252,8 +253,8 @@ mod tests {
             .into_data()
             .to_vec::<f32>()
             .unwrap();
-        let running_mean = host(eval.running_mean.value());
-        let running_var = host(eval.running_var.value());
+        let running_mean = to_host(eval.running_mean.value());
+        let running_var = to_host(eval.running_var.value());
         for (i, &v) in values.iter().enumerate() {
             let ch = i / (h * w) % c;
             assert_normalised(y[i], v, ch, running_mean[ch] as f64, running_var[ch] as f64);

@@ -92,6 +92,7 @@ mod tests {
     use super::*;
     use crate::backend::Cpu;
     use crate::params::{Select, flatten};
+    use crate::train::to_host;
     use crate::weights::{apply_named, named_tensors};
     use burn::backend::Autodiff;
     use burn::module::AutodiffModule;
@@ -119,7 +120,6 @@ mod tests {
         let pairs: Vec<Tensor<A, 4>> = (0..2)
             .map(|_| Tensor::random([2, 6, 64, 96], Distribution::Uniform(0.0, 1.0), &device))
             .collect();
-        let host = |t: Tensor<Cpu, 1>| t.into_data().to_vec::<f32>().unwrap();
         let run = |net: &PoseNet<A>, stacked: bool| {
             let (axisangle, translation) = if stacked {
                 net.forward(Tensor::cat(pairs.clone(), 0), 2)
@@ -133,9 +133,9 @@ mod tests {
             let grad = net.encoder.conv1.weight.grad(&grads).unwrap();
             let n = grad.shape().num_elements();
             (
-                host(poses.inner().flatten(0, 3)),
-                host(grad.reshape([n])),
-                host(flatten(&net.valid(), Select::RunningStats)),
+                to_host(poses.inner().flatten(0, 3)),
+                to_host(grad.reshape([n])),
+                to_host(flatten(&net.valid(), Select::RunningStats)),
             )
         };
         let (one, each) = (run(&nets[0], true), run(&nets[1], false));
