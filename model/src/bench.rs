@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use crate::config::TrainConfig;
 use crate::data::calib::NormalizedIntrinsics;
 use crate::data::loader::{Batch, fill_standard_normal};
-use crate::train::Replica;
+use crate::train::{BatchTensors, Replica, TrainError, train_step};
 
 /// A batch of smooth random frames (sinusoids, so the losses have gradients) with KITTI's
 /// normalised intrinsics, at `height` x `width`.
@@ -63,8 +63,22 @@ pub struct StepTiming {
     pub steps: usize,
 }
 
-/// Run `warmup` + `steps` full training steps (forward, backward, AdamW) and time them. With
-/// `teacher`, the replica distils from a copy of itself (the paper's epoch ≥ 2 step).
+/// The replica a benchmark steps, and the epoch it trains: with distillation it distils from
+/// a copy of itself (the paper's epoch >= 2 step).
+fn bench_replica<B: AutodiffBackend>(
+    config: &TrainConfig,
+    device: &B::Device,
+) -> Result<(Replica<B>, usize), TrainError> {
+    let mut replica = Replica::<B>::new(config, device)?;
+    if config.method.distillation {
+        replica.load_teacher_bytes(&replica.state_bytes())?;
+        Ok((replica, 1))
+    } else {
+        Ok((replica, 0))
+    }
+}
+
+/// Run `warmup` + `steps` full training steps (forward, backward, AdamW) and time them.
 /// `on_step(index, time)` hears of every step as it ends, warm-up ones included.
 pub fn time_steps<B: AutodiffBackend>(
     config: &TrainConfig,
@@ -72,15 +86,9 @@ pub fn time_steps<B: AutodiffBackend>(
     warmup: usize,
     steps: usize,
     mut on_step: impl FnMut(usize, Duration),
-) -> Result<StepTiming, crate::train::TrainError> {
+) -> Result<StepTiming, TrainError> {
     let start = Instant::now();
-    let mut replica = Replica::<B>::new(config, device)?;
-    let epoch = if config.method.distillation {
-        replica.load_teacher_bytes(&replica.state_bytes())?;
-        1
-    } else {
-        0
-    };
+    let (mut replica, epoch) = bench_replica::<B>(config, device)?;
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
     let mut step = |replica: &mut Replica<B>, index: usize| {
         let began = Instant::now();
@@ -108,62 +116,48 @@ pub fn time_steps<B: AutodiffBackend>(
     })
 }
 
-/// Mean time of each phase of a baseline step, each phase closed by a device sync: where the
-/// time goes. (Syncing between phases removes overlap, so the sum exceeds a real step.)
+/// Mean time of each phase of a training step (upload, the student's forward passes, the
+/// teacher's, backward, flattening, AdamW), each phase closed by a device sync: where the time
+/// goes. (Syncing between phases removes overlap, so the sum exceeds a real step.) The first
+/// of the `steps + 1` steps is not counted.
 pub fn profile_phases<B: AutodiffBackend>(
     config: &TrainConfig,
     device: &B::Device,
     steps: usize,
-) -> Result<Vec<(&'static str, Duration)>, crate::train::TrainError> {
-    use crate::loss::photometric_loss;
-    use crate::params::flat_gradients;
-    use crate::train::{BatchTensors, poses};
-
-    let mut replica = Replica::<B>::new(config, device)?;
+) -> Result<Vec<(&'static str, Duration)>, TrainError> {
+    let (mut replica, epoch) = bench_replica::<B>(config, device)?;
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
-    let names = [
-        "upload",
-        "depth forward",
-        "pose forward",
-        "loss forward",
-        "backward",
-        "flatten gradients",
-        "AdamW",
-    ];
-    let mut totals = vec![Duration::ZERO; names.len()];
+    // Phases in the order a step first reaches them.
+    let mut totals: Vec<(&'static str, Duration)> = Vec::new();
     for step in 0..steps + 1 {
-        let mut marks = vec![Instant::now()];
-        let mark = |marks: &mut Vec<Instant>| {
+        let mut last = Instant::now();
+        let mut phase_done = |phase: &'static str| {
             B::sync(device).expect("device sync");
-            marks.push(Instant::now());
+            let now = Instant::now();
+            let time = if step > 0 { now - last } else { Duration::ZERO };
+            last = now;
+            match totals.iter_mut().find(|(name, _)| *name == phase) {
+                Some((_, total)) => *total += time,
+                None => totals.push((phase, time)),
+            }
         };
         let tensors = BatchTensors::<B>::from_batch(&batch, device);
-        mark(&mut marks);
-        let disps = replica
-            .student()
-            .depth
-            .forward(tensors.frames_aug[1].clone())
-            .disps;
-        mark(&mut marks);
-        let student_poses = poses(&replica.student().pose, &tensors.frames_aug);
-        mark(&mut marks);
-        let inputs = tensors.loss_inputs(&student_poses);
-        let loss = photometric_loss(&disps, &inputs).total;
-        mark(&mut marks);
-        let grads = loss.backward();
-        mark(&mut marks);
-        let flat = flat_gradients(replica.student(), &grads);
-        mark(&mut marks);
-        replica.apply(flat, 0);
-        mark(&mut marks);
-        if step > 0 {
-            for (total, pair) in totals.iter_mut().zip(marks.windows(2)) {
-                *total += pair[1] - pair[0];
-            }
-        }
+        phase_done("upload");
+        let teacher = replica.teacher.as_ref();
+        let (_, gradient) = train_step(
+            replica.student(),
+            teacher,
+            &tensors,
+            config,
+            epoch,
+            &mut phase_done,
+        );
+        replica.apply(gradient, epoch);
+        phase_done("AdamW");
     }
-    Ok(names
+    let steps = steps.max(1) as u32;
+    Ok(totals
         .into_iter()
-        .zip(totals.into_iter().map(|t| t / steps.max(1) as u32))
+        .map(|(name, t)| (name, t / steps))
         .collect())
 }

@@ -165,10 +165,6 @@ impl<B: Backend> BatchTensors<B> {
 }
 
 /// `T_target->source` for the previous and the next frame, from pairs in temporal order.
-///
-/// In training each pair is its own forward pass (its own BatchNorm statistics, as
-/// Monodepth2); without autodiff (the frozen teacher, BatchNorm on running statistics) both
-/// pairs go through as one batch, which gives the same numbers in one pass.
 pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [Tensor<B, 3>; 2] {
     let [prev, target, next] = frames.clone();
     let [b, _, _, _] = target.dims();
@@ -205,6 +201,7 @@ fn teacher_targets<B: Backend>(
     batch: &BatchTensors<B>,
     student_poses: [Tensor<B, 3>; 2],
     config: &TrainConfig,
+    phase_done: &mut impl FnMut(&'static str),
 ) -> TeacherTargets<B> {
     let [b, _, h, w] = batch.frames[1].dims();
     let size = [h, w];
@@ -222,8 +219,11 @@ fn teacher_targets<B: Backend>(
         .iter()
         .map(|d| full_resolution_depth(d.clone().narrow(0, 0, b), size))
         .collect();
+    phase_done("teacher depth");
     let poses = if method.teacher_pose {
-        poses(&teacher.pose, &batch.frames)
+        let poses = poses(&teacher.pose, &batch.frames);
+        phase_done("teacher pose");
+        poses
     } else {
         student_poses
     };
@@ -242,32 +242,40 @@ fn teacher_targets<B: Backend>(
         })
         .collect();
     let mask = distillation_mask(&views, method.mask, method.alpha, method.beta);
+    phase_done("multiview check");
     TeacherTargets { depths, mask }
 }
 
 /// One step's loss and the gradient of every trainable parameter, flattened in parameter
 /// order. The teacher (if any) runs without autodiff on the un-augmented frames.
+///
+/// `phase_done(name)` is called as each phase of the step has been queued: training passes
+/// `&mut |_| {}`, the profiler waits for the device there and takes the time.
 pub fn train_step<B: AutodiffBackend>(
     student: &Monodepth<B>,
     teacher: Option<&Monodepth<B::InnerBackend>>,
     batch: &BatchTensors<B>,
     config: &TrainConfig,
     epoch: usize,
+    phase_done: &mut impl FnMut(&'static str),
 ) -> (
     PendingLossTerms<B::InnerBackend>,
     Tensor<B::InnerBackend, 1>,
 ) {
     let disps = student.depth.forward(batch.frames_aug[1].clone()).disps;
+    phase_done("depth forward");
     let student_poses = poses(&student.pose, &batch.frames_aug);
+    phase_done("pose forward");
     let inputs = batch.loss_inputs(&student_poses);
     let photometric = photometric_loss(&disps, &inputs);
+    phase_done("loss forward");
 
     let gamma = config.distillation_weight(epoch);
     let device = photometric.total.device();
     let (total, distillation, mask_kept) = match teacher.filter(|_| gamma > 0.0) {
         Some(teacher) => {
             let detached = student_poses.map(|p| p.detach().inner());
-            let targets = teacher_targets(teacher, &batch.inner(), detached, config);
+            let targets = teacher_targets(teacher, &batch.inner(), detached, config, phase_done);
             let mask_kept = targets.mask.clone().mean();
             let depths = targets
                 .depths
@@ -279,6 +287,7 @@ pub fn train_step<B: AutodiffBackend>(
                 &photometric.depths,
                 Tensor::from_inner(targets.mask),
             );
+            phase_done("distillation loss");
             (
                 photometric.total.clone() + loss.clone() * gamma,
                 loss.inner(),
@@ -292,13 +301,16 @@ pub fn train_step<B: AutodiffBackend>(
         ),
     };
     let grads = total.backward();
+    phase_done("backward");
     let terms = PendingLossTerms::new(
         total.inner(),
         photometric.total.inner(),
         distillation,
         mask_kept,
     );
-    (terms, flat_gradients(student, &grads))
+    let gradient = flat_gradients(student, &grads);
+    phase_done("flatten gradients");
+    (terms, gradient)
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -397,6 +409,7 @@ impl<B: AutodiffBackend> Replica<B> {
                 &tensors,
                 &self.config,
                 epoch,
+                &mut |_| {},
             );
             terms.push(t);
             if start.is_some() {

@@ -201,3 +201,32 @@ fn relative_error(a: &[f32], b: &[f32]) -> f64 {
     let norm: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
     (diff / norm.max(1e-30)).sqrt()
 }
+
+#[test]
+fn the_phase_profile_follows_the_real_step() {
+    let names = |config: &TrainConfig| -> Vec<&'static str> {
+        model::bench::profile_phases::<B>(config, &Default::default(), 1)
+            .unwrap()
+            .into_iter()
+            .map(|(name, _)| name)
+            .collect()
+    };
+    let student = ["upload", "depth forward", "pose forward", "loss forward"];
+    let end = ["backward", "flatten gradients", "AdamW"];
+    let paper = tiny_config();
+    let teacher = [
+        "teacher depth",
+        "teacher pose",
+        "multiview check",
+        "distillation loss",
+    ];
+    assert_eq!(names(&paper), [&student[..], &teacher, &end].concat());
+    let mut student_pose = tiny_config();
+    student_pose.method.teacher_pose = false;
+    assert!(!names(&student_pose).contains(&"teacher pose"));
+    let baseline = TrainConfig {
+        method: TrainConfig::baseline("-".into(), "-".into()).method,
+        ..tiny_config()
+    };
+    assert_eq!(names(&baseline), [&student[..], &end].concat());
+}

@@ -47,7 +47,7 @@ struct Args {
     /// Log every autotuned kernel key (candidates' times, the winner) to this file.
     #[arg(long)]
     autotune_log: Option<std::path::PathBuf>,
-    /// Also print where a baseline step's time goes, phase by phase.
+    /// Also print where a step's time goes, phase by phase (the teacher's phases with `paper`).
     #[arg(long)]
     profile: bool,
 }
@@ -59,7 +59,7 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     Ok((w.parse()?, h.parse()?))
 }
 
-/// One benchmark run: warm step time, then (baseline, `--profile`) the phase split.
+/// One benchmark run: warm step time, then (`--profile`) the phase split.
 struct Bench<'a> {
     config: &'a TrainConfig,
     args: &'a Args,
@@ -73,7 +73,7 @@ impl BackendTask for Bench<'_> {
         let timing = time_steps::<B>(config, &device, args.warmup, args.steps, |step, time| {
             eprintln!("    step {step}: {:.1} ms", time.as_secs_f64() * 1e3)
         })?;
-        if args.profile && !config.method.distillation {
+        if args.profile {
             for (phase, time) in profile_phases::<B>(config, &device, args.steps.min(5))? {
                 eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
             }
