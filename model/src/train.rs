@@ -422,10 +422,14 @@ impl<B: AutodiffBackend> Replica<B> {
         if let Some(sum) = stats_sum {
             self.set_running_stats_tensor(sum / k);
         }
-        (
-            PendingLossTerms::mean(terms),
-            grad_sum.expect("at least one micro-batch") / k,
-        )
+        let grad_sum = grad_sum.expect("at least one micro-batch");
+        // Dividing one micro-batch's gradient by 1 would be a pass over every parameter.
+        let gradient = if start.is_some() {
+            grad_sum / k
+        } else {
+            grad_sum
+        };
+        (PendingLossTerms::mean(terms), gradient)
     }
 
     /// Apply AdamW with the averaged gradient; identical inputs give identical replicas.
