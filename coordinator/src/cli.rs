@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use model::config::{MaskKind, MvcSources, TrainConfig};
+use model::precision::Precision;
 
 use crate::presets::{Method, MvcPose, Preset, Switch};
 
@@ -114,6 +115,11 @@ pub struct Args {
     #[arg(long, help_heading = "Training")]
     pub skip_bad: bool,
 
+    /// Number format of the frozen teacher's forward passes: f16 moves half the bytes of the
+    /// method's costliest part; depths, poses and the multiview check stay f32 [default: f32].
+    #[arg(long, value_enum, help_heading = "Training")]
+    pub teacher_precision: Option<Precision>,
+
     /// Self-reference distillation from the previous epoch's snapshot (default: --method's).
     #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub distillation: Option<Switch>,
@@ -201,7 +207,7 @@ impl Args {
         let given: Vec<&str> = fixed.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
         if !given.is_empty() {
             bail!(
-                "--resume continues the checkpoint's configuration; drop {} (only --epochs, --steps and --workers may change)",
+                "--resume continues the checkpoint's configuration; drop {} (only --epochs, --steps, --workers and --teacher-precision may change)",
                 given.join(", ")
             );
         }
@@ -228,8 +234,10 @@ impl Args {
         set(&mut method.gamma, self.gamma);
     }
 
+    /// What may differ between a run and its resumption: how long, how wide, how fast.
     fn apply_run_shape(&self, config: &mut TrainConfig) {
         set(&mut config.workers, self.workers);
+        set(&mut config.method.teacher_precision, self.teacher_precision);
         set(&mut config.epochs, self.epochs);
         if self.steps.is_some() {
             config.steps_per_epoch = self.steps;
@@ -388,9 +396,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("drop --height"), "{err}");
-        let resumed = parse(&["--resume", "--epochs", "5"])
+        let resumed = parse(&["--resume", "--epochs", "5", "--teacher-precision", "f16"])
             .resume_config(config)
             .unwrap();
         assert_eq!(resumed.epochs, 5);
+        assert_eq!(resumed.method.teacher_precision, Precision::F16);
     }
 }

@@ -7,6 +7,7 @@ use burn::config::Config;
 use serde::{Deserialize, Serialize};
 
 use crate::nets::MonodepthConfig;
+use crate::precision::Precision;
 
 /// How the learning rate decays over epochs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -91,6 +92,10 @@ pub struct MethodConfig {
     /// Use the teacher's pose for the multiview check (the paper); else the student's.
     #[config(default = true)]
     pub teacher_pose: bool,
+    /// The number format of the frozen teacher's forward passes (its depths and poses come
+    /// back in f32 for the multiview check and the loss).
+    #[config(default = "Precision::F32")]
+    pub teacher_precision: Precision,
 }
 
 #[derive(Config, Debug, PartialEq)]

@@ -16,6 +16,7 @@ pub mod nets;
 pub mod optim;
 pub mod pad;
 pub mod params;
+pub mod precision;
 pub mod resize;
 pub mod ssim;
 pub mod train;

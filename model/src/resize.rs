@@ -9,8 +9,6 @@
 use burn::tensor::backend::Backend;
 use burn::tensor::{Int, Tensor, TensorData};
 
-use crate::nets::layers::tensor_from;
-
 /// The two source taps and the weight of the second, for each of `n_out` outputs, using
 /// PyTorch's coordinate convention for `align_corners`.
 pub fn interpolation_taps(
@@ -60,7 +58,8 @@ fn resize_axis<B: Backend>(
     let index = |i: Vec<i32>| Tensor::<B, 1, Int>::from_data(TensorData::new(i, [n_out]), &device);
     let mut shape = [1; 4];
     shape[dim] = n_out;
-    let l1 = tensor_from::<B, 4>(lambda, shape, &device);
+    // The weights in the format of `x` (a teacher in f16 resizes in f16).
+    let l1 = Tensor::<B, 4>::from_data(TensorData::new(lambda, shape), (&device, x.dtype()));
     let l0 = l1.clone().neg() + 1.0;
     x.clone().select(dim, index(i0)) * l0 + x.select(dim, index(i1)) * l1
 }

@@ -21,6 +21,7 @@ use crate::mvc::{check_view, distillation_mask};
 use crate::nets::{Monodepth, PoseNet};
 use crate::optim::AdamW;
 use crate::params::{Select, flat_gradients, flatten, layout, require_grad, unflatten};
+use crate::precision::{in_dtype, in_f32};
 use crate::weights::{
     NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors,
     load_imagenet_encoders, named_tensors, read_safetensors,
@@ -177,6 +178,8 @@ pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [
     // runs the pose network once per pair: half the kernel launches, convolutions twice as
     // large.
     let (axisangle, translation) = pose_net.forward(Tensor::cat(pairs.to_vec(), 0), 2);
+    // A teacher in f16 gives its pose in f16; the matrices are built in f32.
+    let (axisangle, translation) = (in_f32(axisangle), in_f32(translation));
     let outputs = [0, 1].map(|i| {
         (
             axisangle.clone().narrow(0, i * b, b),
@@ -210,18 +213,28 @@ fn teacher_targets<B: Backend>(
         MvcSources::Both => &[0, 2],
         MvcSources::Next => &[2],
     };
+    let frames = batch
+        .frames
+        .clone()
+        .map(|f| in_dtype(f, method.teacher_precision.dtype()));
     // The frozen teacher (BatchNorm in eval mode) sees the target and the sources as one
     // batch: one forward instead of three, the same numbers.
-    let frames = std::iter::once(1).chain(sources.iter().copied());
-    let stacked = Tensor::cat(frames.map(|f| batch.frames[f].clone()).collect(), 0);
-    let disps = teacher.depth.forward(stacked).disps;
+    let order = std::iter::once(1).chain(sources.iter().copied());
+    let stacked = Tensor::cat(order.map(|f| frames[f].clone()).collect(), 0);
+    let disps: Vec<_> = teacher
+        .depth
+        .forward(stacked)
+        .disps
+        .into_iter()
+        .map(in_f32)
+        .collect();
     let depths: Vec<_> = disps
         .iter()
         .map(|d| full_resolution_depth(d.clone().narrow(0, 0, b), size))
         .collect();
     phase_done("teacher depth");
     let poses = if method.teacher_pose {
-        let poses = poses(&teacher.pose, &batch.frames);
+        let poses = poses(&teacher.pose, &frames);
         phase_done("teacher pose");
         poses
     } else {
@@ -508,7 +521,15 @@ impl<B: AutodiffBackend> Replica<B> {
     /// Make the teacher an exact copy of the given state (the epoch-end snapshot), frozen.
     pub fn load_teacher_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
         let mut teacher = self.config.model.init::<B::InnerBackend>(&self.device);
-        apply_named(&mut teacher, decode_named(bytes)?)?;
+        let dtype = self.config.method.teacher_precision.dtype();
+        let tensors = decode_named(bytes)?
+            .into_iter()
+            .map(|(name, data)| match data.dtype.is_float() {
+                true => (name, data.convert_dtype(dtype)),
+                false => (name, data),
+            })
+            .collect();
+        apply_named(&mut teacher, tensors)?;
         self.teacher = Some(teacher);
         Ok(())
     }

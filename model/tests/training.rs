@@ -5,6 +5,7 @@ use burn::backend::Autodiff;
 use model::backend::Cpu;
 use model::config::TrainConfig;
 use model::data::loader::Batch;
+use model::precision::Precision;
 use model::train::{Replica, to_host};
 
 type B = Autodiff<Cpu>;
@@ -172,6 +173,28 @@ fn distillation_uses_the_teacher_from_the_second_epoch() {
         "{epoch1:?}"
     );
     assert!((epoch1.total - epoch1.photometric - 0.1 * epoch1.distillation).abs() < 1e-5);
+}
+
+#[test]
+fn a_half_precision_teacher_gives_the_same_targets_within_f16_rounding() {
+    let batch = random_batch(6, 2);
+    let terms = |precision| {
+        let mut config = tiny_config();
+        config.method.teacher_precision = precision;
+        let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
+        let snapshot = replica.state_bytes();
+        let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
+        replica.apply(g, 0);
+        replica.load_teacher_bytes(&snapshot).unwrap();
+        replica.gradients(std::slice::from_ref(&batch), 1).0.read()
+    };
+    let (single, half) = (terms(Precision::F32), terms(Precision::F16));
+    println!("f32 {single:?}\nf16 {half:?}");
+    assert!(single.distillation > 0.0);
+    let relative = (half.distillation - single.distillation).abs() / single.distillation;
+    assert!(relative < 1e-2, "distillation differs by {relative}");
+    assert!((half.mask_kept - single.mask_kept).abs() < 1e-2);
+    assert_eq!(half.photometric, single.photometric);
 }
 
 #[test]

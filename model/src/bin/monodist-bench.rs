@@ -12,6 +12,7 @@ use model::backend::{
 };
 use model::bench::{StepTiming, profile_phases, time_steps};
 use model::config::TrainConfig;
+use model::precision::Precision;
 
 #[derive(Parser, Debug)]
 #[command(version, about)]
@@ -29,7 +30,7 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_value = "12")]
     batch: Vec<usize>,
     /// `baseline` (Monodepth2), `paper` (distillation + multiview check + offset refinement),
-    /// or both, comma-separated.
+    /// `paper-f16` (`paper` with the frozen teacher in half precision), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "baseline")]
     method: Vec<String>,
     #[arg(long, default_value_t = 3)]
@@ -110,7 +111,14 @@ fn main() -> Result<()> {
             let mut config = match method.as_str() {
                 "baseline" => TrainConfig::baseline("-".into(), "-".into()),
                 "paper" => TrainConfig::paper("-".into(), "-".into()),
-                other => anyhow::bail!("method `{other}`: expected baseline or paper"),
+                "paper-f16" => {
+                    let mut config = TrainConfig::paper("-".into(), "-".into());
+                    config.method.teacher_precision = Precision::F16;
+                    config
+                }
+                other => {
+                    anyhow::bail!("method `{other}`: expected baseline, paper or paper-f16")
+                }
             };
             config.width = width;
             config.height = height;

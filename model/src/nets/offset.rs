@@ -9,6 +9,7 @@ use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMod
 
 use super::layers::{BatchNorm2d, Conv3x3, conv2d, elu, tensor_from};
 use crate::geometry::{pixel_grid, sampling_grid};
+use crate::precision::{in_dtype, in_f32};
 use crate::resize::resize_bilinear;
 
 /// `OC_s`: 1x1 conv -> BatchNorm -> ELU -> reflection-padded 3x3 conv to (dx, dy).
@@ -44,7 +45,11 @@ impl<B: Backend> OffsetHead<B> {
 
 /// `Warp(O_s, d_{s+1})`: sample the coarser disparity at the pixel grid of the fine scale moved
 /// by the offsets (bilinear, align_corners=true, zeros outside).
+/// Computed in f32 whatever the network's format: in f16 a pixel coordinate near 1000 moves in
+/// steps of half a pixel.
 pub fn warp_by_offset<B: Backend>(coarse_disp: Tensor<B, 4>, offset: Tensor<B, 4>) -> Tensor<B, 4> {
+    let dtype = coarse_disp.dtype();
+    let (coarse_disp, offset) = (in_f32(coarse_disp), in_f32(offset));
     let [b, _, h, w] = offset.dims();
     let device = offset.device();
     let pixels = pixel_grid::<B>(h, w, &device).narrow(1, 0, 2);
@@ -58,7 +63,10 @@ pub fn warp_by_offset<B: Backend>(coarse_disp: Tensor<B, 4>, offset: Tensor<B, 4
     let options = GridSampleOptions::new(InterpolateMode::Bilinear)
         .with_padding_mode(GridSamplePaddingMode::Zeros)
         .with_align_corners(true);
-    coarse_disp.grid_sample_2d(sampling_grid(moved, [h, w]), options)
+    in_dtype(
+        coarse_disp.grid_sample_2d(sampling_grid(moved, [h, w]), options),
+        dtype,
+    )
 }
 
 /// Build the offset heads and the fusion convolutions' input width for the three finest scales.
