@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use crate::config::TrainConfig;
 use crate::data::calib::NormalizedIntrinsics;
 use crate::data::loader::{Batch, fill_standard_normal};
-use crate::train::{BatchTensors, Replica, TrainError, train_step};
+use crate::train::{BatchTensors, LossTerms, Replica, TrainError, train_step};
 
 /// A batch of smooth random frames (sinusoids, so the losses have gradients) with KITTI's
 /// normalised intrinsics, at `height` x `width`.
@@ -61,6 +61,10 @@ pub struct StepTiming {
     /// Mean over the warm steps.
     pub per_step: Duration,
     pub steps: usize,
+    /// The first step's loss terms, read after the timed steps: runs of the same shape and
+    /// seed start from the same weights and batch, so these compare across backends and
+    /// teacher formats.
+    pub first_loss: LossTerms,
 }
 
 /// The replica a benchmark steps, and the epoch it trains: with distillation it distils from
@@ -92,15 +96,16 @@ pub fn time_steps<B: AutodiffBackend>(
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
     let mut step = |replica: &mut Replica<B>, index: usize| {
         let began = Instant::now();
-        let (_, grads) = replica.gradients(std::slice::from_ref(&batch), epoch);
+        let (terms, grads) = replica.gradients(std::slice::from_ref(&batch), epoch);
         replica.apply(grads, epoch);
         // Reading a weight back waits for the device queue: the step is complete.
         B::sync(device).expect("device sync");
         on_step(index, began.elapsed());
+        terms
     };
     // The first step is always run, and counts as warm-up.
     let warmup = warmup.max(1);
-    step(&mut replica, 0);
+    let first_terms = step(&mut replica, 0);
     let first_step = start.elapsed();
     for index in 1..warmup {
         step(&mut replica, index);
@@ -109,10 +114,12 @@ pub fn time_steps<B: AutodiffBackend>(
     for index in warmup..warmup + steps {
         step(&mut replica, index);
     }
+    let per_step = warm.elapsed() / steps.max(1) as u32;
     Ok(StepTiming {
         first_step,
-        per_step: warm.elapsed() / steps.max(1) as u32,
+        per_step,
         steps,
+        first_loss: first_terms.read(),
     })
 }
 

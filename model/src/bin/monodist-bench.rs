@@ -74,6 +74,7 @@ impl BackendTask for Bench<'_> {
         let timing = time_steps::<B>(config, &device, args.warmup, args.steps, |step, time| {
             eprintln!("    step {step}: {:.1} ms", time.as_secs_f64() * 1e3)
         })?;
+        eprintln!("    first step's loss: {:?}", timing.first_loss);
         if args.profile {
             for (phase, time) in profile_phases::<B>(config, &device, args.steps.min(5))? {
                 eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
