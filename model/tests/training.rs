@@ -178,14 +178,19 @@ fn distillation_uses_the_teacher_from_the_second_epoch() {
 #[test]
 fn a_half_precision_teacher_gives_the_same_targets_within_f16_rounding() {
     let batch = random_batch(6, 2);
+    let mut replica = Replica::<B>::new(&tiny_config(), &Default::default()).unwrap();
+    let teacher = replica.state_bytes();
+    let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
+    replica.apply(g, 0);
+    let student = replica.state_bytes();
+    // Both replicas load the same student and teacher: initialisation draws from a generator
+    // that the tests running beside this one share.
     let terms = |precision| {
         let mut config = tiny_config();
         config.method.teacher_precision = precision;
         let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
-        let snapshot = replica.state_bytes();
-        let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
-        replica.apply(g, 0);
-        replica.load_teacher_bytes(&snapshot).unwrap();
+        replica.load_state_bytes(&student).unwrap();
+        replica.load_teacher_bytes(&teacher).unwrap();
         replica.gradients(std::slice::from_ref(&batch), 1).0.read()
     };
     let (single, half) = (terms(Precision::F32), terms(Precision::F16));
