@@ -116,7 +116,8 @@ pub struct Args {
     pub skip_bad: bool,
 
     /// Number format of the frozen teacher's forward passes: f16 moves half the bytes of the
-    /// method's costliest part; depths, poses and the multiview check stay f32 [default: f32].
+    /// method's costliest part on a GPU (on the CPU backend it is slower); depths, poses and
+    /// the multiview check stay f32 [default: f32].
     #[arg(long, value_enum, help_heading = "Training")]
     pub teacher_precision: Option<Precision>,
 
