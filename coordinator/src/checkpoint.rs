@@ -234,4 +234,21 @@ mod tests {
             Err(CheckpointError::Exists(_))
         ));
     }
+
+    #[test]
+    fn a_checkpoint_from_before_teacher_precision_still_reads() {
+        let out = tempfile::tempdir().unwrap();
+        let config = TrainConfig::paper("d".into(), "s".into());
+        let metrics = serde_json::json!({});
+        write(out.path(), &config, &position(0), b"w", b"o", &metrics).unwrap();
+        let path = latest(out.path()).unwrap().dir.join("config.json");
+        let mut recorded: serde_json::Value =
+            serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
+        let method = recorded["method"].as_object_mut().unwrap();
+        assert!(method.remove("teacher_precision").is_some());
+        fs::write(&path, recorded.to_string()).unwrap();
+        let read = latest(out.path()).unwrap().config;
+        assert_eq!(read.method.teacher_precision, None);
+        assert_eq!(read, config);
+    }
 }

@@ -238,7 +238,9 @@ impl Args {
     /// What may differ between a run and its resumption: how long, how wide, how fast.
     fn apply_run_shape(&self, config: &mut TrainConfig) {
         set(&mut config.workers, self.workers);
-        set(&mut config.method.teacher_precision, self.teacher_precision);
+        if self.teacher_precision.is_some() {
+            config.method.teacher_precision = self.teacher_precision;
+        }
         set(&mut config.epochs, self.epochs);
         if self.steps.is_some() {
             config.steps_per_epoch = self.steps;
@@ -401,6 +403,6 @@ mod tests {
             .resume_config(config)
             .unwrap();
         assert_eq!(resumed.epochs, 5);
-        assert_eq!(resumed.method.teacher_precision, Precision::F16);
+        assert_eq!(resumed.method.teacher_precision, Some(Precision::F16));
     }
 }

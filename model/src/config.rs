@@ -4,6 +4,7 @@
 use std::path::PathBuf;
 
 use burn::config::Config;
+use burn::tensor::DType;
 use serde::{Deserialize, Serialize};
 
 use crate::nets::MonodepthConfig;
@@ -93,9 +94,16 @@ pub struct MethodConfig {
     #[config(default = true)]
     pub teacher_pose: bool,
     /// The number format of the frozen teacher's forward passes (its depths and poses come
-    /// back in f32 for the multiview check and the loss).
-    #[config(default = "Precision::F32")]
-    pub teacher_precision: Precision,
+    /// back in f32 for the multiview check and the loss); f32 when absent. An `Option` so
+    /// that configurations recorded before it existed (checkpoints) still read.
+    #[config(default = "None")]
+    pub teacher_precision: Option<Precision>,
+}
+
+impl MethodConfig {
+    pub fn teacher_dtype(&self) -> DType {
+        self.teacher_precision.unwrap_or(Precision::F32).dtype()
+    }
 }
 
 #[derive(Config, Debug, PartialEq)]

@@ -216,7 +216,7 @@ fn teacher_targets<B: Backend>(
     let frames = batch
         .frames
         .clone()
-        .map(|f| in_dtype(f, method.teacher_precision.dtype()));
+        .map(|f| in_dtype(f, method.teacher_dtype()));
     // The frozen teacher (BatchNorm in eval mode) sees the target and the sources as one
     // batch: one forward instead of three, the same numbers.
     let order = std::iter::once(1).chain(sources.iter().copied());
@@ -521,7 +521,7 @@ impl<B: AutodiffBackend> Replica<B> {
     /// Make the teacher an exact copy of the given state (the epoch-end snapshot), frozen.
     pub fn load_teacher_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
         let mut teacher = self.config.model.init::<B::InnerBackend>(&self.device);
-        let dtype = self.config.method.teacher_precision.dtype();
+        let dtype = self.config.method.teacher_dtype();
         let tensors = decode_named(bytes)?
             .into_iter()
             .map(|(name, data)| match data.dtype.is_float() {

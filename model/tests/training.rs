@@ -187,7 +187,7 @@ fn a_half_precision_teacher_gives_the_same_targets_within_f16_rounding() {
     // that the tests running beside this one share.
     let terms = |precision| {
         let mut config = tiny_config();
-        config.method.teacher_precision = precision;
+        config.method.teacher_precision = Some(precision);
         let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
         replica.load_state_bytes(&student).unwrap();
         replica.load_teacher_bytes(&teacher).unwrap();

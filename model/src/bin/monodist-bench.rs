@@ -114,7 +114,7 @@ fn main() -> Result<()> {
                 "paper" => TrainConfig::paper("-".into(), "-".into()),
                 "paper-f16" => {
                     let mut config = TrainConfig::paper("-".into(), "-".into());
-                    config.method.teacher_precision = Precision::F16;
+                    config.method.teacher_precision = Some(Precision::F16);
                     config
                 }
                 other => {
