@@ -238,9 +238,10 @@ impl Args {
     /// What may differ between a run and its resumption: how long, how wide, how fast.
     fn apply_run_shape(&self, config: &mut TrainConfig) {
         set(&mut config.workers, self.workers);
-        if self.teacher_precision.is_some() {
-            config.method.teacher_precision = self.teacher_precision;
-        }
+        set(
+            &mut config.method.teacher_precision,
+            self.teacher_precision.map(Some),
+        );
         set(&mut config.epochs, self.epochs);
         if self.steps.is_some() {
             config.steps_per_epoch = self.steps;

@@ -524,9 +524,13 @@ impl<B: AutodiffBackend> Replica<B> {
         let dtype = self.config.method.teacher_dtype();
         let tensors = decode_named(bytes)?
             .into_iter()
-            .map(|(name, data)| match data.dtype.is_float() {
-                true => (name, data.convert_dtype(dtype)),
-                false => (name, data),
+            .map(|(name, data)| {
+                let data = if data.dtype.is_float() {
+                    data.convert_dtype(dtype)
+                } else {
+                    data
+                };
+                (name, data)
             })
             .collect();
         apply_named(&mut teacher, tensors)?;
