@@ -146,7 +146,7 @@ pub fn latest(out: &Path) -> Result<Checkpoint, CheckpointError> {
         fs::read(&path).map_err(io(&path))
     };
     Ok(Checkpoint {
-        config: read_json(&dir.join("config.json"))?,
+        config: read_config(&dir.join("config.json"))?,
         position: read_json(&dir.join("state.json"))?,
         weights: read("weights.safetensors")?,
         optimizer: read("optimizer.safetensors")?,
@@ -157,6 +157,15 @@ pub fn latest(out: &Path) -> Result<Checkpoint, CheckpointError> {
 fn json<T: Serialize + ?Sized>(value: &T) -> Result<String, CheckpointError> {
     serde_json::to_string_pretty(value).map_err(|source| CheckpointError::Json {
         path: PathBuf::from("(serialising)"),
+        source,
+    })
+}
+
+/// Reads a recorded `TrainConfig`; fields added since it was written take their defaults.
+fn read_config(path: &Path) -> Result<TrainConfig, CheckpointError> {
+    let text = fs::read_to_string(path).map_err(io(path))?;
+    TrainConfig::from_recorded_json(&text).map_err(|source| CheckpointError::Json {
+        path: path.to_path_buf(),
         source,
     })
 }
@@ -236,7 +245,7 @@ mod tests {
     }
 
     #[test]
-    fn a_checkpoint_from_before_teacher_precision_still_reads() {
+    fn a_checkpoint_from_before_a_field_existed_still_reads() {
         let out = tempfile::tempdir().unwrap();
         let config = TrainConfig::paper("d".into(), "s".into());
         let metrics = serde_json::json!({});
@@ -246,9 +255,9 @@ mod tests {
             serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
         let method = recorded["method"].as_object_mut().unwrap();
         assert!(method.remove("teacher_precision").is_some());
+        assert!(method.remove("sources").is_some());
         fs::write(&path, recorded.to_string()).unwrap();
         let read = latest(out.path()).unwrap().config;
-        assert_eq!(read.method.teacher_precision, None);
         assert_eq!(read, config);
     }
 }

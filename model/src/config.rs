@@ -94,8 +94,7 @@ pub struct MethodConfig {
     #[config(default = true)]
     pub teacher_pose: bool,
     /// The number format of the frozen teacher's forward passes (its depths and poses come
-    /// back in f32 for the multiview check and the loss); f32 when absent. An `Option` so
-    /// that configurations recorded before it existed (checkpoints) still read.
+    /// back in f32 for the multiview check and the loss); f32 when absent.
     #[config(default = "None")]
     pub teacher_precision: Option<Precision>,
 }
@@ -178,6 +177,17 @@ impl TrainConfig {
         self.batch_size * self.grad_accum
     }
 
+    /// Reads a recorded configuration (a checkpoint's `config.json`, the coordinator's message)
+    /// that may predate fields of this version: each field it lacks takes its default, as
+    /// `TrainConfig::new` gives it. burn's `Config` derive gives serde no field defaults, so
+    /// without this every added field would make earlier checkpoints unreadable.
+    pub fn from_recorded_json(json: &str) -> serde_json::Result<Self> {
+        let recorded: serde_json::Value = serde_json::from_str(json)?;
+        let mut merged = serde_json::to_value(Self::baseline(PathBuf::new(), PathBuf::new()))?;
+        fill_in(&mut merged, recorded);
+        serde_json::from_value(merged)
+    }
+
     /// Distillation weight in a 0-based epoch: off in the first epoch (no teacher yet).
     pub fn distillation_weight(&self, epoch: usize) -> f64 {
         if self.method.distillation && epoch > 0 {
@@ -185,5 +195,65 @@ impl TrainConfig {
         } else {
             0.0
         }
+    }
+}
+
+/// Overwrites `defaults` with `recorded`, descending into objects both have, so what
+/// `recorded` lacks keeps its default. Two objects that share no key are different variants of
+/// an enum (serde tags them externally: `{"Step": {...}}` against `{"Exponential": {...}}`),
+/// so the recorded one replaces the default whole.
+fn fill_in(defaults: &mut serde_json::Value, recorded: serde_json::Value) {
+    use serde_json::Value::Object;
+    match (defaults, recorded) {
+        (Object(defaults), Object(recorded))
+            if recorded.keys().any(|key| defaults.contains_key(key)) =>
+        {
+            for (key, value) in recorded {
+                match defaults.get_mut(&key) {
+                    Some(default) => fill_in(default, value),
+                    None => {
+                        defaults.insert(key, value);
+                    }
+                }
+            }
+        }
+        (defaults, recorded) => *defaults = recorded,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn recorded(config: &TrainConfig) -> serde_json::Value {
+        serde_json::to_value(config).unwrap()
+    }
+
+    #[test]
+    fn a_recorded_config_lacking_fields_reads_with_their_defaults() {
+        let mut config = TrainConfig::paper("data".into(), "split.txt".into());
+        config.width = 320;
+        // Not the default variant: the recorded one must replace it, not merge into it.
+        config.optimizer.schedule = LrSchedule::Step {
+            epoch: 15,
+            factor: 0.1,
+        };
+        let mut json = recorded(&config);
+        json.as_object_mut().unwrap().remove("skip_bad");
+        json["model"].as_object_mut().unwrap().remove("pose_layers");
+        json["method"]
+            .as_object_mut()
+            .unwrap()
+            .remove("teacher_pose");
+        let read = TrainConfig::from_recorded_json(&json.to_string()).unwrap();
+        assert_eq!(read, config);
+    }
+
+    #[test]
+    fn a_recorded_config_with_a_wrong_type_is_refused() {
+        let mut json = recorded(&TrainConfig::baseline("d".into(), "s".into()));
+        json["batch_size"] = serde_json::json!("twelve");
+        let error = TrainConfig::from_recorded_json(&json.to_string()).unwrap_err();
+        assert!(error.to_string().contains("invalid type"), "{error}");
     }
 }

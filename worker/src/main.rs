@@ -152,7 +152,7 @@ fn run(args: Args) -> Result<()> {
         "rank {rank} of {}, peer service at {advertised}",
         registration.world_size
     );
-    let mut config: TrainConfig = serde_json::from_str(&registration.config_json)
+    let mut config = TrainConfig::from_recorded_json(&registration.config_json)
         .context("the coordinator sent a configuration this worker cannot read")?;
     if let Some(data) = args.data {
         config.data = data;
