@@ -254,7 +254,6 @@ mod tests {
         let mut recorded: serde_json::Value =
             serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
         let method = recorded["method"].as_object_mut().unwrap();
-        assert!(method.remove("teacher_precision").is_some());
         assert!(method.remove("sources").is_some());
         fs::write(&path, recorded.to_string()).unwrap();
         let read = latest(out.path()).unwrap().config;

@@ -822,7 +822,6 @@ fn mirror_rows(data: &[f32], width: usize) -> Vec<f32> {
 
 #[test]
 fn predict_runs_the_network_and_feeds_evaluate() {
-    use burn::config::Config;
     use burn::tensor::{Tensor, TensorData};
     use model::backend::Cpu;
     use model::config::TrainConfig;
@@ -840,7 +839,13 @@ fn predict_runs_the_network_and_feeds_evaluate() {
     let mut config = TrainConfig::baseline(dataset().to_path_buf(), split("train"));
     config.height = h;
     config.width = w;
-    config.save(checkpoint.join("config.json")).unwrap();
+    // As an earlier monodist wrote it: without a setting added since.
+    let mut recorded = serde_json::to_value(&config).unwrap();
+    recorded["method"]
+        .as_object_mut()
+        .unwrap()
+        .remove("sources");
+    std::fs::write(checkpoint.join("config.json"), recorded.to_string()).unwrap();
 
     let s = |p: &Path| p.display().to_string();
     let test_split = split("test");

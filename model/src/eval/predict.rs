@@ -5,7 +5,6 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::config::Config;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
@@ -69,10 +68,13 @@ impl Checkpoint {
     ) -> Result<Self, PredictError> {
         if path.is_dir() {
             let config_path = path.join("config.json");
-            let config = TrainConfig::load(&config_path).map_err(|e| PredictError::Config {
-                path: config_path,
-                message: e.to_string(),
-            })?;
+            let config = std::fs::read_to_string(&config_path)
+                .map_err(|e| e.to_string())
+                .and_then(|json| TrainConfig::from_recorded_json(&json).map_err(|e| e.to_string()))
+                .map_err(|message| PredictError::Config {
+                    path: config_path,
+                    message,
+                })?;
             return Ok(Checkpoint {
                 model: config.model,
                 height: config.height,
