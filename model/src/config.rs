@@ -183,6 +183,13 @@ impl TrainConfig {
     /// without this every added field would make earlier checkpoints unreadable.
     pub fn from_recorded_json(json: &str) -> serde_json::Result<Self> {
         let recorded: serde_json::Value = serde_json::from_str(json)?;
+        // The dataset has no default worth guessing: a record without it is not a config.
+        if let Some(field) = ["data", "split"]
+            .into_iter()
+            .find(|f| recorded.get(f).is_none())
+        {
+            return Err(serde::de::Error::missing_field(field));
+        }
         let mut merged = serde_json::to_value(Self::baseline(PathBuf::new(), PathBuf::new()))?;
         fill_in(&mut merged, recorded);
         serde_json::from_value(merged)
@@ -250,10 +257,15 @@ mod tests {
     }
 
     #[test]
-    fn a_recorded_config_with_a_wrong_type_is_refused() {
-        let mut json = recorded(&TrainConfig::baseline("d".into(), "s".into()));
-        json["batch_size"] = serde_json::json!("twelve");
-        let error = TrainConfig::from_recorded_json(&json.to_string()).unwrap_err();
+    fn a_recorded_config_without_its_dataset_or_with_a_wrong_type_is_refused() {
+        let json = recorded(&TrainConfig::baseline("d".into(), "s".into()));
+        let mut wrong_type = json.clone();
+        wrong_type["batch_size"] = serde_json::json!("twelve");
+        let error = TrainConfig::from_recorded_json(&wrong_type.to_string()).unwrap_err();
         assert!(error.to_string().contains("invalid type"), "{error}");
+        let mut no_split = json;
+        no_split.as_object_mut().unwrap().remove("split");
+        let error = TrainConfig::from_recorded_json(&no_split.to_string()).unwrap_err();
+        assert_eq!(error.to_string(), "missing field `split`");
     }
 }
