@@ -39,18 +39,19 @@ pub fn mean_normalised<B: Backend>(disp: Tensor<B, 4>) -> Tensor<B, 4> {
 /// terms so that a static pixel does not tie between warped and unwarped sources.
 const TIE_BREAK_SCALE: f64 = 1e-5;
 
-/// Per-pixel minimum over the warped sources and, as the auto-mask, the unwarped sources.
-/// `identity_noise` (standard normal, one channel per source) breaks ties as Monodepth2's.
+/// Per-pixel minimum over the warped sources and, as the auto-mask, the unwarped sources,
+/// each `[B, sources, H, W]`. `identity_noise` (standard normal, one channel per source)
+/// breaks ties as Monodepth2's.
 pub fn min_reprojection<B: Backend>(
-    warped_losses: Vec<Tensor<B, 4>>,
-    identity_losses: Vec<Tensor<B, 4>>,
+    warped_losses: Tensor<B, 4>,
+    identity_losses: Tensor<B, 4>,
     identity_noise: Option<Tensor<B, 4>>,
 ) -> Tensor<B, 4> {
-    let mut identity = Tensor::cat(identity_losses, 1);
-    if let Some(noise) = identity_noise {
-        identity = identity + noise * TIE_BREAK_SCALE;
-    }
-    Tensor::cat(vec![identity, Tensor::cat(warped_losses, 1)], 1).min_dim(1)
+    let identity = match identity_noise {
+        Some(noise) => identity_losses + noise * TIE_BREAK_SCALE,
+        None => identity_losses,
+    };
+    Tensor::cat(vec![identity, warped_losses], 1).min_dim(1)
 }
 
 /// A target frame, its source frames with the poses that map target to source, and cameras.
@@ -80,32 +81,39 @@ pub fn full_resolution_depth<B: Backend>(disp: Tensor<B, 4>, size: [usize; 2]) -
     disp_to_depth(resize_bilinear(disp, size, false), MIN_DEPTH, MAX_DEPTH).1
 }
 
+/// `n` copies of `t`, one after another along the batch. Not `repeat_dim`: burn 0.21's
+/// gradient of `repeat_dim` sums neighbouring elements instead of the copies whenever the
+/// repeated dimension is longer than one.
+fn tile<B: Backend, const D: usize>(t: Tensor<B, D>, n: usize) -> Tensor<B, D> {
+    Tensor::cat(vec![t; n], 0)
+}
+
 /// Monodepth2's multi-scale loss for disparities at scales 0..3.
 pub fn photometric_loss<B: Backend>(
     disps: &[Tensor<B, 4>],
     inputs: &LossInputs<B>,
 ) -> PhotometricLoss<B> {
     let target = inputs.target[0].clone();
-    let [_, _, h, w] = target.dims();
-    let identity: Vec<_> = inputs
-        .sources
-        .iter()
-        .map(|source| reprojection_loss(source.clone(), target.clone()))
-        .collect();
+    let [b, _, h, w] = target.dims();
+    // The sources are warped and compared as one batch, source after source, so that each of
+    // the warp's and the loss's kernels runs once per scale rather than once per source.
+    let n = inputs.sources.len();
+    let sources = Tensor::cat(inputs.sources.clone(), 0);
+    let poses = Tensor::cat(inputs.poses.clone(), 0);
+    let targets = tile(target.clone(), n);
+    let k = tile(inputs.k.clone(), n);
+    let per_source = |loss: Tensor<B, 4>| loss.reshape([n, b, h, w]).swap_dims(0, 1);
+    let identity = per_source(reprojection_loss(sources.clone(), targets.clone()));
     let mut total = Tensor::zeros([1], &target.device());
     let mut depths = Vec::with_capacity(disps.len());
     for (scale, disp) in disps.iter().enumerate() {
         let depth = full_resolution_depth(disp.clone(), [h, w]);
-        let points = backproject(depth.clone(), inputs.inv_k.clone());
-        let warped: Vec<_> = inputs
-            .sources
-            .iter()
-            .zip(&inputs.poses)
-            .map(|(source, pose)| {
-                let grid = project(points.clone(), inputs.k.clone(), pose.clone(), [h, w]);
-                reprojection_loss(warp(source.clone(), grid), target.clone())
-            })
-            .collect();
+        let points = tile(backproject(depth.clone(), inputs.inv_k.clone()), n);
+        let grid = project(points, k.clone(), poses.clone(), [h, w]);
+        let warped = per_source(reprojection_loss(
+            warp(sources.clone(), grid),
+            targets.clone(),
+        ));
         // One draw serves the four scales (Monodepth2 draws anew at each): every scale's
         // identity terms compare the same full-resolution frames, and four draws would
         // quadruple the loader's cost of the noise.
@@ -117,5 +125,92 @@ pub fn photometric_loss<B: Backend>(
     PhotometricLoss {
         total: total / disps.len() as f64,
         depths,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+    use crate::geometry::{inverse_intrinsics, transformation_from_parameters};
+    use burn::backend::Autodiff;
+    use burn::tensor::TensorData;
+    use rand::{Rng, SeedableRng};
+
+    type A = Autodiff<Cpu>;
+
+    fn uniform<const D: usize>(seed: u64, shape: [usize; D], low: f32, high: f32) -> Tensor<A, D> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let values: Vec<f32> = (0..shape.iter().product())
+            .map(|_| rng.random_range(low..high))
+            .collect();
+        Tensor::from_data(TensorData::new(values, shape), &Default::default())
+    }
+
+    /// The sources are warped as one batch, each with its copy of the target's camera points:
+    /// an image's disparity and pose must get the gradient of its own pixels only, so that
+    /// changing the other image of the batch leaves them exactly as they were.
+    #[test]
+    fn an_images_gradients_ignore_the_other_images() {
+        let device = Default::default();
+        let (b, h, w) = (2, 16, 24);
+        let (fx, fy, cx, cy) = (
+            0.58 * w as f32,
+            1.92 * h as f32,
+            0.5 * w as f32,
+            0.5 * h as f32,
+        );
+        let k = [
+            fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let per_image = |m: [f32; 16]| {
+            Tensor::<A, 1>::from_floats(m.as_slice(), &device)
+                .reshape([1, 4, 4])
+                .repeat_dim(0, b)
+        };
+        let disps: Vec<Tensor<A, 4>> = (0..4)
+            .map(|s| uniform(10 + s as u64, [b, 1, h >> s, w >> s], 0.2, 0.8))
+            .collect();
+        let axisangle = uniform(20, [b, 1, 3], -0.02, 0.02);
+        let translation = uniform(21, [b, 1, 3], -0.1, 0.1);
+        // Image 0's gradients with respect to its disparity and its translation, for frames
+        // `[target, previous, next]`.
+        let image_0_gradients = |[target, previous, next]: [Tensor<A, 4>; 3]| {
+            let disp = disps[0].clone().require_grad();
+            let translation = translation.clone().require_grad();
+            let mut all = disps.clone();
+            all[0] = disp.clone();
+            let inputs = LossInputs {
+                target: std::iter::once(target.clone())
+                    .chain((1..4).map(|s| resize_bilinear(target.clone(), [h >> s, w >> s], false)))
+                    .collect(),
+                sources: vec![previous, next],
+                poses: vec![
+                    transformation_from_parameters(axisangle.clone(), translation.clone(), true),
+                    transformation_from_parameters(axisangle.clone(), translation.clone(), false),
+                ],
+                k: per_image(k),
+                inv_k: per_image(inverse_intrinsics(&k)),
+                identity_noise: None,
+            };
+            let grads = photometric_loss(&all, &inputs).total.backward();
+            (
+                disp.grad(&grads).unwrap().narrow(0, 0, 1).into_data(),
+                translation
+                    .grad(&grads)
+                    .unwrap()
+                    .narrow(0, 0, 1)
+                    .into_data(),
+            )
+        };
+        let frames = || [30, 31, 32].map(|seed| uniform(seed, [b, 3, h, w], 0.0, 1.0));
+        let other_image_1 = frames().map(|frame| {
+            let other = uniform(40, [b, 3, h, w], 0.0, 1.0).narrow(0, 1, 1);
+            Tensor::cat(vec![frame.narrow(0, 0, 1), other], 0)
+        });
+        let (disp, translation) = image_0_gradients(frames());
+        let (disp_other, translation_other) = image_0_gradients(other_image_1);
+        disp.assert_eq(&disp_other, true);
+        translation.assert_eq(&translation_other, true);
     }
 }

@@ -369,13 +369,13 @@ fn cuda_intermediates_against_cpu() {
         );
     }
     let m_cpu = min_reprojection(
-        vec![cpu.get::<4>("reproj.map") * 0.9],
-        vec![cpu.get::<4>("reproj.map")],
+        cpu.get::<4>("reproj.map") * 0.9,
+        cpu.get::<4>("reproj.map"),
         None,
     );
     let m_gpu = min_reprojection(
-        vec![gpu.get::<4>("reproj.map") * 0.9],
-        vec![gpu.get::<4>("reproj.map")],
+        gpu.get::<4>("reproj.map") * 0.9,
+        gpu.get::<4>("reproj.map"),
         None,
     );
     compare("min_reprojection", m_cpu.into_data(), m_gpu.into_data());
