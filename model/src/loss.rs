@@ -94,36 +94,62 @@ pub fn photometric_loss<B: Backend>(
     inputs: &LossInputs<B>,
 ) -> PhotometricLoss<B> {
     let target = inputs.target[0].clone();
-    let [b, _, h, w] = target.dims();
-    // The sources are warped and compared as one batch, source after source, so that each of
-    // the warp's and the loss's kernels runs once per scale rather than once per source.
-    let n = inputs.sources.len();
-    let sources = Tensor::cat(inputs.sources.clone(), 0);
-    let poses = Tensor::cat(inputs.poses.clone(), 0);
-    let targets = tile(target.clone(), n);
-    let k = tile(inputs.k.clone(), n);
-    let per_source = |loss: Tensor<B, 4>| loss.reshape([n, b, h, w]).swap_dims(0, 1);
-    let identity = per_source(reprojection_loss(sources.clone(), targets.clone()));
-    let mut total = Tensor::zeros([1], &target.device());
-    let mut depths = Vec::with_capacity(disps.len());
-    for (scale, disp) in disps.iter().enumerate() {
-        let depth = full_resolution_depth(disp.clone(), [h, w]);
-        let points = tile(backproject(depth.clone(), inputs.inv_k.clone()), n);
-        let grid = project(points, k.clone(), poses.clone(), [h, w]);
-        let warped = per_source(reprojection_loss(
-            warp(sources.clone(), grid),
-            targets.clone(),
-        ));
-        // One draw serves the four scales (Monodepth2 draws anew at each): every scale's
-        // identity terms compare the same full-resolution frames, and four draws would
-        // quadruple the loader's cost of the noise.
-        let pe = min_reprojection(warped, identity.clone(), inputs.identity_noise.clone()).mean();
-        let smooth = smooth_loss(mean_normalised(disp.clone()), inputs.target[scale].clone());
-        total = total + pe + smooth * (SMOOTHNESS_WEIGHT / (1 << scale) as f64);
-        depths.push(depth);
-    }
+    let [_, _, h, w] = target.dims();
+    let (scales, n) = (disps.len(), inputs.sources.len());
+    // Per-pixel losses of a batch ordered source first, `[n * rest, 1, H, W]`, as
+    // `[rest, n, H, W]`: one channel per source.
+    let by_source = |loss: Tensor<B, 4>| {
+        let [batch, _, _, _] = loss.dims();
+        loss.reshape([n, batch / n, h, w]).swap_dims(0, 1)
+    };
+    let identity = by_source(reprojection_loss(
+        Tensor::cat(inputs.sources.clone(), 0),
+        tile(target.clone(), n),
+    ));
+    // Every scale's disparity is compared at full resolution, so all scales and sources go
+    // through the projection, the warp and the SSIM as one batch (source, then scale, then
+    // image): each of their kernels runs once a step rather than once per scale and source.
+    let depths: Vec<_> = disps
+        .iter()
+        .map(|disp| full_resolution_depth(disp.clone(), [h, w]))
+        .collect();
+    let points = backproject(
+        Tensor::cat(depths.clone(), 0),
+        tile(inputs.inv_k.clone(), scales),
+    );
+    // Each source and its pose once per scale.
+    let sources = inputs.sources.iter().map(|s| tile(s.clone(), scales));
+    let poses = inputs.poses.iter().map(|p| tile(p.clone(), scales));
+    let grid = project(
+        tile(points, n),
+        tile(inputs.k.clone(), n * scales),
+        Tensor::cat(poses.collect(), 0),
+        [h, w],
+    );
+    let warped = warp(Tensor::cat(sources.collect(), 0), grid);
+    let warped = by_source(reprojection_loss(warped, tile(target, n * scales)));
+    // One draw serves the four scales (Monodepth2 draws anew at each): every scale's identity
+    // terms compare the same full-resolution frames, and four draws would quadruple the
+    // loader's cost of the noise.
+    let noise = inputs
+        .identity_noise
+        .clone()
+        .map(|noise| tile(noise, scales));
+    // All scales have the same number of pixels: the mean over them all is the mean of the
+    // per-scale means.
+    let photometric = min_reprojection(warped, tile(identity, scales), noise).mean();
+    let smoothness = disps
+        .iter()
+        .zip(&inputs.target)
+        .enumerate()
+        .map(|(scale, (disp, image))| {
+            smooth_loss(mean_normalised(disp.clone()), image.clone())
+                * (SMOOTHNESS_WEIGHT / (1 << scale) as f64)
+        })
+        .reduce(|a, b| a + b)
+        .expect("at least one scale");
     PhotometricLoss {
-        total: total / disps.len() as f64,
+        total: photometric + smoothness / scales as f64,
         depths,
     }
 }
@@ -147,7 +173,7 @@ mod tests {
         Tensor::from_data(TensorData::new(values, shape), &Default::default())
     }
 
-    /// The sources are warped as one batch, each with its copy of the target's camera points:
+    /// All sources and scales are warped as one batch, with copies of the camera points:
     /// an image's disparity and pose must get the gradient of its own pixels only, so that
     /// changing the other image of the batch leaves them exactly as they were.
     #[test]
