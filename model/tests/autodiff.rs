@@ -1,5 +1,6 @@
 //! Gradient checks of the differentiable pieces written here (resize, warps, SSIM, ELU,
-//! BatchNorm) against central finite differences, under burn's autodiff on the CPU backend.
+//! BatchNorm) against central finite differences, and of how the photometric loss routes
+//! gradients through its batch, under burn's autodiff on the CPU backend.
 //!
 //! Every random tensor comes from a local seeded generator: the backend's generator is shared
 //! by the tests running in parallel, which would make the draws, and so the checks, vary from
@@ -8,7 +9,8 @@
 use burn::backend::Autodiff;
 use burn::tensor::{ElementConversion, Tensor, TensorData};
 use model::backend::Cpu;
-use model::geometry::warp;
+use model::geometry::{inverse_intrinsics, transformation_from_parameters, warp};
+use model::loss::{LossInputs, photometric_loss};
 use model::nets::layers::{BatchNorm2d, elu};
 use model::nets::offset::warp_by_offset;
 use model::resize::resize_bilinear;
@@ -180,4 +182,71 @@ fn zero_offsets_warp_equals_align_corners_upsampling() {
         diff < 1e-6,
         "zero-offset warp differs from bilinear upsampling by {diff}"
     );
+}
+
+/// All sources and scales are warped as one batch, with copies of the camera points:
+/// an image's disparity and pose must get the gradient of its own pixels only, so that
+/// changing the other image of the batch leaves them exactly as they were.
+#[test]
+fn an_images_gradients_ignore_the_other_images() {
+    let device = Default::default();
+    let (b, h, w) = (2, 16, 24);
+    let (fx, fy, cx, cy) = (
+        0.58 * w as f32,
+        1.92 * h as f32,
+        0.5 * w as f32,
+        0.5 * h as f32,
+    );
+    let k = [
+        fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    ];
+    let per_image = |m: [f32; 16]| {
+        Tensor::<B, 1>::from_floats(m.as_slice(), &device)
+            .reshape([1, 4, 4])
+            .repeat_dim(0, b)
+    };
+    let disps: Vec<Tensor<B, 4>> = (0..4)
+        .map(|s| uniform(10 + s as u64, [b, 1, h >> s, w >> s], 0.2, 0.8))
+        .collect();
+    let axisangle = uniform(20, [b, 1, 3], -0.02, 0.02);
+    let translation = uniform(21, [b, 1, 3], -0.1, 0.1);
+    // Image 0's gradients with respect to its disparity and its translation, for frames
+    // `[target, previous, next]`.
+    let image_0_gradients = |[target, previous, next]: [Tensor<B, 4>; 3]| {
+        let disp = disps[0].clone().require_grad();
+        let translation = translation.clone().require_grad();
+        let mut all = disps.clone();
+        all[0] = disp.clone();
+        let inputs = LossInputs {
+            target: std::iter::once(target.clone())
+                .chain((1..4).map(|s| resize_bilinear(target.clone(), [h >> s, w >> s], false)))
+                .collect(),
+            sources: vec![previous, next],
+            poses: vec![
+                transformation_from_parameters(axisangle.clone(), translation.clone(), true),
+                transformation_from_parameters(axisangle.clone(), translation.clone(), false),
+            ],
+            k: per_image(k),
+            inv_k: per_image(inverse_intrinsics(&k)),
+            identity_noise: None,
+        };
+        let grads = photometric_loss(&all, &inputs).total.backward();
+        (
+            disp.grad(&grads).unwrap().narrow(0, 0, 1).into_data(),
+            translation
+                .grad(&grads)
+                .unwrap()
+                .narrow(0, 0, 1)
+                .into_data(),
+        )
+    };
+    let frames = || [30, 31, 32].map(|seed| uniform(seed, [b, 3, h, w], 0.0, 1.0));
+    let other_image_1 = frames().map(|frame| {
+        let other = uniform(40, [b, 3, h, w], 0.0, 1.0).narrow(0, 1, 1);
+        Tensor::cat(vec![frame.narrow(0, 0, 1), other], 0)
+    });
+    let (disp, translation) = image_0_gradients(frames());
+    let (disp_other, translation_other) = image_0_gradients(other_image_1);
+    disp.assert_eq(&disp_other, true);
+    translation.assert_eq(&translation_other, true);
 }
