@@ -84,7 +84,7 @@ pub fn full_resolution_depth<B: Backend>(disp: Tensor<B, 4>, size: [usize; 2]) -
 /// `n` copies of `t`, one after another along the batch. Not `repeat_dim`: burn 0.21's
 /// gradient of `repeat_dim` sums neighbouring elements instead of the copies whenever the
 /// repeated dimension is longer than one.
-fn tile<B: Backend, const D: usize>(t: Tensor<B, D>, n: usize) -> Tensor<B, D> {
+pub(crate) fn tile<B: Backend, const D: usize>(t: Tensor<B, D>, n: usize) -> Tensor<B, D> {
     Tensor::cat(vec![t; n], 0)
 }
 

@@ -12,7 +12,9 @@ use burn::tensor::{Bool, Tensor};
 use crate::config::MaskKind;
 use crate::geometry::{backproject, pixel_grid, sampling_grid, small_matmul};
 
-/// One source view's round-trip errors, each `[B, 1, H, W]`, zero where invalid.
+/// Round-trip errors of a batch of (target, source) pairs, each `[B, 1, H, W]`, zero where
+/// invalid. Several source views of one target batch are checked in one pass by stacking
+/// them along the batch, view after view.
 #[derive(Clone, Debug)]
 pub struct ViewCheck<B: Backend> {
     /// 1 where the target pixel lands in the source image in front of the camera and comes
@@ -31,13 +33,14 @@ fn to_pixels<B: Backend>(k: Tensor<B, 3>, points: Tensor<B, 3>) -> (Tensor<B, 3>
     (cam.narrow(1, 0, 2) / z.clone(), z)
 }
 
-/// Round trip target -> source -> target for one source view with pose `T_target->source`.
+/// Round trip target -> source -> target for each pair of the batch, with poses
+/// `T_target->source`.
 ///
 /// Written in the round trip's displacement rather than its end point, which f32 cannot hold
 /// precisely enough: with `K^-1 [p1, 1] = P1 / Z1`, the re-lifted point is `P1' = (Zs / Z1) P1`,
 /// so `P0' = P0 + r R^T P1` with `r = (Zs - Z1) / Z1`, and the errors follow from `K (P0' - P0)`
 /// without ever subtracting two nearly equal pixel coordinates.
-pub fn check_view<B: Backend>(
+pub fn check_views<B: Backend>(
     target_depth: Tensor<B, 4>,
     source_depth: Tensor<B, 4>,
     pose: Tensor<B, 3>,
@@ -99,7 +102,7 @@ fn masked_mean<B: Backend>(values: Tensor<B, 4>, valid: Tensor<B, 4>) -> Tensor<
     sum(values * valid.clone()) / sum(valid).clamp_min(1.0)
 }
 
-/// The pixels this view keeps under the threshold rule.
+/// The pixels each check keeps under the threshold rule, against its own image's means.
 fn keep_hard<B: Backend>(view: &ViewCheck<B>, alpha: f64, beta: f64) -> Tensor<B, 4, Bool> {
     let mean_r = masked_mean(view.e_reproj.clone(), view.valid.clone());
     let mean_g = masked_mean(view.e_geo.clone(), view.valid.clone());
@@ -110,27 +113,29 @@ fn keep_hard<B: Backend>(view: &ViewCheck<B>, alpha: f64, beta: f64) -> Tensor<B
         .bool_and(view.e_geo.clone().lower(mean_g * beta))
 }
 
-/// The distillation mask `[B, 1, H, W]` from the checks of every source view.
+/// The distillation mask `[B, 1, H, W]` from the checks of `views` source views stacked
+/// along the batch (view, image): a pixel is kept where every view keeps it.
 pub fn distillation_mask<B: Backend>(
-    views: &[ViewCheck<B>],
+    checks: &ViewCheck<B>,
+    views: usize,
     kind: MaskKind,
     alpha: f64,
     beta: f64,
 ) -> Tensor<B, 4> {
-    let first = &views[0].valid;
+    let [stacked, _, h, w] = checks.valid.dims();
+    let batch = stacked / views;
+    assert_eq!(batch * views, stacked, "{stacked} checks of {views} views");
+    let over_views = |t: Tensor<B, 4>| {
+        t.reshape([views, batch, h, w])
+            .min_dim(0)
+            .reshape([batch, 1, h, w])
+    };
     match kind {
-        MaskKind::None => first.ones_like(),
-        MaskKind::Hard => views
-            .iter()
-            .map(|v| keep_hard(v, alpha, beta))
-            .reduce(|a, b| a.bool_and(b))
-            .expect("at least one source view")
-            .float(),
+        MaskKind::None => Tensor::ones([batch, 1, h, w], &checks.valid.device()),
+        MaskKind::Hard => over_views(keep_hard(checks, alpha, beta).float()),
         // The fuzzy intersection of the per-view soft masks.
-        MaskKind::Soft => views
-            .iter()
-            .map(|v| (v.e_geo.clone().neg() + 1.0).clamp(0.0, 1.0) * v.valid.clone())
-            .reduce(|a, b| a.min_pair(b))
-            .expect("at least one source view"),
+        MaskKind::Soft => {
+            over_views((checks.e_geo.clone().neg() + 1.0).clamp(0.0, 1.0) * checks.valid.clone())
+        }
     }
 }

@@ -16,8 +16,8 @@ use crate::config::{MvcSources, TrainConfig};
 use crate::data::loader::Batch;
 use crate::distill::distillation_loss;
 use crate::geometry::transformation_from_parameters;
-use crate::loss::{LossInputs, full_resolution_depth, photometric_loss};
-use crate::mvc::{check_view, distillation_mask};
+use crate::loss::{LossInputs, full_resolution_depth, photometric_loss, tile};
+use crate::mvc::{check_views, distillation_mask};
 use crate::nets::{Monodepth, PoseNet};
 use crate::optim::AdamW;
 use crate::params::{Select, flat_gradients, flatten, layout, require_grad, unflatten};
@@ -240,21 +240,16 @@ fn teacher_targets<B: Backend>(
     } else {
         student_poses
     };
-    let views: Vec<_> = sources
-        .iter()
-        .enumerate()
-        .map(|(i, &frame)| {
-            let source_disp = disps[0].clone().narrow(0, (i + 1) * b, b);
-            check_view(
-                depths[0].clone(),
-                full_resolution_depth(source_disp, size),
-                poses[frame / 2].clone(),
-                batch.k.clone(),
-                batch.inv_k.clone(),
-            )
-        })
-        .collect();
-    let mask = distillation_mask(&views, method.mask, method.alpha, method.beta);
+    // The source views are checked as one batch (view, image).
+    let views = sources.len();
+    let checks = check_views(
+        tile(depths[0].clone(), views),
+        full_resolution_depth(disps[0].clone().narrow(0, b, views * b), size),
+        Tensor::cat(sources.iter().map(|&f| poses[f / 2].clone()).collect(), 0),
+        tile(batch.k.clone(), views),
+        tile(batch.inv_k.clone(), views),
+    );
+    let mask = distillation_mask(&checks, views, method.mask, method.alpha, method.beta);
     phase_done("multiview check");
     TeacherTargets { depths, mask }
 }

@@ -244,50 +244,65 @@ fn networks_match_reference() {
 
 fn multiview_check<B: Backend>(g: &Golden<B>) {
     use model::config::MaskKind;
-    use model::mvc::{check_view, distillation_mask};
-    let views: Vec<_> = ["-1", "1"]
-        .iter()
-        .map(|s| {
-            let view = check_view(
-                g.get("mvc.depth.0"),
-                g.get(&format!("mvc.depth.{s}")),
-                g.get(&format!("mvc.T.{s}")),
-                g.get("mvc.K"),
-                inv_k(g, "mvc.K"),
+    use model::mvc::{check_views, distillation_mask};
+    // Both views in one batch (view, image), as training checks them.
+    let sides = ["-1", "1"];
+    let stacked = |name: &str| {
+        Tensor::cat(
+            sides
+                .iter()
+                .map(|s| g.get::<4>(&format!("{name}.{s}")))
+                .collect(),
+            0,
+        )
+    };
+    let both_views = |t: Tensor<B, 3>| Tensor::cat(vec![t; 2], 0);
+    let target = g.get::<4>("mvc.depth.0");
+    let checks = check_views(
+        Tensor::cat(vec![target.clone(); 2], 0),
+        stacked("mvc.depth"),
+        Tensor::cat(
+            sides
+                .iter()
+                .map(|s| g.get::<3>(&format!("mvc.T.{s}")))
+                .collect(),
+            0,
+        ),
+        both_views(g.get("mvc.K")),
+        both_views(inv_k(g, "mvc.K")),
+    );
+    let b = target.dims()[0];
+    for (i, s) in sides.iter().enumerate() {
+        let of_view = |t: &Tensor<B, 4>| t.clone().narrow(0, i * b, b);
+        // Errors are compared where both implementations call the pixel valid.
+        let valid_golden = g.get::<4>(&format!("mvc.valid.{s}"));
+        let both = of_view(&checks.valid) * valid_golden.clone();
+        let differing = mismatch_fraction(of_view(&checks.valid), valid_golden);
+        println!(
+            "[{}] mvc.valid.{s}: {:.4}% of pixels differ",
+            g.backend,
+            100.0 * differing
+        );
+        assert!(
+            differing <= 1e-3,
+            "[{}] mvc.valid.{s}: {differing} of pixels differ",
+            g.backend
+        );
+        for (name, ours) in [("e_reproj", &checks.e_reproj), ("e_geo", &checks.e_geo)] {
+            let key = format!("mvc.{name}.{s}");
+            let expected = g.get::<4>(&key) * both.clone();
+            let err = relative_l2(
+                &(of_view(ours) * both.clone()).into_data(),
+                &expected.into_data(),
             );
-            // Errors are compared where both implementations call the pixel valid.
-            let valid_golden = g.get::<4>(&format!("mvc.valid.{s}"));
-            let both = view.valid.clone() * valid_golden.clone();
-            let differing = mismatch_fraction(view.valid.clone(), valid_golden);
             println!(
-                "[{}] mvc.valid.{s}: {:.4}% of pixels differ",
-                g.backend,
-                100.0 * differing
-            );
-            assert!(
-                differing <= 1e-3,
-                "[{}] mvc.valid.{s}: {differing} of pixels differ",
+                "[{}] {key}: relative L2 error {err:.3e} on valid pixels",
                 g.backend
             );
-            for name in ["e_reproj", "e_geo"] {
-                let ours = if name == "e_reproj" {
-                    view.e_reproj.clone()
-                } else {
-                    view.e_geo.clone()
-                };
-                let key = format!("mvc.{name}.{s}");
-                let expected = g.get::<4>(&key) * both.clone();
-                let err = relative_l2(&(ours * both.clone()).into_data(), &expected.into_data());
-                println!(
-                    "[{}] {key}: relative L2 error {err:.3e} on valid pixels",
-                    g.backend
-                );
-                assert!(err < LAYER_TOLERANCE, "[{}] {key}: {err:.3e}", g.backend);
-            }
-            view
-        })
-        .collect();
-    let mask = distillation_mask(&views, MaskKind::Hard, 4.0, 4.0);
+            assert!(err < LAYER_TOLERANCE, "[{}] {key}: {err:.3e}", g.backend);
+        }
+    }
+    let mask = distillation_mask(&checks, sides.len(), MaskKind::Hard, 4.0, 4.0);
     let differing = mismatch_fraction(mask, g.get("mvc.mask"));
     println!(
         "[{}] mvc.mask: {:.4}% of pixels differ",
@@ -404,7 +419,7 @@ fn cuda_intermediates_against_cpu() {
             .into_data(),
     );
     let view = |g: &Golden<model::backend::Cpu>| {
-        model::mvc::check_view(
+        model::mvc::check_views(
             g.get("mvc.depth.0"),
             g.get("mvc.depth.1"),
             g.get("mvc.T.1"),
@@ -412,7 +427,7 @@ fn cuda_intermediates_against_cpu() {
             inv_k(g, "mvc.K"),
         )
     };
-    let view_g = model::mvc::check_view(
+    let view_g = model::mvc::check_views(
         mg.get("mvc.depth.0"),
         mg.get("mvc.depth.1"),
         mg.get("mvc.T.1"),
