@@ -81,11 +81,11 @@ pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<(), DataError>
 /// `P_rect_0X * R_rect_00 * [R T]`: velodyne coordinates to homogeneous pixels.
 fn velodyne_to_image(velo: &VeloToCam, cam: &CameraCalib) -> [[f64; 4]; 3] {
     let mut rect_from_velo = [[0.0f64; 4]; 4];
-    for r in 0..3 {
-        for c in 0..3 {
-            rect_from_velo[r][c] = (0..3).map(|i| cam.r_rect_00[r][i] * velo.r[i][c]).sum();
+    for (row, r_rect) in rect_from_velo.iter_mut().zip(&cam.r_rect_00) {
+        for (c, v) in row.iter_mut().take(3).enumerate() {
+            *v = (0..3).map(|i| r_rect[i] * velo.r[i][c]).sum();
         }
-        rect_from_velo[r][3] = (0..3).map(|i| cam.r_rect_00[r][i] * velo.t[i]).sum();
+        row[3] = (0..3).map(|i| r_rect[i] * velo.t[i]).sum();
     }
     rect_from_velo[3][3] = 1.0;
     let mut out = [[0.0f64; 4]; 3];
