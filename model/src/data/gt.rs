@@ -81,6 +81,7 @@ pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<(), DataError>
 /// `P_rect_0X * R_rect_00 * [R T]`: velodyne coordinates to homogeneous pixels.
 fn velodyne_to_image(velo: &VeloToCam, cam: &CameraCalib) -> [[f64; 4]; 3] {
     let mut rect_from_velo = [[0.0f64; 4]; 4];
+    // `R_rect_00` has three rows, so the zip fills rows 0..3; the fourth is [0, 0, 0, 1].
     for (row, r_rect) in rect_from_velo.iter_mut().zip(&cam.r_rect_00) {
         for (c, v) in row.iter_mut().take(3).enumerate() {
             *v = (0..3).map(|i| r_rect[i] * velo.r[i][c]).sum();
