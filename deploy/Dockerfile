@@ -12,7 +12,7 @@ FROM rust:1.92-trixie AS build
 ARG FEATURES=cpu
 WORKDIR /src
 COPY . .
-RUN cargo build --release -p coordinator -p model --bin coordinator --bin monodist \
+RUN cargo build --release -p coordinator -p monodist --bin coordinator --bin monodist \
  && cargo build --release -p worker --no-default-features --features "$FEATURES" \
  && mkdir /out && cp target/release/coordinator target/release/worker target/release/monodist /out/
 

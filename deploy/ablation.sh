@@ -16,7 +16,7 @@ height="${HEIGHT:-64}" width="${WIDTH:-192}" batch="${BATCH:-2}"
 epochs="${EPOCHS:-3}" steps="${STEPS:-20}" backend="${BACKEND:-cpu}"
 
 if [ -z "${BIN:-}" ]; then
-  cargo build --release -p coordinator -p worker -p model --bin coordinator --bin worker --bin monodist
+  cargo build --release -p coordinator -p worker -p monodist --bin coordinator --bin worker --bin monodist
 fi
 bin="${BIN:-target/release}"
 data="$out/data"

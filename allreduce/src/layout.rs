@@ -3,6 +3,7 @@
 
 use std::ops::Range;
 
+/// The segments and pieces of a buffer of `len` values over `world` ranks.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Layout {
     len: usize,
@@ -11,6 +12,8 @@ pub struct Layout {
 }
 
 impl Layout {
+    /// The layout of `len` values over `world` ranks in pieces of at most `piece_len` values;
+    /// panics if `world` or `piece_len` is 0.
     pub fn new(len: usize, world: usize, piece_len: usize) -> Self {
         assert!(
             world > 0 && piece_len > 0,
@@ -31,6 +34,7 @@ impl Layout {
         start..start + base + usize::from(s < extra)
     }
 
+    /// Number of pieces of segment `s` (0 for an empty segment).
     pub fn num_pieces(&self, s: usize) -> usize {
         self.segment(s).len().div_ceil(self.piece_len)
     }

@@ -13,6 +13,8 @@
 //!
 //! This crate knows bytes and `f32` slices; nothing about what they mean.
 
+#![warn(missing_docs)]
+
 mod codec;
 mod error;
 mod layout;
@@ -23,7 +25,6 @@ mod ring;
 mod wire;
 
 pub use error::RingError;
-pub use layout::Layout;
 pub use memory::keep_freed_memory;
 pub use peer::{Inbox, PeerService};
 pub use ring::{Ring, RingOptions};

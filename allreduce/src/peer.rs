@@ -57,6 +57,7 @@ pub struct Inbox {
 }
 
 impl PeerService {
+    /// A service and the inbox it hands incoming ring streams to.
     pub fn new() -> (PeerService, Inbox) {
         let (offers, receiver) = mpsc::channel(4);
         (PeerService { offers }, Inbox { offers: receiver })

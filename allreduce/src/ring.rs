@@ -17,6 +17,7 @@ use crate::layout::Layout;
 use crate::peer::{Inbox, Link, RANK_HEADER, RUN_HEADER};
 use crate::wire;
 
+/// Tuning of a ring: chunk size and connect timeout.
 #[derive(Clone, Debug)]
 pub struct RingOptions {
     /// Payload of one chunk on the wire.
@@ -127,6 +128,7 @@ impl Ring {
         })
     }
 
+    /// This rank, in `0..world`.
     pub fn rank(&self) -> usize {
         self.rank
     }
@@ -149,6 +151,7 @@ impl Ring {
         }
     }
 
+    /// Number of ranks in the ring.
     pub fn world(&self) -> usize {
         self.world
     }

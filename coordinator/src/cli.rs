@@ -4,7 +4,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use clap::Parser;
+use clap::{ArgGroup, Parser};
 use model::config::{MaskKind, MvcSources, TrainConfig};
 use model::precision::Precision;
 
@@ -22,6 +22,8 @@ use crate::presets::{Method, MvcPose, Preset, Switch};
 ///     coordinator --spawn-local
 #[derive(Debug, Parser)]
 #[command(version, max_term_width = 100)]
+// What a checkpoint records and --resume continues: giving any of it with --resume is an error.
+#[command(group(ArgGroup::new("configuration").multiple(true)))]
 pub struct Args {
     /// Number of workers to wait for (default: the preset's; 1 without one, 2 in the demo).
     #[arg(long, help_heading = "Run")]
@@ -33,8 +35,8 @@ pub struct Args {
     #[arg(long, default_value = "monodist-out", help_heading = "Run")]
     pub out: PathBuf,
     /// Continue from the newest complete checkpoint in --out; the configuration comes from it
-    /// (only --epochs, --steps and --workers may change).
-    #[arg(long, help_heading = "Run")]
+    /// (only --epochs, --steps, --workers and --teacher-precision may change).
+    #[arg(long, conflicts_with = "configuration", help_heading = "Run")]
     pub resume: bool,
     /// Seconds to wait for all workers to register.
     #[arg(long, default_value_t = 600, help_heading = "Run")]
@@ -67,52 +69,52 @@ pub struct Args {
     pub worker_bin: Option<PathBuf>,
 
     /// Starting point for the sizes below; with --spawn-local and no --data: demo.
-    #[arg(long, value_enum, help_heading = "Training")]
+    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
     pub preset: Option<Preset>,
     /// Baseline Monodepth2, or the paper's method.
     #[arg(long, value_enum, default_value = "paper", help_heading = "Training")]
     pub method: Method,
     /// KITTI raw root, or a dataset made by `monodist synth` (with --spawn-local and no
     /// --data: a synthetic dataset made once in the cache folder).
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub data: Option<PathBuf>,
     /// Training split: a file, or NAME for DATA/splits/NAME/train_files.txt.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub split: Option<String>,
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub height: Option<usize>,
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub width: Option<usize>,
     /// Samples per worker per micro-batch.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub batch_size: Option<usize>,
     /// Micro-batches each worker accumulates per optimiser step.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub grad_accum: Option<usize>,
     #[arg(long, help_heading = "Training")]
     pub epochs: Option<usize>,
     /// Cap on optimiser steps per epoch.
     #[arg(long, help_heading = "Training")]
     pub steps: Option<usize>,
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub seed: Option<u64>,
     /// Base learning rate of AdamW.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub lr: Option<f64>,
     /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub imagenet_weights: Option<PathBuf>,
     /// No flips or colour jitter.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub no_augment: bool,
     /// No 1e-5 noise on the auto-mask's identity terms.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub no_tie_break_noise: bool,
     /// Skip split lines whose frames are missing.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub skip_missing: bool,
     /// Skip samples whose images cannot be decoded.
-    #[arg(long, help_heading = "Training")]
+    #[arg(long, group = "configuration", help_heading = "Training")]
     pub skip_bad: bool,
 
     /// Number format of the frozen teacher's forward passes: f16 moves half the bytes of the
@@ -122,28 +124,53 @@ pub struct Args {
     pub teacher_precision: Option<Precision>,
 
     /// Self-reference distillation from the previous epoch's snapshot (default: --method's).
-    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_enum,
+        help_heading = "Method (ablations)"
+    )]
     pub distillation: Option<Switch>,
     /// Disparity offset refinement in the depth decoder (default: --method's).
-    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_enum,
+        help_heading = "Method (ablations)"
+    )]
     pub offset_refinement: Option<Switch>,
     /// Which teacher pixels the distillation trusts [default: hard].
-    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_enum,
+        help_heading = "Method (ablations)"
+    )]
     pub mask: Option<MaskKind>,
     /// Source frames of the multiview check [default: both].
-    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_enum,
+        help_heading = "Method (ablations)"
+    )]
     pub mvc_sources: Option<MvcSources>,
     /// Pose of the multiview check [default: teacher].
-    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_enum,
+        help_heading = "Method (ablations)"
+    )]
     pub mvc_pose: Option<MvcPose>,
     /// Hard mask: keep pixels whose reprojection error is below alpha x its image mean [default: 4].
-    #[arg(long, help_heading = "Method (ablations)")]
+    #[arg(long, group = "configuration", help_heading = "Method (ablations)")]
     pub alpha: Option<f64>,
     /// Hard mask: keep pixels whose geometric error is below beta x its image mean [default: 4].
-    #[arg(long, help_heading = "Method (ablations)")]
+    #[arg(long, group = "configuration", help_heading = "Method (ablations)")]
     pub beta: Option<f64>,
     /// Weight of the distillation loss from the second epoch on [default: 0.1].
-    #[arg(long, help_heading = "Method (ablations)")]
+    #[arg(long, group = "configuration", help_heading = "Method (ablations)")]
     pub gamma: Option<f64>,
 }
 
@@ -178,40 +205,9 @@ impl Args {
         Ok(config)
     }
 
-    /// On --resume: refuses flags that would change the checkpoint's configuration and
-    /// applies the ones that may.
+    /// On --resume: the checkpoint's configuration, with the run's shape as given (clap has
+    /// refused every flag that would change the rest).
     pub fn resume_config(&self, mut config: TrainConfig) -> Result<TrainConfig> {
-        let fixed = [
-            ("--preset", self.preset.is_some()),
-            ("--data", self.data.is_some()),
-            ("--split", self.split.is_some()),
-            ("--height", self.height.is_some()),
-            ("--width", self.width.is_some()),
-            ("--batch-size", self.batch_size.is_some()),
-            ("--grad-accum", self.grad_accum.is_some()),
-            ("--seed", self.seed.is_some()),
-            ("--lr", self.lr.is_some()),
-            ("--imagenet-weights", self.imagenet_weights.is_some()),
-            ("--no-augment", self.no_augment),
-            ("--no-tie-break-noise", self.no_tie_break_noise),
-            ("--skip-missing", self.skip_missing),
-            ("--skip-bad", self.skip_bad),
-            ("--distillation", self.distillation.is_some()),
-            ("--offset-refinement", self.offset_refinement.is_some()),
-            ("--mask", self.mask.is_some()),
-            ("--mvc-sources", self.mvc_sources.is_some()),
-            ("--mvc-pose", self.mvc_pose.is_some()),
-            ("--alpha", self.alpha.is_some()),
-            ("--beta", self.beta.is_some()),
-            ("--gamma", self.gamma.is_some()),
-        ];
-        let given: Vec<&str> = fixed.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
-        if !given.is_empty() {
-            bail!(
-                "--resume continues the checkpoint's configuration; drop {} (only --epochs, --steps, --workers and --teacher-precision may change)",
-                given.join(", ")
-            );
-        }
         self.apply_run_shape(&mut config);
         validate(&config)?;
         Ok(config)
@@ -395,11 +391,12 @@ mod tests {
     #[test]
     fn resume_refuses_configuration_changes() {
         let config = TrainConfig::paper("d".into(), "s".into());
-        let err = parse(&["--resume", "--height", "64"])
-            .resume_config(config.clone())
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("drop --height"), "{err}");
+        for flag in [["--height", "64"], ["--mask", "soft"], ["--no-augment", ""]] {
+            let args = ["coordinator", "--resume", flag[0], flag[1]];
+            let err = Args::try_parse_from(args.iter().filter(|a| !a.is_empty())).unwrap_err();
+            assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
+            assert!(err.to_string().contains(flag[0]), "{err}");
+        }
         let resumed = parse(&["--resume", "--epochs", "5", "--teacher-precision", "f16"])
             .resume_config(config)
             .unwrap();

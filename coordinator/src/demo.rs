@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
+use data::synth::{SynthConfig, generate};
 use indicatif::{ProgressBar, ProgressStyle};
-use model::data::synth::{SynthConfig, generate};
 
 /// Bump when the dataset below changes, so stale caches are not reused.
 const NAME: &str = "synth-demo-v1";

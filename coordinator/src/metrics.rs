@@ -66,67 +66,136 @@ impl Metrics {
                 let epochs = (self.epochs - self.start_epoch) as u64;
                 self.bar.set_length(steps_per_epoch * epochs);
                 self.bar.set_message("training");
+                Ok(())
             }
-            Event::Step(r) => {
-                let line = json!({
-                    "kind": "step",
-                    "rank": r.rank,
-                    "epoch": r.epoch,
-                    "step": r.step,
-                    "global_step": r.global_step,
-                    "losses": r.losses,
-                    "learning_rate": r.learning_rate,
-                    "images": r.images,
-                    "images_per_second": f64::from(r.images) / r.step_seconds.max(1e-9),
-                    "step_seconds": r.step_seconds,
-                    "data_seconds": r.data_seconds,
-                    "compute_seconds": r.compute_seconds,
-                    "allreduce_seconds": r.allreduce_seconds,
-                });
-                writeln!(self.file, "{line}")?;
-                if r.rank == 0 {
-                    self.bar.inc(1);
-                    let loss = r.losses.get("total").copied().unwrap_or(f64::NAN);
-                    let share = |t: f64| 100.0 * t / r.step_seconds.max(1e-9);
-                    self.bar.set_message(format!(
-                        "epoch {}/{} loss {loss:.4} | step {:.2} s: data {:.0}% compute {:.0}% all-reduce {:.0}%",
-                        r.epoch + 1,
-                        self.epochs,
-                        r.step_seconds,
-                        share(r.data_seconds),
-                        share(r.compute_seconds),
-                        share(r.allreduce_seconds),
-                    ));
-                }
-            }
+            Event::Step(report) => self.record_step(&report),
             Event::Epoch {
                 epoch,
                 hash,
                 checkpoint,
                 summary,
-            } => {
-                let line = json!({
-                    "kind": "epoch",
-                    "epoch": epoch,
-                    "weights_hash": format!("{hash:016x}"),
-                    "checkpoint": checkpoint,
-                    "summary": summary,
-                });
-                writeln!(self.file, "{line}")?;
-                self.file.flush()?;
-                let losses = &summary["losses"];
-                self.bar.suspend(|| {
-                    tracing::info!(
-                        "epoch {}/{}: loss {:.4}, {:.2} images/s, checkpoint {}",
-                        epoch + 1,
-                        self.epochs,
-                        losses["total"].as_f64().unwrap_or(f64::NAN),
-                        summary["images_per_second"].as_f64().unwrap_or(0.0),
-                        checkpoint.display()
-                    )
-                });
-            }
+            } => self.record_epoch(epoch, hash, &checkpoint, &summary),
+        }
+    }
+
+    /// A line per worker step; rank 0's steps move the bar.
+    fn record_step(&mut self, r: &StepReport) -> std::io::Result<()> {
+        let line = json!({
+            "kind": "step",
+            "rank": r.rank,
+            "epoch": r.epoch,
+            "step": r.step,
+            "global_step": r.global_step,
+            "losses": r.losses,
+            "learning_rate": r.learning_rate,
+            "images": r.images,
+            "images_per_second": f64::from(r.images) / r.step_seconds.max(1e-9),
+            "step_seconds": r.step_seconds,
+            "data_seconds": r.data_seconds,
+            "compute_seconds": r.compute_seconds,
+            "allreduce_seconds": r.allreduce_seconds,
+        });
+        writeln!(self.file, "{line}")?;
+        if r.rank == 0 {
+            self.bar.inc(1);
+            let loss = r.losses.get("total").copied().unwrap_or(f64::NAN);
+            let share = |t: f64| 100.0 * t / r.step_seconds.max(1e-9);
+            self.bar.set_message(format!(
+                "epoch {}/{} loss {loss:.4} | step {:.2} s: data {:.0}% compute {:.0}% all-reduce {:.0}%",
+                r.epoch + 1,
+                self.epochs,
+                r.step_seconds,
+                share(r.data_seconds),
+                share(r.compute_seconds),
+                share(r.allreduce_seconds),
+            ));
         }
         Ok(())
+    }
+
+    /// The epoch's line, written through to disk with the checkpoint it names.
+    fn record_epoch(
+        &mut self,
+        epoch: u32,
+        hash: u64,
+        checkpoint: &Path,
+        summary: &serde_json::Value,
+    ) -> std::io::Result<()> {
+        let line = json!({
+            "kind": "epoch",
+            "epoch": epoch,
+            "weights_hash": format!("{hash:016x}"),
+            "checkpoint": checkpoint,
+            "summary": summary,
+        });
+        writeln!(self.file, "{line}")?;
+        self.file.flush()?;
+        let losses = &summary["losses"];
+        self.bar.suspend(|| {
+            tracing::info!(
+                "epoch {}/{}: loss {:.4}, {:.2} images/s, checkpoint {}",
+                epoch + 1,
+                self.epochs,
+                losses["total"].as_f64().unwrap_or(f64::NAN),
+                summary["images_per_second"].as_f64().unwrap_or(0.0),
+                checkpoint.display()
+            )
+        });
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lines(path: &Path) -> Vec<serde_json::Value> {
+        std::fs::read_to_string(path)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn steps_and_epochs_become_json_lines_appended_across_runs() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        let mut metrics = Metrics::open(&path, 0, 2).unwrap();
+        let report = StepReport {
+            rank: 1,
+            global_step: 3,
+            images: 8,
+            step_seconds: 2.0,
+            losses: [("total".to_string(), 0.5)].into(),
+            ..StepReport::default()
+        };
+        metrics.record(Event::Plan { steps_per_epoch: 4 }).unwrap();
+        metrics.record(Event::Step(report)).unwrap();
+        let summary = serde_json::json!({"losses": {"total": 0.5}, "images_per_second": 4.0});
+        let epoch = Event::Epoch {
+            epoch: 0,
+            hash: 0xab,
+            checkpoint: dir.path().join("epoch-1"),
+            summary,
+        };
+        metrics.record(epoch).unwrap();
+        drop(metrics);
+        // A resumed run appends to the same file.
+        let mut resumed = Metrics::open(&path, 1, 2).unwrap();
+        resumed.record(Event::Step(StepReport::default())).unwrap();
+        resumed.file.flush().unwrap();
+        let lines = lines(&path);
+        assert_eq!(lines.len(), 3);
+        assert_eq!(lines[0]["kind"], "step");
+        assert_eq!(
+            (lines[0]["rank"].as_u64(), lines[0]["global_step"].as_u64()),
+            (Some(1), Some(3))
+        );
+        assert_eq!(lines[0]["images_per_second"], 4.0);
+        assert_eq!(lines[0]["losses"]["total"], 0.5);
+        assert_eq!(lines[1]["kind"], "epoch");
+        assert_eq!(lines[1]["weights_hash"], "00000000000000ab");
+        assert_eq!(lines[2]["kind"], "step");
     }
 }

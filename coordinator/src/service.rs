@@ -1,20 +1,20 @@
 //! The Coordinator service: each handler records what its worker says and waits, through
-//! [`Run::wait`], for what it needs from the others.
+//! [`Run::wait`], for what it needs from the others. The rules live in [`crate::state`].
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Instant;
 
 use bytes::Bytes;
 use proto::blob::{chunks, collect, describe};
 use proto::coordinator_server::Coordinator;
 use proto::*;
 use tokio_stream::Stream;
-use tonic::{Request, Response, Status, Streaming};
+use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::checkpoint::{self, Position};
 use crate::metrics::Event;
-use crate::state::{EpochTally, Registration, Run};
+use crate::run::Run;
+use crate::state::{AgreedEpoch, BlobKey, StateError, check_upload};
 
 pub struct CoordinatorService {
     run: Arc<Run>,
@@ -25,14 +25,33 @@ impl CoordinatorService {
         CoordinatorService { run }
     }
 
-    fn check_rank(&self, rank: u32) -> Result<usize, Status> {
-        let rank = rank as usize;
-        if rank >= self.run.registered() {
-            return Err(Status::invalid_argument(format!(
-                "rank {rank} is not registered in this run"
-            )));
-        }
-        Ok(rank)
+    fn rank(&self, rank: u32) -> Result<usize, Status> {
+        Ok(self.run.read(|state| state.rank(rank))?)
+    }
+
+    /// Stops the run for a reason every worker must hear, and answers the caller with it.
+    fn stop_with(&self, error: StateError) -> Status {
+        self.run.stop(error.to_string());
+        error.into()
+    }
+}
+
+impl From<StateError> for Status {
+    fn from(error: StateError) -> Status {
+        let code = match &error {
+            StateError::Stopped(_) | StateError::Diverged { .. } | StateError::MissingUpload(_) => {
+                Code::Aborted
+            }
+            StateError::Full(_) => Code::ResourceExhausted,
+            StateError::UnknownRank(_) | StateError::NoBlobKind | StateError::UploadRefused(_) => {
+                Code::InvalidArgument
+            }
+            StateError::NoInitialOptimizer => Code::NotFound,
+            StateError::Disagree { .. } | StateError::TooFewSamples { .. } => {
+                Code::FailedPrecondition
+            }
+        };
+        Status::new(code, error.to_string())
     }
 }
 
@@ -52,20 +71,9 @@ impl Coordinator for CoordinatorService {
                 req.protocol_version
             )));
         }
-        let world = self.run.world();
-        let rank = self.run.update(|inner| {
-            if inner.workers.len() == world {
-                return Err(Status::resource_exhausted(format!(
-                    "the run already has its {world} workers"
-                )));
-            }
-            inner.workers.push(Registration {
-                peer_address: req.peer_address.clone(),
-                hostname: req.hostname.clone(),
-                last_seen: Instant::now(),
-            });
-            Ok(inner.workers.len() - 1)
-        })?;
+        let rank = self
+            .run
+            .update(|state| state.register(&req.peer_address, &req.hostname))?;
         tracing::info!(
             "rank {rank}: {} ({} device {}) at {}, from {}",
             req.hostname,
@@ -74,18 +82,8 @@ impl Coordinator for CoordinatorService {
             req.peer_address,
             remote.map_or("?".to_string(), |a| a.to_string())
         );
-        let peers = self
-            .run
-            .wait(|inner| {
-                (inner.workers.len() == world).then(|| {
-                    Ok(inner
-                        .workers
-                        .iter()
-                        .map(|w| w.peer_address.clone())
-                        .collect::<Vec<_>>())
-                })
-            })
-            .await?;
+        let peers = self.run.wait(|state| state.peers().map(Ok)).await?;
+        let world = self.run.world();
         let start = &self.run.start;
         Ok(Response::new(RegisterReply {
             rank: rank as u32,
@@ -103,68 +101,18 @@ impl Coordinator for CoordinatorService {
 
     async fn ready(&self, request: Request<ReadyRequest>) -> Result<Response<ReadyReply>, Status> {
         let req = request.into_inner();
-        let rank = self.check_rank(req.rank)?;
-        self.run.update(|inner| inner.ready[rank] = Some(req));
-        let config = &self.run.config;
-        let world = self.run.world();
-        let outcome = self
+        let rank = self.rank(req.rank)?;
+        self.run.update(|state| state.mark_ready(rank, req));
+        // Waiting only for every worker; a plan that fails stops the run for all.
+        let plan = self
             .run
-            .wait(|inner| {
-                if inner.ready.iter().any(Option::is_none) {
-                    return None;
-                }
-                let all: Vec<&ReadyRequest> = inner.ready.iter().flatten().collect();
-                let first = all[0];
-                let differ = |f: fn(&ReadyRequest) -> u64| all.iter().any(|r| f(r) != f(first));
-                let listing = |f: fn(&ReadyRequest) -> u64| {
-                    let values: Vec<String> = all
-                        .iter()
-                        .map(|r| format!("rank {}: {}", r.rank, f(r)))
-                        .collect();
-                    values.join(", ")
-                };
-                for (what, field) in [
-                    ("training samples", (|r| r.num_samples) as fn(&ReadyRequest) -> u64),
-                    ("parameters", |r| r.num_parameters),
-                    ("BatchNorm statistics", |r| r.num_bn_stats),
-                ] {
-                    if differ(field) {
-                        return Some(Ok(Err(format!(
-                            "the workers disagree on the number of {what} ({}): do they read the same data and configuration?",
-                            listing(field)
-                        ))));
-                    }
-                }
-                let per_rank = first.num_samples as usize / world;
-                let batches = per_rank / config.grad_accum / config.batch_size;
-                let steps = config.steps_per_epoch.map_or(batches, |cap| cap.min(batches));
-                if steps == 0 {
-                    return Some(Ok(Err(format!(
-                        "the split has {} samples: too few for one step of {world} workers x {} micro-batches x batch {}",
-                        first.num_samples, config.grad_accum, config.batch_size
-                    ))));
-                }
-                inner.num_samples = first.num_samples;
-                inner.steps_per_epoch = Some(steps as u64);
-                Some(Ok(Ok(steps as u64)))
-            })
+            .wait(|state| state.plan(&self.run.config).map(Ok))
             .await?;
-        match outcome {
-            Ok(steps) => {
-                if rank == 0 {
-                    let _ = self.run.events.send(Event::Plan {
-                        steps_per_epoch: steps,
-                    });
-                }
-                Ok(Response::new(ReadyReply {
-                    steps_per_epoch: steps,
-                }))
-            }
-            Err(reason) => {
-                self.run.abort(reason.clone());
-                Err(Status::failed_precondition(reason))
-            }
+        let steps_per_epoch = plan.map_err(|e| self.stop_with(e))?;
+        if rank == 0 {
+            let _ = self.run.events.send(Event::Plan { steps_per_epoch });
         }
+        Ok(Response::new(ReadyReply { steps_per_epoch }))
     }
 
     async fn put_blob(
@@ -174,24 +122,11 @@ impl Coordinator for CoordinatorService {
         let (id, data) = collect(request.into_inner())
             .await
             .map_err(|e| Status::invalid_argument(e.to_string()))?;
-        let kind = BlobKind::try_from(id.kind).unwrap_or(BlobKind::Unspecified);
-        let accepted = match kind {
-            BlobKind::InitialWeights => !self.run.start.resume,
-            BlobKind::EpochWeights | BlobKind::EpochOptimizer => {
-                (id.epoch as usize) < self.run.config.epochs
-            }
-            BlobKind::InitialOptimizer | BlobKind::Unspecified => false,
-        };
-        if !accepted {
-            return Err(Status::invalid_argument(format!(
-                "the coordinator does not take uploads of {} in this run",
-                describe(&id)
-            )));
-        }
+        let key = BlobKey::from_wire(&id)?;
+        check_upload(key, self.run.start.resume, self.run.config.epochs)?;
         tracing::debug!("received {} ({} bytes)", describe(&id), data.len());
-        self.run.update(|inner| {
-            inner.blobs.insert((id.kind, id.epoch), Bytes::from(data));
-        });
+        self.run
+            .update(|state| state.put_blob(key, Bytes::from(data)));
         Ok(Response::new(PutBlobReply {}))
     }
 
@@ -202,19 +137,11 @@ impl Coordinator for CoordinatorService {
         request: Request<GetBlobRequest>,
     ) -> Result<Response<BlobStream>, Status> {
         let id = request.into_inner().id.unwrap_or_default();
-        let kind = BlobKind::try_from(id.kind).unwrap_or(BlobKind::Unspecified);
-        if kind == BlobKind::Unspecified {
-            return Err(Status::invalid_argument("no blob kind given"));
+        let key = BlobKey::from_wire(&id)?;
+        if key.kind == BlobKind::InitialOptimizer && !self.run.start.resume {
+            return Err(StateError::NoInitialOptimizer.into());
         }
-        if kind == BlobKind::InitialOptimizer && !self.run.start.resume {
-            return Err(Status::not_found(
-                "a fresh run has no initial optimizer state",
-            ));
-        }
-        let data = self
-            .run
-            .wait(|inner| inner.blobs.get(&(id.kind, id.epoch)).cloned().map(Ok))
-            .await?;
+        let data = self.run.wait(|state| state.blob(key).map(Ok)).await?;
         let stream = tokio_stream::iter(chunks(id, data).map(Ok));
         Ok(Response::new(Box::pin(stream)))
     }
@@ -223,14 +150,11 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<HeartbeatRequest>,
     ) -> Result<Response<HeartbeatReply>, Status> {
-        let rank = self.check_rank(request.get_ref().rank)?;
-        let abort = self.run.update(|inner| {
-            inner.workers[rank].last_seen = Instant::now();
-            inner.abort.clone()
-        });
+        let rank = self.rank(request.get_ref().rank)?;
+        let stopped = self.run.update(|state| state.heartbeat(rank));
         Ok(Response::new(HeartbeatReply {
-            stop: abort.is_some(),
-            reason: abort.unwrap_or_default(),
+            stop: stopped.is_some(),
+            reason: stopped.unwrap_or_default(),
         }))
     }
 
@@ -239,8 +163,8 @@ impl Coordinator for CoordinatorService {
         request: Request<StepReport>,
     ) -> Result<Response<StepReply>, Status> {
         let report = request.into_inner();
-        self.check_rank(report.rank)?;
-        self.run.tally(&report);
+        self.rank(report.rank)?;
+        self.run.update(|state| state.tally(&report));
         let _ = self.run.events.send(Event::Step(report));
         Ok(Response::new(StepReply {}))
     }
@@ -250,61 +174,17 @@ impl Coordinator for CoordinatorService {
         request: Request<EpochEndRequest>,
     ) -> Result<Response<EpochEndReply>, Status> {
         let req = request.into_inner();
-        let rank = self.check_rank(req.rank)?;
-        let world = self.run.world();
+        let rank = self.rank(req.rank)?;
         let epoch = req.epoch;
-        let complete = self.run.update(|inner| {
-            let hashes = inner
-                .hashes
-                .entry(epoch)
-                .or_insert_with(|| vec![None; world]);
-            hashes[rank] = Some(req.weights_hash);
-            if hashes.iter().any(Option::is_none) {
-                return Ok(None);
-            }
-            let hashes: Vec<u64> = hashes.iter().flatten().copied().collect();
-            if hashes.iter().any(|h| *h != hashes[0]) {
-                let listing: Vec<String> = hashes
-                    .iter()
-                    .enumerate()
-                    .map(|(r, h)| format!("rank {r}: {h:016x}"))
-                    .collect();
-                return Err(format!(
-                    "the replicas diverged: their weights differ at the end of epoch {} ({})",
-                    epoch + 1,
-                    listing.join(", ")
-                ));
-            }
-            let take = |kind: BlobKind| inner.blobs.get(&(kind as i32, epoch)).cloned();
-            match (take(BlobKind::EpochWeights), take(BlobKind::EpochOptimizer)) {
-                (Some(weights), Some(optimizer)) => {
-                    let tally = std::mem::take(&mut inner.tally);
-                    Ok(Some((
-                        hashes[0],
-                        weights,
-                        optimizer,
-                        tally,
-                        inner.num_samples,
-                    )))
-                }
-                _ => Err(format!(
-                    "epoch {} ended without rank 0's checkpoint upload",
-                    epoch + 1
-                )),
-            }
-        });
-        match complete {
-            Ok(Some((hash, weights, optimizer, tally, num_samples))) => {
-                self.spawn_checkpoint(epoch, hash, weights, optimizer, tally, num_samples)
-            }
-            Ok(None) => {}
-            Err(reason) => {
-                self.run.abort(reason.clone());
-                return Err(Status::aborted(reason));
-            }
+        let agreed = self
+            .run
+            .update(|state| state.end_epoch(rank, epoch, req.weights_hash))
+            .map_err(|e| self.stop_with(e))?;
+        if let Some(agreed) = agreed {
+            spawn_checkpoint(Arc::clone(&self.run), epoch, agreed);
         }
         self.run
-            .wait(|inner| (inner.checkpointed >= Some(epoch)).then_some(Ok(())))
+            .wait(|state| state.is_checkpointed(epoch).then_some(Ok(())))
             .await?;
         let last = epoch as usize + 1 >= self.run.config.epochs;
         Ok(Response::new(EpochEndReply {
@@ -318,71 +198,56 @@ impl Coordinator for CoordinatorService {
         request: Request<ShutdownRequest>,
     ) -> Result<Response<ShutdownReply>, Status> {
         let req = request.into_inner();
-        let rank = self.check_rank(req.rank)?;
+        let rank = self.rank(req.rank)?;
         if req.error.is_empty() {
             tracing::info!("rank {rank} finished");
-            self.run.update(|inner| inner.finished[rank] = true);
+            self.run.update(|state| state.finish(rank));
         } else {
-            self.run.abort(format!("rank {rank} failed: {}", req.error));
+            self.run.stop(format!("rank {rank} failed: {}", req.error));
         }
         Ok(Response::new(ShutdownReply {}))
     }
 }
 
-impl CoordinatorService {
-    /// Writes the checkpoint off the async threads; then releases the waiting workers.
-    fn spawn_checkpoint(
-        &self,
-        epoch: u32,
-        hash: u64,
-        weights: Bytes,
-        optimizer: Bytes,
-        tally: EpochTally,
-        num_samples: u64,
-    ) {
-        let run = Arc::clone(&self.run);
-        tokio::task::spawn_blocking(move || {
-            let steps = run.read(|inner| inner.steps_per_epoch).unwrap_or(0);
-            let done = epoch as u64 + 1 - run.start.epoch as u64;
-            let position = Position {
-                epoch: epoch as usize,
-                global_step: run.start.global_step + done * steps,
-                steps_per_epoch: steps,
-                seed: run.config.seed,
-                workers: run.world(),
-                num_samples,
-                weights_hash: hash,
-                protocol_version: PROTOCOL_VERSION,
-            };
-            let summary = tally.summary();
-            match checkpoint::write(
-                &run.out,
-                &run.config,
-                &position,
-                &weights,
-                &optimizer,
-                &summary,
-            ) {
-                Ok(dir) => {
-                    let _ = run.events.send(Event::Epoch {
-                        epoch,
-                        hash,
-                        checkpoint: dir,
-                        summary,
-                    });
-                    run.update(|inner| {
-                        inner.checkpointed = Some(epoch);
-                        // The teacher of the next epoch stays; older blobs go.
-                        inner.blobs.retain(|(kind, e), _| {
-                            *kind == BlobKind::EpochWeights as i32 && *e == epoch
-                        });
-                    });
-                }
-                Err(e) => run.abort(format!(
-                    "cannot write the checkpoint of epoch {}: {e}",
-                    epoch + 1
-                )),
+/// Writes the checkpoint of an agreed epoch off the async threads, then releases the
+/// workers waiting for it.
+fn spawn_checkpoint(run: Arc<Run>, epoch: u32, agreed: AgreedEpoch) {
+    tokio::task::spawn_blocking(move || {
+        let steps = run.read(|state| state.steps_per_epoch()).unwrap_or(0);
+        let done = epoch as u64 + 1 - run.start.epoch as u64;
+        let position = Position {
+            epoch: epoch as usize,
+            global_step: run.start.global_step + done * steps,
+            steps_per_epoch: steps,
+            seed: run.config.seed,
+            workers: run.world(),
+            num_samples: agreed.num_samples,
+            weights_hash: agreed.weights_hash,
+            protocol_version: PROTOCOL_VERSION,
+        };
+        let summary = agreed.tally.summary();
+        let written = checkpoint::write(
+            &run.out,
+            &run.config,
+            &position,
+            &agreed.weights,
+            &agreed.optimizer,
+            &summary,
+        );
+        match written {
+            Ok(dir) => {
+                let _ = run.events.send(Event::Epoch {
+                    epoch,
+                    hash: agreed.weights_hash,
+                    checkpoint: dir,
+                    summary,
+                });
+                run.update(|state| state.checkpoint_written(epoch));
             }
-        });
-    }
+            Err(e) => run.stop(format!(
+                "cannot write the checkpoint of epoch {}: {e}",
+                epoch + 1
+            )),
+        }
+    });
 }

@@ -19,8 +19,11 @@ pub type Wgpu = burn::backend::Wgpu;
 /// A backend named on the command line.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BackendKind {
+    /// burn's portable CPU backend: `cpu` (or `flex`).
     Cpu,
+    /// NVIDIA GPUs through CUDA: `cuda`.
     Cuda,
+    /// GPUs through wgpu (Vulkan, Metal, DX12): `wgpu` (or `vulkan`).
     Wgpu,
 }
 
@@ -40,6 +43,7 @@ impl BackendKind {
         kinds
     }
 
+    /// The name `--backend` takes for it.
     pub fn name(self) -> &'static str {
         match self {
             BackendKind::Cpu => "cpu",
@@ -55,28 +59,45 @@ impl fmt::Display for BackendKind {
     }
 }
 
+/// Why a backend or device cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum BackendError {
+    /// The name is none of the known backends; holds the name.
     #[error("unknown backend `{0}`: expected one of cpu, cuda, wgpu")]
     Unknown(String),
+    /// The backend is known but not compiled into this binary.
     #[error(
         "backend `{requested}` is not compiled into this binary (enabled: {enabled}); \
          rebuild with `--features {requested}`"
     )]
-    NotCompiled { requested: String, enabled: String },
+    NotCompiled {
+        /// The backend asked for.
+        requested: String,
+        /// The backends this binary has, comma-separated.
+        enabled: String,
+    },
+    /// The cpu backend was asked for a device other than 0; holds the index.
     #[error("the cpu backend has one device, 0 (got device {0})")]
     NoSuchDevice(usize),
+    /// `libcuda.so` cannot be loaded.
     #[error(
         "no CUDA driver: libcuda.so was not found (is the NVIDIA driver installed, and its \
          library on LD_LIBRARY_PATH or mounted into the container?)"
     )]
     NoCudaDriver,
+    /// The CUDA driver failed to count its devices; holds its message.
     #[error("the CUDA driver did not start: {0}")]
     CudaDriver(String),
+    /// The CUDA device index is not below the number of devices the driver sees.
     #[error(
         "CUDA device {index} does not exist: the driver sees {count} (CUDA_VISIBLE_DEVICES may hide some)"
     )]
-    NoSuchGpu { index: usize, count: usize },
+    NoSuchGpu {
+        /// The device asked for.
+        index: usize,
+        /// Devices the driver sees.
+        count: usize,
+    },
 }
 
 /// Whether device `index` of backend `kind` can be used, asked before any work is queued on
@@ -105,7 +126,10 @@ pub fn check_device(kind: BackendKind, index: usize) -> Result<(), BackendError>
 /// Work to run on the backend a `--backend` value names. Generic functions cannot be passed
 /// as values, so callers implement this (training uses `B`, inference `B::InnerBackend`).
 pub trait BackendTask {
+    /// What the task returns.
     type Output;
+    /// Runs the task on `device` of backend `B` (an autodiff backend; `B::InnerBackend` for
+    /// inference).
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> Self::Output;
 }
 

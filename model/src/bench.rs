@@ -6,9 +6,9 @@ use burn::tensor::backend::AutodiffBackend;
 use rand::{Rng, SeedableRng};
 
 use crate::config::TrainConfig;
-use crate::data::calib::NormalizedIntrinsics;
-use crate::data::loader::{Batch, fill_standard_normal};
 use crate::train::{BatchTensors, LossTerms, Replica, TrainError, train_step};
+use data::calib::NormalizedIntrinsics;
+use data::loader::{Batch, fill_standard_normal};
 
 /// A batch of smooth random frames (sinusoids, so the losses have gradients) with KITTI's
 /// normalised intrinsics, at `height` x `width`.
@@ -60,6 +60,7 @@ pub struct StepTiming {
     pub first_step: Duration,
     /// Mean over the warm steps.
     pub per_step: Duration,
+    /// Number of warm steps timed.
     pub steps: usize,
     /// The first step's loss terms, read after the timed steps: runs of the same shape and
     /// seed start from the same weights and batch, so these compare across backends and

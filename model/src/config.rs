@@ -14,9 +14,17 @@ use crate::precision::Precision;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum LrSchedule {
     /// `lr * gamma^epoch` (MonoViT and the paper authors' code: gamma 0.9).
-    Exponential { gamma: f64 },
+    Exponential {
+        /// Decay factor per epoch.
+        gamma: f64,
+    },
     /// `lr * factor` from `epoch` on (Monodepth2: x0.1 at epoch 15).
-    Step { epoch: usize, factor: f64 },
+    Step {
+        /// First 0-based epoch at the lowered rate.
+        epoch: usize,
+        /// Factor applied from then on.
+        factor: f64,
+    },
 }
 
 impl LrSchedule {
@@ -36,7 +44,8 @@ impl LrSchedule {
 }
 
 /// Which teacher depths the multiview check trusts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum MaskKind {
     /// The paper: keep pixels whose reprojection and geometric errors are below alpha/beta
     /// times their image means, for every source.
@@ -48,7 +57,8 @@ pub enum MaskKind {
 }
 
 /// Which source frames the multiview check uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum MvcSources {
     /// Frames -1 and +1 (the paper).
     Both,
@@ -59,16 +69,22 @@ pub enum MvcSources {
 /// AdamW with PyTorch's conventions (burn's own defaults differ: eps 1e-5, weight decay 1e-4).
 #[derive(Config, Debug, PartialEq)]
 pub struct OptimizerConfig {
+    /// Learning rate at epoch 0.
     #[config(default = 1e-4)]
     pub lr: f64,
+    /// Decay rate of the first moment estimate.
     #[config(default = 0.9)]
     pub beta1: f64,
+    /// Decay rate of the second moment estimate.
     #[config(default = 0.999)]
     pub beta2: f64,
+    /// Added to the root of the second moment, for numerical stability.
     #[config(default = 1e-8)]
     pub epsilon: f64,
+    /// Decoupled weight decay, per unit learning rate (PyTorch's `weight_decay`).
     #[config(default = 1e-2)]
     pub weight_decay: f64,
+    /// How the learning rate decays over epochs.
     #[config(default = "LrSchedule::Exponential { gamma: 0.9 }")]
     pub schedule: LrSchedule,
 }
@@ -82,12 +98,16 @@ pub struct MethodConfig {
     /// Weight of the distillation loss.
     #[config(default = 0.1)]
     pub gamma: f64,
+    /// Which teacher depths the multiview check trusts.
     #[config(default = "MaskKind::Hard")]
     pub mask: MaskKind,
+    /// Hard mask: a pixel's reprojection error must be below `alpha` times its image's mean.
     #[config(default = 4.0)]
     pub alpha: f64,
+    /// Hard mask: a pixel's geometric error must be below `beta` times its image's mean.
     #[config(default = 4.0)]
     pub beta: f64,
+    /// Which source frames the multiview check uses.
     #[config(default = "MvcSources::Both")]
     pub sources: MvcSources,
     /// Use the teacher's pose for the multiview check (the paper); else the student's.
@@ -100,19 +120,24 @@ pub struct MethodConfig {
 }
 
 impl MethodConfig {
+    /// The dtype of the teacher's forward passes: [`teacher_precision`](Self::teacher_precision),
+    /// f32 when absent.
     pub fn teacher_dtype(&self) -> DType {
         self.teacher_precision.unwrap_or(Precision::F32).dtype()
     }
 }
 
+/// Everything a training run is: data, input size, batching, networks, optimiser and method.
 #[derive(Config, Debug, PartialEq)]
 pub struct TrainConfig {
     /// KITTI raw root (or a dataset made by `monodist synth`).
     pub data: PathBuf,
     /// Training split file in Monodepth2's format.
     pub split: PathBuf,
+    /// Network input height, in pixels.
     #[config(default = 192)]
     pub height: usize,
+    /// Network input width, in pixels.
     #[config(default = 640)]
     pub width: usize,
     /// Samples per worker per micro-batch.
@@ -124,15 +149,20 @@ pub struct TrainConfig {
     /// Number of workers (data-parallel replicas).
     #[config(default = 1)]
     pub workers: usize,
+    /// Number of epochs to train.
     #[config(default = 20)]
     pub epochs: usize,
     /// Cap on optimiser steps per epoch (the whole shard when absent).
     #[config(default = "None")]
     pub steps_per_epoch: Option<usize>,
+    /// Seed of the initial weights, the epoch order and the augmentation.
     #[config(default = 0)]
     pub seed: u64,
+    /// The networks' architecture.
     pub model: MonodepthConfig,
+    /// AdamW's settings and the learning-rate schedule.
     pub optimizer: OptimizerConfig,
+    /// The paper's additions (distillation, multiview mask) and their settings.
     pub method: MethodConfig,
     /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
     #[config(default = "None")]

@@ -7,7 +7,9 @@ use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMod
 
 use crate::nets::layers::tensor_from;
 
+/// Depth of sigmoid disparity 1 (Monodepth2's `min_depth`), in the network's up-to-scale units.
 pub const MIN_DEPTH: f64 = 0.1;
+/// Depth of sigmoid disparity 0 (Monodepth2's `max_depth`).
 pub const MAX_DEPTH: f64 = 100.0;
 
 /// `a [B, M, K] x b [B, K, N]` for small `K` (3 or 4), as a broadcast product summed over `K`.
@@ -170,26 +172,7 @@ pub fn warp<B: Backend>(image: Tensor<B, 4>, grid: Tensor<B, 4>) -> Tensor<B, 4>
     image.grid_sample_2d(grid, options)
 }
 
-/// The inverse of a 4x4 pinhole intrinsics matrix `[[fx, s, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0],
-/// [0, 0, 0, 1]]` (row-major), in closed form.
-pub fn inverse_intrinsics(k: &[f32; 16]) -> [f32; 16] {
-    let (fx, s, cx, fy, cy) = (
-        k[0] as f64,
-        k[1] as f64,
-        k[2] as f64,
-        k[5] as f64,
-        k[6] as f64,
-    );
-    let mut inv = [0f32; 16];
-    inv[0] = (1.0 / fx) as f32;
-    inv[1] = (-s / (fx * fy)) as f32;
-    inv[2] = ((s * cy - cx * fy) / (fx * fy)) as f32;
-    inv[5] = (1.0 / fy) as f32;
-    inv[6] = (-cy / fy) as f32;
-    inv[10] = 1.0;
-    inv[15] = 1.0;
-    inv
-}
+pub use data::calib::inverse_intrinsics;
 
 #[cfg(test)]
 mod tests {

@@ -2,15 +2,14 @@
 //!
 //! The maths lives here, one concept per module; nothing in this crate knows about gRPC.
 
+#![warn(missing_docs)]
+
 pub mod backend;
 pub mod bench;
 pub mod config;
-pub mod data;
 pub mod distill;
-pub mod eval;
 pub mod geometry;
 pub mod loss;
-pub mod metrics;
 pub mod mvc;
 pub mod nets;
 pub mod optim;

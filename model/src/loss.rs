@@ -62,7 +62,9 @@ pub struct LossInputs<B: Backend> {
     pub sources: Vec<Tensor<B, 4>>,
     /// `T_target->source` per source `[B, 4, 4]`.
     pub poses: Vec<Tensor<B, 3>>,
+    /// Intrinsics `[B, 4, 4]` at full resolution.
     pub k: Tensor<B, 3>,
+    /// Their inverses `[B, 4, 4]`.
     pub inv_k: Tensor<B, 3>,
     /// Tie-break draws `[B, sources, H, W]`, standard normal; `None` for no noise.
     pub identity_noise: Option<Tensor<B, 4>>,

@@ -6,14 +6,19 @@ use burn::tensor::backend::Backend;
 
 use crate::config::OptimizerConfig;
 
+/// AdamW's state over the flattened parameters.
 #[derive(Clone, Debug)]
 pub struct AdamW<B: Backend> {
+    /// Steps taken so far (PyTorch's `step`), for the bias correction.
     pub step: u64,
+    /// First moment estimate, one value per parameter.
     pub exp_avg: Tensor<B, 1>,
+    /// Second moment estimate (of squared gradients), one value per parameter.
     pub exp_avg_sq: Tensor<B, 1>,
 }
 
 impl<B: Backend> AdamW<B> {
+    /// The state before the first step for `num_params` parameters: step 0, zero moments.
     pub fn new(num_params: usize, device: &B::Device) -> Self {
         Self {
             step: 0,

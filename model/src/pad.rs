@@ -15,6 +15,7 @@ pub struct ReflectionPad<B: Backend> {
 }
 
 impl<B: Backend> ReflectionPad<B> {
+    /// The indices for maps of `height` x `width`.
     pub fn new(height: usize, width: usize, device: &B::Device) -> Self {
         ReflectionPad {
             rows: reflected(height, device),

@@ -9,13 +9,18 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+/// A number format for the teacher's forward passes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Precision {
+    /// Single precision, as the student.
     F32,
+    /// IEEE half precision: half the bytes of f32, values up to 65504.
     F16,
 }
 
 impl Precision {
+    /// The burn dtype of this format.
     pub fn dtype(self) -> DType {
         match self {
             Precision::F32 => DType::F32,

@@ -13,7 +13,6 @@ use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Tensor, TensorData};
 
 use crate::config::{MvcSources, TrainConfig};
-use crate::data::loader::Batch;
 use crate::distill::distillation_loss;
 use crate::geometry::transformation_from_parameters;
 use crate::loss::{LossInputs, full_resolution_depth, photometric_loss, tile};
@@ -26,10 +25,12 @@ use crate::weights::{
     NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors,
     load_imagenet_encoders, named_tensors, read_safetensors,
 };
+use data::loader::Batch;
 
 /// The loss and its parts for one (micro-)batch, as plain numbers.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LossTerms {
+    /// The loss the gradient is of: `photometric + gamma * distillation`.
     pub total: f32,
     /// Monodepth2's loss: min-reprojection plus smoothness, mean over scales.
     pub photometric: f32,
@@ -89,13 +90,16 @@ pub struct BatchTensors<B: Backend> {
     pub frames_aug: [Tensor<B, 4>; 3],
     /// The un-jittered target at scales 1..3.
     pub target_scaled: Vec<Tensor<B, 4>>,
+    /// Intrinsics `[B, 4, 4]` at full resolution.
     pub k: Tensor<B, 3>,
+    /// Their inverses `[B, 4, 4]`.
     pub inv_k: Tensor<B, 3>,
     /// The batch's tie-break draws `[B, 2, H, W]`, if it carries them.
     pub identity_noise: Option<Tensor<B, 4>>,
 }
 
 impl<B: Backend> BatchTensors<B> {
+    /// Uploads `batch` to `device`, splitting its frames.
     pub fn from_batch(batch: &Batch, device: &B::Device) -> Self {
         let [n, _, _, h, w] = batch.images_shape();
         let split = |values: &[f32], h: usize, w: usize| {
@@ -321,24 +325,38 @@ pub fn train_step<B: AutodiffBackend>(
     (terms, gradient)
 }
 
+/// Why a replica could not be built, or refused a vector or a state it was handed.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
+    /// A weights or optimizer file cannot be read or does not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
+    /// A flat vector (gradient, statistics, moment) has the wrong length for this network.
     #[error("{what} has {actual} values; this network needs {expected}")]
     Size {
+        /// Which vector.
         what: &'static str,
+        /// Values it has.
         actual: usize,
+        /// Values the network needs.
         expected: usize,
     },
+    /// A flat vector holds NaN or an infinity.
     #[error("{what} contains a non-finite value at index {index}")]
-    NonFinite { what: &'static str, index: usize },
+    NonFinite {
+        /// Which vector.
+        what: &'static str,
+        /// Index of the first non-finite value.
+        index: usize,
+    },
 }
 
 /// A data-parallel replica: student, optional frozen teacher, optimiser state.
 pub struct Replica<B: AutodiffBackend> {
+    /// The run this replica trains.
     pub config: TrainConfig,
     student: Monodepth<B>,
+    /// The frozen snapshot of the previous epoch, once loaded (for distillation).
     pub teacher: Option<Monodepth<B::InnerBackend>>,
     optimizer: AdamW<B::InnerBackend>,
     /// The flat vector whose slices the student's parameters are, since the last update: the
@@ -384,6 +402,7 @@ impl<B: AutodiffBackend> Replica<B> {
         &self.student
     }
 
+    /// Number of trainable parameters: the length of a flat gradient.
     pub fn num_params(&self) -> usize {
         self.num_params
     }
@@ -489,6 +508,9 @@ impl<B: AutodiffBackend> Replica<B> {
         to_host(self.running_stats())
     }
 
+    /// Replaces the BatchNorm running statistics by `values` (as
+    /// [`running_stats_host`](Self::running_stats_host) lays them out); refuses a wrong length or a
+    /// non-finite value.
     pub fn set_running_stats_host(&mut self, values: &[f32]) -> Result<(), TrainError> {
         check_vector("BatchNorm statistics", values, self.num_running_stats)?;
         let stats = Tensor::from_data(
@@ -505,6 +527,7 @@ impl<B: AutodiffBackend> Replica<B> {
             .expect("f32 tensors serialise")
     }
 
+    /// Replaces the student's weights and statistics by a [`state_bytes`](Self::state_bytes) blob.
     pub fn load_state_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
         let mut inner = self.student.valid();
         apply_named(&mut inner, decode_named(bytes)?)?;
@@ -542,6 +565,7 @@ impl<B: AutodiffBackend> Replica<B> {
         encode_safetensors(&tensors, Some(metadata)).expect("f32 tensors serialise")
     }
 
+    /// Replaces AdamW's state by an [`optimizer_bytes`](Self::optimizer_bytes) blob.
     pub fn load_optimizer_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
         let (tensors, metadata) = crate::weights::decode_with_metadata(bytes)?;
         let moment = |name: &'static str| -> Result<Tensor<B::InnerBackend, 1>, TrainError> {

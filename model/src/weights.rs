@@ -18,26 +18,40 @@ use crate::nets::Monodepth;
 /// Named host tensors, sorted by name.
 pub type NamedTensors = BTreeMap<String, TensorData>;
 
+/// Why weights could not be read, written or applied.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
+    /// A weights file cannot be read or written.
     #[error("cannot read {path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// A file or blob is not valid safetensors.
     #[error("{path} is not a valid safetensors file: {source}")]
     Format {
+        /// The file (`<in-memory safetensors>` for a blob).
         path: PathBuf,
+        /// The parser's error.
         source: safetensors::SafeTensorError,
     },
+    /// A tensor has a dtype that does not convert to f32.
     #[error("{path}: tensor `{name}` has dtype {dtype:?}; expected F32, F64, F16 or BF16")]
     Dtype {
+        /// The file (`<in-memory safetensors>` for a blob).
         path: PathBuf,
+        /// The tensor's name.
         name: String,
+        /// Its dtype.
         dtype: Dtype,
     },
+    /// Names or shapes do not match the network, or a saved state lacks an entry; holds what is
+    /// wrong.
     #[error("weights do not fit the network: {0}")]
     Mismatch(String),
+    /// Serialising to safetensors failed.
     #[error("cannot serialise weights: {0}")]
     Serialise(safetensors::SafeTensorError),
 }

@@ -336,20 +336,6 @@ fn multiview_check_matches_reference() {
     for_each_backend!(&tensors, multiview_check);
 }
 
-#[test]
-#[ignore = "needs MONODIST_GOLDEN"]
-fn depth_metrics_match_reference() {
-    let tensors = golden("md2_golden.safetensors");
-    let values = |name: &str| tensors[name].to_vec::<f32>().unwrap();
-    let m = model::metrics::compute_depth_errors(&values("metrics.gt"), &values("metrics.pred"));
-    let ours = [m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3];
-    for (i, (a, e)) in ours.iter().zip(values("metrics.values")).enumerate() {
-        let err = (a - e as f64).abs() / (e as f64).abs().max(1e-12);
-        println!("metrics.values[{i}]: {a:.7} vs {e:.7} (relative {err:.2e})");
-        assert!(err < LAYER_TOLERANCE, "metric {i}: {a} vs {e}");
-    }
-}
-
 /// Where a GPU backend departs from the CPU: intermediate tensors of the loss and of the
 /// multiview check, computed on both, compared by relative L2 error (printed, not asserted).
 #[cfg(feature = "cuda")]

@@ -2,9 +2,9 @@
 //! state round-trips through its blobs.
 
 use burn::backend::Autodiff;
+use data::loader::Batch;
 use model::backend::Cpu;
 use model::config::TrainConfig;
-use model::data::loader::Batch;
 use model::precision::Precision;
 use model::train::{Replica, to_host};
 

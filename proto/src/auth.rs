@@ -15,18 +15,26 @@ const AUTHORIZATION: &str = "authorization";
 /// Environment variable holding the token when no token file is given.
 pub const TOKEN_ENV: &str = "MONODIST_TOKEN";
 
+/// Why no token could be loaded or parsed.
 #[derive(Debug, thiserror::Error)]
 pub enum AuthError {
+    /// The token file cannot be read.
     #[error("cannot read the token file {path}: {source}")]
     Read {
+        /// The file, as displayed.
         path: String,
+        /// The read error.
         #[source]
         source: std::io::Error,
     },
+    /// The token is empty once surrounding whitespace is trimmed; holds where it came from.
     #[error("the token {0} is empty")]
     Empty(String),
+    /// The token holds a character other than visible ASCII, so it cannot travel as metadata; holds
+    /// where it came from.
     #[error("the token {0} holds characters other than visible ASCII")]
     NotAscii(String),
+    /// Neither a token file nor `$MONODIST_TOKEN` was given.
     #[error("no token: pass --token-file FILE or set {TOKEN_ENV}")]
     Missing,
 }

@@ -10,30 +10,51 @@ use crate::{BLOB_CHUNK_BYTES, BlobChunk, BlobId, BlobKind};
 /// Largest blob accepted (the weights of the largest encoders are a few hundred MB).
 pub const MAX_BLOB_BYTES: u64 = 4 << 30;
 
+/// Why a blob stream could not be reassembled.
 #[derive(Debug, thiserror::Error)]
 pub enum BlobError {
+    /// The stream ended before its first chunk; holds the blob's name.
     #[error("the stream of {0} ended before its first chunk")]
     Empty(String),
+    /// A chunk names another blob or another total length than the first.
     #[error("{blob}: chunk {found} in a stream of {expected}")]
     MixedIds {
+        /// The blob, as [`describe`] names it.
         blob: String,
+        /// The odd chunk's id and total length.
         found: String,
+        /// The first chunk's id and total length.
         expected: String,
     },
+    /// A chunk does not start where the previous one ended (missing or reordered chunks).
     #[error("{blob}: chunk at offset {found}, expected {expected}")]
     Offset {
+        /// The blob, as [`describe`] names it.
         blob: String,
+        /// Byte offset of the chunk.
         found: u64,
+        /// Bytes received so far, where it should start.
         expected: u64,
     },
+    /// The announced length exceeds [`MAX_BLOB_BYTES`].
     #[error("{blob}: {len} bytes announced, above the limit of {MAX_BLOB_BYTES}")]
-    TooLarge { blob: String, len: u64 },
+    TooLarge {
+        /// The blob, as [`describe`] names it.
+        blob: String,
+        /// Announced length, in bytes.
+        len: u64,
+    },
+    /// The chunks add up to more or fewer bytes than announced.
     #[error("{blob}: {received} of {total} bytes received")]
     Length {
+        /// The blob, as [`describe`] names it.
         blob: String,
+        /// Bytes received (by the chunk that overflowed, or in all).
         received: u64,
+        /// Announced length, in bytes.
         total: u64,
     },
+    /// The stream itself failed: the status, and the blob's name.
     #[error("{blob}: {0}", blob = .1)]
     Transport(Status, String),
 }

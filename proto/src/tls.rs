@@ -5,15 +5,21 @@ use std::path::{Path, PathBuf};
 
 use tonic::transport::{Certificate, ClientTlsConfig, Identity, ServerTlsConfig};
 
+/// Why the TLS setting is unusable.
 #[derive(Debug, thiserror::Error)]
 pub enum TlsError {
+    /// A PEM file cannot be read.
     #[error("cannot read {what} {}: {source}", path.display())]
     Read {
+        /// Which file: certificate, private key or CA certificate.
         what: &'static str,
+        /// Its path.
         path: PathBuf,
+        /// The read error.
         #[source]
         source: std::io::Error,
     },
+    /// Some but not all of the three files were given; holds the missing options.
     #[error("TLS needs --tls-cert, --tls-key and --tls-ca together; missing: {0}")]
     Incomplete(String),
 }
@@ -22,8 +28,11 @@ pub enum TlsError {
 /// CA that signed every certificate of the run (to verify the services it calls).
 #[derive(Clone, Debug)]
 pub struct TlsFiles {
+    /// This process's certificate (PEM).
     pub cert: PathBuf,
+    /// This process's private key (PEM).
     pub key: PathBuf,
+    /// The run's CA certificate (PEM).
     pub ca: PathBuf,
     /// Name to verify servers' certificates against instead of the host dialled (useful when
     /// peers are dialled by IP address and the certificates name the run).
@@ -60,6 +69,7 @@ impl TlsFiles {
         }
     }
 
+    /// The server side: this process's certificate and key; reads both files.
     pub fn server(&self) -> Result<ServerTlsConfig, TlsError> {
         let identity = Identity::from_pem(
             read(&self.cert, "certificate")?,
@@ -68,6 +78,8 @@ impl TlsFiles {
         Ok(ServerTlsConfig::new().identity(identity))
     }
 
+    /// The client side: the run's CA, and the name to verify if [`domain`](Self::domain) is set;
+    /// reads the CA file.
     pub fn client(&self) -> Result<ClientTlsConfig, TlsError> {
         let ca = Certificate::from_pem(read(&self.ca, "CA certificate")?);
         let config = ClientTlsConfig::new().ca_certificate(ca);

@@ -12,15 +12,21 @@ pub const WINDOW_BYTES: u32 = 32 << 20;
 /// Largest HTTP/2 frame (the default of 16 KiB means 64 frames per chunk).
 pub const FRAME_BYTES: u32 = 1 << 20;
 
+/// Why a server or endpoint could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
+    /// A TLS file cannot be read.
     #[error(transparent)]
     Tls(#[from] TlsError),
+    /// tonic refused the TLS configuration (bad PEM contents, for instance).
     #[error("invalid TLS configuration: {0}")]
     TlsConfig(#[source] tonic::transport::Error),
+    /// The address is not a valid URI.
     #[error("invalid address `{address}`: {source}")]
     Address {
+        /// The address, as given.
         address: String,
+        /// tonic's error.
         #[source]
         source: tonic::transport::Error,
     },

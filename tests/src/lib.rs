@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::{Mutex, MutexGuard, OnceLock};
 
-use model::data::synth::{SynthConfig, generate};
+use data::synth::{SynthConfig, generate};
 
 pub struct Binaries {
     pub coordinator: PathBuf,

@@ -23,12 +23,19 @@ pub struct Position {
     pub step: u64,
 }
 
+/// Tells the trainer that the run stopped, and why.
 #[derive(Clone)]
 pub struct Abort {
     reason: watch::Receiver<Option<String>>,
 }
 
 impl Abort {
+    /// An abort and the sender that fires it with a reason.
+    fn channel() -> (watch::Sender<Option<String>>, Abort) {
+        let (stop, reason) = watch::channel(None);
+        (stop, Abort { reason })
+    }
+
     /// Fails when the run was stopped.
     pub fn check(&self) -> Result<()> {
         match &*self.reason.borrow() {
@@ -49,7 +56,7 @@ impl Abort {
 
 /// Starts the heartbeat task of `rank`.
 pub fn start(mut session: Session, rank: u32, position: Arc<Mutex<Position>>) -> Abort {
-    let (stop, reason) = watch::channel(None);
+    let (stop, abort) = Abort::channel();
     tokio::spawn(async move {
         let mut last_answer = Instant::now();
         let mut tick = tokio::time::interval(INTERVAL);
@@ -79,5 +86,32 @@ pub fn start(mut session: Session, rank: u32, position: Arc<Mutex<Position>>) ->
             }
         }
     });
-    Abort { reason }
+    abort
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn work_runs_to_its_end_until_the_run_stops() {
+        let (stop, abort) = Abort::channel();
+        assert!(abort.check().is_ok());
+        assert_eq!(abort.guard(async { Ok(7) }).await.unwrap(), 7);
+        stop.send(Some("rank 1 failed".into())).unwrap();
+        let err = abort.check().unwrap_err().to_string();
+        assert_eq!(err, "the run was stopped: rank 1 failed");
+    }
+
+    #[tokio::test]
+    async fn a_stop_interrupts_work_that_would_wait_forever() {
+        let (stop, abort) = Abort::channel();
+        let waiting = tokio::spawn({
+            let abort = abort.clone();
+            async move { abort.guard(std::future::pending::<Result<()>>()).await }
+        });
+        stop.send(Some("interrupted".into())).unwrap();
+        let err = waiting.await.unwrap().unwrap_err().to_string();
+        assert_eq!(err, "the run was stopped: interrupted");
+    }
 }

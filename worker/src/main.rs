@@ -5,14 +5,13 @@ mod heartbeat;
 mod session;
 mod trainer;
 
-use std::io::IsTerminal;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use allreduce::{PeerService, Ring, RingOptions};
+use allreduce::{Inbox, PeerService, Ring, RingOptions};
 use anyhow::{Context, Result};
 use clap::Parser;
 use model::backend::BackendKind;
@@ -21,7 +20,6 @@ use proto::auth::Token;
 use proto::tls::TlsFiles;
 use proto::{PROTOCOL_VERSION, Phase, RegisterRequest};
 use tonic::transport::server::TcpIncoming;
-use tracing_subscriber::EnvFilter;
 
 use heartbeat::Position;
 use session::Session;
@@ -79,20 +77,8 @@ struct Args {
 
 fn main() -> ExitCode {
     allreduce::keep_freed_memory();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
-    match run(Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    proto::daemon::init_logging();
+    proto::daemon::exit_code(run(Args::parse()))
 }
 
 fn run(args: Args) -> Result<()> {
@@ -117,32 +103,15 @@ fn run(args: Args) -> Result<()> {
         args.tls_ca.clone(),
         args.tls_domain.clone(),
     )?;
-
     // The Peer service is up before registering, so that its address is real.
-    let (peer_service, inbox) = PeerService::new();
-    let (incoming, advertised) = runtime.block_on(async {
-        let incoming = TcpIncoming::bind(args.listen)
-            .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", args.listen))?
-            .with_nodelay(Some(true));
-        let local = incoming.local_addr()?;
-        let advertised = match &args.advertise {
-            Some(a) => a.clone(),
-            None => advertised_address(local, &args.coordinator)?,
-        };
-        anyhow::Ok((incoming, advertised))
-    })?;
-    let server =
-        proto::transport::server(tls.as_ref())?.add_service(peer_service.into_server(&token));
-    runtime.spawn(server.serve_with_incoming(incoming));
-
+    let (inbox, advertised) = runtime.block_on(serve_peer(&args, &token, tls.as_ref()))?;
     let mut session =
         runtime.block_on(Session::connect(&args.coordinator, &token, tls.as_ref()))?;
-    let hostname = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".to_string());
     let registration = runtime
         .block_on(session.register(RegisterRequest {
             protocol_version: PROTOCOL_VERSION,
             peer_address: advertised.clone(),
-            hostname,
+            hostname: std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".to_string()),
             backend: args.backend.to_string(),
             device: args.device as u32,
         }))
@@ -152,15 +121,7 @@ fn run(args: Args) -> Result<()> {
         "rank {rank} of {}, peer service at {advertised}",
         registration.world_size
     );
-    let mut config = TrainConfig::from_recorded_json(&registration.config_json)
-        .context("the coordinator sent a configuration this worker cannot read")?;
-    if let Some(data) = args.data {
-        config.data = data;
-    }
-    if let Some(split) = args.split {
-        config.split = split;
-    }
-
+    let config = received_config(&registration.config_json, &args)?;
     let position = Arc::new(Mutex::new(Position {
         phase: Phase::Starting,
         epoch: registration.start_epoch,
@@ -168,51 +129,108 @@ fn run(args: Args) -> Result<()> {
     }));
     let abort =
         runtime.block_on(async { heartbeat::start(session.clone(), rank, Arc::clone(&position)) });
-    let (world, run_id, next) = (
-        registration.world_size as usize,
-        registration.run_id.clone(),
-        registration.next_peer.clone(),
-    );
-    let runtime_ref = &runtime;
-    let ring_abort = abort.clone();
-    let connect_ring = Box::new(move || -> Result<Ring> {
-        let ring = runtime_ref.block_on(ring_abort.guard(async {
-            Ok(Ring::connect(
-                rank as usize,
-                world,
-                &run_id,
-                &next,
-                inbox,
-                &token,
-                tls.as_ref(),
-                &RingOptions::default(),
-            )
-            .await?)
-        }));
-        ring.context("connecting the all-reduce ring")
-    });
+    let ring = RingJoin {
+        rank: rank as usize,
+        world: registration.world_size as usize,
+        run_id: registration.run_id.clone(),
+        next: registration.next_peer.clone(),
+        inbox,
+        token,
+        tls,
+    };
+    let (runtime_ref, ring_abort) = (&runtime, abort.clone());
     let setup = Setup {
         runtime: &runtime,
         session: session.clone(),
         registration,
         config,
-        connect_ring,
+        connect_ring: Box::new(move || ring.connect(runtime_ref, &ring_abort)),
         abort,
         position,
     };
     let outcome = device::train_on(args.backend, args.device, setup);
-    let report = match &outcome {
+    tell_coordinator(&runtime, &mut session, rank, &outcome);
+    outcome
+}
+
+/// Serves the ring's Peer service on --listen; returns its inbox and the address the other
+/// workers dial.
+async fn serve_peer(args: &Args, token: &Token, tls: Option<&TlsFiles>) -> Result<(Inbox, String)> {
+    let incoming = TcpIncoming::bind(args.listen)
+        .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", args.listen))?
+        .with_nodelay(Some(true));
+    let local = incoming.local_addr()?;
+    let advertised = match &args.advertise {
+        Some(a) => a.clone(),
+        None => advertised_address(local, &args.coordinator)?,
+    };
+    let (peer_service, inbox) = PeerService::new();
+    let server = proto::transport::server(tls)?.add_service(peer_service.into_server(token));
+    tokio::spawn(server.serve_with_incoming(incoming));
+    Ok((inbox, advertised))
+}
+
+/// The run's configuration as the coordinator sent it, with this machine's --data and
+/// --split where they lie elsewhere.
+fn received_config(json: &str, args: &Args) -> Result<TrainConfig> {
+    let mut config = TrainConfig::from_recorded_json(json)
+        .context("the coordinator sent a configuration this worker cannot read")?;
+    if let Some(data) = &args.data {
+        config.data = data.clone();
+    }
+    if let Some(split) = &args.split {
+        config.split = split.clone();
+    }
+    Ok(config)
+}
+
+/// What joining the ring needs, once every worker is ready.
+struct RingJoin {
+    rank: usize,
+    world: usize,
+    run_id: String,
+    next: String,
+    inbox: Inbox,
+    token: Token,
+    tls: Option<TlsFiles>,
+}
+
+impl RingJoin {
+    fn connect(self, runtime: &tokio::runtime::Runtime, abort: &heartbeat::Abort) -> Result<Ring> {
+        let ring = runtime.block_on(abort.guard(async {
+            Ok(Ring::connect(
+                self.rank,
+                self.world,
+                &self.run_id,
+                &self.next,
+                self.inbox,
+                &self.token,
+                self.tls.as_ref(),
+                &RingOptions::default(),
+            )
+            .await?)
+        }));
+        ring.context("connecting the all-reduce ring")
+    }
+}
+
+/// Tells the coordinator how this worker ended, best effort: it may already be gone.
+fn tell_coordinator(
+    runtime: &tokio::runtime::Runtime,
+    session: &mut Session,
+    rank: u32,
+    outcome: &Result<()>,
+) {
+    let report = match outcome {
         Ok(()) => String::new(),
         Err(e) => format!("{e:#}"),
     };
-    // Best effort: the coordinator may already be gone.
     let said = runtime.block_on(async {
         tokio::time::timeout(Duration::from_secs(5), session.shutdown(rank, report)).await
     });
     if let Ok(Err(e)) = said {
         tracing::warn!("could not tell the coordinator: {e:#}");
     }
-    outcome
 }
 
 /// `local`'s port at the address this machine uses to reach the coordinator.
@@ -233,4 +251,46 @@ fn advertised_address(local: SocketAddr, coordinator: &str) -> Result<String> {
             format!("finding the route to {coordinator} (pass --advertise HOST:PORT)")
         })?;
     Ok(SocketAddr::new(probe.local_addr()?.ip(), local.port()).to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(extra: &[&str]) -> Args {
+        let base = ["worker", "--coordinator", "http://127.0.0.1:50051"];
+        Args::try_parse_from(base.iter().chain(extra)).unwrap()
+    }
+
+    #[test]
+    fn the_advertised_address_is_the_route_to_the_coordinator() {
+        let bound: SocketAddr = "10.1.2.3:6000".parse().unwrap();
+        assert_eq!(
+            advertised_address(bound, "http://x:1").unwrap(),
+            "10.1.2.3:6000"
+        );
+        let any: SocketAddr = "0.0.0.0:6000".parse().unwrap();
+        let local = advertised_address(any, "http://127.0.0.1:50051").unwrap();
+        assert_eq!(local, "127.0.0.1:6000");
+        let err = advertised_address(any, "not a url")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("invalid --coordinator URL"), "{err}");
+    }
+
+    #[test]
+    fn data_and_split_flags_override_the_coordinators_paths() {
+        let sent = TrainConfig::baseline("/coord/data".into(), "/coord/split.txt".into());
+        let json = serde_json::to_string(&sent).unwrap();
+        let same = received_config(&json, &args(&[])).unwrap();
+        assert_eq!(same.data, sent.data);
+        let moved = received_config(&json, &args(&["--data", "/mnt/kitti", "--split", "s.txt"]));
+        let moved = moved.unwrap();
+        assert_eq!(
+            (moved.data.to_str(), moved.split.to_str()),
+            (Some("/mnt/kitti"), Some("s.txt"))
+        );
+        let err = received_config("not json", &args(&[])).unwrap_err();
+        assert!(format!("{err:#}").contains("cannot read"), "{err:#}");
+    }
 }

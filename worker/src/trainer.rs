@@ -7,10 +7,11 @@ use std::time::Instant;
 
 use allreduce::Ring;
 use anyhow::{Context, Result, anyhow, bail, ensure};
+use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
+use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
 use model::config::TrainConfig;
-use model::data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
-use model::train::{LossTerms, Replica, to_host};
+use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
 use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, RegisterReply, StepReport};
 use tokio::runtime::Runtime;
 
@@ -29,23 +30,329 @@ pub struct Setup<'a> {
     pub position: Arc<Mutex<Position>>,
 }
 
+/// Trains every epoch left of the run; returns when the coordinator ends it.
 pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> {
-    let Setup {
-        runtime,
-        mut session,
-        registration: reg,
-        config,
-        connect_ring,
-        abort,
-        position,
-    } = setup;
-    let rank = reg.rank as usize;
-    let world = reg.world_size as usize;
-    let block = Blocker {
-        runtime,
-        abort: &abort,
-    };
+    let epochs = setup.registration.start_epoch as usize..setup.config.epochs;
+    let mut trainer = Trainer::<B>::start(device, setup)?;
+    for epoch in epochs {
+        trainer.train_epoch(epoch)?;
+        if trainer.end_epoch(epoch)? {
+            return Ok(());
+        }
+    }
+    bail!("the coordinator did not end the run after the last epoch")
+}
 
+/// One replica between its epochs: the networks, the data, the ring and where it stands.
+struct Trainer<'a, B: AutodiffBackend> {
+    block: Blocker<'a>,
+    session: Session,
+    config: TrainConfig,
+    rank: usize,
+    world: usize,
+    steps_per_epoch: usize,
+    dataset: Arc<TripletDataset>,
+    replica: Replica<B>,
+    ring: Ring,
+    position: Arc<Mutex<Position>>,
+    /// Optimiser steps done in the run, and at this process's start.
+    global_step: u64,
+    first_global_step: u64,
+}
+
+/// When each phase of a step ended.
+struct StepClock {
+    started: Instant,
+    loaded: Instant,
+    computed: Instant,
+    reduced: Instant,
+    done: Instant,
+}
+
+impl<'a, B: AutodiffBackend> Trainer<'a, B> {
+    /// Opens the split, builds the networks, agrees with the others on the epoch's length,
+    /// takes the run's initial weights (and, resuming, optimizer and teacher) and joins the
+    /// ring.
+    fn start(device: B::Device, setup: Setup<'a>) -> Result<Self> {
+        let Setup {
+            runtime,
+            mut session,
+            registration: reg,
+            config,
+            connect_ring,
+            abort,
+            position,
+        } = setup;
+        let block = Blocker { runtime, abort };
+        let rank = reg.rank as usize;
+        let dataset = Arc::new(open_dataset(&config)?);
+        let mut replica = Replica::<B>::new(&config, &device).context("building the networks")?;
+        if reg.upload_initial_weights {
+            let id = blob(BlobKind::InitialWeights, 0);
+            block.on(session.put_blob(id, replica.state_bytes()))?;
+        }
+        let ready = block.on(session.ready(ReadyRequest {
+            rank: rank as u32,
+            num_samples: dataset.len() as u64,
+            num_parameters: replica.num_params() as u64,
+            num_bn_stats: replica.running_stats_host().len() as u64,
+        }))?;
+        let initial = block.on(session.get_blob(blob(BlobKind::InitialWeights, 0)))?;
+        replica
+            .load_state_bytes(&initial)
+            .context("loading the initial weights")?;
+        if reg.resume {
+            let optimizer = block.on(session.get_blob(blob(BlobKind::InitialOptimizer, 0)))?;
+            replica
+                .load_optimizer_bytes(&optimizer)
+                .context("loading the optimizer state")?;
+            if config.distillation_weight(reg.start_epoch as usize) > 0.0 {
+                // The teacher of an epoch is the student at the end of the one before.
+                replica
+                    .load_teacher_bytes(&initial)
+                    .context("loading the teacher")?;
+            }
+        }
+        let ring = connect_ring()?;
+        let steps_per_epoch = ready.steps_per_epoch as usize;
+        tracing::info!(
+            "rank {rank} of {}: {} samples, {steps_per_epoch} steps per epoch, {} parameters",
+            reg.world_size,
+            dataset.len(),
+            replica.num_params()
+        );
+        Ok(Trainer {
+            block,
+            session,
+            config,
+            rank,
+            world: reg.world_size as usize,
+            steps_per_epoch,
+            dataset,
+            replica,
+            ring,
+            position,
+            global_step: reg.global_step,
+            first_global_step: reg.global_step,
+        })
+    }
+
+    /// This rank's loaders of `epoch`, one per micro-batch. Micro-batch j of rank r reads
+    /// virtual shard r * k + j of N * k: the same samples land in the same (step,
+    /// micro-batch) whatever the split between workers and accumulation.
+    fn loaders(&self, epoch: usize) -> Result<Vec<EpochLoader>> {
+        let config = &self.config;
+        let k = config.grad_accum;
+        (0..k)
+            .map(|j| {
+                let loader = LoaderConfig {
+                    height: config.height,
+                    width: config.width,
+                    batch_size: config.batch_size,
+                    augment: config.augment,
+                    seed: config.seed,
+                    rank: self.rank * k + j,
+                    world_size: self.world * k,
+                    prefetch: 2,
+                    skip_bad: config.skip_bad,
+                    tie_break_noise: config.tie_break_noise,
+                    ..LoaderConfig::default()
+                };
+                Ok(EpochLoader::new(
+                    Arc::clone(&self.dataset),
+                    loader,
+                    epoch as u64,
+                )?)
+            })
+            .collect()
+    }
+
+    fn train_epoch(&mut self, epoch: usize) -> Result<()> {
+        let mut loaders = self.loaders(epoch)?;
+        for step in 0..self.steps_per_epoch {
+            self.block.abort.check()?;
+            self.set_position(Phase::Training, epoch, step);
+            let report = self.step(&mut loaders, epoch, step)?;
+            self.block.on(self.session.report_step(report))?;
+        }
+        Ok(())
+    }
+
+    /// One optimiser step: load, compute, average with the other ranks, apply.
+    fn step(
+        &mut self,
+        loaders: &mut [EpochLoader],
+        epoch: usize,
+        step: usize,
+    ) -> Result<StepReport> {
+        let started = Instant::now();
+        let batches: Vec<Batch> = loaders
+            .iter_mut()
+            .map(|l| {
+                l.next()
+                    .ok_or_else(|| anyhow!("the loader ended before step {step}"))?
+                    .context("loading a batch")
+            })
+            .collect::<Result<_>>()?;
+        let loaded = Instant::now();
+        let (terms, gradient) = self.replica.gradients(&batches, epoch);
+        let (terms, computed, gradient) = self.reduce(terms, gradient, epoch, step)?;
+        let reduced = Instant::now();
+        self.replica.apply(gradient, epoch);
+        let clock = StepClock {
+            started,
+            loaded,
+            computed,
+            reduced,
+            done: Instant::now(),
+        };
+        if self.global_step == self.first_global_step {
+            // On a GPU the first step compiles and autotunes every kernel shape.
+            tracing::info!(
+                "rank {}: first step took {:.1} s (kernels compiled and tuned on a GPU's \
+                 first run are kept in --kernel-cache)",
+                self.rank,
+                (clock.done - clock.started).as_secs_f64()
+            );
+        }
+        self.global_step += 1;
+        let images = batches.iter().map(Batch::len).sum::<usize>() as u32;
+        // Hand the buffers back to be refilled: no page faults on fresh allocations.
+        for (loader, batch) in loaders.iter().zip(batches) {
+            loader.recycle(batch);
+        }
+        Ok(self.report(epoch, step, &terms, images, &clock))
+    }
+
+    /// The gradient averaged over the ring (kept on the device when alone), the step's loss
+    /// terms, and when the computation ended (reading either waits for the device).
+    fn reduce(
+        &mut self,
+        terms: PendingLossTerms<B::InnerBackend>,
+        gradient: Tensor<B::InnerBackend, 1>,
+        epoch: usize,
+        step: usize,
+    ) -> Result<(LossTerms, Instant, Tensor<B::InnerBackend, 1>)> {
+        if self.world == 1 {
+            // Alone there is nothing to average: the gradient stays on the device, sparing
+            // a round trip of every parameter through host memory each step (twice 100 MB
+            // for the ResNet18 pair), and only its sum comes back, finite exactly when
+            // every element is (or when the sum overflows, which is as fatal).
+            let sum = to_host(gradient.clone().sum())[0];
+            ensure!(
+                sum.is_finite(),
+                "the gradient of epoch {} step {step} is not finite",
+                epoch + 1
+            );
+            return Ok((terms.read(), Instant::now(), gradient));
+        }
+        let mut gradient = to_host(gradient);
+        let terms = terms.read();
+        let computed = Instant::now();
+        if let Some(i) = gradient.iter().position(|v| !v.is_finite()) {
+            // Reduce anyway: every rank then sees the non-finite mean and stops alike.
+            tracing::error!(
+                "rank {}: the gradient of epoch {} step {step} is not finite (index {i})",
+                self.rank,
+                epoch + 1
+            );
+        }
+        let ring = &mut self.ring;
+        self.block
+            .on(async { Ok(ring.all_reduce_mean(&mut gradient).await?) })
+            .with_context(|| format!("all-reducing the gradient of step {step}"))?;
+        Ok((terms, computed, self.replica.gradient_from_host(&gradient)?))
+    }
+
+    fn report(
+        &self,
+        epoch: usize,
+        step: usize,
+        terms: &LossTerms,
+        images: u32,
+        clock: &StepClock,
+    ) -> StepReport {
+        let seconds = |from: Instant, to: Instant| (to - from).as_secs_f64();
+        StepReport {
+            rank: self.rank as u32,
+            epoch: epoch as u32,
+            step: step as u64,
+            steps_per_epoch: self.steps_per_epoch as u64,
+            global_step: self.global_step,
+            losses: losses(terms),
+            learning_rate: self
+                .config
+                .optimizer
+                .schedule
+                .lr(self.config.optimizer.lr, epoch),
+            images,
+            step_seconds: seconds(clock.started, clock.done),
+            data_seconds: seconds(clock.started, clock.loaded),
+            compute_seconds: seconds(clock.loaded, clock.computed),
+            allreduce_seconds: seconds(clock.computed, clock.reduced),
+        }
+    }
+
+    /// The pause between two epochs: BatchNorm statistics averaged, weights uploaded (rank
+    /// 0), checkpoint written and hashes compared by the coordinator, teacher loaded.
+    /// Returns whether the run is finished.
+    fn end_epoch(&mut self, epoch: usize) -> Result<bool> {
+        self.set_position(Phase::EpochEnd, epoch, self.steps_per_epoch);
+        let started = Instant::now();
+        let mut stats = self.replica.running_stats_host();
+        let ring = &mut self.ring;
+        self.block
+            .on(async { Ok(ring.all_reduce_mean(&mut stats).await?) })
+            .context("averaging the BatchNorm statistics")?;
+        self.replica.set_running_stats_host(&stats)?;
+        let hash = self.replica.weights_hash();
+        if self.rank == 0 {
+            let weights = self.replica.state_bytes();
+            let optimizer = self.replica.optimizer_bytes();
+            let session = &mut self.session;
+            self.block
+                .on(session.put_blob(blob(BlobKind::EpochWeights, epoch), weights))?;
+            self.block
+                .on(session.put_blob(blob(BlobKind::EpochOptimizer, epoch), optimizer))?;
+        }
+        let end = self.block.on(self.session.epoch_end(EpochEndRequest {
+            rank: self.rank as u32,
+            epoch: epoch as u32,
+            weights_hash: hash,
+        }))?;
+        tracing::info!(
+            "rank {}: epoch {} done, weights {hash:016x}",
+            self.rank,
+            epoch + 1
+        );
+        if end.load_teacher {
+            let teacher = self
+                .block
+                .on(self.session.get_blob(blob(BlobKind::EpochWeights, epoch)))?;
+            self.replica
+                .load_teacher_bytes(&teacher)
+                .context("loading the teacher")?;
+        }
+        tracing::info!(
+            "rank {}: epoch end (statistics, checkpoint, teacher broadcast) took {:.2} s",
+            self.rank,
+            started.elapsed().as_secs_f64()
+        );
+        Ok(end.finished)
+    }
+
+    /// What the heartbeat tells the coordinator this rank is doing.
+    fn set_position(&self, phase: Phase, epoch: usize, step: usize) {
+        *self.position.lock().expect("no panics under the lock") = Position {
+            phase,
+            epoch: epoch as u32,
+            step: step as u64,
+        };
+    }
+}
+
+/// The split, with what was skipped said once.
+fn open_dataset(config: &TrainConfig) -> Result<TripletDataset> {
     let options = DatasetOptions {
         skip_missing: config.skip_missing,
         skip_bad: config.skip_bad,
@@ -60,198 +367,13 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
             dataset.skipped_bad_calib
         );
     }
-    let dataset = Arc::new(dataset);
-    let mut replica = Replica::<B>::new(&config, &device).context("building the networks")?;
-    if reg.upload_initial_weights {
-        let id = blob(BlobKind::InitialWeights, 0);
-        block.on(session.put_blob(id, replica.state_bytes()))?;
-    }
-    let num_bn_stats = replica.running_stats_host().len();
-    let ready = block.on(session.ready(ReadyRequest {
-        rank: rank as u32,
-        num_samples: dataset.len() as u64,
-        num_parameters: replica.num_params() as u64,
-        num_bn_stats: num_bn_stats as u64,
-    }))?;
-    let steps = ready.steps_per_epoch as usize;
-    let initial = block.on(session.get_blob(blob(BlobKind::InitialWeights, 0)))?;
-    replica
-        .load_state_bytes(&initial)
-        .context("loading the initial weights")?;
-    if reg.resume {
-        let optimizer = block.on(session.get_blob(blob(BlobKind::InitialOptimizer, 0)))?;
-        replica
-            .load_optimizer_bytes(&optimizer)
-            .context("loading the optimizer state")?;
-        if config.distillation_weight(reg.start_epoch as usize) > 0.0 {
-            // The teacher of an epoch is the student at the end of the one before.
-            replica
-                .load_teacher_bytes(&initial)
-                .context("loading the teacher")?;
-        }
-    }
-    let mut ring = connect_ring()?;
-    tracing::info!(
-        "rank {rank} of {world}: {} samples, {steps} steps per epoch, {} parameters",
-        dataset.len(),
-        replica.num_params()
-    );
-
-    let k = config.grad_accum;
-    let mut global_step = reg.global_step;
-    for epoch in reg.start_epoch as usize..config.epochs {
-        // Micro-batch j of rank r reads virtual shard r * k + j of N * k: the same samples
-        // land in the same (step, micro-batch) whatever the split between workers and
-        // accumulation.
-        let mut loaders = (0..k)
-            .map(|j| {
-                let loader = LoaderConfig {
-                    height: config.height,
-                    width: config.width,
-                    batch_size: config.batch_size,
-                    augment: config.augment,
-                    seed: config.seed,
-                    rank: rank * k + j,
-                    world_size: world * k,
-                    prefetch: 2,
-                    skip_bad: config.skip_bad,
-                    tie_break_noise: config.tie_break_noise,
-                    ..LoaderConfig::default()
-                };
-                EpochLoader::new(Arc::clone(&dataset), loader, epoch as u64)
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let lr = config.optimizer.schedule.lr(config.optimizer.lr, epoch);
-        for step in 0..steps {
-            abort.check()?;
-            *position.lock().expect("no panics under the lock") = Position {
-                phase: Phase::Training,
-                epoch: epoch as u32,
-                step: step as u64,
-            };
-            let started = Instant::now();
-            let batches: Vec<Batch> = loaders
-                .iter_mut()
-                .map(|l| {
-                    l.next()
-                        .ok_or_else(|| anyhow!("the loader ended before step {step}"))?
-                        .context("loading a batch")
-                })
-                .collect::<Result<_>>()?;
-            let loaded = Instant::now();
-            let (terms, gradient) = replica.gradients(&batches, epoch);
-            let (terms, computed, gradient) = if world == 1 {
-                // Alone there is nothing to average: the gradient stays on the device, sparing
-                // a round trip of every parameter through host memory each step (twice 100 MB
-                // for the ResNet18 pair), and only its sum comes back, finite exactly when
-                // every element is (or when the sum overflows, which is as fatal).
-                let sum = to_host(gradient.clone().sum())[0];
-                ensure!(
-                    sum.is_finite(),
-                    "the gradient of epoch {} step {step} is not finite",
-                    epoch + 1
-                );
-                (terms.read(), Instant::now(), gradient)
-            } else {
-                let mut gradient = to_host(gradient);
-                let terms = terms.read();
-                let computed = Instant::now();
-                if let Some(i) = gradient.iter().position(|v| !v.is_finite()) {
-                    // Reduce anyway: every rank then sees the non-finite mean and stops alike.
-                    tracing::error!(
-                        "rank {rank}: the gradient of epoch {} step {step} is not finite (index {i})",
-                        epoch + 1
-                    );
-                }
-                block
-                    .on(async { Ok(ring.all_reduce_mean(&mut gradient).await?) })
-                    .with_context(|| format!("all-reducing the gradient of step {step}"))?;
-                (terms, computed, replica.gradient_from_host(&gradient)?)
-            };
-            let reduced = Instant::now();
-            replica.apply(gradient, epoch);
-            let done = Instant::now();
-            if global_step == reg.global_step {
-                // On a GPU the first step compiles and autotunes every kernel shape.
-                tracing::info!(
-                    "rank {rank}: first step took {:.1} s (kernels compiled and tuned on a GPU's \
-                     first run are kept in --kernel-cache)",
-                    (done - started).as_secs_f64()
-                );
-            }
-            global_step += 1;
-            let images = batches.iter().map(Batch::len).sum::<usize>() as u32;
-            // Hand the buffers back to be refilled: no page faults on fresh allocations.
-            for (loader, batch) in loaders.iter().zip(batches) {
-                loader.recycle(batch);
-            }
-            let report = StepReport {
-                rank: rank as u32,
-                epoch: epoch as u32,
-                step: step as u64,
-                steps_per_epoch: steps as u64,
-                global_step,
-                losses: losses(&terms),
-                learning_rate: lr,
-                images,
-                step_seconds: (done - started).as_secs_f64(),
-                data_seconds: (loaded - started).as_secs_f64(),
-                compute_seconds: (computed - loaded).as_secs_f64(),
-                allreduce_seconds: (reduced - computed).as_secs_f64(),
-            };
-            block.on(session.report_step(report))?;
-        }
-        drop(loaders);
-
-        *position.lock().expect("no panics under the lock") = Position {
-            phase: Phase::EpochEnd,
-            epoch: epoch as u32,
-            step: steps as u64,
-        };
-        let epoch_end = Instant::now();
-        let mut stats = replica.running_stats_host();
-        block
-            .on(async { Ok(ring.all_reduce_mean(&mut stats).await?) })
-            .context("averaging the BatchNorm statistics")?;
-        replica.set_running_stats_host(&stats)?;
-        let hash = replica.weights_hash();
-        if rank == 0 {
-            block
-                .on(session.put_blob(blob(BlobKind::EpochWeights, epoch), replica.state_bytes()))?;
-            block.on(session.put_blob(
-                blob(BlobKind::EpochOptimizer, epoch),
-                replica.optimizer_bytes(),
-            ))?;
-        }
-        let end = block.on(session.epoch_end(EpochEndRequest {
-            rank: rank as u32,
-            epoch: epoch as u32,
-            weights_hash: hash,
-        }))?;
-        tracing::info!("rank {rank}: epoch {} done, weights {hash:016x}", epoch + 1);
-        if end.load_teacher {
-            let teacher = block.on(session.get_blob(blob(BlobKind::EpochWeights, epoch)))?;
-            replica
-                .load_teacher_bytes(&teacher)
-                .context("loading the teacher")?;
-        }
-        // Statistics averaged, weights uploaded (rank 0), checkpoint written, hashes compared,
-        // teacher downloaded and loaded: the pause between two epochs.
-        tracing::info!(
-            "rank {rank}: epoch end (statistics, checkpoint, teacher broadcast) took {:.2} s",
-            epoch_end.elapsed().as_secs_f64()
-        );
-        if end.finished {
-            return Ok(());
-        }
-    }
-    bail!("the coordinator did not end the run after the last epoch")
+    Ok(dataset)
 }
 
 /// Runs async work from the synchronous training loop, unless the run is stopped first.
 struct Blocker<'a> {
     runtime: &'a Runtime,
-    abort: &'a Abort,
+    abort: Abort,
 }
 
 impl Blocker<'_> {

@@ -14,8 +14,11 @@ pub const NUM_CH_DEC: [usize; 5] = [16, 32, 64, 128, 256];
 /// Disparity is predicted at 1, 1/2, 1/4 and 1/8 of the input.
 pub const NUM_SCALES: usize = 4;
 
+/// The decoder's shape: the encoder's channels and whether offset refinement is on.
 #[derive(Config, Debug, PartialEq)]
 pub struct DepthDecoderConfig {
+    /// Channels of the encoder's five feature maps
+    /// ([`ResnetEncoderConfig::num_ch_enc`](super::resnet::ResnetEncoderConfig::num_ch_enc)).
     pub num_ch_enc: [usize; 5],
     /// The paper's disparity offset refinement (DA) for scales 2, 1, 0.
     #[config(default = false)]
@@ -23,6 +26,7 @@ pub struct DepthDecoderConfig {
 }
 
 impl DepthDecoderConfig {
+    /// A decoder with fresh weights, its modules in Monodepth2's order.
     pub fn init<B: Backend>(&self, device: &B::Device) -> DepthDecoder<B> {
         let enc = self.num_ch_enc;
         // Monodepth2's ModuleList order: for i = 4..0, upconv(i, 0) then upconv(i, 1).
@@ -57,9 +61,13 @@ impl DepthDecoderConfig {
     }
 }
 
+/// Monodepth2's disparity decoder: upsampling conv blocks with skip connections, a sigmoid
+/// disparity head per scale.
 #[derive(Module, Debug)]
 pub struct DepthDecoder<B: Backend> {
+    /// Two conv blocks per decoder scale i = 4..0: Monodepth2's `upconv(i, 0)`, `upconv(i, 1)`.
     pub upconvs: Vec<ConvBlock<B>>,
+    /// The disparity heads of scales 0..3 (`dispconv(s)`).
     pub dispconvs: Vec<Conv3x3<B>>,
     /// Empty without offset refinement; else the heads of scales 0, 1, 2.
     pub offset_heads: Vec<OffsetHead<B>>,
@@ -68,11 +76,14 @@ pub struct DepthDecoder<B: Backend> {
 /// Sigmoid disparities at scales 0..3 and, with refinement, the offsets of scales 0..2.
 #[derive(Debug, Clone)]
 pub struct DepthOutput<B: Backend> {
+    /// Disparities `[B, 1, H >> s, W >> s]` in (0, 1), scale 0 first.
     pub disps: Vec<Tensor<B, 4>>,
+    /// Offsets `[B, 2, H >> s, W >> s]` of scales 0..2, in pixels; empty without refinement.
     pub offsets: Vec<Tensor<B, 4>>,
 }
 
 impl<B: Backend> DepthDecoder<B> {
+    /// Disparities (and offsets) from the encoder's five feature maps, finest first.
     pub fn forward(&self, features: Vec<Tensor<B, 4>>) -> DepthOutput<B> {
         let mut x = features[4].clone();
         // Decoder features by scale, finest first once complete.

@@ -34,9 +34,13 @@ pub fn conv2d<B: Backend>(
 /// update) under autodiff, running statistics otherwise (the teacher, evaluation, prediction).
 #[derive(Module, Debug)]
 pub struct BatchNorm2d<B: Backend> {
+    /// Scale per channel (gamma).
     pub weight: Param<Tensor<B, 1>>,
+    /// Shift per channel (beta).
     pub bias: Param<Tensor<B, 1>>,
+    /// Running mean per channel, used outside training.
     pub running_mean: RunningState<Tensor<B, 1>>,
+    /// Running (unbiased) variance per channel, used outside training.
     pub running_var: RunningState<Tensor<B, 1>>,
 }
 
@@ -44,6 +48,8 @@ const BN_EPSILON: f64 = 1e-5;
 const BN_MOMENTUM: f64 = 0.1;
 
 impl<B: Backend> BatchNorm2d<B> {
+    /// BatchNorm of `channels` channels as PyTorch initialises it: weight 1, bias 0, running mean
+    /// 0, running variance 1.
     pub fn new(channels: usize, device: &B::Device) -> Self {
         Self {
             weight: Param::from_tensor(Tensor::ones([channels], device)),
@@ -110,10 +116,12 @@ impl<B: Backend> BatchNorm2d<B> {
 /// Monodepth2's `Conv3x3`: reflection padding by one pixel, then a 3x3 convolution.
 #[derive(Module, Debug)]
 pub struct Conv3x3<B: Backend> {
+    /// The unpadded 3x3 convolution.
     pub conv: Conv2d<B>,
 }
 
 impl<B: Backend> Conv3x3<B> {
+    /// A 3x3 convolution from `channels[0]` to `channels[1]` channels, with fresh weights.
     pub fn new(channels: [usize; 2], bias: bool, device: &B::Device) -> Self {
         Self {
             conv: conv2d(channels, 3, 1, 0, bias, device),
@@ -131,6 +139,7 @@ impl<B: Backend> Conv3x3<B> {
         self
     }
 
+    /// Reflection-pads `x` by one pixel and convolves it; keeps H and W.
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         self.conv.forward(reflection_pad(x))
     }
@@ -139,16 +148,19 @@ impl<B: Backend> Conv3x3<B> {
 /// Monodepth2's `ConvBlock`: `Conv3x3` then ELU.
 #[derive(Module, Debug)]
 pub struct ConvBlock<B: Backend> {
+    /// The convolution before the ELU.
     pub conv: Conv3x3<B>,
 }
 
 impl<B: Backend> ConvBlock<B> {
+    /// A block from `channels[0]` to `channels[1]` channels (with bias), with fresh weights.
     pub fn new(channels: [usize; 2], device: &B::Device) -> Self {
         Self {
             conv: Conv3x3::new(channels, true, device),
         }
     }
 
+    /// Convolution then ELU; keeps H and W.
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         elu(self.conv.forward(x))
     }

@@ -31,6 +31,7 @@ pub struct MonodepthConfig {
 }
 
 impl MonodepthConfig {
+    /// Both networks, freshly initialised (random weights; ImageNet ones load afterwards).
     pub fn init<B: Backend>(&self, device: &B::Device) -> Monodepth<B> {
         let depth_encoder = ResnetEncoderConfig::new().with_layers(self.depth_layers);
         let pose_encoder = ResnetEncoderConfig::new()
@@ -51,9 +52,12 @@ impl MonodepthConfig {
     }
 }
 
+/// The depth network: images to disparities at four scales.
 #[derive(Module, Debug)]
 pub struct DepthNet<B: Backend> {
+    /// ResNet on one image.
     pub encoder: ResnetEncoder<B>,
+    /// Monodepth2's disparity decoder, optionally with offset refinement.
     pub decoder: DepthDecoder<B>,
 }
 
@@ -64,9 +68,12 @@ impl<B: Backend> DepthNet<B> {
     }
 }
 
+/// The pose network: a pair of frames to their relative motion.
 #[derive(Module, Debug)]
 pub struct PoseNet<B: Backend> {
+    /// ResNet on two frames stacked along channels.
     pub encoder: ResnetEncoder<B>,
+    /// Features to axis-angle and translation.
     pub decoder: PoseDecoder<B>,
 }
 
@@ -83,7 +90,9 @@ impl<B: Backend> PoseNet<B> {
 /// Depth and pose networks: the student that trains, and (a frozen copy) the teacher.
 #[derive(Module, Debug)]
 pub struct Monodepth<B: Backend> {
+    /// Images to disparities.
     pub depth: DepthNet<B>,
+    /// Frame pairs to relative poses.
     pub pose: PoseNet<B>,
 }
 

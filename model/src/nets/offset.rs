@@ -15,8 +15,11 @@ use crate::resize::resize_bilinear;
 /// `OC_s`: 1x1 conv -> BatchNorm -> ELU -> reflection-padded 3x3 conv to (dx, dy).
 #[derive(Module, Debug)]
 pub struct OffsetHead<B: Backend> {
+    /// 1x1 convolution halving the fine and upsampled coarse features' channels.
     pub squeeze: Conv2d<B>,
+    /// BatchNorm after the squeeze.
     pub bn: BatchNorm2d<B>,
+    /// The 3x3 convolution to (dx, dy), zero-initialised.
     pub offset: Conv3x3<B>,
 }
 

@@ -12,15 +12,22 @@ use super::layers::conv2d;
 /// the second output keeps official weights loadable.
 const FRAMES_PREDICTED: usize = 2;
 
+/// Monodepth2's `PoseDecoder`: a 1x1 squeeze and three convolutions, averaged over the image.
 #[derive(Module, Debug)]
 pub struct PoseDecoder<B: Backend> {
+    /// 1x1 convolution to 256 channels.
     pub squeeze: Conv2d<B>,
+    /// First 3x3 convolution.
     pub pose0: Conv2d<B>,
+    /// Second 3x3 convolution.
     pub pose1: Conv2d<B>,
+    /// 1x1 convolution to six values (axis-angle, translation) per predicted frame.
     pub pose2: Conv2d<B>,
 }
 
 impl<B: Backend> PoseDecoder<B> {
+    /// A decoder of the pose encoder's last feature map (`encoder_channels` wide), with fresh
+    /// weights.
     pub fn new(encoder_channels: usize, device: &B::Device) -> Self {
         Self {
             squeeze: conv2d([encoder_channels, 256], 1, 1, 0, true, device),

@@ -19,6 +19,7 @@ pub struct ResnetEncoderConfig {
     /// 18 or 50.
     #[config(default = 18)]
     pub layers: usize,
+    /// RGB images stacked along the input channels.
     #[config(default = 1)]
     pub num_input_images: usize,
 }
@@ -45,6 +46,7 @@ impl ResnetEncoderConfig {
         }
     }
 
+    /// An encoder with fresh weights; panics for a ResNet depth torchvision does not define.
     pub fn init<B: Backend>(&self, device: &B::Device) -> ResnetEncoder<B> {
         let (blocks, bottleneck) = self.stages();
         let expansion = if bottleneck { 4 } else { 1 };
@@ -81,11 +83,17 @@ impl ResnetEncoderConfig {
 /// A ResNet without its classifier, returning the five feature maps Monodepth2 decodes.
 #[derive(Module, Debug)]
 pub struct ResnetEncoder<B: Backend> {
+    /// The 7x7 stride-2 stem convolution.
     pub conv1: Conv2d<B>,
+    /// BatchNorm of the stem.
     pub bn1: BatchNorm2d<B>,
+    /// Stage 1 (1/4 of the input, after the max pool).
     pub layer1: Vec<Block<B>>,
+    /// Stage 2 (1/8).
     pub layer2: Vec<Block<B>>,
+    /// Stage 3 (1/16).
     pub layer3: Vec<Block<B>>,
+    /// Stage 4 (1/32).
     pub layer4: Vec<Block<B>>,
 }
 
@@ -113,19 +121,28 @@ fn run_stage<B: Backend>(blocks: &[Block<B>], x: Tensor<B, 4>, groups: usize) ->
 /// `Bottleneck` (1x1, 3x3 with the stride, 1x1 expanding by 4).
 #[derive(Module, Debug)]
 pub struct Block<B: Backend> {
+    /// First convolution: 3x3 with the stride (basic) or the 1x1 squeeze (bottleneck).
     pub conv1: Conv2d<B>,
+    /// BatchNorm after `conv1`.
     pub bn1: BatchNorm2d<B>,
+    /// Second convolution: 3x3 (with the stride in a bottleneck).
     pub conv2: Conv2d<B>,
+    /// BatchNorm after `conv2`.
     pub bn2: BatchNorm2d<B>,
+    /// The bottleneck's expanding 1x1 convolution; `None` in a basic block.
     pub conv3: Option<Conv2d<B>>,
+    /// BatchNorm after `conv3`; `None` in a basic block.
     pub bn3: Option<BatchNorm2d<B>>,
+    /// The shortcut's projection, where the block changes resolution or channels.
     pub downsample: Option<Downsample<B>>,
 }
 
 /// The 1x1 projection of the shortcut when a block changes shape.
 #[derive(Module, Debug)]
 pub struct Downsample<B: Backend> {
+    /// The 1x1 convolution with the block's stride.
     pub conv: Conv2d<B>,
+    /// BatchNorm after it.
     pub bn: BatchNorm2d<B>,
 }
 

@@ -8,19 +8,19 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use model::backend::{BackendKind, BackendTask, run_on};
-use model::data::calib::IntrinsicsSource;
-use model::data::gt::{
+use data::calib::IntrinsicsSource;
+use data::gt::{
     GroundTruthSource, VelodyneDepth, export_ground_truth, read_ground_truth, write_ground_truth,
 };
-use model::data::image_io::ImageFormat;
-use model::data::kitti::SplitEntry;
-use model::data::kitti::{KittiRaw, read_split};
-use model::data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
-use model::data::npy::{Array, read_npy, write_npy};
-use model::data::synth::{SynthConfig, generate};
-use model::eval::predict::{Checkpoint, predict_disparities};
-use model::eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
+use data::image_io::ImageFormat;
+use data::kitti::SplitEntry;
+use data::kitti::{KittiRaw, read_split};
+use data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
+use data::npy::{Array, read_npy, write_npy};
+use data::synth::{SynthConfig, generate};
+use eval::predict::{Checkpoint, predict_disparities};
+use eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
+use model::backend::{BackendKind, BackendTask, run_on};
 use model::nets::MonodepthConfig;
 
 #[derive(Parser)]
@@ -52,12 +52,6 @@ enum Command {
     BenchLoader(BenchLoaderArgs),
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum ImageFormatArg {
-    Png,
-    Jpg,
-}
-
 #[derive(Args)]
 struct SynthArgs {
     /// Output root (created); gets `<date>/...` and `splits/synth/`.
@@ -78,8 +72,8 @@ struct SynthArgs {
     #[arg(long, default_value = "2011_09_26")]
     date: String,
     /// Image files: png as KITTI's raw download, jpg (quality 92) as Monodepth2's conversion.
-    #[arg(long, value_enum, default_value_t = ImageFormatArg::Png)]
-    image_format: ImageFormatArg,
+    #[arg(long, value_enum, default_value_t = ImageFormat::Png)]
+    image_format: ImageFormat,
     /// Velodyne firings per revolution and laser.
     #[arg(long, default_value_t = 2000)]
     lidar_azimuth_steps: u32,
@@ -93,20 +87,14 @@ struct SynthArgs {
     test_fraction: f64,
 }
 
+/// Where ground truth comes from. The flag's own choice rather than a library enum: the
+/// velodyne source takes its depth kind from `--velodyne-depth`.
 #[derive(Clone, Copy, ValueEnum)]
 enum GtSourceArg {
     /// Project velodyne scans (the Eigen split).
     Velodyne,
     /// Read KITTI's improved depth PNGs (the eigen_benchmark split).
     Improved,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum VelodyneDepthArg {
-    /// The point's forward distance in velodyne coordinates, as Monodepth2's export.
-    Forward,
-    /// The point's z in the rectified camera.
-    CameraZ,
 }
 
 #[derive(Args)]
@@ -120,13 +108,15 @@ struct ExportGtArgs {
     #[arg(long, value_enum, default_value_t = GtSourceArg::Velodyne)]
     source: GtSourceArg,
     /// Depth stored for velodyne points.
-    #[arg(long, value_enum, default_value_t = VelodyneDepthArg::Forward)]
-    velodyne_depth: VelodyneDepthArg,
+    #[arg(long, value_enum, default_value_t = VelodyneDepth::Forward)]
+    velodyne_depth: VelodyneDepth,
     /// Output `.npz`: one H x W float32 array per split line, named 000000, 000001, ...
     #[arg(long, default_value = "gt_depths.npz")]
     out: PathBuf,
 }
 
+/// The evaluation protocol. The flag's own choice rather than a library enum: Make3D reads
+/// other files than the two KITTI protocols ([`KittiProtocol`]).
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum ProtocolArg {
     /// Velodyne ground truth, Garg crop, depths in (1e-3, 80).
@@ -220,14 +210,6 @@ struct EvaluateArgs {
     out: Option<PathBuf>,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum IntrinsicsArg {
-    /// Monodepth2's fixed normalised KITTI intrinsics.
-    Monodepth2,
-    /// P_rect_02/03 of each day's calib_cam_to_cam.txt.
-    Calibration,
-}
-
 #[derive(Args)]
 struct BenchLoaderArgs {
     #[arg(long)]
@@ -257,8 +239,8 @@ struct BenchLoaderArgs {
     no_tie_break_noise: bool,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    #[arg(long, value_enum, default_value_t = IntrinsicsArg::Monodepth2)]
-    intrinsics: IntrinsicsArg,
+    #[arg(long, value_enum, default_value_t = IntrinsicsSource::Monodepth2)]
+    intrinsics: IntrinsicsSource,
     /// Skip split lines whose frames are missing (and report how many).
     #[arg(long)]
     skip_missing: bool,
@@ -296,11 +278,8 @@ fn synth(args: SynthArgs) -> Result<()> {
         width: args.width,
         height: args.height,
         date: args.date,
-        image_format: match args.image_format {
-            ImageFormatArg::Png => ImageFormat::Png,
-            ImageFormatArg::Jpg => ImageFormat::Jpeg,
-        },
-        lidar: model::data::synth::LidarModel {
+        image_format: args.image_format,
+        lidar: data::synth::LidarModel {
             rings: args.lidar_rings,
             azimuth_steps: args.lidar_azimuth_steps,
             ..Default::default()
@@ -327,10 +306,7 @@ fn synth(args: SynthArgs) -> Result<()> {
 fn export_gt(args: ExportGtArgs) -> Result<()> {
     let entries = read_split(&args.split_file)?;
     let source = match args.source {
-        GtSourceArg::Velodyne => GroundTruthSource::Velodyne(match args.velodyne_depth {
-            VelodyneDepthArg::Forward => VelodyneDepth::Forward,
-            VelodyneDepthArg::CameraZ => VelodyneDepth::CameraZ,
-        }),
+        GtSourceArg::Velodyne => GroundTruthSource::Velodyne(args.velodyne_depth),
         GtSourceArg::Improved => GroundTruthSource::Improved,
     };
     println!(
@@ -352,27 +328,7 @@ fn export_gt(args: ExportGtArgs) -> Result<()> {
 }
 
 fn evaluate(args: EvaluateArgs) -> Result<()> {
-    let pred = match (&args.pred_disps, &args.weights) {
-        (Some(path), _) => {
-            println!("-> Loading predictions from {}", path.display());
-            read_npy(path)?
-        }
-        (None, Some(weights)) => {
-            if args.protocol == ProtocolArg::Make3d {
-                bail!("--weights evaluates KITTI splits; for Make3D pass --pred-disps");
-            }
-            let Some(split) = &args.split_file else {
-                bail!("--weights needs --split-file to know which images to predict");
-            };
-            run_network(weights, &read_split(split)?, &args.inference)?
-        }
-        (None, None) => unreachable!("clap requires --pred-disps or --weights"),
-    };
-    let source = args
-        .pred_disps
-        .clone()
-        .or(args.weights.clone())
-        .expect("one of the two");
+    let (pred, source) = predictions(&args)?;
     let scaling = Scaling {
         median: !args.disable_median_scaling,
         factor: args.pred_depth_scale_factor,
@@ -389,42 +345,11 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
             let gt = make3d::read_ground_truth(root)?;
             make3d::evaluate_make3d(&gt, &pred)?
         }
-        protocol => {
-            let Some(gt_path) = &args.gt else {
-                bail!("the KITTI protocols need --gt (from `monodist export-gt`)");
-            };
-            let gt = read_ground_truth(gt_path)?;
-            let lines: Vec<usize> = match &args.split_file {
-                Some(split) => {
-                    let entries = read_split(split)?;
-                    if entries.len() != gt.len() {
-                        bail!(
-                            "{} lists {} images but {} holds {} ground-truth maps",
-                            split.display(),
-                            entries.len(),
-                            gt_path.display(),
-                            gt.len()
-                        );
-                    }
-                    entries.iter().map(|e| e.line).collect()
-                }
-                None => (1..=gt.len()).collect(),
-            };
-            let protocol = if protocol == ProtocolArg::Eigen {
-                KittiProtocol::Eigen
-            } else {
-                KittiProtocol::EigenBenchmark
-            };
-            if scaling.median {
-                println!("   Mono evaluation - using median scaling");
-            }
-            evaluate_kitti(&gt, &pred, &lines, protocol, scaling).with_context(|| {
-                format!(
-                    "evaluating {} against {}",
-                    source.display(),
-                    gt_path.display()
-                )
-            })?
+        ProtocolArg::Eigen => {
+            evaluate_on_kitti(&args, &pred, source, KittiProtocol::Eigen, scaling)?
+        }
+        ProtocolArg::EigenBenchmark => {
+            evaluate_on_kitti(&args, &pred, source, KittiProtocol::EigenBenchmark, scaling)?
         }
     };
     print_report(&report);
@@ -432,6 +357,70 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         write_json(out, &report)?;
     }
     Ok(())
+}
+
+/// The disparities to evaluate, from --pred-disps or predicted with --weights, and where they
+/// came from.
+fn predictions(args: &EvaluateArgs) -> Result<(Array, &Path)> {
+    match (&args.pred_disps, &args.weights) {
+        (Some(path), _) => {
+            println!("-> Loading predictions from {}", path.display());
+            Ok((read_npy(path)?, path))
+        }
+        (None, Some(weights)) => {
+            if args.protocol == ProtocolArg::Make3d {
+                bail!("--weights evaluates KITTI splits; for Make3D pass --pred-disps");
+            }
+            let Some(split) = &args.split_file else {
+                bail!("--weights needs --split-file to know which images to predict");
+            };
+            Ok((
+                run_network(weights, &read_split(split)?, &args.inference)?,
+                weights,
+            ))
+        }
+        (None, None) => unreachable!("clap requires --pred-disps or --weights"),
+    }
+}
+
+/// A KITTI protocol against --gt, errors naming the --split-file lines when given.
+fn evaluate_on_kitti(
+    args: &EvaluateArgs,
+    pred: &Array,
+    source: &Path,
+    protocol: KittiProtocol,
+    scaling: Scaling,
+) -> Result<EvalReport> {
+    let Some(gt_path) = &args.gt else {
+        bail!("the KITTI protocols need --gt (from `monodist export-gt`)");
+    };
+    let gt = read_ground_truth(gt_path)?;
+    let lines: Vec<usize> = match &args.split_file {
+        Some(split) => {
+            let entries = read_split(split)?;
+            if entries.len() != gt.len() {
+                bail!(
+                    "{} lists {} images but {} holds {} ground-truth maps",
+                    split.display(),
+                    entries.len(),
+                    gt_path.display(),
+                    gt.len()
+                );
+            }
+            entries.iter().map(|e| e.line).collect()
+        }
+        None => (1..=gt.len()).collect(),
+    };
+    if scaling.median {
+        println!("   Mono evaluation - using median scaling");
+    }
+    evaluate_kitti(&gt, pred, &lines, protocol, scaling).with_context(|| {
+        format!(
+            "evaluating {} against {}",
+            source.display(),
+            gt_path.display()
+        )
+    })
 }
 
 fn predict(args: PredictArgs) -> Result<()> {
@@ -521,10 +510,7 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
     let options = DatasetOptions {
         skip_missing: args.skip_missing,
         skip_bad: args.skip_bad,
-        intrinsics: match args.intrinsics {
-            IntrinsicsArg::Monodepth2 => IntrinsicsSource::Monodepth2,
-            IntrinsicsArg::Calibration => IntrinsicsSource::Calibration,
-        },
+        intrinsics: args.intrinsics,
     };
     let dataset = Arc::new(TripletDataset::open(
         &args.data_path,
@@ -564,9 +550,29 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
         args.batch_size,
         rayon::current_num_threads()
     );
+    let (timed_triplets, seconds, skipped) = time_batches(&dataset, &config, &args)?;
+    if skipped > 0 {
+        println!("-> Skipped {skipped} bad samples");
+    }
+    println!(
+        "-> {timed_triplets} triplets in {seconds:.2} s: {:.1} triplets/s at {}x{}",
+        timed_triplets as f64 / seconds,
+        args.width,
+        args.height
+    );
+    Ok(())
+}
+
+/// Loads --warmup then --batches batches, starting a new epoch when one runs out: the
+/// triplets timed, the seconds they took and the bad samples skipped.
+fn time_batches(
+    dataset: &Arc<TripletDataset>,
+    config: &LoaderConfig,
+    args: &BenchLoaderArgs,
+) -> Result<(usize, f64, usize)> {
     let bar = progress_bar(args.warmup + args.batches, "batches");
     let mut epoch = 0;
-    let mut loader = EpochLoader::new(Arc::clone(&dataset), config.clone(), epoch)?;
+    let mut loader = EpochLoader::new(Arc::clone(dataset), config.clone(), epoch)?;
     let mut timed_triplets = 0;
     let mut skipped = 0;
     let mut start = Instant::now();
@@ -579,7 +585,7 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
             None => {
                 skipped += loader.skipped_bad();
                 epoch += 1;
-                loader = EpochLoader::new(Arc::clone(&dataset), config.clone(), epoch)?;
+                loader = EpochLoader::new(Arc::clone(dataset), config.clone(), epoch)?;
                 loader.next().context("an epoch with no batches")??
             }
         };
@@ -591,15 +597,5 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
     }
     let seconds = start.elapsed().as_secs_f64();
     bar.finish_and_clear();
-    skipped += loader.skipped_bad();
-    if skipped > 0 {
-        println!("-> Skipped {skipped} bad samples");
-    }
-    println!(
-        "-> {timed_triplets} triplets in {seconds:.2} s: {:.1} triplets/s at {}x{}",
-        timed_triplets as f64 / seconds,
-        args.width,
-        args.height
-    );
-    Ok(())
+    Ok((timed_triplets, seconds, skipped + loader.skipped_bad()))
 }

@@ -4,6 +4,8 @@
 //! Everything here produces plain `Vec<f32>` with documented shapes, so the data pipeline stays
 //! independent of the tensor backend.
 
+#![warn(missing_docs)]
+
 pub mod augment;
 pub mod calib;
 pub mod gt;
@@ -22,63 +24,99 @@ use rand_chacha::ChaCha8Rng;
 /// Every way reading or writing data can fail; each names the file (and line) at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
+    /// A file or directory cannot be read, written or created.
     #[error("{}: {source}", path.display())]
     Io {
+        /// The file or directory.
         path: PathBuf,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
+    /// A split file line is not `folder frame side`.
     #[error("{}:{line}: {message}", path.display())]
     SplitLine {
+        /// The split file.
         path: PathBuf,
+        /// Line number, from 1.
         line: usize,
+        /// What is wrong with it.
         message: String,
     },
+    /// A split line's triplet has frames that exist neither as `.jpg` nor as `.png`.
     #[error(
         "{}:{line}: `{sample}` needs frames that do not exist: {} (pass --skip-missing to skip such lines)",
         split.display(),
         list_paths(missing)
     )]
     MissingFrames {
+        /// The split file.
         split: PathBuf,
+        /// Line number, from 1.
         line: usize,
+        /// The line, as `folder frame side`.
         sample: String,
         /// The first missing frames, as `.jpg` paths (`.png` is accepted too).
         missing: Vec<PathBuf>,
     },
+    /// An image cannot be decoded.
     #[error("cannot decode image {}: {message}", path.display())]
-    Decode { path: PathBuf, message: String },
+    Decode {
+        /// The image file.
+        path: PathBuf,
+        /// The decoder's message.
+        message: String,
+    },
+    /// A frame of a triplet differs in size from its centre frame.
     #[error(
         "{} is {}x{} but {} of the same triplet is {}x{}: all frames of a triplet must have one size",
         path.display(), found.0, found.1, reference.display(), expected.0, expected.1
     )]
     ImageSize {
+        /// The odd frame.
         path: PathBuf,
+        /// Its size, `(width, height)` in pixels.
         found: (u32, u32),
+        /// The centre frame of the triplet.
         reference: PathBuf,
+        /// Its size, `(width, height)` in pixels.
         expected: (u32, u32),
     },
+    /// A KITTI calibration file is malformed or lacks a key.
     #[error("malformed calibration file {}{}: {message}", path.display(), line_suffix(*line))]
     Calib {
+        /// The calibration file.
         path: PathBuf,
+        /// Line number, from 1, when one line is at fault.
         line: Option<usize>,
+        /// What is wrong.
         message: String,
     },
+    /// A file holds something other than its format promises (see [`DataError::format`]).
     #[error("malformed file {}: {message}", path.display())]
-    Format { path: PathBuf, message: String },
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A configuration of the loader or of synthetic data is invalid, or the loader thread cannot
+    /// start.
     #[error("invalid configuration: {0}")]
     Config(String),
 }
 
 impl DataError {
-    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+    /// An I/O error on `path`.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
         DataError::Io {
             path: path.to_path_buf(),
             source,
         }
     }
 
-    pub(crate) fn format(path: &Path, message: impl Into<String>) -> Self {
+    /// `path` holds something other than its format promises.
+    pub fn format(path: &Path, message: impl Into<String>) -> Self {
         DataError::Format {
             path: path.to_path_buf(),
             message: message.into(),

@@ -18,6 +18,7 @@ pub struct CalibFile {
 }
 
 impl CalibFile {
+    /// Reads and parses `path`.
     pub fn read(path: &Path) -> Result<Self, DataError> {
         let bytes = super::read_file(path)?;
         let text = String::from_utf8(bytes).map_err(|_| DataError::Calib {
@@ -28,6 +29,7 @@ impl CalibFile {
         Self::parse(&text, path)
     }
 
+    /// Parses the text of a calibration file; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Self, DataError> {
         let mut entries = Vec::new();
         for (i, line) in text.lines().enumerate() {
@@ -49,6 +51,7 @@ impl CalibFile {
         })
     }
 
+    /// The file these lines came from.
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -98,7 +101,9 @@ pub fn format_calib(text_lines: &[(&str, &str)], numeric: &[(String, Vec<f64>)])
     out
 }
 
+/// A 3x3 matrix, row-major.
 pub type Mat3 = [[f64; 3]; 3];
+/// A 3x4 matrix, row-major.
 pub type Mat34 = [[f64; 4]; 3];
 
 /// What the projections of one rectified colour camera need from `calib_cam_to_cam.txt`.
@@ -112,10 +117,12 @@ pub struct CameraCalib {
     pub image_size: (u32, u32),
 }
 
+/// `<calib_dir>/calib_cam_to_cam.txt`.
 pub fn cam_to_cam_path(calib_dir: &Path) -> PathBuf {
     calib_dir.join("calib_cam_to_cam.txt")
 }
 
+/// `<calib_dir>/calib_velo_to_cam.txt`.
 pub fn velo_to_cam_path(calib_dir: &Path) -> PathBuf {
     calib_dir.join("calib_velo_to_cam.txt")
 }
@@ -151,11 +158,14 @@ impl CameraCalib {
 /// `calib_velo_to_cam.txt`: velodyne coordinates to (unrectified) camera-0 coordinates.
 #[derive(Clone, Debug, PartialEq)]
 pub struct VeloToCam {
+    /// `R`: rotation from velodyne to camera-0 coordinates.
     pub r: Mat3,
+    /// `T`: translation from velodyne to camera-0 coordinates, in metres.
     pub t: [f64; 3],
 }
 
 impl VeloToCam {
+    /// Reads `<calib_dir>/calib_velo_to_cam.txt`.
     pub fn read(calib_dir: &Path) -> Result<Self, DataError> {
         let file = CalibFile::read(&velo_to_cam_path(calib_dir))?;
         let r = file.numbers("R", 9)?;
@@ -171,9 +181,13 @@ impl VeloToCam {
 /// resized image (Monodepth2's convention: `K[0,:] *= W`, `K[1,:] *= H`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct NormalizedIntrinsics {
+    /// Focal length in x, as a fraction of the image width.
     pub fx: f64,
+    /// Focal length in y, as a fraction of the image height.
     pub fy: f64,
+    /// Principal point x, as a fraction of the image width.
     pub cx: f64,
+    /// Principal point y, as a fraction of the image height.
     pub cy: f64,
 }
 
@@ -213,12 +227,34 @@ impl NormalizedIntrinsics {
 
     /// The exact inverse of [`Self::k`] (what Monodepth2 gets with `np.linalg.pinv`).
     pub fn k_inv(&self, width: usize, height: usize) -> [f32; 16] {
-        crate::geometry::inverse_intrinsics(&self.k(width, height))
+        inverse_intrinsics(&self.k(width, height))
     }
+}
+
+/// The inverse of a 4x4 pinhole intrinsics matrix `[[fx, s, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0],
+/// [0, 0, 0, 1]]` (row-major), in closed form.
+pub fn inverse_intrinsics(k: &[f32; 16]) -> [f32; 16] {
+    let (fx, s, cx, fy, cy) = (
+        k[0] as f64,
+        k[1] as f64,
+        k[2] as f64,
+        k[5] as f64,
+        k[6] as f64,
+    );
+    let mut inv = [0f32; 16];
+    inv[0] = (1.0 / fx) as f32;
+    inv[1] = (-s / (fx * fy)) as f32;
+    inv[2] = ((s * cy - cx * fy) / (fx * fy)) as f32;
+    inv[5] = (1.0 / fy) as f32;
+    inv[6] = (-cy / fy) as f32;
+    inv[10] = 1.0;
+    inv[15] = 1.0;
+    inv
 }
 
 /// Where the loader takes intrinsics from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum IntrinsicsSource {
     /// [`NormalizedIntrinsics::MONODEPTH2_KITTI`] for every image (Monodepth2's behaviour).
     #[default]

@@ -9,8 +9,8 @@
 use rand::Rng;
 
 use super::geometry::{Mat3, Pose, Vec3};
-use crate::data::calib::format_calib;
-use crate::data::kitti::Side;
+use crate::calib::format_calib;
+use crate::kitti::Side;
 
 /// KITTI's stereo baseline between the colour cameras.
 const BASELINE: f64 = 0.54;
@@ -186,7 +186,7 @@ impl Trajectory {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::calib::CalibFile;
+    use crate::calib::CalibFile;
     use std::path::Path;
 
     #[test]

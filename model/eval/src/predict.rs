@@ -10,44 +10,70 @@ use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::{disp_to_depth, post_process_disparity};
-use crate::config::TrainConfig;
-use crate::data::DataError;
-use crate::data::image_io::{read_rgb, resize_rgb, write_planar};
-use crate::data::kitti::{KittiRaw, SplitEntry};
-use crate::data::npy::Array;
-use crate::nets::{DepthNet, Monodepth, MonodepthConfig};
-use crate::weights::{NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors};
+use data::DataError;
+use data::image_io::{read_rgb, resize_rgb, write_planar};
+use data::kitti::{KittiRaw, SplitEntry};
+use data::npy::Array;
+use model::config::TrainConfig;
+use model::nets::{DepthNet, Monodepth, MonodepthConfig};
+use model::weights::{NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors};
 
-/// Monodepth2's depth range for turning the sigmoid output into disparity.
+/// Lower end of Monodepth2's depth range for turning the sigmoid output into disparity, in
+/// metres.
 pub const MIN_DEPTH: f32 = 0.1;
+/// Upper end of Monodepth2's depth range for turning the sigmoid output into disparity, in
+/// metres.
 pub const MAX_DEPTH: f32 = 100.0;
 
+/// Why disparities could not be predicted.
 #[derive(Debug, thiserror::Error)]
 pub enum PredictError {
+    /// A split file or image cannot be read.
     #[error(transparent)]
     Data(#[from] DataError),
+    /// The weights cannot be read or do not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
+    /// A checkpoint's `config.json` cannot be read or parsed.
     #[error("cannot read the training configuration {}: {message}", path.display())]
-    Config { path: PathBuf, message: String },
+    Config {
+        /// The file.
+        path: PathBuf,
+        /// Why it was refused.
+        message: String,
+    },
+    /// The requested input size does not suit the encoder.
     #[error(
         "the depth network needs an input of at least 64 x 64 pixels, both multiples of 32 \
          (its encoder halves the image 5 times), not {width} x {height}"
     )]
-    InputSize { height: usize, width: usize },
+    InputSize {
+        /// Requested input height, in pixels.
+        height: usize,
+        /// Requested input width, in pixels.
+        width: usize,
+    },
+    /// A split line's image exists neither as .jpg nor as .png.
     #[error("{}: no frame {frame} of `{folder}/{camera}` as .jpg or .png", root.display())]
     MissingImage {
+        /// Root of the KITTI raw data.
         root: PathBuf,
+        /// Drive folder of the line.
         folder: String,
+        /// Frame index.
         frame: u32,
+        /// Camera directory (`image_02` or `image_03`).
         camera: &'static str,
     },
 }
 
 /// A trained network: its architecture, the input size it was trained at, and its weights.
 pub struct Checkpoint {
+    /// Architecture of the network.
     pub model: MonodepthConfig,
+    /// Input height it was trained at, in pixels.
     pub height: usize,
+    /// Input width it was trained at, in pixels.
     pub width: usize,
     weights: NamedTensors,
 }

@@ -12,11 +12,14 @@ use super::DataError;
 /// A C-order float array.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Array {
+    /// Size of each dimension, outermost first.
     pub shape: Vec<usize>,
+    /// The values, `shape.iter().product()` of them.
     pub data: Vec<f32>,
 }
 
 impl Array {
+    /// An array of `shape` holding `data`; panics if their sizes differ.
     pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
         assert_eq!(
             shape.iter().product::<usize>(),
@@ -133,10 +136,12 @@ fn header_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     Some(rest[..end].trim())
 }
 
+/// Reads one `.npy` file.
 pub fn read_npy(path: &Path) -> Result<Array, DataError> {
     decode(&super::read_file(path)?, path)
 }
 
+/// Writes `array` as a version 1.0 `<f4` `.npy` file, creating its directory.
 pub fn write_npy(path: &Path, array: &Array) -> Result<(), DataError> {
     super::write_file(path, &encode(array))
 }

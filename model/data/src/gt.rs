@@ -22,12 +22,16 @@ use super::npy::{Array, read_npz, write_npz};
 /// A depth map in metres, row-major; 0 where there is no measurement.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DepthMap {
+    /// Rows, in pixels.
     pub height: usize,
+    /// Columns, in pixels.
     pub width: usize,
+    /// `height * width` depths, in metres.
     pub data: Vec<f32>,
 }
 
 impl DepthMap {
+    /// A map of `height` x `width` pixels without any measurement.
     pub fn zeros(height: usize, width: usize) -> Self {
         DepthMap {
             height,
@@ -39,6 +43,7 @@ impl DepthMap {
 
 /// What a projected velodyne point stores as its depth.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum VelodyneDepth {
     /// The point's forward coordinate in velodyne space (`vel_depth=True`): what Monodepth2's
     /// `export_gt_depth.py` uses for the Eigen split, so published numbers are comparable.
@@ -70,6 +75,7 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>, DataError> {
         .collect())
 }
 
+/// Writes a velodyne scan in the format [`read_velodyne`] reads (what `synth` produces).
 pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<(), DataError> {
     let bytes: Vec<u8> = points
         .iter()
@@ -331,7 +337,7 @@ mod tests {
     fn bad_velodyne_size_names_the_file() {
         let dir = std::env::temp_dir().join(format!("monodist-gt-{}", std::process::id()));
         let path = dir.join("0000000000.bin");
-        super::super::write_file(&path, &[0u8; 20]).unwrap();
+        crate::write_file(&path, &[0u8; 20]).unwrap();
         let err = read_velodyne(&path).unwrap_err().to_string();
         assert!(
             err.contains("0000000000.bin") && err.contains("20 bytes"),

@@ -39,18 +39,25 @@ use scene::Scene;
 /// What to generate; [`Default`] is KITTI-sized.
 #[derive(Clone, Debug)]
 pub struct SynthConfig {
+    /// Seed of every drive's trajectory and scene and of the split assignment.
     pub seed: u64,
+    /// Number of drives, numbered from 1.
     pub drives: u32,
     /// Frames per drive (at least 3: test frames are never a drive's first or last).
     pub frames: u32,
+    /// Image width, in pixels.
     pub width: u32,
+    /// Image height, in pixels.
     pub height: u32,
     /// The recording day, `YYYY_MM_DD`, naming the directories.
     pub date: String,
+    /// File type of the camera images.
     pub image_format: ImageFormat,
+    /// The velodyne that scans every frame.
     pub lidar: LidarModel,
-    /// Shares of each drive's usable frames (all but the first and last) for val and test.
+    /// Share of each drive's usable frames (all but the first and last) for val.
     pub val_fraction: f64,
+    /// Share of each drive's usable frames for test (left camera only, as the Eigen split).
     pub test_fraction: f64,
 }
 
@@ -74,9 +81,13 @@ impl Default for SynthConfig {
 /// What [`generate`] wrote.
 #[derive(Clone, Debug)]
 pub struct SynthSummary {
+    /// Frames rendered (each: both camera images, their depth maps, one velodyne scan).
     pub frames_written: usize,
+    /// Lines of `train_files.txt`.
     pub train: usize,
+    /// Lines of `val_files.txt`.
     pub val: usize,
+    /// Lines of `test_files.txt`.
     pub test: usize,
     /// `<out>/splits/synth`.
     pub split_dir: PathBuf,

@@ -34,12 +34,14 @@ pub struct DatasetOptions {
     /// Drop triplets whose calibration is malformed (counted) instead of failing; the loader's
     /// own `skip_bad` handles bad images.
     pub skip_bad: bool,
+    /// Where each triplet's intrinsics come from.
     pub intrinsics: IntrinsicsSource,
 }
 
 /// The triplets of one split, with their intrinsics resolved.
 #[derive(Debug)]
 pub struct TripletDataset {
+    /// The usable triplets, in split order.
     pub triplets: Vec<Triplet>,
     intrinsics: Vec<NormalizedIntrinsics>,
     /// Lines dropped because a frame is missing.
@@ -49,6 +51,8 @@ pub struct TripletDataset {
 }
 
 impl TripletDataset {
+    /// Reads the split `split` under the KITTI raw `root`, resolves its triplets and their
+    /// intrinsics.
     pub fn open(root: &Path, split: &Path, options: DatasetOptions) -> Result<Self, DataError> {
         let raw = KittiRaw::new(root);
         let entries = read_split(split)?;
@@ -94,10 +98,12 @@ impl TripletDataset {
         })
     }
 
+    /// Number of usable triplets.
     pub fn len(&self) -> usize {
         self.triplets.len()
     }
 
+    /// Whether no triplet is usable.
     pub fn is_empty(&self) -> bool {
         self.triplets.is_empty()
     }
@@ -225,15 +231,21 @@ struct SampleSlot<'a> {
 /// Loader settings; [`Default`] is Monodepth2's 640x192 training setup.
 #[derive(Clone, Debug)]
 pub struct LoaderConfig {
+    /// Input height at scale 0, in pixels.
     pub height: usize,
+    /// Input width at scale 0, in pixels.
     pub width: usize,
+    /// Samples per batch, for this rank.
     pub batch_size: usize,
     /// Scales 0..num_scales, scale s being `H >> s` x `W >> s`.
     pub num_scales: usize,
     /// Draw flips and colour jitter (training); off for evaluation.
     pub augment: bool,
+    /// Seed of the epoch order and of every random draw of a sample.
     pub seed: u64,
+    /// This rank, in `0..world_size`: which shard of each epoch it loads.
     pub rank: usize,
+    /// Number of ranks the epoch is sharded over.
     pub world_size: usize,
     /// Batches decoded ahead of the consumer.
     pub prefetch: usize,
@@ -262,6 +274,7 @@ impl Default for LoaderConfig {
 }
 
 impl LoaderConfig {
+    /// Checks that the sizes, counts and rank are usable.
     pub fn validate(&self) -> Result<(), DataError> {
         let bad = |m: String| Err(DataError::Config(m));
         if self.num_scales == 0 {
@@ -328,8 +341,11 @@ pub fn shard(num_samples: usize, seed: u64, epoch: u64, rank: usize, world: usiz
 /// A batch of B samples; frames in the order -1, 0, +1, all arrays row-major.
 #[derive(Clone, Debug)]
 pub struct Batch {
+    /// Index of each sample in the dataset's triplets.
     pub indices: Vec<usize>,
+    /// Height at scale 0, in pixels.
     pub height: usize,
+    /// Width at scale 0, in pixels.
     pub width: usize,
     /// `[B, 3 frames, 3, H, W]` un-jittered (flipped where drawn).
     pub images: Vec<f32>,
@@ -337,9 +353,11 @@ pub struct Batch {
     pub images_aug: Vec<f32>,
     /// `scaled[s - 1]`: `[B, 3 frames, 3, H >> s, W >> s]` un-jittered, for s = 1..num_scales.
     pub scaled: Vec<Vec<f32>>,
-    /// `[B, 4, 4]` intrinsics at H x W, and their inverses.
+    /// `[B, 4, 4]` intrinsics at H x W.
     pub k: Vec<f32>,
+    /// `[B, 4, 4]` inverses of `k`.
     pub k_inv: Vec<f32>,
+    /// Whether each sample was flipped.
     pub flipped: Vec<bool>,
     /// `[B, 2 sources, H, W]` standard normal draws for the auto-mask's tie-break noise, drawn
     /// from (seed, epoch, sample) like the augmentation, so that every rank, an accumulating
@@ -348,10 +366,12 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// Number of samples, B.
     pub fn len(&self) -> usize {
         self.indices.len()
     }
 
+    /// Whether the batch has no sample (every one dropped as bad).
     pub fn is_empty(&self) -> bool {
         self.indices.is_empty()
     }
@@ -486,6 +506,8 @@ pub struct EpochLoader {
 }
 
 impl EpochLoader {
+    /// Starts decoding this rank's shard of `dataset` for `epoch`; fails if `config` is invalid or
+    /// the thread cannot start.
     pub fn new(
         dataset: Arc<TripletDataset>,
         config: LoaderConfig,

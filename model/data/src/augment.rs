@@ -9,31 +9,40 @@ use rand::seq::SliceRandom;
 /// One colour adjustment of torchvision's `ColorJitter`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ColorOp {
+    /// Multiplies every value by the factor.
     Brightness(f32),
+    /// Blends every value with the image's mean gray by the factor (1 leaves the image alone).
     Contrast(f32),
+    /// Blends every pixel with its own gray by the factor (0 gives grayscale).
     Saturation(f32),
+    /// Rotates the hue by this fraction of a full turn.
     Hue(f32),
 }
 
 /// The four adjustments in the order they apply.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ColorJitter {
+    /// The adjustments, in the order they apply.
     pub ops: [ColorOp; 4],
 }
 
 /// What happens to one triplet.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Augmentation {
+    /// Mirror all three frames left to right.
     pub flip: bool,
+    /// The colour jitter, if one was drawn.
     pub jitter: Option<ColorJitter>,
 }
 
 impl Augmentation {
+    /// No flip, no jitter: what validation and evaluation use.
     pub const NONE: Augmentation = Augmentation {
         flip: false,
         jitter: None,
     };
 
+    /// Draws the flip and the jitter (each with p = 0.5) for one triplet.
     pub fn sample(rng: &mut impl Rng) -> Self {
         let do_jitter = rng.random_bool(0.5);
         let flip = rng.random_bool(0.5);
@@ -43,6 +52,7 @@ impl Augmentation {
 }
 
 impl ColorJitter {
+    /// Draws the four factors and their order, as torchvision's `ColorJitter.get_params`.
     pub fn sample(rng: &mut impl Rng) -> Self {
         let mut ops = [
             ColorOp::Brightness(rng.random_range(0.8..=1.2)),

@@ -13,9 +13,9 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::{EvalError, EvalReport, Scaling, resize_nearest, scale_and_clamp};
-use crate::data::DataError;
-use crate::data::gt::DepthMap;
-use crate::data::npy::Array;
+use data::DataError;
+use data::gt::DepthMap;
+use data::npy::Array;
 
 /// Make3D depths are capped at 70 m.
 pub const MAX_DEPTH: f32 = 70.0;
@@ -23,6 +23,7 @@ pub const MAX_DEPTH: f32 = 70.0;
 const GRID_SIZE: (usize, usize) = (55, 305);
 const CROP_ROWS: (usize, usize) = (17, 38);
 
+/// Make3D's metrics, in report order.
 pub const METRIC_NAMES: [&str; 4] = ["abs_rel", "sq_rel", "rmse", "rmse_log10"];
 
 /// The test image names of `<root>/make3d_test_files.txt`.

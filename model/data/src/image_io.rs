@@ -101,14 +101,17 @@ pub fn write_planar(img: &RgbImage, out: &mut [f32]) {
 
 /// Image file types `synth` writes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum ImageFormat {
     /// Lossless, as in KITTI's raw download.
     Png,
     /// Quality 92, as Monodepth2's conversion of KITTI (`convert -quality 92`).
+    #[cfg_attr(feature = "clap", value(name = "jpg"))]
     Jpeg,
 }
 
 impl ImageFormat {
+    /// The file extension, without the dot.
     pub fn extension(self) -> &'static str {
         match self {
             ImageFormat::Png => "png",
@@ -117,6 +120,7 @@ impl ImageFormat {
     }
 }
 
+/// Encodes `img` as `format` and writes it to `path`, creating its directory.
 pub fn write_rgb(path: &Path, img: &RgbImage, format: ImageFormat) -> Result<(), DataError> {
     let mut bytes = Vec::new();
     let result = match format {
@@ -146,6 +150,8 @@ pub fn read_u16_png(path: &Path) -> Result<(u32, u32, Vec<u16>), DataError> {
     Ok((gray.width(), gray.height(), gray.into_raw()))
 }
 
+/// Writes `values` (`width * height`, row-major) as a single-channel 16-bit PNG, creating its
+/// directory.
 pub fn write_u16_png(
     path: &Path,
     width: u32,

@@ -6,7 +6,10 @@
 //! seven metrics are averaged over images. Make3D follows Monodepth2's issue #89 (see
 //! [`make3d`]).
 
+#![warn(missing_docs)]
+
 pub mod make3d;
+pub mod metrics;
 mod opencv_resize;
 pub mod predict;
 
@@ -16,24 +19,39 @@ use rayon::prelude::*;
 
 pub use opencv_resize::{resize_linear, resize_nearest};
 
-use crate::data::gt::DepthMap;
-use crate::data::npy::Array;
 use crate::metrics::{DepthErrors, compute_depth_errors};
+use data::gt::DepthMap;
+use data::npy::Array;
 
-/// Monodepth2's evaluation depth range.
+/// Lower end of Monodepth2's evaluation depth range, in metres.
 pub const MIN_DEPTH: f32 = 1e-3;
+/// Upper end of Monodepth2's evaluation depth range, in metres.
 pub const MAX_DEPTH: f32 = 80.0;
 
+/// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    /// The predictions are not an `[N, H, W]` array with one map per ground-truth image.
     #[error(
         "predictions must be an N x H x W array with one disparity map per ground truth ({expected}), got shape {shape:?}"
     )]
-    PredictionShape { shape: Vec<usize>, expected: usize },
+    PredictionShape {
+        /// Shape of the predictions.
+        shape: Vec<usize>,
+        /// Number of ground-truth images (the `N` expected).
+        expected: usize,
+    },
+    /// No pixel of an image's ground truth passes the protocol's mask.
     #[error("image {index} (split line {line}) has no valid ground-truth pixels")]
-    NoValidPixels { index: usize, line: usize },
+    NoValidPixels {
+        /// Index of the image, from 0.
+        index: usize,
+        /// Its line in the split file (or test file list), from 1.
+        line: usize,
+    },
+    /// Reading ground truth or predictions failed.
     #[error(transparent)]
-    Data(#[from] crate::data::DataError),
+    Data(#[from] data::DataError),
 }
 
 /// The KITTI evaluation splits.
@@ -46,6 +64,7 @@ pub enum KittiProtocol {
 }
 
 impl KittiProtocol {
+    /// The split's name, as Monodepth2 spells it (`eigen`, `eigen_benchmark`).
     pub fn name(self) -> &'static str {
         match self {
             KittiProtocol::Eigen => "eigen",
@@ -76,16 +95,23 @@ impl Default for Scaling {
 /// The median of the per-image scale ratios, and the standard deviation of ratio / median.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RatioStats {
+    /// Median of the per-image ratios median(gt) / median(pred).
     pub median: f64,
+    /// Standard deviation of ratio / median (population, as NumPy's `std`).
     pub std: f64,
 }
 
+/// The result of one evaluation: mean metrics over images, and the scale ratios if median scaling
+/// was on.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EvalReport {
+    /// `eigen`, `eigen_benchmark` or `make3d`.
     pub protocol: &'static str,
+    /// Number of images evaluated.
     pub images: usize,
     /// Metric names and their means over images, in Monodepth2's column order.
     pub metrics: Vec<(&'static str, f64)>,
+    /// Statistics of the median-scaling ratios; `None` without median scaling.
     pub ratios: Option<RatioStats>,
 }
 
@@ -110,6 +136,7 @@ impl EvalReport {
         }
     }
 
+    /// The mean of metric `name` (as in [`metrics`](Self::metrics)), if it was computed.
     pub fn metric(&self, name: &str) -> Option<f64> {
         self.metrics
             .iter()
@@ -139,6 +166,8 @@ impl EvalReport {
         out
     }
 
+    /// The report as a JSON object: protocol, images, metrics by name, and the scale ratio median
+    /// and std (null without median scaling).
     pub fn to_json(&self) -> serde_json::Value {
         let metrics: serde_json::Map<String, serde_json::Value> = self
             .metrics

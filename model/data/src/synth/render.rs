@@ -7,7 +7,7 @@ use super::geometry::{Pose, Vec3};
 use super::rig::Rig;
 use super::scene::{Block, trace};
 use super::texture::{albedo, luminance, shade, sky};
-use crate::data::gt::DepthMap;
+use crate::gt::DepthMap;
 
 /// A colour image and its true depth (camera z in metres; 0 for sky).
 pub struct RenderedView {
@@ -64,11 +64,15 @@ pub fn render_view(blocks: &[Block], pose: &Pose, rig: &Rig, texture_seed: u64) 
 pub struct LidarModel {
     /// Laser rings, evenly spread from `max_elevation_deg` down to `min_elevation_deg`.
     pub rings: u32,
+    /// Elevation of the highest ring, in degrees (up is positive).
     pub max_elevation_deg: f64,
+    /// Elevation of the lowest ring, in degrees.
     pub min_elevation_deg: f64,
     /// Firings per revolution.
     pub azimuth_steps: u32,
+    /// Nearest distance a return is kept at, in metres.
     pub min_range: f64,
+    /// Farthest distance a return is kept at, in metres.
     pub max_range: f64,
 }
 

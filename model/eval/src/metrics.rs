@@ -3,6 +3,7 @@
 
 use serde::Serialize;
 
+/// The seven metrics of one image (or their mean over images).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct DepthErrors {
     /// mean(|gt - pred| / gt)
@@ -15,14 +16,18 @@ pub struct DepthErrors {
     pub rmse_log: f64,
     /// Share of pixels with max(gt / pred, pred / gt) < 1.25 (a2: 1.25^2, a3: 1.25^3).
     pub a1: f64,
+    /// Share of pixels with max(gt / pred, pred / gt) < 1.25^2.
     pub a2: f64,
+    /// Share of pixels with max(gt / pred, pred / gt) < 1.25^3.
     pub a3: f64,
 }
 
 impl DepthErrors {
+    /// Metric names, in Monodepth2's column order (that of [`values`](Self::values)).
     pub const NAMES: [&'static str; 7] =
         ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
 
+    /// The metrics in the order of [`NAMES`](Self::NAMES).
     pub fn values(&self) -> [f64; 7] {
         [
             self.abs_rel,
@@ -33,21 +38,6 @@ impl DepthErrors {
             self.a2,
             self.a3,
         ]
-    }
-
-    /// The per-metric mean over images (Monodepth2's `np.array(errors).mean(0)`).
-    pub fn mean(all: &[DepthErrors]) -> DepthErrors {
-        let n = all.len() as f64;
-        let sum = |f: fn(&DepthErrors) -> f64| all.iter().map(f).sum::<f64>() / n;
-        DepthErrors {
-            abs_rel: sum(|e| e.abs_rel),
-            sq_rel: sum(|e| e.sq_rel),
-            rmse: sum(|e| e.rmse),
-            rmse_log: sum(|e| e.rmse_log),
-            a1: sum(|e| e.a1),
-            a2: sum(|e| e.a2),
-            a3: sum(|e| e.a3),
-        }
     }
 }
 
@@ -107,7 +97,5 @@ mod tests {
         let log = ((2f64.ln()).powi(2) + (4f64.ln() - 5f64.ln()).powi(2)) / 2.0;
         assert!((e.rmse_log - log.sqrt()).abs() < 1e-12);
         assert_eq!((e.a1, e.a2, e.a3), (0.0, 0.5, 0.5));
-        let mean = DepthErrors::mean(&[e, DepthErrors::default()]);
-        assert!((mean.rmse - 0.5).abs() < 1e-12);
     }
 }

@@ -27,6 +27,7 @@ impl Side {
         }
     }
 
+    /// The image directory of this camera in a drive folder.
     pub fn image_dir(self) -> &'static str {
         match self {
             Side::Left => "image_02",
@@ -34,6 +35,7 @@ impl Side {
         }
     }
 
+    /// The letter a split line names this camera by.
     pub fn letter(self) -> char {
         match self {
             Side::Left => 'l',
@@ -47,7 +49,9 @@ impl Side {
 pub struct SplitEntry {
     /// `<date>/<drive>`, e.g. `2011_09_26/2011_09_26_drive_0002_sync`.
     pub folder: String,
+    /// Frame index within the drive (the file name's number).
     pub frame: u32,
+    /// The camera.
     pub side: Side,
     /// 1-based line number in the split file, for error messages.
     pub line: usize,
@@ -124,6 +128,7 @@ pub fn write_split(path: &Path, entries: &[SplitEntry]) -> Result<(), DataError>
 /// Paths inside a KITTI raw root.
 #[derive(Clone, Debug)]
 pub struct KittiRaw {
+    /// The directory holding the `<date>` directories.
     pub root: PathBuf,
 }
 
@@ -132,6 +137,7 @@ pub struct KittiRaw {
 const IMAGE_EXTENSIONS: [&str; 2] = ["jpg", "png"];
 
 impl KittiRaw {
+    /// The layout under `root`.
     pub fn new(root: impl Into<PathBuf>) -> Self {
         KittiRaw { root: root.into() }
     }
@@ -165,6 +171,7 @@ impl KittiRaw {
         self.root.join(entry.date())
     }
 
+    /// The velodyne scan of `frame`: `<drive>/velodyne_points/data/%010d.bin`.
     pub fn velodyne_path(&self, folder: &str, frame: u32) -> PathBuf {
         self.root
             .join(folder)
@@ -191,6 +198,7 @@ pub const TRIPLET_OFFSETS: [i64; 3] = [-1, 0, 1];
 /// A training sample: frames -1, 0, +1 of one drive and camera.
 #[derive(Clone, Debug)]
 pub struct Triplet {
+    /// The split line the triplet comes from; its frame is the centre one.
     pub entry: SplitEntry,
     /// Image files of frames -1, 0, +1.
     pub frames: [PathBuf; 3],
@@ -199,6 +207,7 @@ pub struct Triplet {
 /// The triplets of a split whose frames all exist.
 #[derive(Debug)]
 pub struct ResolvedSplit {
+    /// The samples, in split order.
     pub triplets: Vec<Triplet>,
     /// Lines dropped for missing frames (only with `skip_missing`).
     pub skipped_missing: usize,

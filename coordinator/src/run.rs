@@ -1,0 +1,191 @@
+//! The run as the service handlers and the supervisor share it: its fixed facts, and its
+//! [`RunState`] behind a lock with a way to wait for it to change.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Duration;
+
+use bytes::Bytes;
+use model::config::TrainConfig;
+use tokio::sync::{mpsc, watch};
+
+use crate::metrics::Event;
+use crate::state::{RunState, StateError};
+
+/// Where training starts.
+#[derive(Clone, Debug)]
+pub struct Start {
+    /// First epoch to train, 0-based.
+    pub epoch: usize,
+    /// Optimiser steps before it.
+    pub global_step: u64,
+    /// A checkpoint provides the initial weights and optimizer state.
+    pub resume: bool,
+}
+
+pub struct Run {
+    pub config: TrainConfig,
+    /// The configuration as every worker receives it.
+    pub config_json: String,
+    /// Names this run in the ring's handshake, so that workers of two runs never pair.
+    pub run_id: String,
+    pub start: Start,
+    pub out: PathBuf,
+    pub events: mpsc::UnboundedSender<Event>,
+    state: Mutex<RunState>,
+    changed: watch::Sender<u64>,
+}
+
+impl Run {
+    /// `initial` holds a checkpoint's weights and optimizer state when resuming.
+    pub fn new(
+        config: TrainConfig,
+        start: Start,
+        out: PathBuf,
+        events: mpsc::UnboundedSender<Event>,
+        initial: Option<(Bytes, Bytes)>,
+    ) -> Self {
+        let config_json = serde_json::to_string(&config).expect("TrainConfig serialises");
+        let state = RunState::new(config.workers, initial);
+        Run {
+            config,
+            config_json,
+            run_id: format!("{:016x}", rand::random::<u64>()),
+            start,
+            out,
+            events,
+            state: Mutex::new(state),
+            changed: watch::Sender::new(0),
+        }
+    }
+
+    pub fn world(&self) -> usize {
+        self.config.workers
+    }
+
+    /// Changes the state and wakes every waiter.
+    pub fn update<R>(&self, change: impl FnOnce(&mut RunState) -> R) -> R {
+        let result = change(&mut self.lock());
+        self.changed.send_modify(|v| *v += 1);
+        result
+    }
+
+    /// Reads the state.
+    pub fn read<R>(&self, look: impl FnOnce(&RunState) -> R) -> R {
+        look(&self.lock())
+    }
+
+    /// Waits until `ready` gives an answer; fails at once when the run is stopped.
+    pub async fn wait<T>(
+        &self,
+        mut ready: impl FnMut(&mut RunState) -> Option<Result<T, StateError>>,
+    ) -> Result<T, StateError> {
+        let mut changes = self.changed.subscribe();
+        loop {
+            {
+                let mut state = self.lock();
+                if let Some(reason) = state.stopped() {
+                    return Err(StateError::Stopped(reason.to_string()));
+                }
+                if let Some(answer) = ready(&mut state) {
+                    return answer;
+                }
+            }
+            // The sender lives in `self`: it cannot close while we borrow it.
+            let _ = changes.changed().await;
+        }
+    }
+
+    /// Stops the run (the first reason is kept): every waiting call fails with it and every
+    /// heartbeat tells its worker to stop.
+    pub fn stop(&self, reason: impl Into<String>) {
+        let reason = reason.into();
+        self.update(|state| {
+            if state.stop(reason.clone()) {
+                tracing::error!("stopping the run: {reason}");
+            }
+        });
+    }
+
+    /// Resolves when every worker has finished (Ok) or the run is stopped (Err, the reason).
+    pub async fn finished(&self) -> Result<(), String> {
+        let done = self
+            .wait(|state| state.all_finished().then_some(Ok(())))
+            .await;
+        done.map_err(|e| match e {
+            StateError::Stopped(reason) => reason,
+            other => other.to_string(),
+        })
+    }
+
+    pub fn registered(&self) -> usize {
+        self.read(RunState::registered)
+    }
+
+    pub fn silent_workers(&self, timeout: Duration) -> Option<String> {
+        self.read(|state| state.silent_workers(timeout))
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, RunState> {
+        self.state.lock().expect("no panics under the lock")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+
+    fn run(workers: usize) -> Arc<Run> {
+        let mut config = TrainConfig::baseline("d".into(), "s".into());
+        config.workers = workers;
+        let start = Start {
+            epoch: 0,
+            global_step: 0,
+            resume: false,
+        };
+        let (events, _) = mpsc::unbounded_channel();
+        Arc::new(Run::new(config, start, "out".into(), events, None))
+    }
+
+    #[tokio::test]
+    async fn a_waiter_wakes_when_the_state_it_waits_for_arrives() {
+        let run = run(2);
+        let waiter = tokio::spawn({
+            let run = Arc::clone(&run);
+            async move { run.wait(|state| state.peers().map(Ok)).await }
+        });
+        run.update(|state| state.register("a:1", "h").unwrap());
+        tokio::task::yield_now().await;
+        assert!(!waiter.is_finished());
+        run.update(|state| state.register("b:1", "h").unwrap());
+        assert_eq!(waiter.await.unwrap().unwrap(), ["a:1", "b:1"]);
+    }
+
+    #[tokio::test]
+    async fn a_stop_fails_every_waiter_with_the_first_reason() {
+        let run = run(1);
+        let finished = tokio::spawn({
+            let run = Arc::clone(&run);
+            async move { run.finished().await }
+        });
+        run.stop("rank 0 failed");
+        run.stop("later");
+        assert_eq!(finished.await.unwrap(), Err("rank 0 failed".to_string()));
+        let late = run.wait(|_| Some(Ok(()))).await;
+        assert_eq!(late, Err(StateError::Stopped("rank 0 failed".into())));
+    }
+
+    #[tokio::test]
+    async fn the_run_finishes_when_every_worker_has() {
+        let run = run(2);
+        for rank in 0..2 {
+            run.update(|state| {
+                state.register("a:1", "h").unwrap();
+                state.finish(rank);
+            });
+        }
+        assert_eq!(run.finished().await, Ok(()));
+    }
+}

@@ -1,0 +1,133 @@
+//! An epoch's step reports summed, for its line in `metrics.jsonl` and its checkpoint.
+
+use std::collections::BTreeMap;
+
+use proto::StepReport;
+
+/// One step's wall time and how it splits into waiting for data, computing and all-reducing.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepTimes {
+    pub step: f64,
+    pub data: f64,
+    pub compute: f64,
+    pub allreduce: f64,
+}
+
+impl StepTimes {
+    /// The times a worker reported for its step.
+    pub fn of(report: &StepReport) -> Self {
+        StepTimes {
+            step: report.step_seconds,
+            data: report.data_seconds,
+            compute: report.compute_seconds,
+            allreduce: report.allreduce_seconds,
+        }
+    }
+
+    fn add(&mut self, other: StepTimes) {
+        self.step += other.step;
+        self.data += other.data;
+        self.compute += other.compute;
+        self.allreduce += other.allreduce;
+    }
+
+    fn divided_by(self, n: f64) -> StepTimes {
+        StepTimes {
+            step: self.step / n,
+            data: self.data / n,
+            compute: self.compute / n,
+            allreduce: self.allreduce / n,
+        }
+    }
+}
+
+/// Sums over an epoch's step reports.
+#[derive(Debug, Default)]
+pub struct EpochTally {
+    reports: u64,
+    losses: BTreeMap<String, f64>,
+    images: u64,
+    /// Rank 0's times: every rank waits for the slowest in the all-reduce, so one rank's
+    /// split tells where the step goes.
+    rank0: StepTimes,
+    rank0_steps: u64,
+}
+
+impl EpochTally {
+    /// Adds one worker's step.
+    pub fn add(&mut self, report: &StepReport) {
+        self.reports += 1;
+        for (name, value) in &report.losses {
+            *self.losses.entry(name.clone()).or_default() += value;
+        }
+        self.images += u64::from(report.images);
+        if report.rank == 0 {
+            self.rank0_steps += 1;
+            self.rank0.add(StepTimes::of(report));
+        }
+    }
+
+    /// Mean losses over all reports, throughput and rank 0's mean time split.
+    pub fn summary(&self) -> serde_json::Value {
+        let n = self.reports.max(1) as f64;
+        let losses: BTreeMap<&String, f64> = self.losses.iter().map(|(k, v)| (k, v / n)).collect();
+        let total = self.rank0;
+        let mean = total.divided_by(self.rank0_steps.max(1) as f64);
+        let images_per_second = if total.step > 0.0 {
+            self.images as f64 / total.step
+        } else {
+            0.0
+        };
+        serde_json::json!({
+            "losses": losses,
+            "images": self.images,
+            "images_per_second": images_per_second,
+            "mean_step_seconds": mean.step,
+            "mean_data_seconds": mean.data,
+            "mean_compute_seconds": mean.compute,
+            "mean_allreduce_seconds": mean.allreduce,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(rank: u32, total: f64, step_seconds: f64) -> StepReport {
+        StepReport {
+            rank,
+            images: 4,
+            losses: [("total".to_string(), total)].into(),
+            step_seconds,
+            data_seconds: step_seconds / 4.0,
+            compute_seconds: step_seconds / 2.0,
+            allreduce_seconds: step_seconds / 4.0,
+            ..StepReport::default()
+        }
+    }
+
+    #[test]
+    fn losses_average_over_every_report_and_times_over_rank_0() {
+        let mut tally = EpochTally::default();
+        tally.add(&report(0, 1.0, 2.0));
+        tally.add(&report(1, 3.0, 100.0));
+        tally.add(&report(0, 2.0, 4.0));
+        let summary = tally.summary();
+        assert_eq!(summary["losses"]["total"], 2.0);
+        assert_eq!(summary["images"], 12);
+        // Rank 0 stepped 6 s in all for the 12 images every rank trained.
+        assert_eq!(summary["images_per_second"], 2.0);
+        assert_eq!(summary["mean_step_seconds"], 3.0);
+        assert_eq!(summary["mean_data_seconds"], 0.75);
+        assert_eq!(summary["mean_compute_seconds"], 1.5);
+        assert_eq!(summary["mean_allreduce_seconds"], 0.75);
+    }
+
+    #[test]
+    fn an_empty_epoch_summarises_to_zeros() {
+        let summary = EpochTally::default().summary();
+        assert_eq!(summary["images_per_second"], 0.0);
+        assert_eq!(summary["mean_step_seconds"], 0.0);
+    }
+}
