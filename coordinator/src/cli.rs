@@ -44,6 +44,13 @@ pub struct Args {
     /// Seconds without a heartbeat after which a worker counts as lost and the run stops.
     #[arg(long, default_value_t = 60, help_heading = "Run")]
     pub heartbeat_timeout: u64,
+    /// Folder for TensorBoard event files: `tensorboard --logdir DIR` shows the losses, the
+    /// learning rate, throughput and time shares per step [default: OUT/tensorboard].
+    #[arg(long, conflicts_with = "no_tensorboard", help_heading = "Run")]
+    pub tensorboard: Option<PathBuf>,
+    /// Write no TensorBoard event files.
+    #[arg(long, help_heading = "Run")]
+    pub no_tensorboard: bool,
 
     /// File holding the run's shared secret (else $MONODIST_TOKEN; --spawn-local makes one).
     #[arg(long, help_heading = "Security")]
@@ -211,6 +218,18 @@ impl Args {
         self.apply_run_shape(&mut config);
         validate(&config)?;
         Ok(config)
+    }
+
+    /// Where the TensorBoard event files go, unless --no-tensorboard.
+    pub fn tensorboard_dir(&self) -> Option<PathBuf> {
+        if self.no_tensorboard {
+            return None;
+        }
+        Some(
+            self.tensorboard
+                .clone()
+                .unwrap_or_else(|| self.out.join("tensorboard")),
+        )
     }
 
     fn apply_method_switches(&self, config: &mut TrainConfig) {

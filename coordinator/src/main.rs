@@ -10,6 +10,7 @@ mod run;
 mod service;
 mod state;
 mod tally;
+mod tensorboard;
 
 use std::net::SocketAddr;
 use std::process::ExitCode;
@@ -75,8 +76,14 @@ async fn run(args: Args) -> Result<()> {
 
     let (events, receiver) = tokio::sync::mpsc::unbounded_channel();
     let metrics_path = args.out.join("metrics.jsonl");
-    let metrics = Metrics::open(&metrics_path, start.epoch, config.epochs)
+    let mut metrics = Metrics::open(&metrics_path, start.epoch, config.epochs)
         .with_context(|| format!("opening {}", metrics_path.display()))?;
+    if let Some(dir) = args.tensorboard_dir() {
+        metrics = metrics
+            .with_tensorboard(&dir, config.workers)
+            .with_context(|| format!("creating TensorBoard files in {}", dir.display()))?;
+        tracing::info!("TensorBoard: tensorboard --logdir {}", dir.display());
+    }
     let metrics = tokio::spawn(metrics.run(receiver));
     let run = Arc::new(Run::new(config, start, args.out.clone(), events, initial));
     let server = serve(&run, &args, &token, tls.as_ref())?;

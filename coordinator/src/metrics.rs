@@ -1,4 +1,5 @@
-//! `OUT/metrics.jsonl` (one line per worker step and per epoch) and the progress bar.
+//! `OUT/metrics.jsonl` (one line per worker step and per epoch), the progress bar, and the
+//! same figures as TensorBoard curves when asked for.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
@@ -8,6 +9,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use proto::StepReport;
 use serde_json::json;
 use tokio::sync::mpsc;
+
+use crate::tensorboard::EventWriter;
 
 pub enum Event {
     /// The workers agreed on the epoch length.
@@ -28,6 +31,15 @@ pub struct Metrics {
     bar: ProgressBar,
     epochs: usize,
     start_epoch: usize,
+    tensorboard: Option<Curves>,
+}
+
+/// The TensorBoard side: rank 0's steps and every epoch, as scalars.
+struct Curves {
+    events: EventWriter,
+    /// Every rank trains as many images a step as rank 0: the run's images/s is rank 0's
+    /// times this.
+    workers: usize,
 }
 
 impl Metrics {
@@ -47,7 +59,15 @@ impl Metrics {
             bar,
             epochs,
             start_epoch,
+            tensorboard: None,
         })
+    }
+
+    /// Also writes TensorBoard event files into `dir` for a run of `workers`.
+    pub fn with_tensorboard(mut self, dir: &Path, workers: usize) -> std::io::Result<Self> {
+        let events = EventWriter::create(dir)?;
+        self.tensorboard = Some(Curves { events, workers });
+        Ok(self)
     }
 
     /// Consumes events until every sender is gone.
@@ -56,6 +76,9 @@ impl Metrics {
             self.record(event)?;
         }
         self.file.flush()?;
+        if let Some(curves) = &mut self.tensorboard {
+            curves.events.flush()?;
+        }
         self.bar.finish_and_clear();
         Ok(())
     }
@@ -97,6 +120,11 @@ impl Metrics {
         });
         writeln!(self.file, "{line}")?;
         if r.rank == 0 {
+            if let Some(curves) = &mut self.tensorboard {
+                let scalars = step_scalars(r, curves.workers);
+                let tagged = scalars.iter().map(|(tag, v)| (tag.as_str(), *v));
+                curves.events.scalars(r.global_step, tagged)?;
+            }
             self.bar.inc(1);
             let loss = r.losses.get("total").copied().unwrap_or(f64::NAN);
             let share = |t: f64| 100.0 * t / r.step_seconds.max(1e-9);
@@ -130,6 +158,12 @@ impl Metrics {
         });
         writeln!(self.file, "{line}")?;
         self.file.flush()?;
+        if let Some(curves) = &mut self.tensorboard {
+            curves
+                .events
+                .scalars(u64::from(epoch) + 1, epoch_scalars(summary))?;
+            curves.events.flush()?;
+        }
         let losses = &summary["losses"];
         self.bar.suspend(|| {
             tracing::info!(
@@ -143,6 +177,61 @@ impl Metrics {
         });
         Ok(())
     }
+}
+
+/// A step's curves: its losses, the multiview mask's kept share, the learning rate, the
+/// run's throughput and where the step's time went.
+fn step_scalars(r: &StepReport, workers: usize) -> Vec<(String, f64)> {
+    let step = r.step_seconds.max(1e-9);
+    let mut scalars: Vec<(String, f64)> = r
+        .losses
+        .iter()
+        .map(|(name, value)| match name.as_str() {
+            "mask_kept" => ("multiview/mask_kept".to_string(), *value),
+            _ => (format!("loss/{name}"), *value),
+        })
+        .collect();
+    // The map's order is arbitrary; tags in a fixed order keep the files reproducible.
+    scalars.sort_by(|a, b| a.0.cmp(&b.0));
+    let images_per_second = f64::from(r.images) * workers as f64 / step;
+    scalars.extend([
+        ("learning_rate".to_string(), r.learning_rate),
+        (
+            "throughput/images_per_second".to_string(),
+            images_per_second,
+        ),
+        ("time/step_seconds".to_string(), r.step_seconds),
+        ("time/data_share".to_string(), r.data_seconds / step),
+        ("time/compute_share".to_string(), r.compute_seconds / step),
+        (
+            "time/allreduce_share".to_string(),
+            r.allreduce_seconds / step,
+        ),
+    ]);
+    scalars
+}
+
+/// An epoch's curves, at step epoch + 1: its mean losses and throughput.
+fn epoch_scalars(summary: &serde_json::Value) -> Vec<(&str, f64)> {
+    let mut scalars: Vec<(&str, f64)> = Vec::new();
+    if let Some(losses) = summary["losses"].as_object() {
+        for (name, value) in losses {
+            let tag = match name.as_str() {
+                "total" => "epoch/loss_total",
+                "photometric" => "epoch/loss_photometric",
+                "distillation" => "epoch/loss_distillation",
+                "mask_kept" => "epoch/mask_kept",
+                _ => continue,
+            };
+            scalars.extend(value.as_f64().map(|v| (tag, v)));
+        }
+    }
+    scalars.extend(
+        summary["images_per_second"]
+            .as_f64()
+            .map(|v| ("epoch/images_per_second", v)),
+    );
+    scalars
 }
 
 #[cfg(test)]
@@ -197,5 +286,56 @@ mod tests {
         assert_eq!(lines[1]["kind"], "epoch");
         assert_eq!(lines[1]["weights_hash"], "00000000000000ab");
         assert_eq!(lines[2]["kind"], "step");
+    }
+
+    #[test]
+    fn rank_0_steps_and_epochs_become_tensorboard_scalars() {
+        let dir = tempfile::tempdir().unwrap();
+        let metrics = Metrics::open(&dir.path().join("metrics.jsonl"), 0, 1).unwrap();
+        let mut metrics = metrics.with_tensorboard(&dir.path().join("tb"), 2).unwrap();
+        let report = |rank| StepReport {
+            rank,
+            global_step: 1,
+            images: 4,
+            step_seconds: 2.0,
+            allreduce_seconds: 0.5,
+            losses: [("total".to_string(), 0.5), ("mask_kept".to_string(), 0.9)].into(),
+            ..StepReport::default()
+        };
+        let scalars = step_scalars(&report(0), 2);
+        let get = |tag: &str| scalars.iter().find(|(t, _)| t == tag).map(|(_, v)| *v);
+        assert_eq!(get("loss/total"), Some(0.5));
+        assert_eq!(get("multiview/mask_kept"), Some(0.9));
+        // Two workers of 4 images in 2 s.
+        assert_eq!(get("throughput/images_per_second"), Some(4.0));
+        assert_eq!(get("time/allreduce_share"), Some(0.25));
+        metrics.record(Event::Step(report(0))).unwrap();
+        metrics.record(Event::Step(report(1))).unwrap();
+        let summary = serde_json::json!({"losses": {"total": 0.5}, "images_per_second": 4.0});
+        let epoch = Event::Epoch {
+            epoch: 0,
+            hash: 1,
+            checkpoint: dir.path().join("epoch-1"),
+            summary: summary.clone(),
+        };
+        metrics.record(epoch).unwrap();
+        assert_eq!(
+            epoch_scalars(&summary),
+            [("epoch/loss_total", 0.5), ("epoch/images_per_second", 4.0)]
+        );
+        let events = std::fs::read_dir(dir.path().join("tb"))
+            .unwrap()
+            .next()
+            .unwrap();
+        let bytes = std::fs::read(events.unwrap().path()).unwrap();
+        // The version, rank 0's step (not rank 1's) and the epoch: three records.
+        let mut records = 0;
+        let mut rest = &bytes[..];
+        while !rest.is_empty() {
+            let n = u64::from_le_bytes(rest[..8].try_into().unwrap()) as usize;
+            rest = &rest[12 + n + 4..];
+            records += 1;
+        }
+        assert_eq!(records, 3);
     }
 }
