@@ -11,6 +11,7 @@
 pub mod make3d;
 pub mod metrics;
 mod opencv_resize;
+pub mod picture;
 pub mod predict;
 
 use std::fmt::Write as _;

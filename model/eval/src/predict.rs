@@ -2,6 +2,7 @@
 //! `evaluate_depth.py` computes them: frame 0 of each line resized to the network's input
 //! (Lanczos, as the loader), the scale-0 sigmoid output turned into a scaled disparity by
 //! `disp_to_depth(min 0.1, max 100)`, optionally post-processed with the flipped image.
+//! [`load_image`] and [`scaled_disparities`] serve any image too (see [`crate::picture`]).
 
 use std::path::{Path, PathBuf};
 
@@ -145,10 +146,22 @@ pub fn load_input(
             frame: entry.frame,
             camera: entry.side.image_dir(),
         })?;
-    let image = resize_rgb(&read_rgb(&path)?, width as u32, height as u32);
+    Ok(load_image(&path, height, width)?.0)
+}
+
+/// The network input for any JPEG or PNG file: planar `[3, height, width]` in [0, 1] (Lanczos,
+/// as the loader resizes), and the image's own `(height, width)`.
+pub fn load_image(
+    path: &Path,
+    height: usize,
+    width: usize,
+) -> Result<(Vec<f32>, (usize, usize)), PredictError> {
+    let original = read_rgb(path)?;
+    let size = (original.height() as usize, original.width() as usize);
+    let image = resize_rgb(&original, width as u32, height as u32);
     let mut planar = vec![0.0; 3 * height * width];
     write_planar(&image, &mut planar);
-    Ok(planar)
+    Ok((planar, size))
 }
 
 /// Mirrors each row of a stack of `h x w` planes.
@@ -156,6 +169,55 @@ fn flip_planes(data: &mut [f32], w: usize) {
     for row in data.chunks_exact_mut(w) {
         row.reverse();
     }
+}
+
+/// Refuses input sizes the encoder cannot take.
+pub(crate) fn check_input_size(height: usize, width: usize) -> Result<(), PredictError> {
+    if height < 64 || width < 64 || !height.is_multiple_of(32) || !width.is_multiple_of(32) {
+        return Err(PredictError::InputSize { height, width });
+    }
+    Ok(())
+}
+
+/// Scaled disparities `[n, height, width]` of a batch of `n` planar `[3, height, width]`
+/// inputs, concatenated; with `post_process` the batch runs with its mirror image and the two
+/// are blended as Monodepth2's `batch_post_process_disparity`.
+pub fn scaled_disparities<B: Backend>(
+    net: &DepthNet<B>,
+    device: &B::Device,
+    mut batch: Vec<f32>,
+    (height, width): (usize, usize),
+    post_process: bool,
+) -> Vec<f32> {
+    let plane = height * width;
+    let n = batch.len() / (3 * plane);
+    if post_process {
+        // Monodepth2 runs the batch and its mirror image together.
+        let mut mirrored = batch.clone();
+        flip_planes(&mut mirrored, width);
+        batch.extend(mirrored);
+    }
+    let rows = batch.len() / (3 * plane);
+    let images =
+        Tensor::<B, 4>::from_data(TensorData::new(batch, [rows, 3, height, width]), device);
+    let disp = net.forward(images).disps.swap_remove(0);
+    let mut disp: Vec<f32> = disp
+        .into_data()
+        .convert::<f32>()
+        .into_vec()
+        .expect("f32 disparities");
+    for d in disp.iter_mut() {
+        *d = disp_to_depth(*d, MIN_DEPTH, MAX_DEPTH).0;
+    }
+    if !post_process {
+        return disp;
+    }
+    let (left, right) = disp.split_at_mut(n * plane);
+    flip_planes(right, width);
+    left.chunks_exact(plane)
+        .zip(right.chunks_exact(plane))
+        .flat_map(|(l, r)| post_process_disparity(l, r, height, width))
+        .collect()
 }
 
 /// Scaled disparities `[N, height, width]` for every entry, in order, in batches of
@@ -171,45 +233,20 @@ pub fn predict_disparities<B: Backend>(
     post_process: bool,
     progress: &dyn Fn(usize),
 ) -> Result<Array, PredictError> {
-    if height < 64 || width < 64 || height % 32 != 0 || width % 32 != 0 {
-        return Err(PredictError::InputSize { height, width });
-    }
-    let plane = height * width;
-    let mut out = Vec::with_capacity(entries.len() * plane);
+    check_input_size(height, width)?;
+    let mut out = Vec::with_capacity(entries.len() * height * width);
     for chunk in entries.chunks(batch_size.max(1)) {
         let inputs: Vec<Vec<f32>> = chunk
             .par_iter()
             .map(|e| load_input(raw, e, height, width))
             .collect::<Result<_, _>>()?;
-        let mut batch: Vec<f32> = inputs.concat();
-        let n = chunk.len();
-        if post_process {
-            // Monodepth2 runs the batch and its mirror image together.
-            let mut mirrored = batch.clone();
-            flip_planes(&mut mirrored, width);
-            batch.extend(mirrored);
-        }
-        let rows = batch.len() / (3 * plane);
-        let images =
-            Tensor::<B, 4>::from_data(TensorData::new(batch, [rows, 3, height, width]), device);
-        let disp = net.forward(images).disps.swap_remove(0);
-        let mut disp: Vec<f32> = disp
-            .into_data()
-            .convert::<f32>()
-            .into_vec()
-            .expect("f32 disparities");
-        for d in disp.iter_mut() {
-            *d = disp_to_depth(*d, MIN_DEPTH, MAX_DEPTH).0;
-        }
-        if post_process {
-            let (left, right) = disp.split_at_mut(n * plane);
-            flip_planes(right, width);
-            for (l, r) in left.chunks_exact(plane).zip(right.chunks_exact(plane)) {
-                out.extend(post_process_disparity(l, r, height, width));
-            }
-        } else {
-            out.extend(disp);
-        }
+        out.extend(scaled_disparities(
+            net,
+            device,
+            inputs.concat(),
+            (height, width),
+            post_process,
+        ));
         progress(chunk.len());
     }
     Ok(Array::new(vec![entries.len(), height, width], out))

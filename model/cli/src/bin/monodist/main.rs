@@ -1,17 +1,21 @@
-//! `monodist`: synthetic KITTI data, ground-truth export, evaluation and loader benchmarks.
+//! `monodist`: synthetic KITTI data, ground-truth export, prediction, evaluation and loader
+//! benchmarks.
+
+mod colormap;
+mod eval_split;
+mod gt_file;
+mod pictures;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use data::calib::IntrinsicsSource;
-use data::gt::{
-    GroundTruthSource, VelodyneDepth, export_ground_truth, read_ground_truth, write_ground_truth,
-};
+use data::gt::{GroundTruthSource, VelodyneDepth, export_ground_truth, write_ground_truth};
 use data::image_io::ImageFormat;
 use data::kitti::SplitEntry;
 use data::kitti::{KittiRaw, read_split};
@@ -45,8 +49,9 @@ enum Command {
     /// Evaluate predicted disparities, from a file or a trained network, against ground truth
     /// (Monodepth2's evaluate_depth.py).
     Evaluate(EvaluateArgs),
-    /// Predict disparities for a split's lines with a trained depth network, saved as an
-    /// N x H x W `.npy` (Monodepth2's --save_pred_disps).
+    /// Predict disparities with a trained depth network: for a split's lines, saved as one
+    /// N x H x W `.npy` (Monodepth2's --save_pred_disps), or for any images, as a depth
+    /// picture and a `.npy` each (Monodepth2's test_simple.py).
     Predict(PredictArgs),
     /// Measure the training loader's throughput in triplets per second.
     BenchLoader(BenchLoaderArgs),
@@ -122,6 +127,7 @@ enum ProtocolArg {
     /// Velodyne ground truth, Garg crop, depths in (1e-3, 80).
     Eigen,
     /// KITTI's improved ground truth, every pixel with gt > 0.
+    #[value(alias = "eigen_benchmark")]
     EigenBenchmark,
     /// Make3D (Monodepth2 issue #89): central crop, depths below 70 m.
     Make3d,
@@ -130,7 +136,7 @@ enum ProtocolArg {
 /// Running a trained depth network over a split.
 #[derive(Args)]
 struct InferenceArgs {
-    /// KITTI raw root holding the split's images.
+    /// KITTI raw root holding the split's images (with --split-file).
     #[arg(long)]
     data_path: Option<PathBuf>,
     /// Average with the prediction of the mirrored image (Monodepth2's --post_process).
@@ -142,7 +148,7 @@ struct InferenceArgs {
     /// Device index for GPU backends.
     #[arg(long, default_value_t = 0)]
     device: usize,
-    /// Images per forward pass.
+    /// Images per forward pass (each resized to the network's input size).
     #[arg(long, default_value_t = 16)]
     batch_size: usize,
     /// Input height for a bare safetensors file (a checkpoint folder records its own).
@@ -159,18 +165,34 @@ struct InferenceArgs {
     offset_refinement: bool,
 }
 
+/// Predicts for a split (--split-file) or for pictures (--image-path), never both.
 #[derive(Args)]
+#[command(group(ArgGroup::new("input").required(true).args(["split_file", "image_path"])))]
 struct PredictArgs {
     /// A training checkpoint folder (weights.safetensors + config.json) or a safetensors file
     /// (this project's parameter names or Monodepth2's).
     #[arg(long)]
     weights: PathBuf,
-    /// Split file whose lines to predict, in order.
+    /// Split file whose lines to predict, in order, from the KITTI root --data-path.
     #[arg(long)]
-    split_file: PathBuf,
-    /// Output `.npy` of scaled disparities, N x H x W float32.
-    #[arg(long, default_value = "pred_disps.npy")]
-    out: PathBuf,
+    split_file: Option<PathBuf>,
+    /// An image (JPEG or PNG, any size) or a folder of them (not its subfolders; files named
+    /// *_disp.png, this command's own pictures, are skipped). Each gets, at its own
+    /// resolution: <stem>_disp.png, the disparity in matplotlib's magma colours normalised
+    /// from its minimum to its 95th percentile, and <stem>_disp.npy, the scaled disparity
+    /// (float32 H x W), as Monodepth2's test_simple.py. Unreadable images are named and
+    /// skipped, and make the command fail after the rest are written.
+    #[arg(long, conflicts_with = "data_path")]
+    image_path: Option<PathBuf>,
+    /// With --split-file: the `.npy` of scaled disparities, N x H x W float32 [default:
+    /// pred_disps.npy]. With --image-path: the folder to write into (created) [default: the
+    /// images' own folder, as test_simple.py].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// With --image-path: also write <stem>_depth.npy, 1 / the scaled disparity (depth in
+    /// the network's 0.1 to 100 range; metres only up to scale for a monocular model).
+    #[arg(long, requires = "image_path")]
+    save_depth: bool,
     #[command(flatten)]
     inference: InferenceArgs,
 }
@@ -182,20 +204,32 @@ struct EvaluateArgs {
     #[arg(long, required_unless_present = "weights", conflicts_with = "weights")]
     pred_disps: Option<PathBuf>,
     /// Predict with this checkpoint instead (a folder or safetensors file, as for `predict`);
-    /// needs --split-file and --data-path.
+    /// needs --split-file (or --eval-split) and --data-path.
     #[arg(long)]
     weights: Option<PathBuf>,
     #[command(flatten)]
     inference: InferenceArgs,
-    #[arg(long, value_enum, default_value_t = ProtocolArg::Eigen)]
-    protocol: ProtocolArg,
-    /// Ground truth from `export-gt` (KITTI protocols).
-    #[arg(long, required_unless_present = "make3d_root")]
+    /// The protocol [default: the --eval-split's, else eigen].
+    #[arg(long, value_enum)]
+    protocol: Option<ProtocolArg>,
+    /// Ground truth from `export-gt` (KITTI protocols) [default with --eval-split:
+    /// SPLITS_DIR/<split>/gt_depths.npz]. Monodepth2's own gt_depths.npz is a pickle, which
+    /// is refused: export one with `monodist export-gt`.
+    #[arg(long, required_unless_present_any = ["make3d_root", "eval_split"])]
     gt: Option<PathBuf>,
     /// The split the ground truth was exported from: names split lines in errors, and lists
     /// the images to predict with --weights.
     #[arg(long)]
     split_file: Option<PathBuf>,
+    /// A KITTI test split by Monodepth2's name, found in its splits folder: the split file is
+    /// SPLITS_DIR/<split>/test_files.txt, the protocol the split's own (unless --protocol
+    /// says otherwise).
+    #[arg(long, value_parser = eval_split::parser(), conflicts_with = "split_file")]
+    eval_split: Option<KittiProtocol>,
+    /// Monodepth2's splits folder, holding eigen/ and eigen_benchmark/ [default: splits, as
+    /// in a Monodepth2 checkout].
+    #[arg(long, requires = "eval_split")]
+    splits_dir: Option<PathBuf>,
     /// Make3D root holding make3d_test_files.txt and Gridlaserdata/ (Make3D protocol).
     #[arg(long)]
     make3d_root: Option<PathBuf>,
@@ -327,14 +361,15 @@ fn export_gt(args: ExportGtArgs) -> Result<()> {
     Ok(())
 }
 
-fn evaluate(args: EvaluateArgs) -> Result<()> {
+fn evaluate(mut args: EvaluateArgs) -> Result<()> {
+    resolve_eval_split(&mut args)?;
     let (pred, source) = predictions(&args)?;
     let scaling = Scaling {
         median: !args.disable_median_scaling,
         factor: args.pred_depth_scale_factor,
     };
     println!("-> Evaluating");
-    let report = match args.protocol {
+    let report = match args.protocol() {
         ProtocolArg::Make3d => {
             let Some(root) = &args.make3d_root else {
                 bail!("--protocol make3d needs --make3d-root");
@@ -359,6 +394,40 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     Ok(())
 }
 
+impl EvaluateArgs {
+    fn protocol(&self) -> ProtocolArg {
+        self.protocol.unwrap_or(ProtocolArg::Eigen)
+    }
+}
+
+/// Turns --eval-split into the split file, protocol and ground truth it stands for, leaving
+/// whatever was given explicitly.
+fn resolve_eval_split(args: &mut EvaluateArgs) -> Result<()> {
+    let Some(split) = args.eval_split else {
+        return Ok(());
+    };
+    let dir = args
+        .splits_dir
+        .clone()
+        .unwrap_or_else(|| eval_split::DEFAULT_SPLITS_DIR.into());
+    let files = eval_split::resolve(&dir, split)?;
+    let protocol = args.protocol.get_or_insert(match split {
+        KittiProtocol::Eigen => ProtocolArg::Eigen,
+        KittiProtocol::EigenBenchmark => ProtocolArg::EigenBenchmark,
+    });
+    if *protocol == ProtocolArg::Make3d {
+        bail!("--eval-split names a KITTI split; the Make3D protocol reads --make3d-root");
+    }
+    println!(
+        "-> Evaluating the {} split ({})",
+        split.name(),
+        files.split_file.display()
+    );
+    args.split_file = Some(files.split_file);
+    args.gt.get_or_insert(files.gt);
+    Ok(())
+}
+
 /// The disparities to evaluate, from --pred-disps or predicted with --weights, and where they
 /// came from.
 fn predictions(args: &EvaluateArgs) -> Result<(Array, &Path)> {
@@ -368,11 +437,13 @@ fn predictions(args: &EvaluateArgs) -> Result<(Array, &Path)> {
             Ok((read_npy(path)?, path))
         }
         (None, Some(weights)) => {
-            if args.protocol == ProtocolArg::Make3d {
+            if args.protocol() == ProtocolArg::Make3d {
                 bail!("--weights evaluates KITTI splits; for Make3D pass --pred-disps");
             }
             let Some(split) = &args.split_file else {
-                bail!("--weights needs --split-file to know which images to predict");
+                bail!(
+                    "--weights needs --split-file or --eval-split to know which images to predict"
+                );
             };
             Ok((
                 run_network(weights, &read_split(split)?, &args.inference)?,
@@ -394,7 +465,7 @@ fn evaluate_on_kitti(
     let Some(gt_path) = &args.gt else {
         bail!("the KITTI protocols need --gt (from `monodist export-gt`)");
     };
-    let gt = read_ground_truth(gt_path)?;
+    let gt = gt_file::read_gt(gt_path, args.split_file.as_deref())?;
     let lines: Vec<usize> = match &args.split_file {
         Some(split) => {
             let entries = read_split(split)?;
@@ -424,24 +495,36 @@ fn evaluate_on_kitti(
 }
 
 fn predict(args: PredictArgs) -> Result<()> {
-    let entries = read_split(&args.split_file)?;
+    if let Some(image_path) = &args.image_path {
+        return pictures::predict_pictures(pictures::PictureJob {
+            weights: &args.weights,
+            image_path,
+            out: args.out.as_deref(),
+            save_depth: args.save_depth,
+            inference: &args.inference,
+        });
+    }
+    let split_file = args
+        .split_file
+        .as_ref()
+        .expect("clap requires --split-file or --image-path");
+    let out = args.out.unwrap_or_else(|| "pred_disps.npy".into());
+    let entries = read_split(split_file)?;
     let pred = run_network(&args.weights, &entries, &args.inference)?;
-    write_npy(&args.out, &pred)?;
+    write_npy(&out, &pred)?;
     println!(
         "-> Saved {} disparity maps ({}x{}) to {}",
         pred.shape[0],
         pred.shape[2],
         pred.shape[1],
-        args.out.display()
+        out.display()
     );
     Ok(())
 }
 
-/// Loads the checkpoint and predicts every entry on the chosen backend.
-fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> Result<Array> {
-    let Some(data_path) = &args.data_path else {
-        bail!("predicting needs --data-path, the KITTI root holding the split's images");
-    };
+/// The checkpoint at `weights`; a bare safetensors file takes its architecture and input
+/// size from the flags.
+fn load_checkpoint(weights: &Path, args: &InferenceArgs) -> Result<Checkpoint> {
     let fallback = (
         MonodepthConfig::new()
             .with_depth_layers(args.depth_layers)
@@ -449,8 +532,15 @@ fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> 
         args.height,
         args.width,
     );
-    let checkpoint = Checkpoint::read(weights, fallback)
-        .with_context(|| format!("loading {}", weights.display()))?;
+    Checkpoint::read(weights, fallback).with_context(|| format!("loading {}", weights.display()))
+}
+
+/// Loads the checkpoint and predicts every entry on the chosen backend.
+fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> Result<Array> {
+    let Some(data_path) = &args.data_path else {
+        bail!("predicting needs --data-path, the KITTI root holding the split's images");
+    };
+    let checkpoint = load_checkpoint(weights, args)?;
     println!(
         "-> Computing predictions with size {}x{} on {}",
         checkpoint.width, checkpoint.height, args.backend
