@@ -1,24 +1,49 @@
-//! Checkpoints: one folder per completed epoch, written atomically.
+//! Checkpoints: one folder per completed epoch, written atomically, verified on every load.
 //!
 //! ```text
 //! OUT/checkpoints/epoch-0003/weights.safetensors    student weights and BatchNorm statistics
 //!                           /optimizer.safetensors  AdamW moments and step
 //!                           /config.json            the TrainConfig
-//!                           /state.json             position: epoch, steps, seed, hash
+//!                           /state.json             position: epoch, steps, seed, hashes
 //!                           /metrics.json           the epoch's mean losses and throughput
+//!                           /MANIFEST               the SHA-256 of each file above
 //! ```
 //!
-//! Everything is written into a hidden temporary folder, each file fsynced, and the folder
-//! renamed into place (then the parent fsynced): a folder named `epoch-*` is always complete.
-//! The teacher of the next epoch is the student of this checkpoint, so it is not stored twice.
+//! Everything is written into a hidden temporary folder (`.epoch-0003.tmp`), each file
+//! fsynced, and the folder renamed into place (then the parent fsynced): a folder named
+//! `epoch-*` is always complete. The teacher of the next epoch is the student of this
+//! checkpoint, so it is not stored twice.
+//!
+//! **Digests.** `MANIFEST` holds one line per file, `<sha256>  <name>`: the SHA-256 of the
+//! file's bytes as 64 lowercase hex digits, in the format of `sha256sum` (so
+//! `sha256sum -c MANIFEST` checks a folder by hand). It is a file of its own rather than a
+//! map inside `state.json` so that it covers `state.json` too: damage to any file, the
+//! manifest included, makes a digest disagree, never a wrong position pass. `state.json` also
+//! records `weights_sha256`, the digest of the weights the replicas agreed on (the bytes
+//! rank 0 uploaded, which every replica's `weights_hash` matched); a load checks that
+//! `weights.safetensors` is those bytes. A folder without a manifest was written by a
+//! monodist older than the digests: it cannot be verified, so it is refused, not trusted.
 
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::fs::{self, File};
 use std::io::Write;
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
+use std::sync::{Mutex, PoisonError};
 
 use model::config::TrainConfig;
-use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+const WEIGHTS: &str = "weights.safetensors";
+const OPTIMIZER: &str = "optimizer.safetensors";
+const CONFIG: &str = "config.json";
+const STATE: &str = "state.json";
+const METRICS: &str = "metrics.json";
+const MANIFEST: &str = "MANIFEST";
+/// What a manifest lists, exactly.
+const FILES: [&str; 5] = [WEIGHTS, OPTIMIZER, CONFIG, STATE, METRICS];
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -36,8 +61,64 @@ pub enum CheckpointError {
     },
     #[error("no complete checkpoint in {}: nothing to resume", .0.display())]
     None(PathBuf),
+    #[error("no checkpoint in {} verifies, nothing to resume:{}", .parent.display(), listing(.skipped))]
+    NoneVerifies {
+        parent: PathBuf,
+        skipped: Vec<Skipped>,
+    },
     #[error("{} already exists: use --resume, or another --out", .0.display())]
     Exists(PathBuf),
+}
+
+/// Why a checkpoint folder is not trusted. Names the file at fault; the folder is the
+/// caller's to name.
+#[derive(Debug, thiserror::Error)]
+pub enum Rejection {
+    #[error("{0} is missing")]
+    Missing(&'static str),
+    #[error(
+        "it has no {MANIFEST}: written by a monodist older than checkpoint digests, its files \
+         cannot be verified (resume it with the release that wrote it, or start afresh)"
+    )]
+    OlderRelease,
+    #[error("{file} is unreadable: {source}")]
+    Unreadable {
+        file: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{MANIFEST} line {line}: {problem}")]
+    Manifest { line: usize, problem: String },
+    #[error("{MANIFEST} lists no digest of {0}")]
+    Unlisted(&'static str),
+    #[error("{file} does not match its digest (recorded {recorded}, found {found})")]
+    Digest {
+        file: &'static str,
+        recorded: String,
+        found: String,
+    },
+    #[error("{file} is unreadable JSON: {source}")]
+    Json {
+        file: &'static str,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{WEIGHTS} is not the weights the replicas agreed on ({STATE} records {agreed})")]
+    NotAgreed { agreed: String },
+}
+
+/// A checkpoint folder passed over on resume, and why.
+#[derive(Debug)]
+pub struct Skipped {
+    pub dir: PathBuf,
+    pub reason: Rejection,
+}
+
+fn listing(skipped: &[Skipped]) -> String {
+    skipped.iter().fold(String::new(), |mut text, s| {
+        let _ = write!(text, "\n  {}: {}", s.dir.display(), s.reason);
+        text
+    })
 }
 
 /// Where the run stands after an epoch: enough to continue as if never stopped (the data
@@ -57,13 +138,27 @@ pub struct Position {
     pub protocol_version: u32,
 }
 
-/// One epoch's outcome, as read back on resume.
+/// `state.json`: the position and the digest of the agreed weights.
+#[derive(Serialize, Deserialize)]
+struct State {
+    #[serde(flatten)]
+    position: Position,
+    weights_sha256: String,
+}
+
+/// One epoch's outcome, as read back (and verified) on resume.
 pub struct Checkpoint {
     pub dir: PathBuf,
     pub config: TrainConfig,
     pub position: Position,
     pub weights: Vec<u8>,
     pub optimizer: Vec<u8>,
+}
+
+/// The checkpoint a resume continues from, and the newer folders passed over.
+pub struct Found {
+    pub checkpoint: Checkpoint,
+    pub skipped: Vec<Skipped>,
 }
 
 pub fn checkpoints_dir(out: &Path) -> PathBuf {
@@ -74,11 +169,26 @@ fn epoch_dir(out: &Path, epoch: usize) -> PathBuf {
     checkpoints_dir(out).join(format!("epoch-{:04}", epoch + 1))
 }
 
+/// The hidden name a checkpoint folder has while it is written or removed.
+fn temp_for(dir: &Path) -> PathBuf {
+    let name = dir.file_name().unwrap_or_default().to_string_lossy();
+    dir.with_file_name(format!(".{name}.tmp"))
+}
+
+fn is_leftover(name: &str) -> bool {
+    name.starts_with(".epoch-") && name.ends_with(".tmp")
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io {
         path: path.to_path_buf(),
         source,
     }
+}
+
+/// The SHA-256 of `bytes` in lowercase hex, as `sha256sum` prints it.
+fn sha256(bytes: &[u8]) -> String {
+    format!("{:x}", Sha256::digest(bytes))
 }
 
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
@@ -93,7 +203,8 @@ fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
         .map_err(io(path))
 }
 
-/// Writes the checkpoint of `position.epoch` atomically; returns its folder.
+/// Writes the checkpoint of `position.epoch` atomically, then prunes to `--keep-last`;
+/// returns its folder. `weights` are the bytes the replicas agreed on.
 pub fn write(
     out: &Path,
     config: &TrainConfig,
@@ -105,16 +216,29 @@ pub fn write(
     let parent = checkpoints_dir(out);
     fs::create_dir_all(&parent).map_err(io(&parent))?;
     let target = epoch_dir(out, position.epoch);
-    let temp = parent.join(format!(".epoch-{:04}.tmp", position.epoch + 1));
+    let temp = temp_for(&target);
     if temp.exists() {
         fs::remove_dir_all(&temp).map_err(io(&temp))?;
     }
     fs::create_dir(&temp).map_err(io(&temp))?;
-    write_synced(&temp.join("weights.safetensors"), weights)?;
-    write_synced(&temp.join("optimizer.safetensors"), optimizer)?;
-    write_synced(&temp.join("config.json"), json(config)?.as_bytes())?;
-    write_synced(&temp.join("metrics.json"), json(metrics)?.as_bytes())?;
-    write_synced(&temp.join("state.json"), json(position)?.as_bytes())?;
+    let state = State {
+        position: position.clone(),
+        weights_sha256: sha256(weights),
+    };
+    let (config, metrics, state) = (json(config)?, json(metrics)?, json(&state)?);
+    let files = [
+        (WEIGHTS, weights),
+        (OPTIMIZER, optimizer),
+        (CONFIG, config.as_bytes()),
+        (METRICS, metrics.as_bytes()),
+        (STATE, state.as_bytes()),
+    ];
+    let mut manifest = String::new();
+    for (name, bytes) in files {
+        write_synced(&temp.join(name), bytes)?;
+        let _ = writeln!(manifest, "{}  {name}", sha256(bytes));
+    }
+    write_synced(&temp.join(MANIFEST), manifest.as_bytes())?;
     sync_dir(&temp)?;
     if target.exists() {
         // A rerun of this epoch after a crash between the rename and a newer checkpoint.
@@ -122,36 +246,143 @@ pub fn write(
     }
     fs::rename(&temp, &target).map_err(io(&target))?;
     sync_dir(&parent)?;
+    prune(out, position.epoch + 1);
     Ok(target)
 }
 
-/// The newest complete checkpoint under `out`.
-pub fn latest(out: &Path) -> Result<Checkpoint, CheckpointError> {
-    let parent = checkpoints_dir(out);
-    let newest = match fs::read_dir(&parent) {
-        Ok(entries) => entries
+/// The names and paths in `parent`; none when it does not exist.
+fn entries(parent: &Path) -> Result<Vec<(String, PathBuf)>, CheckpointError> {
+    match fs::read_dir(parent) {
+        Ok(entries) => Ok(entries
             .filter_map(Result::ok)
-            .filter_map(|e| {
-                let name = e.file_name().into_string().ok()?;
-                let n: usize = name.strip_prefix("epoch-")?.parse().ok()?;
-                Some((n, e.path()))
-            })
-            .max_by_key(|(n, _)| *n),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-        Err(e) => return Err(io(&parent)(e)),
+            .filter_map(|e| Some((e.file_name().into_string().ok()?, e.path())))
+            .collect()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) => Err(io(parent)(e)),
+    }
+}
+
+/// The `epoch-N` folders in `parent` (complete, as written atomically), oldest first.
+fn complete(parent: &Path) -> Result<Vec<(usize, PathBuf)>, CheckpointError> {
+    let mut found: Vec<_> = entries(parent)?
+        .into_iter()
+        .filter_map(|(name, path)| Some((name.strip_prefix("epoch-")?.parse().ok()?, path)))
+        .collect();
+    found.sort();
+    Ok(found)
+}
+
+/// The newest checkpoint under `out` that verifies, with each newer one and why it did not.
+pub fn latest(out: &Path) -> Result<Found, CheckpointError> {
+    let parent = checkpoints_dir(out);
+    let complete = complete(&parent)?;
+    if complete.is_empty() {
+        return Err(CheckpointError::None(parent));
+    }
+    let mut skipped = Vec::new();
+    for (_, dir) in complete.into_iter().rev() {
+        match load(&dir) {
+            Ok(checkpoint) => {
+                return Ok(Found {
+                    checkpoint,
+                    skipped,
+                });
+            }
+            Err(reason) => skipped.push(Skipped { dir, reason }),
+        }
+    }
+    Err(CheckpointError::NoneVerifies { parent, skipped })
+}
+
+/// Reads the checkpoint in `dir`, every file checked against the manifest.
+pub fn load(dir: &Path) -> Result<Checkpoint, Rejection> {
+    let digests = read_manifest(dir)?;
+    let verified = |file: &'static str| {
+        let bytes = read_file(dir, file)?;
+        let (recorded, found) = (&digests[file], sha256(&bytes));
+        if *recorded != found {
+            let recorded = recorded.clone();
+            return Err(Rejection::Digest {
+                file,
+                recorded,
+                found,
+            });
+        }
+        Ok(bytes)
     };
-    let (_, dir) = newest.ok_or_else(|| CheckpointError::None(parent.clone()))?;
-    let read = |name: &str| {
-        let path = dir.join(name);
-        fs::read(&path).map_err(io(&path))
-    };
+    let state: State = serde_json::from_slice(&verified(STATE)?).map_err(json_in(STATE))?;
+    if state.weights_sha256 != digests[WEIGHTS] {
+        return Err(Rejection::NotAgreed {
+            agreed: state.weights_sha256,
+        });
+    }
+    let weights = verified(WEIGHTS)?;
+    let optimizer = verified(OPTIMIZER)?;
+    let config = verified(CONFIG)?;
+    verified(METRICS)?;
+    // Fields added since it was written take their defaults.
+    let config = TrainConfig::from_recorded_json(&String::from_utf8_lossy(&config))
+        .map_err(json_in(CONFIG))?;
     Ok(Checkpoint {
-        config: read_config(&dir.join("config.json"))?,
-        position: read_json(&dir.join("state.json"))?,
-        weights: read("weights.safetensors")?,
-        optimizer: read("optimizer.safetensors")?,
-        dir,
+        dir: dir.to_path_buf(),
+        config,
+        position: state.position,
+        weights,
+        optimizer,
     })
+}
+
+fn read_file(dir: &Path, file: &'static str) -> Result<Vec<u8>, Rejection> {
+    fs::read(dir.join(file)).map_err(|source| match source.kind() {
+        std::io::ErrorKind::NotFound => Rejection::Missing(file),
+        _ => Rejection::Unreadable { file, source },
+    })
+}
+
+fn json_in(file: &'static str) -> impl FnOnce(serde_json::Error) -> Rejection {
+    move |source| Rejection::Json { file, source }
+}
+
+/// The manifest's digest of each of [`FILES`].
+fn read_manifest(dir: &Path) -> Result<BTreeMap<&'static str, String>, Rejection> {
+    let text = match read_file(dir, MANIFEST) {
+        Err(Rejection::Missing(_)) if from_older_release(dir) => Err(Rejection::OlderRelease),
+        read => read,
+    }?;
+    let mut digests = BTreeMap::new();
+    for (i, line) in String::from_utf8_lossy(&text).lines().enumerate() {
+        let bad = |problem: String| Rejection::Manifest {
+            line: i + 1,
+            problem,
+        };
+        let (digest, name) = line
+            .split_once("  ")
+            .ok_or_else(|| bad("not `<sha256>  <file>`".into()))?;
+        let file = FILES
+            .into_iter()
+            .find(|f| *f == name)
+            .ok_or_else(|| bad(format!("`{name}` is no file of a checkpoint")))?;
+        let hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
+        if digest.len() != 64 || !digest.bytes().all(hex) {
+            return Err(bad(format!("`{digest}` is no SHA-256 in lowercase hex")));
+        }
+        if digests.insert(file, digest.to_string()).is_some() {
+            return Err(bad(format!("{file} is listed twice")));
+        }
+    }
+    match FILES.into_iter().find(|f| !digests.contains_key(f)) {
+        Some(file) => Err(Rejection::Unlisted(file)),
+        None => Ok(digests),
+    }
+}
+
+/// Whether `dir` looks written by a monodist older than the digests: a position without the
+/// agreed weights' digest (rather than a damaged folder of this release).
+fn from_older_release(dir: &Path) -> bool {
+    fs::read(dir.join(STATE))
+        .ok()
+        .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok())
+        .is_some_and(|state| state.get("epoch").is_some() && state.get("weights_sha256").is_none())
 }
 
 fn json<T: Serialize + ?Sized>(value: &T) -> Result<String, CheckpointError> {
@@ -161,38 +392,78 @@ fn json<T: Serialize + ?Sized>(value: &T) -> Result<String, CheckpointError> {
     })
 }
 
-/// Reads a recorded `TrainConfig`; fields added since it was written take their defaults.
-fn read_config(path: &Path) -> Result<TrainConfig, CheckpointError> {
-    let text = fs::read_to_string(path).map_err(io(path))?;
-    TrainConfig::from_recorded_json(&text).map_err(|source| CheckpointError::Json {
-        path: path.to_path_buf(),
-        source,
-    })
-}
-
-fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, CheckpointError> {
-    let bytes = fs::read(path).map_err(io(path))?;
-    serde_json::from_slice(&bytes).map_err(|source| CheckpointError::Json {
-        path: path.to_path_buf(),
-        source,
-    })
-}
-
 /// Refuses to start a fresh run over an existing one.
 pub fn ensure_fresh(out: &Path) -> Result<(), CheckpointError> {
     let parent = checkpoints_dir(out);
-    let has_any = fs::read_dir(&parent)
-        .map(|mut entries| {
-            entries.any(|e| {
-                e.map(|e| e.file_name().to_string_lossy().starts_with("epoch-"))
-                    .unwrap_or(false)
-            })
-        })
-        .unwrap_or(false);
-    if has_any {
+    if !complete(&parent)?.is_empty() {
         return Err(CheckpointError::Exists(parent));
     }
     Ok(())
+}
+
+/// Removes the hidden folders an interrupted write or prune left under `out`; returns them.
+pub fn remove_leftovers(out: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
+    let mut removed = Vec::new();
+    for (name, path) in entries(&checkpoints_dir(out))? {
+        if is_leftover(&name) {
+            fs::remove_dir_all(&path).map_err(io(&path))?;
+            removed.push(path);
+        }
+    }
+    Ok(removed)
+}
+
+/// `--keep-last` of each run folder. The service calls [`write`] with the folder alone, so
+/// the count set at start is looked up here; keyed by folder so that runs sharing a process
+/// (tests) keep their own.
+static KEEP_LAST: Mutex<BTreeMap<PathBuf, NonZeroUsize>> = Mutex::new(BTreeMap::new());
+
+/// From now on, each write under `out` removes all but the `count` newest checkpoints.
+pub fn keep_last(out: &Path, count: NonZeroUsize) {
+    let mut keep = KEEP_LAST.lock().unwrap_or_else(PoisonError::into_inner);
+    keep.insert(out.to_path_buf(), count);
+}
+
+/// Applies `--keep-last` after the write of `epoch-{written}`. The checkpoint is safely
+/// written by then, so a folder that cannot be removed is worth a warning, not the run.
+fn prune(out: &Path, written: usize) {
+    let keep = KEEP_LAST.lock().unwrap_or_else(PoisonError::into_inner);
+    let Some(count) = keep.get(out).copied() else {
+        return;
+    };
+    drop(keep);
+    match remove_older(out, written, count) {
+        Ok(removed) => {
+            for dir in removed {
+                tracing::info!("removed {} (--keep-last {count})", dir.display());
+            }
+        }
+        Err(e) => tracing::warn!("cannot remove an old checkpoint (--keep-last {count}): {e}"),
+    }
+}
+
+/// Removes all but the `count - 1` newest checkpoints older than `epoch-{written}`. Newer
+/// ones (a resume from an older checkpoint leaves them) are replaced as the run catches up.
+fn remove_older(
+    out: &Path,
+    written: usize,
+    count: NonZeroUsize,
+) -> Result<Vec<PathBuf>, CheckpointError> {
+    let older = complete(&checkpoints_dir(out))?
+        .into_iter()
+        .filter(|(n, _)| *n < written)
+        .rev()
+        .skip(count.get() - 1);
+    let mut removed = Vec::new();
+    for (_, dir) in older {
+        // Out of the `epoch-*` names first: a crash midway leaves a leftover that the next
+        // start removes, not a partial checkpoint.
+        let temp = temp_for(&dir);
+        fs::rename(&dir, &temp).map_err(io(&dir))?;
+        fs::remove_dir_all(&temp).map_err(io(&temp))?;
+        removed.push(dir);
+    }
+    Ok(removed)
 }
 
 #[cfg(test)]
@@ -212,32 +483,83 @@ mod tests {
         }
     }
 
+    /// The checkpoint of `epoch` under `out`, its weights `[epoch; 3]`.
+    fn write_epoch(out: &Path, epoch: usize) -> TrainConfig {
+        let config = TrainConfig::paper("d".into(), "s".into());
+        let metrics = serde_json::json!({"loss": 0.5});
+        let weights = [epoch as u8; 3];
+        write(out, &config, &position(epoch), &weights, b"opt", &metrics).unwrap();
+        config
+    }
+
+    /// Checkpoints of epochs `0..epochs` under `out`.
+    fn write_epochs(out: &Path, epochs: usize) -> TrainConfig {
+        for epoch in 0..epochs - 1 {
+            write_epoch(out, epoch);
+        }
+        write_epoch(out, epochs - 1)
+    }
+
+    /// What `out`'s checkpoints folder holds, sorted.
+    fn names(out: &Path) -> Vec<String> {
+        let mut names: Vec<_> = entries(&checkpoints_dir(out))
+            .unwrap()
+            .into_iter()
+            .map(|(name, _)| name)
+            .collect();
+        names.sort();
+        names
+    }
+
+    /// Replaces `file` in `dir` and its manifest line: what a release that wrote it so
+    /// would have left.
+    fn rewrite(dir: &Path, file: &str, bytes: &[u8]) {
+        fs::write(dir.join(file), bytes).unwrap();
+        let manifest = fs::read_to_string(dir.join(MANIFEST)).unwrap();
+        let lines: String = manifest
+            .lines()
+            .map(|line| match line.split_once("  ") {
+                Some((_, name)) if name == file => format!("{}  {name}\n", sha256(bytes)),
+                _ => format!("{line}\n"),
+            })
+            .collect();
+        fs::write(dir.join(MANIFEST), lines).unwrap();
+    }
+
+    fn flip_four_bytes(path: &Path) {
+        let mut bytes = fs::read(path).unwrap();
+        let n = bytes.len().min(4);
+        for b in &mut bytes[..n] {
+            *b ^= 0xff;
+        }
+        fs::write(path, bytes).unwrap();
+    }
+
     #[test]
-    fn the_newest_complete_checkpoint_wins() {
+    fn the_newest_checkpoint_is_written_with_digests_and_verifies() {
         let out = tempfile::tempdir().unwrap();
         assert!(matches!(latest(out.path()), Err(CheckpointError::None(_))));
         ensure_fresh(out.path()).unwrap();
-        let config = TrainConfig::paper("d".into(), "s".into());
-        let metrics = serde_json::json!({"loss": 0.5});
-        for epoch in [0, 1] {
-            write(
-                out.path(),
-                &config,
-                &position(epoch),
-                &[epoch as u8; 3],
-                b"opt",
-                &metrics,
-            )
-            .unwrap();
-        }
-        // A temporary folder left by a crash is ignored.
-        fs::create_dir_all(checkpoints_dir(out.path()).join(".epoch-0003.tmp")).unwrap();
-        let checkpoint = latest(out.path()).unwrap();
+        let config = write_epochs(out.path(), 2);
+        let found = latest(out.path()).unwrap();
+        assert!(found.skipped.is_empty());
+        let checkpoint = found.checkpoint;
         assert_eq!(checkpoint.position, position(1));
         assert_eq!(checkpoint.weights, vec![1u8; 3]);
         assert_eq!(checkpoint.optimizer, b"opt");
         assert_eq!(checkpoint.config, config);
         assert!(checkpoint.dir.ends_with("epoch-0002"));
+        // The manifest is sha256sum's format over every other file.
+        let manifest = fs::read_to_string(checkpoint.dir.join(MANIFEST)).unwrap();
+        for file in FILES {
+            let bytes = fs::read(checkpoint.dir.join(file)).unwrap();
+            let line = format!("{:x}  {file}", Sha256::digest(&bytes));
+            assert!(manifest.lines().any(|l| l == line), "{line} in\n{manifest}");
+        }
+        let state: serde_json::Value =
+            serde_json::from_slice(&fs::read(checkpoint.dir.join(STATE)).unwrap()).unwrap();
+        assert_eq!(state["weights_sha256"], sha256(&[1u8; 3]));
+        assert_eq!(state["epoch"], 1);
         assert!(matches!(
             ensure_fresh(out.path()),
             Err(CheckpointError::Exists(_))
@@ -245,18 +567,103 @@ mod tests {
     }
 
     #[test]
+    fn a_corrupt_checkpoint_is_skipped_for_the_one_before() {
+        let out = tempfile::tempdir().unwrap();
+        write_epochs(out.path(), 2);
+        let newest = epoch_dir(out.path(), 1);
+        flip_four_bytes(&newest.join(WEIGHTS));
+        let found = latest(out.path()).unwrap();
+        assert_eq!(found.checkpoint.position, position(0));
+        assert_eq!(found.checkpoint.weights, vec![0u8; 3]);
+        let [skipped] = &found.skipped[..] else {
+            panic!("one skipped: {:?}", found.skipped)
+        };
+        assert_eq!(skipped.dir, newest);
+        assert!(matches!(
+            skipped.reason,
+            Rejection::Digest { file: WEIGHTS, .. }
+        ));
+        let reason = skipped.reason.to_string();
+        assert!(
+            reason.contains("weights.safetensors does not match"),
+            "{reason}"
+        );
+    }
+
+    #[test]
+    fn resume_refuses_when_no_checkpoint_verifies_and_says_why_for_each() {
+        let out = tempfile::tempdir().unwrap();
+        write_epochs(out.path(), 4);
+        let dirs: Vec<_> = (0..4).map(|e| epoch_dir(out.path(), e)).collect();
+        // From a monodist older than the digests: no manifest, no agreed weights' digest.
+        fs::remove_file(dirs[0].join(MANIFEST)).unwrap();
+        let state = serde_json::to_vec(&position(0)).unwrap();
+        fs::write(dirs[0].join(STATE), state).unwrap();
+        fs::remove_file(dirs[1].join(OPTIMIZER)).unwrap();
+        rewrite(&dirs[2], CONFIG, b"{ not json");
+        flip_four_bytes(&dirs[3].join(WEIGHTS));
+        let Err(error) = latest(out.path()) else {
+            panic!("a corrupt checkpoint was taken")
+        };
+        let CheckpointError::NoneVerifies { skipped, .. } = &error else {
+            panic!("{error}")
+        };
+        let reasons: Vec<_> = skipped.iter().map(|s| s.reason.to_string()).collect();
+        assert!(reasons[0].contains("weights.safetensors does not match"));
+        assert!(reasons[1].contains("config.json is unreadable JSON"));
+        assert!(reasons[2].contains("optimizer.safetensors is missing"));
+        assert!(reasons[3].contains("older than checkpoint digests"));
+        let message = error.to_string();
+        for (dir, reason) in dirs.iter().rev().zip(&reasons) {
+            let line = format!("{}: {reason}", dir.display());
+            assert!(message.contains(&line), "{line} in\n{message}");
+        }
+    }
+
+    #[test]
+    fn leftover_temporary_folders_are_ignored_then_removed() {
+        let out = tempfile::tempdir().unwrap();
+        assert!(remove_leftovers(out.path()).unwrap().is_empty());
+        write_epochs(out.path(), 1);
+        let leftover = checkpoints_dir(out.path()).join(".epoch-0002.tmp");
+        fs::create_dir_all(&leftover).unwrap();
+        fs::write(leftover.join(WEIGHTS), b"partial").unwrap();
+        assert_eq!(latest(out.path()).unwrap().checkpoint.position, position(0));
+        assert_eq!(
+            remove_leftovers(out.path()).unwrap(),
+            vec![leftover.clone()]
+        );
+        assert!(!leftover.exists());
+        assert!(epoch_dir(out.path(), 0).exists());
+    }
+
+    #[test]
+    fn keep_last_prunes_the_oldest_after_each_write() {
+        let out = tempfile::tempdir().unwrap();
+        keep_last(out.path(), NonZeroUsize::new(2).unwrap());
+        write_epochs(out.path(), 4);
+        assert_eq!(names(out.path()), ["epoch-0003", "epoch-0004"]);
+        // Keeping one never removes the checkpoint just written.
+        keep_last(out.path(), NonZeroUsize::MIN);
+        write_epoch(out.path(), 4);
+        assert_eq!(names(out.path()), ["epoch-0005"]);
+        // A rerun of an earlier epoch (a resume that skipped newer ones) leaves the newer
+        // checkpoints for the run to replace as it catches up.
+        write_epoch(out.path(), 0);
+        assert_eq!(names(out.path()), ["epoch-0001", "epoch-0005"]);
+    }
+
+    #[test]
     fn a_checkpoint_from_before_a_field_existed_still_reads() {
         let out = tempfile::tempdir().unwrap();
-        let config = TrainConfig::paper("d".into(), "s".into());
-        let metrics = serde_json::json!({});
-        write(out.path(), &config, &position(0), b"w", b"o", &metrics).unwrap();
-        let path = latest(out.path()).unwrap().dir.join("config.json");
+        let config = write_epochs(out.path(), 1);
+        let dir = epoch_dir(out.path(), 0);
         let mut recorded: serde_json::Value =
-            serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
+            serde_json::from_slice(&fs::read(dir.join(CONFIG)).unwrap()).unwrap();
         let method = recorded["method"].as_object_mut().unwrap();
         assert!(method.remove("sources").is_some());
-        fs::write(&path, recorded.to_string()).unwrap();
-        let read = latest(out.path()).unwrap().config;
+        rewrite(&dir, CONFIG, recorded.to_string().as_bytes());
+        let read = latest(out.path()).unwrap().checkpoint.config;
         assert_eq!(read, config);
     }
 }

@@ -1,7 +1,9 @@
 //! Command-line interface.
 
 use std::net::SocketAddr;
+use std::num::{IntErrorKind, NonZeroUsize, ParseIntError};
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 
 use anyhow::{Context, Result, bail};
 use clap::{ArgGroup, Parser};
@@ -34,8 +36,9 @@ pub struct Args {
     /// Run folder: checkpoints, metrics.jsonl, worker logs.
     #[arg(long, default_value = "monodist-out", help_heading = "Run")]
     pub out: PathBuf,
-    /// Continue from the newest complete checkpoint in --out; the configuration comes from it
-    /// (only --epochs, --steps, --workers and --teacher-precision may change).
+    /// Continue from the newest checkpoint in --out whose files match their digests (newer
+    /// ones that do not are skipped, with the reason); the configuration comes from it (only
+    /// --epochs, --steps, --workers and --teacher-precision may change).
     #[arg(long, conflicts_with = "configuration", help_heading = "Run")]
     pub resume: bool,
     /// Seconds to wait for all workers to register.
@@ -44,6 +47,10 @@ pub struct Args {
     /// Seconds without a heartbeat after which a worker counts as lost and the run stops.
     #[arg(long, default_value_t = 60, help_heading = "Run")]
     pub heartbeat_timeout: u64,
+    /// Keep only the K newest checkpoints: older ones are removed after each write (never the
+    /// one just written) [default: keep all].
+    #[arg(long, value_name = "K", value_parser = count::<NonZeroUsize>, help_heading = "Run")]
+    pub keep_last: Option<NonZeroUsize>,
     /// Folder for TensorBoard event files: `tensorboard --logdir DIR` shows the losses, the
     /// learning rate, throughput and time shares per step [default: OUT/tensorboard].
     #[arg(long, conflicts_with = "no_tensorboard", help_heading = "Run")]
@@ -281,6 +288,14 @@ fn resolve_split(data: &Path, split: &str) -> Result<PathBuf> {
         return Ok(named);
     }
     bail!("split `{split}` is neither a file nor {}", named.display())
+}
+
+/// clap's parser of a count that must be at least 1 (`T` a `NonZero` integer).
+fn count<T: FromStr<Err = ParseIntError>>(s: &str) -> Result<T, String> {
+    s.parse().map_err(|e: ParseIntError| match e.kind() {
+        IntErrorKind::Zero => "must be at least 1".to_string(),
+        _ => e.to_string(),
+    })
 }
 
 fn validate(config: &TrainConfig) -> Result<()> {

@@ -122,6 +122,7 @@ async fn run(args: Args) -> Result<()> {
 /// A new run in an empty --out, on --data or the built-in demo dataset.
 fn fresh(args: &Args) -> Result<Beginning> {
     checkpoint::ensure_fresh(&args.out)?;
+    prepare_checkpoints(args)?;
     let (data, demo) = match (&args.data, args.spawn_local) {
         (Some(data), _) => (data.clone(), false),
         (None, true) => (demo::dataset()?, true),
@@ -138,9 +139,33 @@ fn fresh(args: &Args) -> Result<Beginning> {
     })
 }
 
-/// The run in --out, continued after its newest complete checkpoint.
+/// Removes what an interrupted checkpoint write left, and sets --keep-last for the writes
+/// to come.
+fn prepare_checkpoints(args: &Args) -> Result<()> {
+    let removed = checkpoint::remove_leftovers(&args.out)
+        .context("removing leftover temporary checkpoint folders")?;
+    for dir in removed {
+        tracing::info!(
+            "removed {}, left by an interrupted checkpoint write",
+            dir.display()
+        );
+    }
+    if let Some(count) = args.keep_last {
+        checkpoint::keep_last(&args.out, count);
+    }
+    Ok(())
+}
+
+/// The run in --out, continued after its newest checkpoint that verifies.
 fn resumed(args: &Args) -> Result<Beginning> {
-    let found = checkpoint::latest(&args.out)?;
+    prepare_checkpoints(args)?;
+    let checkpoint::Found {
+        checkpoint: found,
+        skipped,
+    } = checkpoint::latest(&args.out).context("resuming from --out")?;
+    for skip in &skipped {
+        tracing::warn!("skipped {}: {}", skip.dir.display(), skip.reason);
+    }
     let config = args.resume_config(found.config)?;
     let start = Start {
         epoch: found.position.epoch + 1,

@@ -196,3 +196,50 @@ fn a_worker_with_the_wrong_token_is_refused() {
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("no token"));
 }
+
+#[test]
+fn resume_skips_a_corrupt_checkpoint_for_the_one_before() {
+    let _one_at_a_time = serial();
+    let out = tempfile::tempdir().unwrap();
+    train(
+        out.path(),
+        &["--workers", "2", "--batch-size", "1", "--epochs", "2"],
+    );
+    let second = checkpoint(out.path(), 1);
+    let straight = read_json(&second.join("state.json"))["weights_hash"].clone();
+    let weights = second.join("weights.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    for b in &mut bytes[100..104] {
+        *b ^= 0xff;
+    }
+    std::fs::write(&weights, bytes).unwrap();
+    // What a crash during a checkpoint write leaves.
+    let leftover = out.path().join("checkpoints/.epoch-0003.tmp");
+    std::fs::create_dir_all(&leftover).unwrap();
+
+    let resumed = resume(out.path(), &["--epochs", "3", "--keep-last", "2"]);
+    let log = String::from_utf8_lossy(&resumed.stderr);
+    let skipped = format!(
+        "skipped {}: weights.safetensors does not match its digest",
+        second.display()
+    );
+    assert!(log.contains(&skipped), "{log}");
+    assert!(
+        log.contains(&format!("resuming {}", checkpoint(out.path(), 0).display())),
+        "{log}"
+    );
+    assert!(
+        log.contains("left by an interrupted checkpoint write"),
+        "{log}"
+    );
+    assert!(!leftover.exists());
+    // The second epoch, trained again from the first's checkpoint, ends as it did the first
+    // time; --keep-last 2 removed the first epoch's checkpoint after the rewrite.
+    let again = read_json(&second.join("state.json"));
+    assert_eq!(again["weights_hash"], straight);
+    assert_eq!(
+        read_json(&checkpoint(out.path(), 2).join("state.json"))["epoch"],
+        2
+    );
+    assert!(!checkpoint(out.path(), 0).exists());
+}
