@@ -1,12 +1,14 @@
 //! Command-line interface.
 
 use std::net::SocketAddr;
-use std::num::{IntErrorKind, NonZeroUsize, ParseIntError};
+use std::num::{IntErrorKind, NonZeroU64, NonZeroUsize, ParseIntError};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 use anyhow::{Context, Result, bail};
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{ArgGroup, Parser};
+use model::backend::BackendKind;
 use model::config::{MaskKind, MvcSources, TrainConfig};
 use model::precision::Precision;
 
@@ -42,10 +44,20 @@ pub struct Args {
     #[arg(long, conflicts_with = "configuration", help_heading = "Run")]
     pub resume: bool,
     /// Seconds to wait for all workers to register.
-    #[arg(long, default_value_t = 600, help_heading = "Run")]
+    #[arg(
+        long,
+        default_value_t = 600,
+        value_parser = count::<NonZeroU64>.map(NonZeroU64::get),
+        help_heading = "Run"
+    )]
     pub register_timeout: u64,
     /// Seconds without a heartbeat after which a worker counts as lost and the run stops.
-    #[arg(long, default_value_t = 60, help_heading = "Run")]
+    #[arg(
+        long,
+        default_value_t = 60,
+        value_parser = count::<NonZeroU64>.map(NonZeroU64::get),
+        help_heading = "Run"
+    )]
     pub heartbeat_timeout: u64,
     /// Keep only the K newest checkpoints: older ones are removed after each write (never the
     /// one just written) [default: keep all].
@@ -75,8 +87,8 @@ pub struct Args {
     /// Start the workers on this machine (the `worker` binary next to this one).
     #[arg(long, help_heading = "Local workers")]
     pub spawn_local: bool,
-    /// Backend of the local workers.
-    #[arg(long, default_value = "cpu", help_heading = "Local workers")]
+    /// Backend of the local workers (which of them a worker has, it checks itself).
+    #[arg(long, default_value = "cpu", value_parser = backends(), help_heading = "Local workers")]
     pub backend: String,
     /// The worker binary (default: `worker` next to this executable).
     #[arg(long, help_heading = "Local workers")]
@@ -112,8 +124,14 @@ pub struct Args {
     pub steps: Option<usize>,
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub seed: Option<u64>,
-    /// Base learning rate of AdamW.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    /// Base learning rate of the optimizer, above 0 [default: 1e-4].
+    #[arg(
+        long,
+        group = "configuration",
+        value_parser = positive_finite,
+        allow_negative_numbers = true,
+        help_heading = "Training"
+    )]
     pub lr: Option<f64>,
     /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
     #[arg(long, group = "configuration", help_heading = "Training")]
@@ -178,13 +196,31 @@ pub struct Args {
     )]
     pub mvc_pose: Option<MvcPose>,
     /// Hard mask: keep pixels whose reprojection error is below alpha x its image mean [default: 4].
-    #[arg(long, group = "configuration", help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_parser = non_negative_finite,
+        allow_negative_numbers = true,
+        help_heading = "Method (ablations)"
+    )]
     pub alpha: Option<f64>,
     /// Hard mask: keep pixels whose geometric error is below beta x its image mean [default: 4].
-    #[arg(long, group = "configuration", help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_parser = non_negative_finite,
+        allow_negative_numbers = true,
+        help_heading = "Method (ablations)"
+    )]
     pub beta: Option<f64>,
     /// Weight of the distillation loss from the second epoch on [default: 0.1].
-    #[arg(long, group = "configuration", help_heading = "Method (ablations)")]
+    #[arg(
+        long,
+        group = "configuration",
+        value_parser = non_negative_finite,
+        allow_negative_numbers = true,
+        help_heading = "Method (ablations)"
+    )]
     pub gamma: Option<f64>,
 }
 
@@ -298,6 +334,40 @@ fn count<T: FromStr<Err = ParseIntError>>(s: &str) -> Result<T, String> {
     })
 }
 
+/// clap's parser of a finite number above 0.
+fn positive_finite(s: &str) -> Result<f64, String> {
+    let value = finite(s)?;
+    if value > 0.0 {
+        return Ok(value);
+    }
+    Err(format!("must be above 0 (got {s})"))
+}
+
+/// clap's parser of a finite number of at least 0.
+fn non_negative_finite(s: &str) -> Result<f64, String> {
+    let value = finite(s)?;
+    if value >= 0.0 {
+        return Ok(value);
+    }
+    Err(format!("must be at least 0 (got {s})"))
+}
+
+fn finite(s: &str) -> Result<f64, String> {
+    let value: f64 = s.parse().map_err(|e| format!("{e} (got {s})"))?;
+    if value.is_finite() {
+        return Ok(value);
+    }
+    Err(format!("must be a finite number (got {s})"))
+}
+
+/// Every backend a worker can be built with: which of them it has, only the worker knows.
+fn backends() -> PossibleValuesParser {
+    let kinds = [BackendKind::Cpu, BackendKind::Cuda, BackendKind::Wgpu];
+    PossibleValuesParser::new(kinds.map(BackendKind::name))
+}
+
+/// The configuration as a whole: flags are checked as clap reads them, but presets and, on
+/// --resume, a checkpoint's config.json reach here without clap.
 fn validate(config: &TrainConfig) -> Result<()> {
     let positive = [
         ("--workers", config.workers),
@@ -309,6 +379,21 @@ fn validate(config: &TrainConfig) -> Result<()> {
     for (name, value) in positive {
         if value == 0 {
             bail!("{name} must be at least 1");
+        }
+    }
+    let lr = config.optimizer.lr;
+    if !(lr.is_finite() && lr > 0.0) {
+        bail!("--lr must be a finite number above 0 (got {lr})");
+    }
+    let method = &config.method;
+    let weights = [
+        ("--alpha", method.alpha),
+        ("--beta", method.beta),
+        ("--gamma", method.gamma),
+    ];
+    for (name, value) in weights {
+        if !(value.is_finite() && value >= 0.0) {
+            bail!("{name} must be a finite number of at least 0 (got {value})");
         }
     }
     // The encoder's 1/32 features need 32 | H and W, and reflection padding at least 2 rows.
@@ -436,5 +521,48 @@ mod tests {
             .unwrap();
         assert_eq!(resumed.epochs, 5);
         assert_eq!(resumed.method.teacher_precision, Some(Precision::F16));
+    }
+
+    #[test]
+    fn bad_numbers_and_backends_are_refused_naming_the_flag() {
+        let refused = [
+            (["--lr", "nan"], "must be a finite number"),
+            (["--lr", "-1"], "must be above 0"),
+            (["--lr", "0"], "must be above 0"),
+            (["--gamma", "inf"], "must be a finite number"),
+            (["--alpha", "-0.5"], "must be at least 0"),
+            (["--beta", "four"], "invalid float literal"),
+            (["--backend", "tpu"], "[possible values: cpu, cuda, wgpu]"),
+            (["--register-timeout", "0"], "must be at least 1"),
+            (["--heartbeat-timeout", "0"], "must be at least 1"),
+            (["--keep-last", "0"], "must be at least 1"),
+        ];
+        for ([flag, value], why) in refused {
+            let err = Args::try_parse_from(["coordinator", flag, value]).unwrap_err();
+            use clap::error::ErrorKind::{InvalidValue, ValueValidation};
+            assert!(
+                matches!(err.kind(), ValueValidation | InvalidValue),
+                "{err}"
+            );
+            let message = err.to_string();
+            assert!(message.contains(&format!("'{flag} <")), "{message}");
+            assert!(message.contains(why), "{message}");
+        }
+        let args = parse(&["--lr", "2e-4", "--gamma", "0", "--backend", "cuda"]);
+        assert_eq!((args.lr, args.gamma), (Some(2e-4), Some(0.0)));
+        assert_eq!(args.backend, "cuda");
+        assert_eq!(parse(&["--keep-last", "3"]).keep_last, NonZeroUsize::new(3));
+    }
+
+    #[test]
+    fn a_configuration_from_a_checkpoint_is_checked_too() {
+        let mut config = TrainConfig::paper("d".into(), "s".into());
+        config.optimizer.lr = -1.0;
+        let err = parse(&["--resume"]).resume_config(config).unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("--lr must be a finite number above 0"),
+            "{err}"
+        );
     }
 }
