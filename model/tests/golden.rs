@@ -437,3 +437,63 @@ fn cuda_intermediates_against_cpu() {
         view_g.e_geo.into_data(),
     );
 }
+
+/// The SRD authors' HR-Depth decoder (`srd_nets_golden.safetensors`, group hr18): f32 against
+/// the authors' f32 is within 4e-6 there, so the CPU must reach 1e-5; GPU backends get the
+/// network tolerance.
+fn hr_decoder<B: Backend>(g: &Golden<B>) {
+    use burn::backend::Autodiff;
+    use burn::module::AutodiffModule;
+    use model::nets::hr_decoder::{
+        HrDepthDecoderConfig, HrOutputs, authors_state_dict, load_hr_decoder,
+    };
+    let tol = if g.backend == "cpu" {
+        1e-5
+    } else {
+        NETWORK_TOLERANCE
+    };
+    let features = || std::array::from_fn::<_, 5, _>(|i| g.get::<4>(&format!("hr18.in.{i}")));
+    let num_ch_enc = std::array::from_fn(|i| g.tensors[&format!("hr18.in.{i}")].shape[1]);
+    let config = HrDepthDecoderConfig::new(num_ch_enc);
+    let check = |mode: &str, out: HrOutputs<B>| {
+        for (s, disp) in out.disps.into_iter().enumerate() {
+            g.check(&format!("hr18.out.{mode}.disp.{s}"), disp, tol);
+        }
+        for (s, delta) in out.deltas.into_iter().enumerate() {
+            g.check(&format!("hr18.out.{mode}.delta.{s}"), delta, tol);
+        }
+    };
+
+    // Without autodiff: BatchNorm uses the stored running statistics.
+    let mut eval = config.init::<B>(&g.device);
+    load_hr_decoder(&mut eval, g.tensors, "hr18.param.").expect("hr18 weights load");
+    check("eval", eval.forward(features()));
+
+    // Under autodiff: batch statistics, and one update of the running ones.
+    let mut train = config.init::<Autodiff<B>>(&g.device);
+    load_hr_decoder(&mut train, g.tensors, "hr18.param.").expect("hr18 weights load");
+    let out = train.forward(features().map(Tensor::from_inner));
+    check(
+        "train",
+        HrOutputs {
+            disps: out.disps.map(|t| t.inner()),
+            deltas: out.deltas.map(|t| t.inner()),
+        },
+    );
+    // `valid()` syncs the running statistics the forward pass updated.
+    let state = authors_state_dict(&train.valid());
+    let prefix = "hr18.bn_after_train.";
+    let updated: Vec<&String> = g.tensors.keys().filter(|k| k.starts_with(prefix)).collect();
+    assert!(!updated.is_empty(), "no {prefix}* tensors");
+    for name in updated {
+        let ours = state[&name[prefix.len()..]].clone();
+        g.check::<1>(name, Tensor::from_data(ours, &g.device), tol);
+    }
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn hr_decoder_matches_reference() {
+    let tensors = golden("srd_nets_golden.safetensors");
+    for_each_backend!(&tensors, hr_decoder);
+}

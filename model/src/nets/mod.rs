@@ -2,6 +2,8 @@
 //! (ResNet on two stacked frames + pose decoder).
 
 pub mod depth_decoder;
+pub mod hr_decoder;
+pub mod hr_layers;
 pub mod layers;
 pub mod offset;
 pub mod pose_decoder;
