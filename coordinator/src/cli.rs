@@ -12,7 +12,7 @@ use model::backend::BackendKind;
 use model::config::{MaskKind, MvcSources, TrainConfig};
 use model::precision::Precision;
 
-use crate::presets::{Method, MvcPose, Preset, Switch};
+use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
 
 /// Coordinates a data-parallel monodist training run.
 ///
@@ -43,6 +43,13 @@ pub struct Args {
     /// --epochs, --steps, --workers and --teacher-precision may change).
     #[arg(long, conflicts_with = "configuration", help_heading = "Run")]
     pub resume: bool,
+    /// The run's configuration from a file: TOML as --print-config writes it, or a
+    /// checkpoint's config.json to repeat its run; flags given beside it override it.
+    #[arg(long, conflicts_with_all = ["preset", "method", "resume"], help_heading = "Run")]
+    pub config: Option<PathBuf>,
+    /// Print the configuration these flags make, as TOML for --config, and exit.
+    #[arg(long, conflicts_with = "resume", help_heading = "Run")]
+    pub print_config: bool,
     /// Seconds to wait for all workers to register.
     #[arg(
         long,
@@ -90,6 +97,16 @@ pub struct Args {
     /// Backend of the local workers (which of them a worker has, it checks itself).
     #[arg(long, default_value = "cpu", value_parser = backends(), help_heading = "Local workers")]
     pub backend: String,
+    /// Devices of the local workers, one worker each, in rank order: `--gpus 0,1,2,3` puts
+    /// rank r on device r; a device may repeat (`0,0`: two workers share GPU 0). Sets
+    /// --workers [default: every worker on device 0].
+    #[arg(
+        long,
+        value_delimiter = ',',
+        requires = "spawn_local",
+        help_heading = "Local workers"
+    )]
+    pub gpus: Vec<usize>,
     /// The worker binary (default: `worker` next to this executable).
     #[arg(long, help_heading = "Local workers")]
     pub worker_bin: Option<PathBuf>,
@@ -133,6 +150,21 @@ pub struct Args {
         help_heading = "Training"
     )]
     pub lr: Option<f64>,
+    /// `adam` (Monodepth2: no weight decay) or `adamw` (the paper: weight decay 1e-2)
+    /// [default: adamw].
+    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    pub optimizer: Option<Optimizer>,
+    /// How the learning rate decays [default: exponential].
+    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    pub scheduler: Option<Scheduler>,
+    /// Epochs at the full rate before `--scheduler step` lowers it tenfold [default: 15].
+    #[arg(
+        long,
+        group = "configuration",
+        requires = "scheduler",
+        help_heading = "Training"
+    )]
+    pub scheduler_step_size: Option<usize>,
     /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub imagenet_weights: Option<PathBuf>,
@@ -238,20 +270,43 @@ impl Args {
         if let Some(preset) = preset {
             preset.apply(&mut config);
         }
+        self.with_flags(config)
+    }
+
+    /// A fresh run's configuration from --config FILE, with the flags given beside it.
+    pub fn file_config(&self, file: &Path) -> Result<TrainConfig> {
+        let mut config = crate::config_file::read(file)?;
+        if let Some(data) = &self.data {
+            config.data = data.clone();
+        }
+        if let Some(split) = &self.split {
+            config.split = resolve_split(&config.data, split)?;
+        }
+        self.with_flags(config)
+    }
+
+    /// `config` with every flag given applied over it, checked.
+    fn with_flags(&self, mut config: TrainConfig) -> Result<TrainConfig> {
         set(&mut config.height, self.height);
         set(&mut config.width, self.width);
         set(&mut config.batch_size, self.batch_size);
         set(&mut config.grad_accum, self.grad_accum);
         set(&mut config.seed, self.seed);
         set(&mut config.optimizer.lr, self.lr);
-        config.imagenet_weights = self.imagenet_weights.clone();
-        config.augment = !self.no_augment;
-        config.tie_break_noise = !self.no_tie_break_noise;
-        config.skip_missing = self.skip_missing;
-        config.skip_bad = self.skip_bad;
+        self.apply_optimizer(&mut config)?;
+        set(
+            &mut config.imagenet_weights,
+            self.imagenet_weights.clone().map(Some),
+        );
+        // Switches only turn their setting one way, so a file's setting stands without them.
+        config.augment &= !self.no_augment;
+        config.tie_break_noise &= !self.no_tie_break_noise;
+        config.skip_missing |= self.skip_missing;
+        config.skip_bad |= self.skip_bad;
         self.apply_method_switches(&mut config);
         self.apply_run_shape(&mut config);
         validate(&config)?;
+        self.check_gpus(&config)?;
         Ok(config)
     }
 
@@ -260,7 +315,20 @@ impl Args {
     pub fn resume_config(&self, mut config: TrainConfig) -> Result<TrainConfig> {
         self.apply_run_shape(&mut config);
         validate(&config)?;
+        self.check_gpus(&config)?;
         Ok(config)
+    }
+
+    /// --gpus names one device per worker.
+    fn check_gpus(&self, config: &TrainConfig) -> Result<()> {
+        if !self.gpus.is_empty() && self.gpus.len() != config.workers {
+            bail!(
+                "--gpus lists {} devices for {} workers: give one device per worker",
+                self.gpus.len(),
+                config.workers
+            );
+        }
+        Ok(())
     }
 
     /// Where the TensorBoard event files go, unless --no-tensorboard.
@@ -273,6 +341,22 @@ impl Args {
                 .clone()
                 .unwrap_or_else(|| self.out.join("tensorboard")),
         )
+    }
+
+    fn apply_optimizer(&self, config: &mut TrainConfig) -> Result<()> {
+        if let Some(optimizer) = self.optimizer {
+            optimizer.apply(&mut config.optimizer);
+        }
+        if self.scheduler_step_size.is_some() && self.scheduler != Some(Scheduler::Step) {
+            bail!("--scheduler-step-size applies to --scheduler step");
+        }
+        if let Some(scheduler) = self.scheduler {
+            let step_size = self
+                .scheduler_step_size
+                .unwrap_or(Scheduler::DEFAULT_STEP_SIZE);
+            config.optimizer.schedule = scheduler.schedule(step_size);
+        }
+        Ok(())
     }
 
     fn apply_method_switches(&self, config: &mut TrainConfig) {
@@ -295,7 +379,8 @@ impl Args {
 
     /// What may differ between a run and its resumption: how long, how wide, how fast.
     fn apply_run_shape(&self, config: &mut TrainConfig) {
-        set(&mut config.workers, self.workers);
+        let one_per_gpu = (!self.gpus.is_empty()).then_some(self.gpus.len());
+        set(&mut config.workers, self.workers.or(one_per_gpu));
         set(
             &mut config.method.teacher_precision,
             self.teacher_precision.map(Some),
@@ -524,6 +609,82 @@ mod tests {
     }
 
     #[test]
+    fn gpus_place_one_worker_each_and_must_match_workers() {
+        let dir = tempfile::tempdir().unwrap();
+        let split = dir.path().join("train.txt");
+        std::fs::write(&split, "").unwrap();
+        let split = split.to_str().unwrap();
+        let config = parse(&["--spawn-local", "--split", split, "--gpus", "0,1,2,3"])
+            .train_config(dir.path(), false)
+            .unwrap();
+        assert_eq!(config.workers, 4);
+        let err = parse(&[
+            "--spawn-local",
+            "--split",
+            split,
+            "--gpus",
+            "0,1",
+            "--workers",
+            "3",
+        ])
+        .train_config(dir.path(), false)
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("--gpus lists 2 devices for 3 workers"),
+            "{err}"
+        );
+        let err = Args::try_parse_from(["coordinator", "--gpus", "0"]).unwrap_err();
+        assert_eq!(err.kind(), clap::error::ErrorKind::MissingRequiredArgument);
+    }
+
+    #[test]
+    fn monodepth2_optimizer_and_schedule() {
+        let dir = tempfile::tempdir().unwrap();
+        let split = dir.path().join("train.txt");
+        std::fs::write(&split, "").unwrap();
+        let split = split.to_str().unwrap();
+        let args = [
+            "--split",
+            split,
+            "--method",
+            "baseline",
+            "--optimizer",
+            "adam",
+        ];
+        let config = parse(&[&args[..], &["--scheduler", "step"]].concat())
+            .train_config(dir.path(), false)
+            .unwrap();
+        assert_eq!(config.optimizer.weight_decay, 0.0);
+        assert_eq!(config.optimizer.schedule.lr(1e-4, 14), 1e-4);
+        assert!((config.optimizer.schedule.lr(1e-4, 15) - 1e-5).abs() < 1e-20);
+        let config = parse(&[
+            "--split",
+            split,
+            "--scheduler",
+            "step",
+            "--scheduler-step-size",
+            "3",
+        ])
+        .train_config(dir.path(), false)
+        .unwrap();
+        assert_eq!(config.optimizer.weight_decay, 1e-2);
+        assert!(config.optimizer.schedule.lr(1.0, 3) < 1.0);
+        let err = parse(&[
+            "--split",
+            split,
+            "--scheduler",
+            "exponential",
+            "--scheduler-step-size",
+            "3",
+        ])
+        .train_config(dir.path(), false)
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("applies to --scheduler step"), "{err}");
+    }
+
+    #[test]
     fn bad_numbers_and_backends_are_refused_naming_the_flag() {
         let refused = [
             (["--lr", "nan"], "must be a finite number"),
@@ -564,5 +725,30 @@ mod tests {
                 .contains("--lr must be a finite number above 0"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_config_file_is_the_base_and_flags_override_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let split = dir.path().join("train.txt");
+        std::fs::write(&split, "").unwrap();
+        let file = dir.path().join("run.toml");
+        let recorded = TrainConfig::paper(dir.path().into(), split.clone());
+        let mut text = crate::config_file::to_toml(&recorded);
+        text = text.replace("batch_size = 12", "batch_size = 5");
+        std::fs::write(&file, text).unwrap();
+        let file = file.to_str().unwrap();
+        let config = parse(&["--config", file])
+            .file_config(file.as_ref())
+            .unwrap();
+        assert_eq!(config.batch_size, 5);
+        assert!(config.method.distillation && config.augment);
+        let config = parse(&["--config", file, "--batch-size", "3", "--no-augment"])
+            .file_config(file.as_ref())
+            .unwrap();
+        assert_eq!((config.batch_size, config.augment), (3, false));
+        let err = Args::try_parse_from(["coordinator", "--config", file, "--method", "baseline"])
+            .unwrap_err();
+        assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
     }
 }

@@ -32,6 +32,8 @@ pub struct SpawnOptions<'a> {
     pub coordinator: &'a str,
     pub token: &'a Token,
     pub backend: &'a str,
+    /// Each worker's `--device`, by rank; empty leaves every worker on its default device.
+    pub devices: &'a [usize],
     /// `--tls-cert`, `--tls-key`, `--tls-ca` to hand on.
     pub tls: Vec<(&'static str, PathBuf)>,
     pub logs: &'a Path,
@@ -59,6 +61,9 @@ impl LocalWorkers {
                 .stderr(log);
             for (flag, path) in &options.tls {
                 command.arg(flag).arg(path);
+            }
+            if let Some(device) = options.devices.get(i) {
+                command.args(["--device", &device.to_string()]);
             }
             // Share the cores instead of every worker's thread pool claiming all of them.
             if std::env::var_os("RAYON_NUM_THREADS").is_none() {

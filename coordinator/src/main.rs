@@ -2,6 +2,7 @@
 
 mod checkpoint;
 mod cli;
+mod config_file;
 mod demo;
 mod local;
 mod metrics;
@@ -50,6 +51,10 @@ struct Beginning {
 }
 
 async fn run(args: Args) -> Result<()> {
+    if args.print_config {
+        print!("{}", config_file::to_toml(&fresh_config(&args)?));
+        return Ok(());
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating --out {}", args.out.display()))?;
     let Beginning {
@@ -123,13 +128,8 @@ async fn run(args: Args) -> Result<()> {
 fn fresh(args: &Args) -> Result<Beginning> {
     checkpoint::ensure_fresh(&args.out)?;
     prepare_checkpoints(args)?;
-    let (data, demo) = match (&args.data, args.spawn_local) {
-        (Some(data), _) => (data.clone(), false),
-        (None, true) => (demo::dataset()?, true),
-        (None, false) => bail!("--data is required (or --spawn-local for the built-in demo)"),
-    };
     Ok(Beginning {
-        config: args.train_config(&data, demo)?,
+        config: fresh_config(args)?,
         start: Start {
             epoch: 0,
             global_step: 0,
@@ -154,6 +154,22 @@ fn prepare_checkpoints(args: &Args) -> Result<()> {
         checkpoint::keep_last(&args.out, count);
     }
     Ok(())
+}
+
+/// A fresh run's configuration: --config's, or --method's and --preset's on --data or the
+/// built-in demo dataset, with the flags over it.
+fn fresh_config(args: &Args) -> Result<TrainConfig> {
+    if let Some(file) = &args.config {
+        return args.file_config(file);
+    }
+    let (data, demo) = match (&args.data, args.spawn_local) {
+        (Some(data), _) => (data.clone(), false),
+        (None, true) => (demo::dataset()?, true),
+        (None, false) => {
+            bail!("--data is required (or --config FILE, or --spawn-local for the built-in demo)")
+        }
+    };
+    args.train_config(&data, demo)
 }
 
 /// The run in --out, continued after its newest checkpoint that verifies.
@@ -284,6 +300,7 @@ fn spawn_local(
         coordinator: &coordinator,
         token,
         backend: &args.backend,
+        devices: &args.gpus,
         tls: tls_flags,
         logs: &args.out.join("logs"),
     })

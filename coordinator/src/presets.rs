@@ -1,7 +1,7 @@
 //! Named starting points for a run's configuration; explicit flags override them.
 
 use clap::ValueEnum;
-use model::config::TrainConfig;
+use model::config::{LrSchedule, OptimizerConfig, TrainConfig};
 
 /// Run sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -24,6 +24,51 @@ pub enum Method {
     /// The paper: self-reference distillation with the multiview mask and disparity offset
     /// refinement (`TrainConfig::paper`).
     Paper,
+}
+
+/// The optimiser. The flag's own choice rather than a library enum: the library has one
+/// optimiser, AdamW, which is Adam when its weight decay is 0.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Optimizer {
+    /// Adam without weight decay (Monodepth2's `torch.optim.Adam`).
+    Adam,
+    /// AdamW with weight decay 1e-2 (the paper's).
+    Adamw,
+}
+
+impl Optimizer {
+    pub fn apply(self, config: &mut OptimizerConfig) {
+        config.weight_decay = match self {
+            Optimizer::Adam => 0.0,
+            Optimizer::Adamw => OptimizerConfig::new().weight_decay,
+        };
+    }
+}
+
+/// How the learning rate decays. The flag's own choice rather than [`LrSchedule`], whose
+/// parameters come from other flags.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Scheduler {
+    /// x0.9 every epoch (the paper, as MonoViT).
+    Exponential,
+    /// x0.1 from epoch --scheduler-step-size on (Monodepth2's StepLR).
+    Step,
+}
+
+impl Scheduler {
+    /// Monodepth2's `--scheduler_step_size`.
+    pub const DEFAULT_STEP_SIZE: usize = 15;
+
+    /// The schedule; `step_size` is the epochs at the full rate for `step`.
+    pub fn schedule(self, step_size: usize) -> LrSchedule {
+        match self {
+            Scheduler::Exponential => LrSchedule::Exponential { gamma: 0.9 },
+            Scheduler::Step => LrSchedule::Step {
+                epoch: step_size,
+                factor: 0.1,
+            },
+        }
+    }
 }
 
 /// A part of the method turned on or off, whatever `--method` says.

@@ -213,6 +213,13 @@ impl TrainConfig {
     /// without this every added field would make earlier checkpoints unreadable.
     pub fn from_recorded_json(json: &str) -> serde_json::Result<Self> {
         let recorded: serde_json::Value = serde_json::from_str(json)?;
+        serde_json::from_value(Self::completed(recorded)?)
+    }
+
+    /// A recorded configuration with every field it lacks filled in with its default, not yet
+    /// read: what [`from_recorded_json`](Self::from_recorded_json) reads. Keys this version
+    /// does not know stay in, so that a caller reading it can name them.
+    pub fn completed(recorded: serde_json::Value) -> serde_json::Result<serde_json::Value> {
         // The dataset has no default worth guessing: a record without it is not a config.
         if let Some(field) = ["data", "split"]
             .into_iter()
@@ -222,7 +229,7 @@ impl TrainConfig {
         }
         let mut merged = serde_json::to_value(Self::baseline(PathBuf::new(), PathBuf::new()))?;
         fill_in(&mut merged, recorded);
-        serde_json::from_value(merged)
+        Ok(merged)
     }
 
     /// Distillation weight in a 0-based epoch: off in the first epoch (no teacher yet).
