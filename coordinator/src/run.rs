@@ -3,14 +3,14 @@
 
 use std::path::PathBuf;
 use std::sync::Mutex;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use model::config::TrainConfig;
 use tokio::sync::{mpsc, watch};
 
 use crate::metrics::Event;
-use crate::state::{RunState, StateError};
+use crate::state::{RunState, STALL_FACTOR, StateError};
 
 /// Where training starts.
 #[derive(Clone, Debug)]
@@ -122,8 +122,20 @@ impl Run {
         self.read(RunState::registered)
     }
 
+    /// Workers lost to the run, as a message: silent for longer than `timeout`
+    /// (`--heartbeat-timeout`), or training without moving for [`STALL_FACTOR`] times it.
     pub fn silent_workers(&self, timeout: Duration) -> Option<String> {
-        self.read(|state| state.silent_workers(timeout))
+        let now = Instant::now();
+        self.read(|state| {
+            let lost: Vec<String> = [
+                state.silent_workers(timeout, now),
+                state.stalled_workers(timeout * STALL_FACTOR, now),
+            ]
+            .into_iter()
+            .flatten()
+            .collect();
+            (!lost.is_empty()).then(|| lost.join("; "))
+        })
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, RunState> {

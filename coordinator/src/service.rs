@@ -3,6 +3,7 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::Instant;
 
 use bytes::Bytes;
 use proto::blob::{chunks, collect, describe};
@@ -14,7 +15,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 use crate::checkpoint::{self, Position};
 use crate::metrics::Event;
 use crate::run::Run;
-use crate::state::{AgreedEpoch, BlobKey, StateError, check_upload};
+use crate::state::{AgreedEpoch, BlobKey, Progress, StateError, check_upload};
 
 pub struct CoordinatorService {
     run: Arc<Run>,
@@ -150,8 +151,16 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<HeartbeatRequest>,
     ) -> Result<Response<HeartbeatReply>, Status> {
-        let rank = self.rank(request.get_ref().rank)?;
-        let stopped = self.run.update(|state| state.heartbeat(rank));
+        let req = request.into_inner();
+        let rank = self.rank(req.rank)?;
+        let progress = Progress {
+            phase: Phase::try_from(req.phase).unwrap_or(Phase::Unspecified),
+            epoch: req.epoch,
+            step: req.step,
+        };
+        let stopped = self
+            .run
+            .update(|state| state.heartbeat(rank, progress, Instant::now()));
         Ok(Response::new(HeartbeatReply {
             stop: stopped.is_some(),
             reason: stopped.unwrap_or_default(),

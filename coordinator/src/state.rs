@@ -9,9 +9,17 @@ use std::time::{Duration, Instant};
 use bytes::Bytes;
 use model::config::TrainConfig;
 use proto::blob::describe;
-use proto::{BlobId, BlobKind, ReadyRequest, StepReport};
+use proto::{BlobId, BlobKind, Phase, ReadyRequest, StepReport};
 
 use crate::tally::EpochTally;
+
+/// A training worker whose position has not moved for this many times `--heartbeat-timeout`
+/// (20 min at its default of 60 s) is stalled and the run stops. Generous on purpose: a
+/// GPU's first step compiles and tunes kernels for minutes (over 200 s measured on an H100,
+/// with no end seen), and a peer stalled inside the ring is named sooner by the workers'
+/// own `--ring-timeout` (900 s by default). What this catches is what no deadline can: a
+/// trainer stuck in its computation while its heartbeat, a task of its own, goes on.
+pub const STALL_FACTOR: u32 = 20;
 
 /// Names a blob the coordinator holds: its kind and epoch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -68,12 +76,30 @@ pub enum StateError {
     MissingUpload(u32),
 }
 
+/// Where a worker said it was in a heartbeat.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Progress {
+    pub phase: Phase,
+    /// 0-based, as on the wire.
+    pub epoch: u32,
+    pub step: u64,
+}
+
 /// A registered worker.
 #[derive(Debug)]
 pub struct Registration {
     pub peer_address: String,
     pub hostname: String,
     last_seen: Instant,
+    /// The position of its last heartbeat, and since when it has not changed.
+    progress: Option<Progress>,
+    moved: Instant,
+}
+
+impl Registration {
+    fn describe(&self, rank: usize) -> String {
+        format!("rank {rank} ({} at {})", self.hostname, self.peer_address)
+    }
 }
 
 /// An epoch every replica ended with the same weights: what its checkpoint needs.
@@ -133,11 +159,23 @@ impl RunState {
         if self.workers.len() == self.world {
             return Err(StateError::Full(self.world));
         }
+        let now = Instant::now();
         self.workers.push(Registration {
             peer_address: peer_address.to_string(),
             hostname: hostname.to_string(),
-            last_seen: Instant::now(),
+            last_seen: now,
+            progress: None,
+            moved: now,
         });
+        if self.workers.len() == self.world {
+            // The workers heartbeat once their registration is answered, which is when the
+            // last one joins: only from then may their silence count against them (the
+            // coordinator's --register-timeout covers the wait for a late joiner).
+            for worker in &mut self.workers {
+                worker.last_seen = now;
+                worker.moved = now;
+            }
+        }
         Ok(self.workers.len() - 1)
     }
 
@@ -269,9 +307,15 @@ impl RunState {
         self.checkpointed >= Some(epoch)
     }
 
-    /// A heartbeat from `rank`; answers why the run stopped, if it did.
-    pub fn heartbeat(&mut self, rank: usize) -> Option<String> {
-        self.workers[rank].last_seen = Instant::now();
+    /// A heartbeat from `rank` at `progress`, received `now`; answers why the run stopped,
+    /// if it did.
+    pub fn heartbeat(&mut self, rank: usize, progress: Progress, now: Instant) -> Option<String> {
+        let worker = &mut self.workers[rank];
+        worker.last_seen = now;
+        if worker.progress != Some(progress) {
+            worker.progress = Some(progress);
+            worker.moved = now;
+        }
         self.stopped.clone()
     }
 
@@ -297,15 +341,10 @@ impl RunState {
         self.stopped.as_deref()
     }
 
-    /// Registered, unfinished workers silent for longer than `timeout`, as a message.
-    pub fn silent_workers(&self, timeout: Duration) -> Option<String> {
-        let silent: Vec<String> = self
-            .workers
-            .iter()
-            .enumerate()
-            .filter(|(rank, w)| !self.finished[*rank] && w.last_seen.elapsed() > timeout)
-            .map(|(rank, w)| format!("rank {rank} ({} at {})", w.hostname, w.peer_address))
-            .collect();
+    /// Unfinished workers silent at `now` for longer than `timeout`, as a message; none
+    /// before every worker has registered.
+    pub fn silent_workers(&self, timeout: Duration, now: Instant) -> Option<String> {
+        let silent = self.watched(|w| now.saturating_duration_since(w.last_seen) > timeout);
         (!silent.is_empty()).then(|| {
             format!(
                 "no heartbeat for {} s from {}",
@@ -313,6 +352,45 @@ impl RunState {
                 silent.join(", ")
             )
         })
+    }
+
+    /// Unfinished workers training at `now` in the step where they were longer than
+    /// `bound` ago, as a message. Only training counts: before it a worker builds its
+    /// networks, and at an epoch's end it waits for the others.
+    pub fn stalled_workers(&self, bound: Duration, now: Instant) -> Option<String> {
+        let stalled = self.watched(|w| match w.progress {
+            Some(p) if p.phase == Phase::Training => now.saturating_duration_since(w.moved) > bound,
+            _ => false,
+        });
+        (!stalled.is_empty()).then(|| {
+            format!(
+                "no progress for {} s (heartbeats arrive, the step does not change) from {}: \
+                 is its step hung?",
+                bound.as_secs(),
+                stalled.join(", ")
+            )
+        })
+    }
+
+    /// Each unfinished worker for which `lost` holds, described, once all have registered.
+    fn watched(&self, lost: impl Fn(&Registration) -> bool) -> Vec<String> {
+        if self.workers.len() < self.world {
+            return Vec::new();
+        }
+        self.workers
+            .iter()
+            .enumerate()
+            .filter(|(rank, w)| !self.finished[*rank] && lost(w))
+            .map(|(rank, w)| match w.progress {
+                Some(p) if p.phase == Phase::Training => format!(
+                    "{} in step {} of epoch {}",
+                    w.describe(rank),
+                    p.step + 1,
+                    p.epoch + 1
+                ),
+                _ => w.describe(rank),
+            })
+            .collect()
     }
 }
 
@@ -487,26 +565,98 @@ mod tests {
     #[test]
     fn the_first_stop_reason_is_kept_and_heartbeats_hear_it() {
         let mut state = two_ready([20, 20]);
-        assert_eq!(state.heartbeat(0), None);
+        let later = at(Instant::now());
+        assert_eq!(state.heartbeat(0, training(0, 0), later(0)), None);
         assert!(state.stop("first".into()));
         assert!(!state.stop("second".into()));
         assert_eq!(state.stopped(), Some("first"));
-        assert_eq!(state.heartbeat(1).as_deref(), Some("first"));
+        let heard = state.heartbeat(1, training(0, 0), later(0));
+        assert_eq!(heard.as_deref(), Some("first"));
+    }
+
+    fn training(epoch: u32, step: u64) -> Progress {
+        Progress {
+            phase: Phase::Training,
+            epoch,
+            step,
+        }
+    }
+
+    /// A clock for a test from now, after its registrations: `at(t0)(s)` is `s` seconds on.
+    fn at(t0: Instant) -> impl Fn(u64) -> Instant {
+        move |seconds| t0 + Duration::from_secs(seconds)
     }
 
     #[test]
     fn silent_workers_are_named_until_they_finish() {
         let mut state = two_ready([20, 20]);
-        assert_eq!(state.silent_workers(Duration::from_secs(60)), None);
-        let silent = state.silent_workers(Duration::ZERO).unwrap();
+        let later = at(Instant::now());
+        let minute = Duration::from_secs(60);
+        assert_eq!(state.silent_workers(minute, later(30)), None);
+        let silent = state.silent_workers(minute, later(61)).unwrap();
         assert_eq!(
             silent,
-            "no heartbeat for 0 s from rank 0 (host at w0:1), rank 1 (host at w1:1)"
+            "no heartbeat for 60 s from rank 0 (host at w0:1), rank 1 (host at w1:1)"
         );
+        state.heartbeat(1, training(0, 2), later(50));
+        let silent = state.silent_workers(minute, later(61)).unwrap();
+        assert_eq!(silent, "no heartbeat for 60 s from rank 0 (host at w0:1)");
         state.finish(0);
         state.finish(1);
         assert!(state.all_finished());
-        assert_eq!(state.silent_workers(Duration::ZERO), None);
+        assert_eq!(state.silent_workers(minute, later(200)), None);
+    }
+
+    #[test]
+    fn silence_counts_only_once_every_worker_has_registered() {
+        let mut state = RunState::new(2, None);
+        state.register("a:1", "h").unwrap();
+        // Rank 0 waits for rank 1 without heartbeating: a late joiner is no failure.
+        let minute = Duration::from_secs(60);
+        assert_eq!(state.silent_workers(minute, at(Instant::now())(500)), None);
+        std::thread::sleep(Duration::from_millis(20));
+        state.register("b:1", "h").unwrap();
+        // Both clocks start with the second registration, not rank 0's.
+        let later = at(Instant::now());
+        let just_before = later(60) - Duration::from_millis(10);
+        assert_eq!(state.silent_workers(minute, just_before), None);
+        assert!(state.silent_workers(minute, later(61)).is_some());
+    }
+
+    #[test]
+    fn a_training_worker_whose_step_does_not_move_is_stalled() {
+        let mut state = two_ready([20, 20]);
+        let later = at(Instant::now());
+        let bound = Duration::from_secs(600);
+        state.heartbeat(0, training(1, 3), later(0));
+        state.heartbeat(1, training(1, 3), later(0));
+        assert_eq!(state.stalled_workers(bound, later(300)), None);
+        // Heartbeats that keep arriving from the same step do not count as progress ...
+        state.heartbeat(0, training(1, 3), later(500));
+        // ... a new step does.
+        state.heartbeat(1, training(1, 4), later(500));
+        assert_eq!(
+            state.stalled_workers(bound, later(601)).unwrap(),
+            "no progress for 600 s (heartbeats arrive, the step does not change) from \
+             rank 0 (host at w0:1) in step 4 of epoch 2: is its step hung?"
+        );
+        // Waiting at an epoch's end for the others, or starting, is no stall however long.
+        for phase in [Phase::EpochEnd, Phase::Starting] {
+            let progress = Progress {
+                phase,
+                epoch: 1,
+                step: 3,
+            };
+            state.heartbeat(0, progress, later(700));
+            state.heartbeat(1, progress, later(700));
+            assert_eq!(state.stalled_workers(bound, later(5000)), None);
+        }
+        // Training again, from the moment it began.
+        state.heartbeat(0, training(2, 0), later(800));
+        assert_eq!(state.stalled_workers(bound, later(1400)), None);
+        assert!(state.stalled_workers(bound, later(1401)).is_some());
+        state.finish(0);
+        assert_eq!(state.stalled_workers(bound, later(1401)), None);
     }
 
     #[test]
