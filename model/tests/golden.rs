@@ -497,3 +497,67 @@ fn hr_decoder_matches_reference() {
     let tensors = golden("srd_nets_golden.safetensors");
     for_each_backend!(&tensors, hr_decoder);
 }
+
+/// The SRD authors' MPViT encoder (`srd_nets_golden.safetensors`, group mpvit) in its reduced
+/// configuration (metadata `mpvit.config`): every output in eval and train mode, and the
+/// running statistics after the train-mode pass. The CPU must reach 1e-5, as for hr18.
+fn mpvit<B: Backend>(g: &Golden<B>, config: &model::nets::mpvit::MpvitConfig) {
+    use burn::backend::Autodiff;
+    use burn::module::AutodiffModule;
+    use model::nets::mpvit::{authors_state_dict, load_mpvit};
+    let tol = if g.backend == "cpu" {
+        1e-5
+    } else {
+        NETWORK_TOLERANCE
+    };
+    let check = |mode: &str, outputs: Vec<Tensor<B, 4>>| {
+        assert_eq!(outputs.len(), 5, "five feature maps");
+        for (i, out) in outputs.into_iter().enumerate() {
+            g.check(&format!("mpvit.out.{mode}.{i}"), out, tol);
+        }
+    };
+
+    // Without autodiff: BatchNorm uses the stored running statistics.
+    let mut eval = config.init::<B>(&g.device);
+    load_mpvit(&mut eval, g.tensors, "mpvit.param.").expect("mpvit weights load");
+    check("eval", eval.forward(g.get("mpvit.in")).to_vec());
+
+    // Under autodiff: batch statistics, and one update of the running ones.
+    let mut train = config.init::<Autodiff<B>>(&g.device);
+    load_mpvit(&mut train, g.tensors, "mpvit.param.").expect("mpvit weights load");
+    let out = train.forward(Tensor::from_inner(g.get("mpvit.in")));
+    check("train", out.into_iter().map(|t| t.inner()).collect());
+    let state = authors_state_dict(&train.valid());
+    let prefix = "mpvit.bn_after_train.";
+    let updated: Vec<&String> = g.tensors.keys().filter(|k| k.starts_with(prefix)).collect();
+    assert!(!updated.is_empty(), "no {prefix}* tensors");
+    for name in updated {
+        let ours = state[&name[prefix.len()..]].clone();
+        g.check::<1>(name, Tensor::from_data(ours, &g.device), tol);
+    }
+}
+
+/// The reduced configuration the golden set was made with, from its metadata.
+fn mpvit_golden_config() -> model::nets::mpvit::MpvitConfig {
+    let path = golden_dir().join("srd_nets_golden.safetensors");
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path:?}: {e}"));
+    let (_, metadata) = model::weights::decode_with_metadata(&bytes).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&metadata["mpvit.config"]).unwrap();
+    let list = |key: &str| -> Vec<usize> { serde_json::from_value(json[key].clone()).unwrap() };
+    model::nets::mpvit::MpvitConfig::new(
+        json["num_stages"].as_u64().unwrap() as usize,
+        list("num_path"),
+        list("num_layers"),
+        list("embed_dims"),
+        list("mlp_ratios"),
+        list("num_heads"),
+    )
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn mpvit_matches_reference() {
+    let tensors = golden("srd_nets_golden.safetensors");
+    let config = mpvit_golden_config();
+    for_each_backend!(&tensors, mpvit, &config);
+}

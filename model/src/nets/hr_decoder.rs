@@ -247,7 +247,8 @@ impl<B: Backend> HrDepthDecoder<B> {
     }
 }
 
-/// Why the authors' weights could not be loaded into an [`HrDepthDecoder`].
+/// Why the authors' weights could not be loaded into an [`HrDepthDecoder`] (or an MPViT
+/// encoder, [`super::mpvit::load_mpvit`]).
 #[derive(Debug, thiserror::Error)]
 pub enum HrWeightsError {
     /// A tensor the decoder needs is not in the state dict.
@@ -273,8 +274,10 @@ pub enum HrWeightsError {
 
 /// PyTorch stores a Linear's weight `[out, in]`, burn `[in, out]`; everything else is alike.
 #[derive(Clone, Copy, Debug, PartialEq)]
-enum Layout {
+pub(crate) enum Layout {
+    /// As stored.
     Same,
+    /// A Linear weight: transposed.
     Transposed,
 }
 
@@ -369,7 +372,7 @@ impl AuthorsNames {
 }
 
 /// A 2-D tensor transposed on the host.
-fn transposed(data: &TensorData) -> TensorData {
+pub(crate) fn transposed(data: &TensorData) -> TensorData {
     let [rows, cols] = [data.shape[0], data.shape[1]];
     let values = data
         .clone()

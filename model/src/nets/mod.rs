@@ -5,6 +5,8 @@ pub mod depth_decoder;
 pub mod hr_decoder;
 pub mod hr_layers;
 pub mod layers;
+pub mod mpvit;
+pub mod mpvit_layers;
 pub mod offset;
 pub mod pose_decoder;
 pub mod resnet;
