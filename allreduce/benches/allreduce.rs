@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use std::net::SocketAddr;
 
 use allreduce::local::{local_ring, start_peer};
-use allreduce::{Ring, RingOptions};
+use allreduce::{Place, Ring, RingOptions};
 use anyhow::{Context, Result};
 use clap::Parser;
 use proto::auth::Token;
@@ -181,9 +181,14 @@ async fn child(spec: &str, args: Args) -> Result<()> {
         piece_bytes: args.piece_kib * 1024,
         ..RingOptions::default()
     };
-    let next = address(rank + 1).to_string();
-    let mut ring =
-        Ring::connect(rank, world, "bench", &next, inbox, &token, None, &options).await?;
+    let place = Place {
+        rank,
+        world,
+        run: "bench".to_string(),
+        next_address: address(rank + 1).to_string(),
+        prev_address: address(rank + world - 1).to_string(),
+    };
+    let mut ring = Ring::connect(&place, inbox, &token, None, &options).await?;
     let len = args.megabytes * 1_000_000 / 4;
     let mut data: Vec<f32> = (0..len).map(|i| (i % 1000) as f32).collect();
     for _ in 0..=args.rounds {

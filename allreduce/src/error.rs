@@ -26,35 +26,62 @@ pub enum RingError {
     /// The previous rank did not connect within
     /// [`RingOptions::accept_timeout`](crate::RingOptions::accept_timeout).
     #[error(
-        "rank {rank} did not connect within {seconds} s (is it running, and is its address reachable?)"
+        "the previous rank {rank} at {address} did not connect within {seconds} s (is it running, and is this rank's address reachable from it?)"
     )]
     AcceptTimeout {
         /// The previous rank.
         rank: usize,
+        /// Its address.
+        address: String,
         /// The timeout, in whole seconds.
         seconds: u64,
     },
     /// The outgoing stream to the next rank ended or failed while sending.
-    #[error("the stream to the next rank {rank} failed: {status}")]
+    #[error("the stream to the next rank {rank} at {address} failed: {status}")]
     Send {
         /// The next rank.
         rank: usize,
+        /// Its address.
+        address: String,
         /// How the outgoing call ended.
         status: Box<Status>,
     },
     /// The incoming stream from the previous rank failed.
-    #[error("the stream from the previous rank {rank} failed: {status}")]
+    #[error("the stream from the previous rank {rank} at {address} failed: {status}")]
     Receive {
         /// The previous rank.
         rank: usize,
+        /// Its address.
+        address: String,
         /// The status the stream failed with.
         status: Box<Status>,
     },
     /// The previous rank ended its stream while a piece was still expected.
-    #[error("the previous rank {rank} closed its stream (did it stop?)")]
+    #[error("the previous rank {rank} at {address} closed its stream (did it stop?)")]
     Closed {
         /// The previous rank.
         rank: usize,
+        /// Its address.
+        address: String,
+    },
+    /// Nothing came from the previous rank for
+    /// [`RingOptions::read_timeout`](crate::RingOptions::read_timeout): it (or a rank before
+    /// it, whose stall it passes on) stopped, hung or is slower than the timeout allows.
+    #[error(
+        "the previous rank {rank} at {address} sent nothing for {seconds} s while all-reduce {round} waited for step {step} \
+         (is it stalled, or is its step slower than the ring's read timeout?)"
+    )]
+    ReadTimeout {
+        /// The previous rank.
+        rank: usize,
+        /// Its address.
+        address: String,
+        /// The timeout, in whole seconds.
+        seconds: u64,
+        /// The all-reduce since the ring was connected, from 0.
+        round: u64,
+        /// The ring step waited for.
+        step: usize,
     },
     /// The previous rank sent a chunk out of order (round, step, segment or piece), or the run id
     /// is not valid metadata.

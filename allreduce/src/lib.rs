@@ -27,4 +27,4 @@ mod wire;
 pub use error::RingError;
 pub use memory::keep_freed_memory;
 pub use peer::{Inbox, PeerService};
-pub use ring::{Ring, RingOptions};
+pub use ring::{Place, Ring, RingOptions};

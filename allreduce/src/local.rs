@@ -6,7 +6,7 @@ use std::net::SocketAddr;
 use proto::auth::Token;
 use tonic::transport::server::TcpIncoming;
 
-use crate::{Inbox, PeerService, Ring, RingError, RingOptions};
+use crate::{Inbox, PeerService, Place, Ring, RingError, RingOptions};
 
 /// Starts a Peer server on `address` (port 0 picks a free one) checking `token`; returns the
 /// address it listens on and the inbox its incoming ring stream arrives in.
@@ -38,11 +38,15 @@ pub async fn local_ring(world: usize, options: &RingOptions) -> Result<Vec<Ring>
         .into_iter()
         .enumerate()
         .map(|(rank, inbox)| {
-            let next = addresses[(rank + 1) % world].to_string();
-            let (run, token, options) = (run.clone(), token.clone(), options.clone());
-            tokio::spawn(async move {
-                Ring::connect(rank, world, &run, &next, inbox, &token, None, &options).await
-            })
+            let place = Place {
+                rank,
+                world,
+                run: run.clone(),
+                next_address: addresses[(rank + 1) % world].to_string(),
+                prev_address: addresses[(rank + world - 1) % world].to_string(),
+            };
+            let (token, options) = (token.clone(), options.clone());
+            tokio::spawn(async move { Ring::connect(&place, inbox, &token, None, &options).await })
         })
         .collect();
     let mut rings = Vec::with_capacity(world);

@@ -164,10 +164,12 @@ fn acknowledged() -> http::Response<Body> {
 }
 
 impl Inbox {
-    /// Waits for the stream of rank `from` in run `run`, refusing any other caller.
+    /// Waits for the stream of rank `from` (at `address`, for messages) in run `run`,
+    /// refusing any other caller.
     pub(crate) async fn accept(
         &mut self,
         from: usize,
+        address: &str,
         run: &str,
         timeout: Duration,
     ) -> Result<Link, RingError> {
@@ -179,6 +181,7 @@ impl Inbox {
                 Err(_) => {
                     return Err(RingError::AcceptTimeout {
                         rank: from,
+                        address: address.to_string(),
                         seconds: timeout.as_secs(),
                     });
                 }

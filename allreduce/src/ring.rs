@@ -17,13 +17,20 @@ use crate::layout::Layout;
 use crate::peer::{Inbox, Link, RANK_HEADER, RUN_HEADER};
 use crate::wire;
 
-/// Tuning of a ring: chunk size and connect timeout.
+/// Tuning of a ring: chunk size and deadlines.
 #[derive(Clone, Debug)]
 pub struct RingOptions {
     /// Payload of one chunk on the wire.
     pub piece_bytes: usize,
     /// How long to wait for the predecessor to connect.
     pub accept_timeout: Duration,
+    /// How long one read may wait for the predecessor's next piece. A rank waits there for
+    /// the slowest rank's whole step, so this must exceed the longest step, a GPU's first
+    /// (which compiles and tunes kernels for minutes) included. Writes need no deadline of
+    /// their own: they queue without blocking (a bounded queue would deadlock the ring, as
+    /// every rank sends its first segment before it reads), and a successor that stops
+    /// answering fails the outgoing call through HTTP/2 keepalive, which the next write sees.
+    pub read_timeout: Duration,
 }
 
 impl Default for RingOptions {
@@ -31,8 +38,24 @@ impl Default for RingOptions {
         RingOptions {
             piece_bytes: 1 << 20,
             accept_timeout: Duration::from_secs(120),
+            read_timeout: Duration::from_secs(900),
         }
     }
+}
+
+/// Where one rank sits in its ring: what connecting needs besides credentials.
+#[derive(Clone, Debug)]
+pub struct Place {
+    /// This rank: 0 up to `world` (excluded).
+    pub rank: usize,
+    /// The number of ranks.
+    pub world: usize,
+    /// Names the run: a stream from another run's rank is refused.
+    pub run: String,
+    /// Where rank + 1 listens; this rank streams to it.
+    pub next_address: String,
+    /// Where rank - 1 listens. It dials this rank; its address names it in errors.
+    pub prev_address: String,
 }
 
 /// One rank's place in the ring.
@@ -47,6 +70,10 @@ pub struct Ring {
 
 struct Links {
     next: usize,
+    next_address: String,
+    prev: usize,
+    prev_address: String,
+    read_timeout: Duration,
     /// The frames of the outgoing stream.
     to_next: mpsc::UnboundedSender<Bytes>,
     /// The outgoing call; taken when it has failed.
@@ -66,18 +93,15 @@ impl Ring {
         }
     }
 
-    /// Opens the stream to `next_address` (rank + 1) and waits for the one from rank - 1.
-    #[allow(clippy::too_many_arguments)]
+    /// Opens the stream to the next rank and waits for the one from the previous rank.
     pub async fn connect(
-        rank: usize,
-        world: usize,
-        run: &str,
-        next_address: &str,
+        place: &Place,
         mut inbox: Inbox,
         token: &Token,
         tls: Option<&TlsFiles>,
         options: &RingOptions,
     ) -> Result<Ring, RingError> {
+        let (rank, world, run) = (place.rank, place.world, place.run.as_str());
         assert!(
             rank < world,
             "rank {rank} must be below the world size {world}"
@@ -88,14 +112,14 @@ impl Ring {
         }
         let next = (rank + 1) % world;
         let prev = (rank + world - 1) % world;
-        let endpoint = proto::transport::endpoint(next_address, tls)
+        let endpoint = proto::transport::endpoint(&place.next_address, tls)
             .map_err(|source| RingError::Address { rank: next, source })?;
         let channel = endpoint
             .connect()
             .await
             .map_err(|source| RingError::Connect {
                 rank: next,
-                address: next_address.to_string(),
+                address: place.next_address.clone(),
                 source,
             })?;
         let mut metadata = MetadataMap::new();
@@ -111,7 +135,9 @@ impl Ring {
         token.attach_to(&mut metadata);
         let (to_next, outgoing) = mpsc::unbounded_channel();
         let call = tokio::spawn(wire::call(channel, metadata, outgoing));
-        let from_prev = inbox.accept(prev, run, options.accept_timeout).await?;
+        let from_prev = inbox
+            .accept(prev, &place.prev_address, run, options.accept_timeout)
+            .await?;
         inbox.refuse_the_rest();
         tracing::debug!(rank, next, prev, "ring connected");
         Ok(Ring {
@@ -122,6 +148,10 @@ impl Ring {
             links: Some(Links {
                 to_next,
                 next,
+                next_address: place.next_address.clone(),
+                prev,
+                prev_address: place.prev_address.clone(),
+                read_timeout: options.read_timeout,
                 call: Some(call),
                 from_prev,
             }),
@@ -166,7 +196,6 @@ impl Ring {
         let Some(links) = self.links.as_mut() else {
             return check_finite(data);
         };
-        let prev = (rank + world - 1) % world;
         let layout = Layout::new(data.len(), world, self.piece_len);
         let steps = 2 * (world - 1);
         // Every final value passes through `mean_encode` (this rank's segment) or `copy_into`
@@ -185,11 +214,11 @@ impl Ring {
             let segment = (rank + 2 * world - step - 1) % world;
             for piece in 0..layout.num_pieces(segment) {
                 let range = layout.piece(segment, piece);
-                let message = links.receive(prev).await?;
-                check_header(&message, prev, round, step, segment, piece)?;
+                let message = links.receive(round, step).await?;
+                check_header(&message, links.prev, round, step, segment, piece)?;
                 if message.data.len() != range.len() * 4 {
                     return Err(RingError::Size {
-                        rank: prev,
+                        rank: links.prev,
                         segment,
                         piece,
                         found: message.data.len() / 4,
@@ -240,17 +269,33 @@ impl Links {
         };
         Err(RingError::Send {
             rank: self.next,
+            address: self.next_address.clone(),
             status: Box::new(status),
         })
     }
 
-    async fn receive(&mut self, prev: usize) -> Result<RingChunk, RingError> {
-        match self.from_prev.stream.message().await {
-            Ok(Some(message)) => Ok(message),
-            Ok(None) => Err(RingError::Closed { rank: prev }),
-            Err(status) => Err(RingError::Receive {
-                rank: prev,
+    /// The previous rank's next chunk, which belongs to `step` of all-reduce `round`.
+    async fn receive(&mut self, round: u64, step: usize) -> Result<RingChunk, RingError> {
+        let next = self.from_prev.stream.message();
+        let outcome = tokio::time::timeout(self.read_timeout, next).await;
+        let (rank, address) = (self.prev, || self.prev_address.clone());
+        match outcome {
+            Ok(Ok(Some(message))) => Ok(message),
+            Ok(Ok(None)) => Err(RingError::Closed {
+                rank,
+                address: address(),
+            }),
+            Ok(Err(status)) => Err(RingError::Receive {
+                rank,
+                address: address(),
                 status: Box::new(status),
+            }),
+            Err(_) => Err(RingError::ReadTimeout {
+                rank,
+                address: address(),
+                seconds: self.read_timeout.as_secs(),
+                round,
+                step,
             }),
         }
     }

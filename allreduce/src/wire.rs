@@ -372,7 +372,7 @@ mod tests {
                 tokio::spawn(async move { client.ring(request).await })
             };
             let accepting = tokio::spawn(async move {
-                let link = inbox.accept(0, "run", Duration::from_secs(10)).await;
+                let link = inbox.accept(0, "a:1", "run", Duration::from_secs(10)).await;
                 (inbox, link)
             });
             // The inbox refuses a caller that is not its predecessor ...

@@ -108,3 +108,69 @@ async fn non_finite_means_fail_everywhere() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_rank_is_named_when_the_read_deadline_passes() {
+    let options = RingOptions {
+        read_timeout: std::time::Duration::from_millis(300),
+        ..options(64)
+    };
+    let mut rings = local_ring(3, &options).await.unwrap();
+    // Rank 2 never joins the all-reduce: rank 0 waits for it, rank 1 for rank 0's partial
+    // sums, which need rank 2's.
+    let stalled = rings.pop().unwrap();
+    let started = std::time::Instant::now();
+    let tasks: Vec<_> = rings
+        .into_iter()
+        .map(|mut ring| {
+            tokio::spawn(async move {
+                let result = ring.all_reduce_mean(&mut [1.0; 100]).await;
+                // Kept until every rank has failed: a rank that leaves is another error.
+                (ring, result)
+            })
+        })
+        .collect();
+    let mut kept = Vec::new();
+    for (rank, task) in tasks.into_iter().enumerate() {
+        let (ring, result) = task.await.unwrap();
+        kept.push(ring);
+        let error = result.unwrap_err();
+        let prev = (rank + 2) % 3;
+        let RingError::ReadTimeout {
+            rank: named,
+            ref address,
+            ..
+        } = error
+        else {
+            panic!("rank {rank}: {error}")
+        };
+        assert_eq!(named, prev, "{error}");
+        assert!(address.starts_with("127.0.0.1:"), "{error}");
+        let message = error.to_string();
+        assert!(
+            message.starts_with(&format!("the previous rank {prev} at 127.0.0.1:")),
+            "{message}"
+        );
+        assert!(message.contains("sent nothing for 0 s"), "{message}");
+    }
+    assert!(started.elapsed() < std::time::Duration::from_secs(5));
+    drop(stalled);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rank_that_leaves_is_named_at_once() {
+    let mut rings = local_ring(2, &options(64)).await.unwrap();
+    drop(rings.pop());
+    let error = rings[0].all_reduce_mean(&mut [1.0; 100]).await.unwrap_err();
+    assert!(
+        matches!(
+            error,
+            RingError::Closed { rank: 1, .. } | RingError::Receive { rank: 1, .. }
+        ),
+        "{error}"
+    );
+    assert!(
+        error.to_string().contains("previous rank 1 at 127.0.0.1:"),
+        "{error}"
+    );
+}

@@ -8,12 +8,15 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, anyhow};
 use proto::{HeartbeatRequest, Phase};
 use tokio::sync::watch;
+use tokio::time::MissedTickBehavior;
 
-use crate::session::Session;
+use crate::session::{Session, seconds};
 
 const INTERVAL: Duration = Duration::from_secs(2);
-/// The coordinator counts as lost after this long without an answer.
-const PATIENCE: Duration = Duration::from_secs(60);
+/// How long the trainer may take to stop once the run is stopped before the process exits
+/// without it: it is deaf to the abort only inside the computation of a step, which a GPU's
+/// first (kernels compiled and tuned) stretches to minutes.
+const GRACE: Duration = Duration::from_secs(30);
 
 /// Where training stands, for the heartbeat.
 #[derive(Clone, Copy)]
@@ -54,39 +57,71 @@ impl Abort {
     }
 }
 
-/// Starts the heartbeat task of `rank`.
-pub fn start(mut session: Session, rank: u32, position: Arc<Mutex<Position>>) -> Abort {
+/// Starts the heartbeat task of `rank`; the coordinator counts as lost after `patience`
+/// without an answer.
+pub fn start(
+    session: Session,
+    rank: u32,
+    position: Arc<Mutex<Position>>,
+    patience: Duration,
+) -> Abort {
     let (stop, abort) = Abort::channel();
     tokio::spawn(async move {
-        let mut last_answer = Instant::now();
-        let mut tick = tokio::time::interval(INTERVAL);
-        loop {
-            tick.tick().await;
-            let now = *position.lock().expect("no panics under the lock");
-            let request = HeartbeatRequest {
-                rank,
-                phase: now.phase as i32,
-                epoch: now.epoch,
-                step: now.step,
-            };
-            match session.heartbeat(request).await {
-                Ok(reply) if reply.stop => {
-                    let _ = stop.send(Some(reply.reason));
-                    return;
-                }
-                Ok(_) => last_answer = Instant::now(),
-                Err(e) if last_answer.elapsed() > PATIENCE => {
-                    let _ = stop.send(Some(format!(
-                        "the coordinator did not answer for {} s: {e:#}",
-                        PATIENCE.as_secs()
-                    )));
-                    return;
-                }
-                Err(e) => tracing::warn!("heartbeat failed: {e:#}"),
-            }
-        }
+        let reason = beat(session, rank, position, patience).await;
+        let _ = stop.send(Some(reason.clone()));
+        exit_unless_stopped_within(GRACE, reason);
     });
     abort
+}
+
+/// Heartbeats until the coordinator says stop or stays silent for `patience`; returns why.
+async fn beat(
+    mut session: Session,
+    rank: u32,
+    position: Arc<Mutex<Position>>,
+    patience: Duration,
+) -> String {
+    let mut last_answer = Instant::now();
+    let mut tick = tokio::time::interval(INTERVAL);
+    // After a call that waited out its deadline, beat again at once, not in a burst.
+    tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let now = *position.lock().expect("no panics under the lock");
+        let request = HeartbeatRequest {
+            rank,
+            phase: now.phase as i32,
+            epoch: now.epoch,
+            step: now.step,
+        };
+        // A hung coordinator never answers: the call may wait only for the patience left.
+        let left = patience.saturating_sub(last_answer.elapsed());
+        match session.heartbeat(request, left).await {
+            Ok(reply) if reply.stop => return reply.reason,
+            Ok(_) => last_answer = Instant::now(),
+            Err(e) if last_answer.elapsed() >= patience => {
+                return format!(
+                    "the coordinator did not answer for {} (--heartbeat-patience): {e:#}",
+                    seconds(patience)
+                );
+            }
+            Err(e) => tracing::warn!("heartbeat failed: {e:#}"),
+        }
+    }
+}
+
+/// Ends the process after `grace` unless it ended by itself: the trainer may be deep in a
+/// step's computation, where no abort reaches it, and a stopped run must not keep a
+/// device busy (nor its peers waiting) for minutes.
+fn exit_unless_stopped_within(grace: Duration, reason: String) {
+    std::thread::spawn(move || {
+        std::thread::sleep(grace);
+        eprintln!(
+            "error: {reason} (the trainer did not stop within {} s of it; exiting)",
+            grace.as_secs()
+        );
+        std::process::exit(1);
+    });
 }
 
 #[cfg(test)]
@@ -101,6 +136,32 @@ mod tests {
         stop.send(Some("rank 1 failed".into())).unwrap();
         let err = abort.check().unwrap_err().to_string();
         assert_eq!(err, "the run was stopped: rank 1 failed");
+    }
+
+    #[tokio::test]
+    async fn a_coordinator_that_never_answers_is_given_up_after_the_patience() {
+        use crate::session::tests::{session_with, silent_coordinator};
+        let url = silent_coordinator();
+        let minute = Duration::from_secs(60);
+        let session = session_with(&url, minute, minute).await;
+        let position = Arc::new(Mutex::new(Position {
+            phase: Phase::Training,
+            epoch: 0,
+            step: 0,
+        }));
+        let patience = Duration::from_millis(500);
+        let started = Instant::now();
+        let reason = beat(session, 0, position, patience).await;
+        // Each call waits only for the patience left, not for --rpc-timeout's minute.
+        assert!(started.elapsed() < Duration::from_secs(3), "{reason}");
+        assert!(
+            reason.starts_with("the coordinator did not answer for 500 ms (--heartbeat-patience)"),
+            "{reason}"
+        );
+        assert!(
+            reason.contains(&format!("the coordinator at {url}")),
+            "{reason}"
+        );
     }
 
     #[tokio::test]

@@ -1,5 +1,6 @@
 //! `worker`: one data-parallel replica of a monodist run (see `--help`).
 
+mod deadlines;
 mod device;
 mod heartbeat;
 mod session;
@@ -11,7 +12,7 @@ use std::process::ExitCode;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use allreduce::{Inbox, PeerService, Ring, RingOptions};
+use allreduce::{Inbox, PeerService, Place, Ring, RingOptions};
 use anyhow::{Context, Result};
 use clap::Parser;
 use model::backend::BackendKind;
@@ -21,6 +22,7 @@ use proto::tls::TlsFiles;
 use proto::{PROTOCOL_VERSION, Phase, RegisterRequest};
 use tonic::transport::server::TcpIncoming;
 
+use deadlines::Deadlines;
 use heartbeat::Position;
 use session::Session;
 use trainer::Setup;
@@ -73,6 +75,8 @@ struct Args {
     /// Name the certificates are checked against instead of the host dialled.
     #[arg(long)]
     tls_domain: Option<String>,
+    #[command(flatten)]
+    deadlines: Deadlines,
 }
 
 fn main() -> ExitCode {
@@ -105,8 +109,12 @@ fn run(args: Args) -> Result<()> {
     )?;
     // The Peer service is up before registering, so that its address is real.
     let (inbox, advertised) = runtime.block_on(serve_peer(&args, &token, tls.as_ref()))?;
-    let mut session =
-        runtime.block_on(Session::connect(&args.coordinator, &token, tls.as_ref()))?;
+    let mut session = runtime.block_on(Session::connect(
+        &args.coordinator,
+        &token,
+        tls.as_ref(),
+        args.deadlines.calls(),
+    ))?;
     let registration = runtime
         .block_on(session.register(RegisterRequest {
             protocol_version: PROTOCOL_VERSION,
@@ -127,18 +135,24 @@ fn run(args: Args) -> Result<()> {
         epoch: registration.start_epoch,
         step: 0,
     }));
-    let abort =
-        runtime.block_on(async { heartbeat::start(session.clone(), rank, Arc::clone(&position)) });
+    let patience = args.deadlines.heartbeat_patience();
+    let abort = runtime.block_on(async {
+        heartbeat::start(session.clone(), rank, Arc::clone(&position), patience)
+    });
     let ring = RingJoin {
-        rank: rank as usize,
-        world: registration.world_size as usize,
-        run_id: registration.run_id.clone(),
-        next: registration.next_peer.clone(),
+        place: Place {
+            rank: rank as usize,
+            world: registration.world_size as usize,
+            run: registration.run_id.clone(),
+            next_address: registration.next_peer.clone(),
+            prev_address: registration.prev_peer.clone(),
+        },
+        options: args.deadlines.ring(),
         inbox,
         token,
         tls,
     };
-    let (runtime_ref, ring_abort) = (&runtime, abort.clone());
+    let (runtime_ref, ring_abort, stopped) = (&runtime, abort.clone(), abort.clone());
     let setup = Setup {
         runtime: &runtime,
         session: session.clone(),
@@ -149,8 +163,23 @@ fn run(args: Args) -> Result<()> {
         position,
     };
     let outcome = device::train_on(args.backend, args.device, setup);
-    tell_coordinator(&runtime, &mut session, rank, &outcome);
-    outcome
+    if stopped.check().is_ok() {
+        tell_coordinator(&runtime, &mut session, rank, &outcome);
+    }
+    // Else the coordinator stopped the run, and knows, or it went silent, and cannot hear.
+    outcome.map_err(|e| with_stop_reason(e, &stopped))
+}
+
+/// `error`, and why the run was stopped where that is not already its cause: a rank whose
+/// ring peer left because the coordinator went silent fails on the ring first, and should
+/// still say what started it.
+fn with_stop_reason(error: anyhow::Error, abort: &heartbeat::Abort) -> anyhow::Error {
+    match abort.check() {
+        Err(stopped) if !format!("{error:#}").contains(&stopped.to_string()) => {
+            error.context(format!("{stopped} (and meanwhile this rank failed)"))
+        }
+        _ => error,
+    }
 }
 
 /// Serves the ring's Peer service on --listen; returns its inbox and the address the other
@@ -186,10 +215,8 @@ fn received_config(json: &str, args: &Args) -> Result<TrainConfig> {
 
 /// What joining the ring needs, once every worker is ready.
 struct RingJoin {
-    rank: usize,
-    world: usize,
-    run_id: String,
-    next: String,
+    place: Place,
+    options: RingOptions,
     inbox: Inbox,
     token: Token,
     tls: Option<TlsFiles>,
@@ -198,17 +225,8 @@ struct RingJoin {
 impl RingJoin {
     fn connect(self, runtime: &tokio::runtime::Runtime, abort: &heartbeat::Abort) -> Result<Ring> {
         let ring = runtime.block_on(abort.guard(async {
-            Ok(Ring::connect(
-                self.rank,
-                self.world,
-                &self.run_id,
-                &self.next,
-                self.inbox,
-                &self.token,
-                self.tls.as_ref(),
-                &RingOptions::default(),
-            )
-            .await?)
+            let tls = self.tls.as_ref();
+            Ok(Ring::connect(&self.place, self.inbox, &self.token, tls, &self.options).await?)
         }));
         ring.context("connecting the all-reduce ring")
     }
@@ -225,10 +243,9 @@ fn tell_coordinator(
         Ok(()) => String::new(),
         Err(e) => format!("{e:#}"),
     };
-    let said = runtime.block_on(async {
-        tokio::time::timeout(Duration::from_secs(5), session.shutdown(rank, report)).await
-    });
-    if let Ok(Err(e)) = said {
+    // Short: a hung coordinator must not hold up the exit.
+    let said = runtime.block_on(session.shutdown(rank, report, Duration::from_secs(5)));
+    if let Err(e) = said {
         tracing::warn!("could not tell the coordinator: {e:#}");
     }
 }
@@ -276,6 +293,25 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("invalid --coordinator URL"), "{err}");
+    }
+
+    #[test]
+    fn every_deadline_has_a_default_and_refuses_zero() {
+        let deadlines = args(&[]).deadlines;
+        let calls = deadlines.calls();
+        assert_eq!((calls.short.as_secs(), calls.wait.as_secs()), (30, 900));
+        assert_eq!(deadlines.ring().read_timeout.as_secs(), 900);
+        assert_eq!(deadlines.heartbeat_patience().as_secs(), 60);
+        let set = args(&["--rpc-timeout", "5", "--ring-timeout", "7"]).deadlines;
+        assert_eq!(set.calls().short.as_secs(), 5);
+        assert_eq!(set.ring().read_timeout.as_secs(), 7);
+        let base = ["worker", "--coordinator", "http://127.0.0.1:50051"];
+        let zero = Args::try_parse_from(base.iter().chain(&["--heartbeat-patience", "0"]));
+        assert!(
+            zero.unwrap_err()
+                .to_string()
+                .contains("--heartbeat-patience")
+        );
     }
 
     #[test]
