@@ -30,7 +30,6 @@ use std::fs::{self, File};
 use std::io::Write;
 use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, PoisonError};
 
 use model::config::TrainConfig;
 use serde::{Deserialize, Serialize};
@@ -246,7 +245,6 @@ pub fn write(
     }
     fs::rename(&temp, &target).map_err(io(&target))?;
     sync_dir(&parent)?;
-    prune(out, position.epoch + 1);
     Ok(target)
 }
 
@@ -413,25 +411,11 @@ pub fn remove_leftovers(out: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     Ok(removed)
 }
 
-/// `--keep-last` of each run folder. The service calls [`write`] with the folder alone, so
-/// the count set at start is looked up here; keyed by folder so that runs sharing a process
-/// (tests) keep their own.
-static KEEP_LAST: Mutex<BTreeMap<PathBuf, NonZeroUsize>> = Mutex::new(BTreeMap::new());
-
-/// From now on, each write under `out` removes all but the `count` newest checkpoints.
-pub fn keep_last(out: &Path, count: NonZeroUsize) {
-    let mut keep = KEEP_LAST.lock().unwrap_or_else(PoisonError::into_inner);
-    keep.insert(out.to_path_buf(), count);
-}
-
-/// Applies `--keep-last` after the write of `epoch-{written}`. The checkpoint is safely
-/// written by then, so a folder that cannot be removed is worth a warning, not the run.
-fn prune(out: &Path, written: usize) {
-    let keep = KEEP_LAST.lock().unwrap_or_else(PoisonError::into_inner);
-    let Some(count) = keep.get(out).copied() else {
-        return;
-    };
-    drop(keep);
+/// `--keep-last`: after the checkpoint of `epoch` (0-based) is written, removes all but the
+/// `count` newest. That checkpoint is safely written by then, so a folder that cannot be
+/// removed is worth a warning, not the run.
+pub fn prune(out: &Path, epoch: usize, count: NonZeroUsize) {
+    let written = epoch + 1;
     match remove_older(out, written, count) {
         Ok(removed) => {
             for dir in removed {
@@ -640,16 +624,18 @@ mod tests {
     #[test]
     fn keep_last_prunes_the_oldest_after_each_write() {
         let out = tempfile::tempdir().unwrap();
-        keep_last(out.path(), NonZeroUsize::new(2).unwrap());
-        write_epochs(out.path(), 4);
+        let write_and_prune = |epoch: usize, count: usize| {
+            write_epoch(out.path(), epoch);
+            prune(out.path(), epoch, NonZeroUsize::new(count).unwrap());
+        };
+        (0..4).for_each(|epoch| write_and_prune(epoch, 2));
         assert_eq!(names(out.path()), ["epoch-0003", "epoch-0004"]);
         // Keeping one never removes the checkpoint just written.
-        keep_last(out.path(), NonZeroUsize::MIN);
-        write_epoch(out.path(), 4);
+        write_and_prune(4, 1);
         assert_eq!(names(out.path()), ["epoch-0005"]);
         // A rerun of an earlier epoch (a resume that skipped newer ones) leaves the newer
         // checkpoints for the run to replace as it catches up.
-        write_epoch(out.path(), 0);
+        write_and_prune(0, 1);
         assert_eq!(names(out.path()), ["epoch-0001", "epoch-0005"]);
     }
 

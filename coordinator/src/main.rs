@@ -90,7 +90,9 @@ async fn run(args: Args) -> Result<()> {
         tracing::info!("TensorBoard: tensorboard --logdir {}", dir.display());
     }
     let metrics = tokio::spawn(metrics.run(receiver));
-    let run = Arc::new(Run::new(config, start, args.out.clone(), events, initial));
+    let mut run = Run::new(config, start, args.out.clone(), events, initial);
+    run.keep_last = args.keep_last;
+    let run = Arc::new(run);
     let server = serve(&run, &args, &token, tls.as_ref())?;
     let mut workers = if args.spawn_local {
         Some(spawn_local(
@@ -149,9 +151,6 @@ fn prepare_checkpoints(args: &Args) -> Result<()> {
             "removed {}, left by an interrupted checkpoint write",
             dir.display()
         );
-    }
-    if let Some(count) = args.keep_last {
-        checkpoint::keep_last(&args.out, count);
     }
     Ok(())
 }

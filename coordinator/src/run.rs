@@ -1,6 +1,7 @@
 //! The run as the service handlers and the supervisor share it: its fixed facts, and its
 //! [`RunState`] behind a lock with a way to wait for it to change.
 
+use std::num::NonZeroUsize;
 use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -31,6 +32,8 @@ pub struct Run {
     pub run_id: String,
     pub start: Start,
     pub out: PathBuf,
+    /// `--keep-last`: how many checkpoints to keep after each write (all when `None`).
+    pub keep_last: Option<NonZeroUsize>,
     pub events: mpsc::UnboundedSender<Event>,
     state: Mutex<RunState>,
     changed: watch::Sender<u64>,
@@ -53,6 +56,7 @@ impl Run {
             run_id: format!("{:016x}", rand::random::<u64>()),
             start,
             out,
+            keep_last: None,
             events,
             state: Mutex::new(state),
             changed: watch::Sender::new(0),

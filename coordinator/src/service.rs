@@ -251,6 +251,9 @@ fn spawn_checkpoint(run: Arc<Run>, epoch: u32, agreed: AgreedEpoch) {
                     checkpoint: dir,
                     summary,
                 });
+                if let Some(count) = run.keep_last {
+                    checkpoint::prune(&run.out, epoch as usize, count);
+                }
                 run.update(|state| state.checkpoint_written(epoch));
             }
             Err(e) => run.stop(format!(
