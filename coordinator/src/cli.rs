@@ -508,16 +508,23 @@ mod tests {
         Args::try_parse_from(std::iter::once("coordinator").chain(args.iter().copied())).unwrap()
     }
 
-    #[test]
-    fn flags_override_the_preset() {
+    /// A folder holding an empty split file, and that file's path.
+    fn split_file() -> (tempfile::TempDir, String) {
         let dir = tempfile::tempdir().unwrap();
         let split = dir.path().join("train.txt");
         std::fs::write(&split, "").unwrap();
+        let split = split.to_str().unwrap().to_string();
+        (dir, split)
+    }
+
+    #[test]
+    fn flags_override_the_preset() {
+        let (dir, split) = split_file();
         let args = parse(&[
             "--preset",
             "paper-1024x320-4gpu",
             "--split",
-            split.to_str().unwrap(),
+            &split,
             "--batch-size",
             "2",
             "--grad-accum",
@@ -532,15 +539,13 @@ mod tests {
         );
         assert_eq!((config.batch_size, config.grad_accum), (2, 3));
         assert!(!config.method.distillation);
-        assert_eq!(config.split, split);
+        assert_eq!(config.split, PathBuf::from(&split));
     }
 
     #[test]
     fn ablation_switches_override_the_method() {
-        let dir = tempfile::tempdir().unwrap();
-        let split = dir.path().join("train.txt");
-        std::fs::write(&split, "").unwrap();
-        let split = split.to_str().unwrap();
+        let (dir, split) = split_file();
+        let split = split.as_str();
         let config = parse(&[
             "--split",
             split,
@@ -610,10 +615,8 @@ mod tests {
 
     #[test]
     fn gpus_place_one_worker_each_and_must_match_workers() {
-        let dir = tempfile::tempdir().unwrap();
-        let split = dir.path().join("train.txt");
-        std::fs::write(&split, "").unwrap();
-        let split = split.to_str().unwrap();
+        let (dir, split) = split_file();
+        let split = split.as_str();
         let config = parse(&["--spawn-local", "--split", split, "--gpus", "0,1,2,3"])
             .train_config(dir.path(), false)
             .unwrap();
@@ -640,10 +643,8 @@ mod tests {
 
     #[test]
     fn monodepth2_optimizer_and_schedule() {
-        let dir = tempfile::tempdir().unwrap();
-        let split = dir.path().join("train.txt");
-        std::fs::write(&split, "").unwrap();
-        let split = split.to_str().unwrap();
+        let (dir, split) = split_file();
+        let split = split.as_str();
         let args = [
             "--split",
             split,
@@ -729,11 +730,9 @@ mod tests {
 
     #[test]
     fn a_config_file_is_the_base_and_flags_override_it() {
-        let dir = tempfile::tempdir().unwrap();
-        let split = dir.path().join("train.txt");
-        std::fs::write(&split, "").unwrap();
+        let (dir, split) = split_file();
         let file = dir.path().join("run.toml");
-        let recorded = TrainConfig::paper(dir.path().into(), split.clone());
+        let recorded = TrainConfig::paper(dir.path().into(), split.into());
         let mut text = crate::config_file::to_toml(&recorded);
         text = text.replace("batch_size = 12", "batch_size = 5");
         std::fs::write(&file, text).unwrap();
