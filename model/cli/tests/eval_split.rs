@@ -3,26 +3,16 @@
 
 #[path = "../../data/tests/common/mod.rs"]
 mod common;
+mod run;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use common::{dataset, scratch, split};
 use data::gt::{GroundTruthSource, export_ground_truth, write_ground_truth};
 use data::kitti::{KittiRaw, read_split};
 use data::npy::{Array, write_npy};
-
-fn monodist(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_monodist"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn s(p: &Path) -> String {
-    p.display().to_string()
-}
+use run::{monodist, s};
 
 fn read_json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()

@@ -3,6 +3,7 @@
 
 #[path = "../../data/tests/common/mod.rs"]
 mod common;
+mod run;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -16,6 +17,7 @@ use data::npy::{Array, write_npy};
 use data::synth::generate;
 use eval::predict::{MAX_DEPTH, MIN_DEPTH, load_input};
 use eval::{disp_to_depth, post_process_disparity};
+use run::monodist_ok;
 
 /// A deterministic imperfect prediction: the dense depth at half resolution, scaled and with
 /// multiplicative noise, as disparity (sky gets a far depth).
@@ -67,7 +69,7 @@ fn agrees_with_python_monodepth2_reference() {
     // export-gt: the reference's generate_depth_map gives the same maps.
     let gt_path = dir.join("gt_velodyne.npz");
     let ref_gt_path = dir.join("gt_velodyne_reference.npz");
-    run_monodist(&[
+    monodist_ok(&[
         "export-gt",
         "--data-path",
         &s(&root),
@@ -90,7 +92,7 @@ fn agrees_with_python_monodepth2_reference() {
         read_ground_truth(&ref_gt_path).unwrap()
     );
     let improved_path = dir.join("gt_improved.npz");
-    run_monodist(&[
+    monodist_ok(&[
         "export-gt",
         "--data-path",
         &s(&root),
@@ -108,7 +110,7 @@ fn agrees_with_python_monodepth2_reference() {
     for (protocol, gt) in [("eigen", &gt_path), ("eigen_benchmark", &improved_path)] {
         let ours = dir.join(format!("{protocol}.json"));
         let reference = dir.join(format!("{protocol}_reference.json"));
-        let table = run_monodist(&[
+        let table = monodist_ok(&[
             "evaluate",
             "--pred-disps",
             &s(&pred),
@@ -175,7 +177,7 @@ fn agrees_with_python_monodepth2_reference() {
         &pred_path,
         "--out",
     ];
-    run_monodist(&[&evaluate[..], &[&s(&ours)]].concat());
+    monodist_ok(&[&evaluate[..], &[&s(&ours)]].concat());
     python(&[&evaluate[..], &[&s(&reference)]].concat());
     let (ours, reference) = (read_json(&ours), read_json(&reference));
     let names = ["abs_rel", "sq_rel", "rmse", "rmse_log10"];
@@ -209,19 +211,6 @@ fn largest_metric_difference(
         worst = worst.max((a - b).abs());
     }
     worst
-}
-
-fn run_monodist(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_monodist"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "monodist {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
 }
 
 fn mirror_rows(data: &[f32], width: usize) -> Vec<f32> {
@@ -269,8 +258,8 @@ fn predict_runs_the_network_and_feeds_evaluate() {
     ];
     let plain = dir.join("pred.npy");
     let post = dir.join("pred_pp.npy");
-    run_monodist(&[&["predict"][..], &common, &["--out", &s(&plain)]].concat());
-    run_monodist(
+    monodist_ok(&[&["predict"][..], &common, &["--out", &s(&plain)]].concat());
+    monodist_ok(
         &[
             &["predict"][..],
             &common,
@@ -315,7 +304,7 @@ fn predict_runs_the_network_and_feeds_evaluate() {
     let evaluate = ["evaluate", "--protocol", "eigen-benchmark", "--gt", &s(&gt)];
     let from_file = dir.join("from_file.json");
     let from_weights = dir.join("from_weights.json");
-    run_monodist(
+    monodist_ok(
         &[
             &evaluate[..],
             &[
@@ -327,7 +316,7 @@ fn predict_runs_the_network_and_feeds_evaluate() {
         ]
         .concat(),
     );
-    run_monodist(&[&evaluate[..], &common, &["--out", &s(&from_weights)]].concat());
+    monodist_ok(&[&evaluate[..], &common, &["--out", &s(&from_weights)]].concat());
     assert_eq!(
         std::fs::read_to_string(from_file).unwrap(),
         std::fs::read_to_string(from_weights).unwrap()
@@ -430,7 +419,7 @@ fn make3d_reads_mat_ground_truth_and_scores_a_perfect_prediction() {
     write_npy(&pred, &Array::new(vec![2, h, w], disps)).unwrap();
     let json = root.join("make3d.json");
     let s = |p: &Path| p.display().to_string();
-    let table = run_monodist(&[
+    let table = monodist_ok(&[
         "evaluate",
         "--protocol",
         "make3d",

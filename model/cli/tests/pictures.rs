@@ -3,9 +3,9 @@
 
 #[path = "../../data/tests/common/mod.rs"]
 mod common;
+mod run;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use burn::tensor::{Tensor, TensorData};
 use common::scratch;
@@ -18,6 +18,7 @@ use model::backend::Cpu;
 use model::config::TrainConfig;
 use model::nets::{Monodepth, MonodepthConfig};
 use model::resize::resize_bilinear;
+use run::{monodist, s};
 
 /// The network's input size, recorded in the checkpoint.
 const NET: (usize, usize) = (64, 192);
@@ -45,17 +46,6 @@ fn picture(width: u32, height: u32) -> RgbImage {
         let band = ((x / 7 + y / 5) % 2) as u8 * 90;
         image::Rgb([(x * 255 / width) as u8, (y * 255 / height) as u8, band])
     })
-}
-
-fn monodist(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_monodist"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn s(p: &Path) -> String {
-    p.display().to_string()
 }
 
 /// The dtype and shape in a `.npy` header, as NumPy wrote them.
