@@ -561,3 +561,72 @@ fn mpvit_matches_reference() {
     let config = mpvit_golden_config();
     for_each_backend!(&tensors, mpvit, &config);
 }
+
+/// The SRD authors' Swin Transformer encoder (`srd_nets_golden.safetensors`, group swin) in
+/// its reduced configuration (metadata `swin.config`): the relative position index against the
+/// authors' buffer, every output in eval mode, output 0 (the only one through a BN) in train
+/// mode, and that BN's running statistics after it. The CPU must reach 1e-5, as for hr18.
+fn swin<B: Backend>(g: &Golden<B>, config: &model::nets::swin::SwinConfig) {
+    use burn::backend::Autodiff;
+    use burn::module::AutodiffModule;
+    use model::nets::swin::{authors_state_dict, load_swin};
+    use model::nets::swin_layers::relative_position_index;
+    let tol = if g.backend == "cpu" {
+        1e-5
+    } else {
+        NETWORK_TOLERANCE
+    };
+    let expected = g.tensors["swin.aux.relative_position_index"]
+        .to_vec::<f32>()
+        .unwrap();
+    let ours: Vec<f32> = relative_position_index(config.window_size)
+        .into_iter()
+        .map(|i| i as f32)
+        .collect();
+    assert_eq!(ours, expected, "relative_position_index");
+
+    // Without autodiff: BatchNorm uses the stored running statistics.
+    let mut eval = config.init::<B>(&g.device);
+    load_swin(&mut eval, g.tensors, "swin.param.").expect("swin weights load");
+    for (i, out) in eval.forward(g.get("swin.in")).into_iter().enumerate() {
+        g.check(&format!("swin.out.eval.{i}"), out, tol);
+    }
+
+    // Under autodiff: batch statistics, and one update of the running ones.
+    let mut train = config.init::<Autodiff<B>>(&g.device);
+    load_swin(&mut train, g.tensors, "swin.param.").expect("swin weights load");
+    let [first, ..] = train.forward(Tensor::from_inner(g.get("swin.in")));
+    g.check("swin.out.train.0", first.inner(), tol);
+    let state = authors_state_dict(&train.valid());
+    let prefix = "swin.bn_after_train.";
+    let updated: Vec<&String> = g.tensors.keys().filter(|k| k.starts_with(prefix)).collect();
+    assert!(!updated.is_empty(), "no {prefix}* tensors");
+    for name in updated {
+        let ours = state[&name[prefix.len()..]].clone();
+        g.check::<1>(name, Tensor::from_data(ours, &g.device), tol);
+    }
+}
+
+/// The reduced Swin configuration the golden set was made with, from its metadata.
+fn swin_golden_config() -> model::nets::swin::SwinConfig {
+    let path = golden_dir().join("srd_nets_golden.safetensors");
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path:?}: {e}"));
+    let (_, metadata) = model::weights::decode_with_metadata(&bytes).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&metadata["swin.config"]).unwrap();
+    let list = |key: &str| -> Vec<usize> { serde_json::from_value(json[key].clone()).unwrap() };
+    let number = |key: &str| json[key].as_u64().unwrap() as usize;
+    // The generated set's one change to the authors' code: `conv.0` takes `embed_dim`.
+    assert_eq!(number("conv0_in_channels"), number("embed_dim"));
+    model::nets::swin::SwinConfig::new(number("embed_dim"), list("depths"), list("num_heads"))
+        .with_window_size(number("window_size"))
+        .with_mlp_ratio(json["mlp_ratio"].as_f64().unwrap())
+        .with_patch_size(number("patch_size"))
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn swin_matches_reference() {
+    let tensors = golden("srd_nets_golden.safetensors");
+    let config = swin_golden_config();
+    for_each_backend!(&tensors, swin, &config);
+}

@@ -10,6 +10,8 @@ pub mod mpvit_layers;
 pub mod offset;
 pub mod pose_decoder;
 pub mod resnet;
+pub mod swin;
+pub mod swin_layers;
 
 use burn::config::Config;
 use burn::module::Module;
