@@ -630,3 +630,48 @@ fn swin_matches_reference() {
     let config = swin_golden_config();
     for_each_backend!(&tensors, swin, &config);
 }
+
+/// The SRD authors' `mpvitnet` depth network (group mpvitnet): the reduced MPViT encoder
+/// (`mpvit.param.*`) followed by the HR depth decoder on its five maps, eval mode. The decoder
+/// stores only its fusion convs `convs.f1..f4` (`mpvitnet.decoder.param.*`); every other key
+/// takes its value from `hr18.param.<key>` (`SRD_NETS.md`).
+fn mpvit_with_hr_decoder<B: Backend>(g: &Golden<B>, config: &model::nets::mpvit::MpvitConfig) {
+    use model::nets::hr_decoder::{HrDepthDecoderConfig, load_hr_decoder};
+    use model::nets::mpvit::load_mpvit;
+    let tol = if g.backend == "cpu" {
+        1e-5
+    } else {
+        NETWORK_TOLERANCE
+    };
+    let mut encoder = config.init::<B>(&g.device);
+    load_mpvit(&mut encoder, g.tensors, "mpvit.param.").expect("mpvit weights load");
+
+    // hr18's keys first, then the decoder's own fusion convs over them.
+    let mut weights = NamedTensors::new();
+    for (shared, prefix) in [(true, "hr18.param."), (false, "mpvitnet.decoder.param.")] {
+        for (key, data) in g.tensors.iter() {
+            if let Some(key) = key.strip_prefix(prefix) {
+                let is_fusion = key.starts_with("convs.f");
+                if !(shared && is_fusion) {
+                    weights.insert(key.to_string(), data.clone());
+                }
+            }
+        }
+    }
+    let num_ch_enc = config.out_channels().try_into().expect("five encoder maps");
+    let mut decoder = HrDepthDecoderConfig::new(num_ch_enc).init::<B>(&g.device);
+    load_hr_decoder(&mut decoder, &weights, "").expect("mpvitnet decoder weights load");
+
+    let out = decoder.forward(encoder.forward(g.get("mpvit.in")));
+    for (s, disp) in out.disps.into_iter().enumerate() {
+        g.check(&format!("mpvitnet.out.eval.disp.{s}"), disp, tol);
+    }
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn mpvit_with_hr_decoder_matches_reference() {
+    let tensors = golden("srd_nets_golden.safetensors");
+    let config = mpvit_golden_config();
+    for_each_backend!(&tensors, mpvit_with_hr_decoder, &config);
+}
