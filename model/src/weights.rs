@@ -54,6 +54,26 @@ pub enum WeightsError {
     /// Serialising to safetensors failed.
     #[error("cannot serialise weights: {0}")]
     Serialise(safetensors::SafeTensorError),
+    /// A PyTorch checkpoint could not be read (through [`read_weights`]).
+    #[error(transparent)]
+    Pth(#[from] crate::pth::PthError),
+}
+
+/// Read every tensor of a weights file as f32: PyTorch checkpoints (`.pth`, `.pt`, any case)
+/// through [`crate::pth::read_pth`], anything else as safetensors.
+///
+/// The extension decides because both readers would otherwise have to guess from the bytes, and
+/// the extension is what PyTorch and safetensors users already name their files by.
+pub fn read_weights(path: &Path) -> Result<NamedTensors, WeightsError> {
+    let is_pth = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("pth") || e.eq_ignore_ascii_case("pt"));
+    if is_pth {
+        Ok(crate::pth::read_pth(path)?)
+    } else {
+        read_safetensors(path)
+    }
 }
 
 /// Read every tensor of a safetensors file as f32.

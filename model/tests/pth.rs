@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use model::pth::{PthError, read_pth};
-use model::weights::{NamedTensors, read_safetensors};
+use model::weights::{NamedTensors, read_safetensors, read_weights};
 
 fn golden_dir() -> PathBuf {
     std::env::var_os("MONODIST_GOLDEN")
@@ -155,4 +155,14 @@ fn non_checkpoint_is_an_error_naming_it() {
         "{err:?}"
     );
     assert!(err.to_string().contains("not_a_checkpoint.pth"), "{err}");
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn read_weights_dispatches_on_extension() {
+    let from_pth = read_weights(&golden_dir().join("pth").join("md2_encoder.pth")).unwrap();
+    assert_identical(&from_pth, &md2_encoder_subset());
+    let from_safetensors = read_weights(&golden_dir().join("srd_nets_golden.safetensors")).unwrap();
+    let want = read_safetensors(&golden_dir().join("srd_nets_golden.safetensors")).unwrap();
+    assert_identical(&from_safetensors, &want);
 }
