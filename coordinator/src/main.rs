@@ -25,6 +25,7 @@ use model::config::TrainConfig;
 use proto::auth::Token;
 use proto::coordinator_server::CoordinatorServer;
 use proto::tls::TlsFiles;
+use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 use tonic::service::interceptor::InterceptedService;
@@ -315,12 +316,15 @@ async fn supervise(run: &Run, args: &Args, mut workers: Option<&mut LocalWorkers
     let register_timeout = Duration::from_secs(args.register_timeout);
     let heartbeat_timeout = Duration::from_secs(args.heartbeat_timeout);
     let mut tick = tokio::time::interval(Duration::from_secs(1));
+    // A scheduler's stop (Slurm, Kubernetes, `kill`) is SIGTERM: stop as cleanly as on Ctrl-C.
+    let mut terminate = signal(SignalKind::terminate()).context("listening for SIGTERM")?;
     let finished = run.finished();
     tokio::pin!(finished);
     loop {
         tokio::select! {
             result = &mut finished => return result.map_err(anyhow::Error::msg),
-            _ = tokio::signal::ctrl_c() => run.stop("interrupted"),
+            _ = tokio::signal::ctrl_c() => run.stop("interrupted (SIGINT)"),
+            _ = terminate.recv() => run.stop("terminated (SIGTERM)"),
             _ = tick.tick() => {
                 let registered = run.registered();
                 if registered < run.world() && started.elapsed() > register_timeout {

@@ -96,6 +96,40 @@ fn the_coordinator_stops_the_run_naming_a_worker_that_stops_answering() {
     );
 }
 
+#[test]
+fn sigterm_stops_the_run_as_cleanly_as_ctrl_c() {
+    let _one_at_a_time = serial();
+    let out = tempfile::tempdir().unwrap();
+    let mut run = LocalRun::start(out.path());
+    let workers = run.worker_pids(2);
+    wait_for(Duration::from_secs(300), "a step in metrics.jsonl", || {
+        has_step_line(out.path())
+    });
+    // What Slurm, Kubernetes and `kill` send.
+    signal("TERM", run.coordinator.id());
+    let sent = Instant::now();
+    let reason = run.wait_for_line(EXIT_BOUND, "stopping the run: ");
+    assert!(reason.contains("terminated (SIGTERM)"), "{reason}");
+    wait_for(EXIT_BOUND, "both workers to exit", || {
+        workers.iter().all(|pid| exited(*pid))
+    });
+    let status = loop {
+        if let Some(status) = run.coordinator.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            sent.elapsed() < EXIT_BOUND,
+            "the coordinator still runs after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(!status.success(), "a stopped run is no success");
+    eprintln!(
+        "SIGTERM: the run stopped and every process exited within {:.1?}",
+        sent.elapsed()
+    );
+}
+
 /// A coordinator with `--spawn-local`, killed with its workers when dropped.
 struct LocalRun {
     coordinator: Child,
