@@ -165,7 +165,8 @@ pub struct Args {
         help_heading = "Training"
     )]
     pub scheduler_step_size: Option<usize>,
-    /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
+    /// Torchvision's ImageNet ResNet weights for both encoders: the `.pth` torchvision
+    /// downloads (e.g. resnet18-f37072fd.pth from download.pytorch.org/models/), or safetensors.
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub imagenet_weights: Option<PathBuf>,
     /// No flips or colour jitter.

@@ -164,7 +164,7 @@ pub struct TrainConfig {
     pub optimizer: OptimizerConfig,
     /// The paper's additions (distillation, multiview mask) and their settings.
     pub method: MethodConfig,
-    /// Torchvision ImageNet ResNet weights (safetensors) for both encoders.
+    /// Torchvision ImageNet ResNet weights (`.pth` or safetensors) for both encoders.
     #[config(default = "None")]
     pub imagenet_weights: Option<PathBuf>,
     /// Flip and colour-jitter augmentation.

@@ -23,7 +23,7 @@ use crate::params::{Select, flat_gradients, flatten, layout, require_grad, unfla
 use crate::precision::{in_dtype, in_f32};
 use crate::weights::{
     NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors,
-    load_imagenet_encoders, named_tensors, read_safetensors,
+    load_imagenet_encoders, named_tensors, read_weights,
 };
 use data::loader::Batch;
 
@@ -374,7 +374,7 @@ impl<B: AutodiffBackend> Replica<B> {
         B::seed(device, config.seed);
         let mut student = config.model.init::<B>(device);
         if let Some(path) = &config.imagenet_weights {
-            load_imagenet_encoders(&mut student, read_safetensors(path)?)?;
+            load_imagenet_encoders(&mut student, read_weights(path)?)?;
         }
         let num_params = layout(&student, Select::Params)
             .iter()

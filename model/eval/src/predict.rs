@@ -17,7 +17,9 @@ use data::kitti::{KittiRaw, SplitEntry};
 use data::npy::Array;
 use model::config::TrainConfig;
 use model::nets::{DepthNet, Monodepth, MonodepthConfig};
-use model::weights::{NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors};
+use model::weights::{
+    NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors, read_weights,
+};
 
 /// Lower end of Monodepth2's depth range for turning the sigmoid output into disparity, in
 /// metres.
@@ -114,7 +116,7 @@ impl Checkpoint {
             model,
             height,
             width,
-            weights: read_safetensors(path)?,
+            weights: read_weights(path)?,
         })
     }
 
