@@ -13,6 +13,10 @@ use integration::*;
 /// environment the coordinator's local workers inherit.
 const PATIENCE: Duration = Duration::from_secs(5);
 
+/// How long a run may take to train its first step: seconds on a quiet machine, minutes
+/// on two cores that other builds share.
+const STARTUP_BOUND: Duration = Duration::from_secs(900);
+
 /// The coordinator's --heartbeat-timeout in these tests (60 s by default).
 const HEARTBEAT_TIMEOUT: u64 = 5;
 
@@ -26,7 +30,7 @@ fn workers_exit_naming_the_coordinator_when_it_stops_answering() {
     let out = tempfile::tempdir().unwrap();
     let mut run = LocalRun::start(out.path());
     let workers = run.worker_pids(2);
-    wait_for(Duration::from_secs(300), "a step in metrics.jsonl", || {
+    wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
         has_step_line(out.path())
     });
 
@@ -63,7 +67,7 @@ fn the_coordinator_stops_the_run_naming_a_worker_that_stops_answering() {
     let out = tempfile::tempdir().unwrap();
     let mut run = LocalRun::start(out.path());
     let workers = run.worker_pids(2);
-    wait_for(Duration::from_secs(300), "a step in metrics.jsonl", || {
+    wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
         has_step_line(out.path())
     });
     signal("STOP", workers[1]);
