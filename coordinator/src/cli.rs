@@ -58,7 +58,8 @@ pub struct Args {
         help_heading = "Run"
     )]
     pub register_timeout: u64,
-    /// Seconds without a heartbeat after which a worker counts as lost and the run stops.
+    /// Seconds without a heartbeat after which a worker counts as lost and the run stops; a
+    /// worker whose training step does not move for 20 times this counts as stalled.
     #[arg(
         long,
         default_value_t = 60,

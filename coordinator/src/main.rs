@@ -235,9 +235,17 @@ struct Server {
 }
 
 impl Server {
-    async fn stop(self) {
+    /// Stops serving: open calls get a few seconds to end, then the server goes with them. A
+    /// stopped peer's connection would end only by keepalive, and its handlers hold the run.
+    async fn stop(mut self) {
         let _ = self.stop.send(());
-        let _ = self.task.await;
+        if tokio::time::timeout(Duration::from_secs(5), &mut self.task)
+            .await
+            .is_err()
+        {
+            self.task.abort();
+            let _ = self.task.await;
+        }
     }
 }
 

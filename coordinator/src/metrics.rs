@@ -119,11 +119,14 @@ impl Metrics {
             "allreduce_seconds": r.allreduce_seconds,
         });
         writeln!(self.file, "{line}")?;
+        // Per step, so that a crash loses no line and `tail -f` shows the run as it goes.
+        self.file.flush()?;
         if r.rank == 0 {
             if let Some(curves) = &mut self.tensorboard {
                 let scalars = step_scalars(r, curves.workers);
                 let tagged = scalars.iter().map(|(tag, v)| (tag.as_str(), *v));
                 curves.events.scalars(r.global_step, tagged)?;
+                curves.events.flush()?;
             }
             self.bar.inc(1);
             let loss = r.losses.get("total").copied().unwrap_or(f64::NAN);

@@ -81,8 +81,7 @@ fn the_coordinator_stops_the_run_naming_a_worker_that_stops_answering() {
     wait_for(EXIT_BOUND, "the worker that kept answering to exit", || {
         exited(workers[0])
     });
-    // The coordinator's server ends once its connections have: the stopped worker's ends by
-    // keepalive, 30 s after its last read.
+    // The coordinator gives its server a few seconds to end its calls, then exits.
     let status = loop {
         if let Some(status) = run.coordinator.try_wait().unwrap() {
             break status;
@@ -106,7 +105,7 @@ fn sigterm_stops_the_run_as_cleanly_as_ctrl_c() {
     let out = tempfile::tempdir().unwrap();
     let mut run = LocalRun::start(out.path());
     let workers = run.worker_pids(2);
-    wait_for(Duration::from_secs(300), "a step in metrics.jsonl", || {
+    wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
         has_step_line(out.path())
     });
     // What Slurm, Kubernetes and `kill` send.
