@@ -7,7 +7,7 @@ use burn::config::Config;
 use burn::tensor::DType;
 use serde::{Deserialize, Serialize};
 
-use crate::nets::MonodepthConfig;
+use crate::nets::{Decoder, MonodepthConfig};
 use crate::precision::Precision;
 
 /// How the learning rate decays over epochs.
@@ -194,10 +194,12 @@ impl TrainConfig {
         )
     }
 
-    /// The paper's full method: distillation with the hard multiview mask and offset refinement.
+    /// The paper's full method: distillation with the hard multiview mask, and the HR decoder
+    /// with offset refinement (the SRD authors' decoder).
     pub fn paper(data: PathBuf, split: PathBuf) -> Self {
         let mut config = Self::baseline(data, split);
         config.model.offset_refinement = true;
+        config.model.decoder = Decoder::Hr;
         config.method.distillation = true;
         config
     }
@@ -291,6 +293,22 @@ mod tests {
             .remove("teacher_pose");
         let read = TrainConfig::from_recorded_json(&json.to_string()).unwrap();
         assert_eq!(read, config);
+    }
+
+    /// A run recorded before the encoder and decoder were choices trained the ResNet of
+    /// `depth_layers` with Monodepth2's decoder, whatever the method's decoder is now.
+    #[test]
+    fn a_config_recorded_before_the_choices_reads_as_the_network_it_trained() {
+        let mut json = recorded(&TrainConfig::paper("d".into(), "s".into()));
+        let model = json["model"].as_object_mut().unwrap();
+        model.remove("encoder");
+        model.remove("decoder");
+        model.insert("depth_layers".into(), 50.into());
+        let read = TrainConfig::from_recorded_json(&json.to_string()).unwrap();
+        assert_eq!(read.model.encoder, None);
+        assert_eq!(read.model.depth_resnet_layers(), Some(50));
+        assert_eq!(read.model.decoder, Decoder::Monodepth2);
+        assert!(read.model.offset_refinement);
     }
 
     #[test]

@@ -328,6 +328,9 @@ pub fn train_step<B: AutodiffBackend>(
 /// Why a replica could not be built, or refused a vector or a state it was handed.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
+    /// The networks cannot take the configured images.
+    #[error(transparent)]
+    Architecture(#[from] crate::nets::ArchitectureError),
     /// A weights or optimizer file cannot be read or does not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
@@ -371,6 +374,7 @@ impl<B: AutodiffBackend> Replica<B> {
     /// A replica with freshly initialised networks (seeded by the config), ImageNet encoders if
     /// configured.
     pub fn new(config: &TrainConfig, device: &B::Device) -> Result<Self, TrainError> {
+        config.model.check(config.height, config.width)?;
         B::seed(device, config.seed);
         let mut student = config.model.init::<B>(device);
         if let Some(path) = &config.imagenet_weights {

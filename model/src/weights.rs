@@ -343,6 +343,10 @@ pub fn load_imagenet_encoders<B: Backend>(
     tensors.extend(encoder);
     tensors.retain(|k, _| !k.starts_with("pose.encoder."));
     pose_encoder_from_depth_encoder(&mut tensors, 2);
+    // A transformer depth encoder keeps its initialisation; the pose ResNet still loads.
+    if model.depth.encoder.is_none() {
+        tensors.retain(|k, _| !k.starts_with("depth.encoder."));
+    }
     apply_named(model, tensors)
 }
 

@@ -207,11 +207,16 @@ fn networks<B: Backend>(g: &Golden<B>, weights: &NamedTensors) {
     let mut net = MonodepthConfig::new().init::<B>(&g.device);
     load_monodepth2(&mut net, weights.clone()).expect("golden weights load");
 
-    let features = net.depth.encoder.forward(g.get("net.input"), 1);
+    let features = net
+        .depth
+        .encoder
+        .as_ref()
+        .unwrap()
+        .forward(g.get("net.input"), 1);
     for (i, f) in features.iter().enumerate() {
         g.check(&format!("net.features.{i}"), f.clone(), NETWORK_TOLERANCE);
     }
-    let out = net.depth.decoder.forward(features);
+    let out = net.depth.decoder.as_ref().unwrap().forward(features);
     for (s, d) in out.disps.into_iter().enumerate() {
         g.check(&format!("net.disp.{s}"), d, NETWORK_TOLERANCE);
     }

@@ -1,6 +1,7 @@
-//! The networks: a depth network (ResNet encoder + disparity decoder) and a pose network
-//! (ResNet on two stacked frames + pose decoder).
+//! The networks: a depth network (an encoder of [`Encoder`]'s choice + a disparity decoder of
+//! [`Decoder`]'s) and a pose network (ResNet on two stacked frames + pose decoder).
 
+pub mod architecture;
 pub mod depth_decoder;
 pub mod hr_decoder;
 pub mod hr_layers;
@@ -18,59 +19,172 @@ use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
 
+pub use architecture::{ArchitectureError, Decoder, Encoder, MIN_SIZE, SIZE_MULTIPLE};
 use depth_decoder::{DepthDecoder, DepthDecoderConfig, DepthOutput};
+use hr_decoder::{HrDepthDecoder, HrDepthDecoderConfig};
+use mpvit::{Mpvit, MpvitConfig};
 use pose_decoder::PoseDecoder;
 use resnet::{ResnetEncoder, ResnetEncoderConfig};
+use swin::{Swin, SwinConfig};
 
 /// The architecture: everything needed to build networks whose weights then load by name.
 #[derive(Config, Debug, PartialEq)]
 pub struct MonodepthConfig {
-    /// ResNet depth for the depth encoder (18 or 50).
+    /// ResNet depth for the depth encoder when `encoder` is unset (configurations recorded
+    /// before the encoder was a choice): 18, 34, 50, 101 or 152.
     #[config(default = 18)]
     pub depth_layers: usize,
     /// ResNet depth for the pose encoder (Monodepth2 uses 18).
     #[config(default = 18)]
     pub pose_layers: usize,
-    /// The paper's disparity offset refinement in the depth decoder.
+    /// The paper's disparity offset refinement in Monodepth2's decoder (the HR decoder always
+    /// refines).
     #[config(default = false)]
     pub offset_refinement: bool,
+    /// The depth encoder; unset, the ResNet of `depth_layers`.
+    #[config(default = "None")]
+    pub encoder: Option<Encoder>,
+    /// The depth decoder.
+    #[config(default = "Decoder::Monodepth2")]
+    pub decoder: Decoder,
 }
 
 impl MonodepthConfig {
+    /// The depth encoder's ResNet depth, `None` for a transformer encoder.
+    pub fn depth_resnet_layers(&self) -> Option<usize> {
+        match self.encoder {
+            None => Some(self.depth_layers),
+            Some(encoder) => encoder.resnet_layers(),
+        }
+    }
+
+    /// Whether networks of this architecture take `height` x `width` images: the error to
+    /// report at start rather than a shape mismatch deep in the first step.
+    pub fn check(&self, height: usize, width: usize) -> Result<(), ArchitectureError> {
+        for layers in [self.depth_resnet_layers(), Some(self.pose_layers)]
+            .into_iter()
+            .flatten()
+        {
+            if ![18, 34, 50, 101, 152].contains(&layers) {
+                return Err(ArchitectureError::ResnetLayers(layers));
+            }
+        }
+        let fits = |side: usize| side >= MIN_SIZE && side.is_multiple_of(SIZE_MULTIPLE);
+        if !(fits(height) && fits(width)) {
+            return Err(ArchitectureError::Size { height, width });
+        }
+        Ok(())
+    }
+
     /// Both networks, freshly initialised (random weights; ImageNet ones load afterwards).
     pub fn init<B: Backend>(&self, device: &B::Device) -> Monodepth<B> {
-        let depth_encoder = ResnetEncoderConfig::new().with_layers(self.depth_layers);
         let pose_encoder = ResnetEncoderConfig::new()
             .with_layers(self.pose_layers)
             .with_num_input_images(2);
         Monodepth {
-            depth: DepthNet {
-                encoder: depth_encoder.init(device),
-                decoder: DepthDecoderConfig::new(depth_encoder.num_ch_enc())
-                    .with_offset_refinement(self.offset_refinement)
-                    .init(device),
-            },
+            depth: self.init_depth(device),
             pose: PoseNet {
                 encoder: pose_encoder.init(device),
                 decoder: PoseDecoder::new(pose_encoder.num_ch_enc()[4], device),
             },
         }
     }
+
+    /// The depth network: exactly one encoder field and one decoder field are set.
+    fn init_depth<B: Backend>(&self, device: &B::Device) -> DepthNet<B> {
+        let mut net = DepthNet {
+            encoder: None,
+            mpvit: None,
+            swin: None,
+            decoder: None,
+            hr_decoder: None,
+        };
+        let num_ch_enc = match self.encoder {
+            Some(Encoder::SwinTiny) => {
+                let config = SwinConfig::swin_tiny();
+                net.swin = Some(config.init(device));
+                five(config.out_channels())
+            }
+            Some(mpvit @ (Encoder::MpvitTiny | Encoder::MpvitSmall)) => {
+                let config = match mpvit {
+                    Encoder::MpvitTiny => MpvitConfig::tiny(),
+                    _ => MpvitConfig::small(),
+                };
+                net.mpvit = Some(config.init(device));
+                five(config.out_channels())
+            }
+            None | Some(Encoder::Resnet18 | Encoder::Resnet50) => {
+                let layers = self.depth_resnet_layers().expect("a ResNet encoder");
+                let config = ResnetEncoderConfig::new().with_layers(layers);
+                net.encoder = Some(config.init(device));
+                config.num_ch_enc()
+            }
+        };
+        match self.decoder {
+            Decoder::Monodepth2 => {
+                let config = DepthDecoderConfig::new(num_ch_enc)
+                    .with_offset_refinement(self.offset_refinement);
+                net.decoder = Some(config.init(device));
+            }
+            Decoder::Hr => {
+                net.hr_decoder = Some(HrDepthDecoderConfig::new(num_ch_enc).init(device))
+            }
+        }
+        net
+    }
 }
 
-/// The depth network: images to disparities at four scales.
+/// The five channel counts of a four-stage transformer encoder.
+fn five(channels: Vec<usize>) -> [usize; 5] {
+    channels
+        .try_into()
+        .expect("the transformer presets have four stages")
+}
+
+/// The depth network: images to disparities at four scales. One encoder and one decoder are
+/// set; the others are `None`, which burn leaves out of the parameter paths, so a ResNet with
+/// Monodepth2's decoder keeps the names `encoder.*` and `decoder.*` it always had.
 #[derive(Module, Debug)]
 pub struct DepthNet<B: Backend> {
-    /// ResNet on one image.
-    pub encoder: ResnetEncoder<B>,
+    /// ResNet on one image (Monodepth2's normalisation inside).
+    pub encoder: Option<ResnetEncoder<B>>,
+    /// MPViT on the image as it is.
+    pub mpvit: Option<Mpvit<B>>,
+    /// Swin on the image as it is.
+    pub swin: Option<Swin<B>>,
     /// Monodepth2's disparity decoder, optionally with offset refinement.
-    pub decoder: DepthDecoder<B>,
+    pub decoder: Option<DepthDecoder<B>>,
+    /// HR-Depth's decoder with offset refinement.
+    pub hr_decoder: Option<HrDepthDecoder<B>>,
 }
 
 impl<B: Backend> DepthNet<B> {
-    /// Disparities in (0, 1) at scales 0..3 for images `[B, 3, H, W]` in [0, 1].
+    /// Disparities in (0, 1) at scales 0..3 (and the refinement's offsets) for images
+    /// `[B, 3, H, W]` in [0, 1].
     pub fn forward(&self, images: Tensor<B, 4>) -> DepthOutput<B> {
-        self.decoder.forward(self.encoder.forward(images, 1))
+        let features = self.features(images);
+        if let Some(decoder) = &self.decoder {
+            return decoder.forward(features);
+        }
+        let decoder = self.hr_decoder.as_ref().expect("a depth decoder");
+        let features: [Tensor<B, 4>; 5] = features.try_into().expect("five feature maps");
+        let out = decoder.forward(features);
+        DepthOutput {
+            disps: out.disps.into(),
+            offsets: out.deltas.into(),
+        }
+    }
+
+    /// The encoder's five feature maps, finest (H/2) first.
+    pub fn features(&self, images: Tensor<B, 4>) -> Vec<Tensor<B, 4>> {
+        if let Some(encoder) = &self.encoder {
+            encoder.forward(images, 1)
+        } else if let Some(encoder) = &self.mpvit {
+            encoder.forward(images).into()
+        } else {
+            let encoder = self.swin.as_ref().expect("a depth encoder");
+            encoder.forward(images).into()
+        }
     }
 }
 
@@ -112,6 +226,51 @@ mod tests {
     use burn::backend::Autodiff;
     use burn::module::AutodiffModule;
     use burn::tensor::Distribution;
+
+    /// The default architecture keeps the parameter names of checkpoints and Monodepth2's
+    /// converted weights: `depth.encoder.*`, `depth.decoder.*`, `pose.*`.
+    #[test]
+    fn default_keeps_monodepth2_names() {
+        let net = MonodepthConfig::new().init::<Cpu>(&Default::default());
+        let names = named_tensors(&net);
+        assert!(names.contains_key("depth.encoder.conv1.weight"));
+        assert!(names.contains_key("depth.decoder.dispconvs.0.conv.weight"));
+        let prefixes = ["depth.encoder.", "depth.decoder.", "pose."];
+        let stray: Vec<_> = names
+            .keys()
+            .filter(|k| !prefixes.iter().any(|p| k.starts_with(p)))
+            .collect();
+        assert!(stray.is_empty(), "{stray:?}");
+    }
+
+    /// A ResNet with the HR decoder gives what Monodepth2's gives the losses: four disparities
+    /// at 1, 1/2, 1/4, 1/8 and three offset fields.
+    #[test]
+    fn hr_decoder_outputs_like_monodepth2s() {
+        let device = Default::default();
+        let net = MonodepthConfig::new()
+            .with_decoder(Decoder::Hr)
+            .init::<Cpu>(&device);
+        let images = Tensor::random([1, 3, 64, 96], Distribution::Uniform(0.0, 1.0), &device);
+        let out = net.depth.forward(images);
+        let dims = |ts: &[Tensor<Cpu, 4>]| ts.iter().map(|t| t.dims()).collect::<Vec<_>>();
+        let expected = |c| (0..4).map(|s| [1, c, 64 >> s, 96 >> s]).collect::<Vec<_>>();
+        assert_eq!(dims(&out.disps), expected(1));
+        assert_eq!(dims(&out.offsets), expected(2)[..3]);
+    }
+
+    #[test]
+    fn check_names_sizes_and_depths_the_networks_cannot_take() {
+        let config = MonodepthConfig::new().with_encoder(Some(Encoder::MpvitTiny));
+        assert_eq!(config.check(192, 640), Ok(()));
+        assert_eq!(config.check(64, 96), Ok(()));
+        for (height, width) in [(200, 640), (32, 64), (64, 100)] {
+            let err = config.check(height, width).unwrap_err();
+            assert_eq!(err, ArchitectureError::Size { height, width });
+        }
+        let odd = MonodepthConfig::new().with_depth_layers(20);
+        assert_eq!(odd.check(64, 64), Err(ArchitectureError::ResnetLayers(20)));
+    }
 
     /// Two batches of pairs in one training pass give what two passes give: the same poses,
     /// the same gradients and the same running statistics (updated in the same order).
