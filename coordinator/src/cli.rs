@@ -5,11 +5,12 @@ use std::num::{IntErrorKind, NonZeroU64, NonZeroUsize, ParseIntError};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{ArgGroup, Parser};
 use model::backend::BackendKind;
 use model::config::{MaskKind, MvcSources, TrainConfig};
+use model::nets::{ArchitectureError, Decoder, Encoder};
 use model::precision::Precision;
 
 use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
@@ -129,6 +130,14 @@ pub struct Args {
     pub height: Option<usize>,
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub width: Option<usize>,
+    /// The depth network's encoder; the pose network stays Monodepth2's ResNet18 [default:
+    /// resnet18].
+    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    pub encoder: Option<Encoder>,
+    /// The depth network's decoder: `hr` (HR-Depth's, with offset refinement, as the SRD
+    /// authors train) or `monodepth2` [default: --method paper's hr, baseline's monodepth2].
+    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    pub decoder: Option<Decoder>,
     /// Samples per worker per micro-batch.
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub batch_size: Option<usize>,
@@ -166,7 +175,8 @@ pub struct Args {
         help_heading = "Training"
     )]
     pub scheduler_step_size: Option<usize>,
-    /// Torchvision's ImageNet ResNet weights for both encoders: the `.pth` torchvision
+    /// Torchvision's ImageNet ResNet weights for both encoders (the pose encoder alone with a
+    /// transformer --encoder): the `.pth` torchvision
     /// downloads (e.g. resnet18-f37072fd.pth from download.pytorch.org/models/), or safetensors.
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub imagenet_weights: Option<PathBuf>,
@@ -291,6 +301,8 @@ impl Args {
     fn with_flags(&self, mut config: TrainConfig) -> Result<TrainConfig> {
         set(&mut config.height, self.height);
         set(&mut config.width, self.width);
+        set(&mut config.model.encoder, self.encoder.map(Some));
+        set(&mut config.model.decoder, self.decoder);
         set(&mut config.batch_size, self.batch_size);
         set(&mut config.grad_accum, self.grad_accum);
         set(&mut config.seed, self.seed);
@@ -483,18 +495,13 @@ fn validate(config: &TrainConfig) -> Result<()> {
             bail!("{name} must be a finite number of at least 0 (got {value})");
         }
     }
-    // The encoder's 1/32 features need 32 | H and W, and reflection padding at least 2 rows.
-    if !config.height.is_multiple_of(32)
-        || !config.width.is_multiple_of(32)
-        || config.height < 64
-        || config.width < 64
-    {
-        bail!(
-            "--height and --width must be multiples of 32, at least 64 (got {}x{})",
-            config.width,
-            config.height
-        );
-    }
+    config
+        .model
+        .check(config.height, config.width)
+        .map_err(|err| match err {
+            ArchitectureError::Size { .. } => anyhow!("--height and --width: {err}"),
+            other => anyhow!(other),
+        })?;
     if let Some(path) = &config.imagenet_weights {
         std::fs::metadata(path)
             .with_context(|| format!("--imagenet-weights {}", path.display()))?;
@@ -602,7 +609,14 @@ mod tests {
     #[test]
     fn resume_refuses_configuration_changes() {
         let config = TrainConfig::paper("d".into(), "s".into());
-        for flag in [["--height", "64"], ["--mask", "soft"], ["--no-augment", ""]] {
+        let flags = [
+            ["--height", "64"],
+            ["--mask", "soft"],
+            ["--no-augment", ""],
+            ["--encoder", "swin-tiny"],
+            ["--decoder", "hr"],
+        ];
+        for flag in flags {
             let args = ["coordinator", "--resume", flag[0], flag[1]];
             let err = Args::try_parse_from(args.iter().filter(|a| !a.is_empty())).unwrap_err();
             assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
@@ -716,6 +730,37 @@ mod tests {
         assert_eq!((args.lr, args.gamma), (Some(2e-4), Some(0.0)));
         assert_eq!(args.backend, "cuda");
         assert_eq!(parse(&["--keep-last", "3"]).keep_last, NonZeroUsize::new(3));
+    }
+
+    /// --method picks the decoder (the paper's is HR-Depth's) unless --decoder says; the
+    /// encoder is ResNet18 unless --encoder says.
+    #[test]
+    fn encoder_and_decoder_follow_the_method_and_the_flags() {
+        let (dir, split) = split_file();
+        let config = |args: &[&str]| {
+            let mut args = args.to_vec();
+            args.extend(["--split", split.as_str()]);
+            parse(&args).train_config(dir.path(), false).unwrap().model
+        };
+        let paper = config(&[]);
+        assert_eq!((paper.encoder, paper.decoder), (None, Decoder::Hr));
+        let baseline = config(&["--method", "baseline"]);
+        assert_eq!(
+            (baseline.encoder, baseline.decoder),
+            (None, Decoder::Monodepth2)
+        );
+        let chosen = config(&[
+            "--method",
+            "baseline",
+            "--encoder",
+            "mpvit-small",
+            "--decoder",
+            "hr",
+        ]);
+        assert_eq!(
+            (chosen.encoder, chosen.decoder),
+            (Some(Encoder::MpvitSmall), Decoder::Hr)
+        );
     }
 
     #[test]

@@ -21,8 +21,8 @@ pub enum Preset {
 pub enum Method {
     /// Monodepth2: no distillation, no offset refinement (`TrainConfig::baseline`).
     Baseline,
-    /// The paper: self-reference distillation with the multiview mask and disparity offset
-    /// refinement (`TrainConfig::paper`).
+    /// The paper: self-reference distillation with the multiview mask, and the HR decoder with
+    /// disparity offset refinement (`TrainConfig::paper`).
     Paper,
 }
 
@@ -136,5 +136,8 @@ mod tests {
         assert!(config.method.distillation && config.model.offset_refinement);
         let baseline = Method::Baseline.config("d".into(), "s".into());
         assert!(!baseline.method.distillation && !baseline.model.offset_refinement);
+        use model::nets::Decoder;
+        assert_eq!(config.model.decoder, Decoder::Hr);
+        assert_eq!(baseline.model.decoder, Decoder::Monodepth2);
     }
 }
