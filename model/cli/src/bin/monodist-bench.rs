@@ -1,6 +1,7 @@
 //! `monodist-bench`: time warm training steps of the real model on random batches.
 //!
-//! Prints one table row per run: backend, card, resolution, batch, method, ms/step, images/s,
+//! Prints one table row per run: backend, card, resolution, batch, method, encoder, decoder,
+//! parameters (both networks, millions), ms/step, images/s,
 //! the device memory the backend's pool holds afterwards and the time to the first step
 //! (kernel compilation and autotuning on GPUs; run twice with the same `--kernel-cache` to see
 //! the warm figure).
@@ -12,6 +13,7 @@ use model::backend::{
 };
 use model::bench::{StepTiming, profile_phases, time_steps};
 use model::config::TrainConfig;
+use model::nets::{Decoder, Encoder};
 use model::precision::Precision;
 
 #[derive(Parser, Debug)]
@@ -33,6 +35,12 @@ struct Args {
     /// `paper-f16` (`paper` with the frozen teacher in half precision), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "baseline")]
     method: Vec<String>,
+    /// The depth encoder (default: the method's, ResNet18).
+    #[arg(long, value_enum)]
+    encoder: Option<Encoder>,
+    /// The depth decoder (default: the method's: `baseline` Monodepth2's, `paper` HR's).
+    #[arg(long, value_enum)]
+    decoder: Option<Decoder>,
     #[arg(long, default_value_t = 3)]
     warmup: usize,
     #[arg(long, default_value_t = 20)]
@@ -67,9 +75,11 @@ struct Bench<'a> {
 }
 
 impl BackendTask for Bench<'_> {
-    type Output = Result<StepTiming>;
+    /// The timing and the networks' trainable parameters (depth and pose).
+    type Output = Result<(StepTiming, usize)>;
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> Self::Output {
         let (config, args) = (self.config, self.args);
+        let params = burn::module::Module::num_params(&config.model.init::<B>(&device));
         // Each step's time as it ends, so that a run cut short still tells how far it got.
         let timing = time_steps::<B>(config, &device, args.warmup, args.steps, |step, time| {
             eprintln!("    step {step}: {:.1} ms", time.as_secs_f64() * 1e3)
@@ -80,8 +90,14 @@ impl BackendTask for Bench<'_> {
                 eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
             }
         }
-        Ok(timing)
+        Ok((timing, params))
     }
+}
+
+/// A choice as its flag spells it (`mpvit-tiny`).
+fn choice_name(choice: impl clap::ValueEnum) -> String {
+    let value = choice.to_possible_value().expect("no choice is hidden");
+    value.get_name().to_string()
 }
 
 fn main() -> Result<()> {
@@ -98,9 +114,9 @@ fn main() -> Result<()> {
     // The pool keeps most of what earlier rows allocated, so the memory column of a later row
     // includes theirs: run one size and method per invocation for memory figures.
     println!(
-        "| backend | card | resolution | batch | method | ms/step | images/s | pool memory (GiB) | first step (s) |"
+        "| backend | card | resolution | batch | method | encoder | decoder | params (M) | ms/step | images/s | pool memory (GiB) | first step (s) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (i, size) in args.size.iter().enumerate() {
         let (width, height) = parse_size(size)?;
         let batch = *args
@@ -124,7 +140,14 @@ fn main() -> Result<()> {
             config.width = width;
             config.height = height;
             config.batch_size = batch;
-            let timing = run_on(
+            if let Some(encoder) = args.encoder {
+                config.model.encoder = Some(encoder);
+            }
+            if let Some(decoder) = args.decoder {
+                config.model.decoder = decoder;
+            }
+            config.model.check(height, width)?;
+            let (timing, params) = run_on(
                 args.backend,
                 args.device,
                 Bench {
@@ -138,9 +161,15 @@ fn main() -> Result<()> {
                 format!("{:.2}", bytes as f64 / (1u64 << 30) as f64)
             });
             println!(
-                "| {} | {} | {width}x{height} | {batch} | {method} | {ms:.1} | {:.1} | {memory} | {:.1} |",
+                "| {} | {} | {width}x{height} | {batch} | {method} | {} | {} | {:.2} | {ms:.1} | {:.1} | {memory} | {:.1} |",
                 args.backend,
                 device.name,
+                config.model.encoder.map_or_else(
+                    || format!("resnet{}", config.model.depth_layers),
+                    choice_name
+                ),
+                choice_name(config.model.decoder),
+                params as f64 / 1e6,
                 batch as f64 / timing.per_step.as_secs_f64(),
                 timing.first_step.as_secs_f64()
             );
