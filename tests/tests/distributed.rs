@@ -243,3 +243,40 @@ fn resume_skips_a_corrupt_checkpoint_for_the_one_before() {
     );
     assert!(!checkpoint(out.path(), 0).exists());
 }
+
+/// Every depth encoder trains with the HR decoder through the coordinator on two workers
+/// (whose replicas' weight hashes the coordinator compares every epoch), and the checkpoint
+/// records the choice.
+#[test]
+fn every_encoder_trains_with_the_hr_decoder() {
+    let _one_at_a_time = serial();
+    for encoder in [
+        "resnet18",
+        "resnet50",
+        "mpvit-tiny",
+        "mpvit-small",
+        "swin-tiny",
+    ] {
+        let out = tempfile::tempdir().unwrap();
+        let flags = [
+            "--encoder",
+            encoder,
+            "--decoder",
+            "hr",
+            "--method",
+            "baseline",
+        ];
+        train(
+            out.path(),
+            &[
+                &flags[..],
+                &["--workers", "2", "--batch-size", "1", "--epochs", "1"],
+            ]
+            .concat(),
+        );
+        let config = read_json(&checkpoint(out.path(), 0).join("config.json"));
+        assert_eq!(config["model"]["encoder"], encoder);
+        assert_eq!(config["model"]["decoder"], "hr");
+        assert_eq!(metrics(out.path(), "step").len(), 2 * 2, "{encoder}");
+    }
+}
