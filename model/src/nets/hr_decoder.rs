@@ -14,15 +14,16 @@ use std::collections::HashMap;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
+use burn::tensor::Tensor;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
 
+use super::authors_keys::{self, AuthorsWeightsError, Layout};
 use super::depth_decoder::{NUM_CH_DEC, NUM_SCALES};
 use super::hr_layers::{AttentionModule, FseModule};
 use super::layers::{Conv3x3, ConvBlock, conv2d, upsample_nearest2};
 use super::offset::{OffsetHead, offset_heads, warp_by_offset};
-use crate::weights::{NamedTensors, WeightsError, apply_named, named_tensors};
+use crate::weights::NamedTensors;
 
 /// Widths of the fused encoder features `X_00..X_40`: the authors' `num_ch_enc`, hard-coded
 /// whatever the encoder (ResNet18's widths). Feature 0 is not fused, so it must have 64.
@@ -247,40 +248,6 @@ impl<B: Backend> HrDepthDecoder<B> {
     }
 }
 
-/// Why the authors' weights could not be loaded into an [`HrDepthDecoder`] (or an MPViT
-/// encoder, [`super::mpvit::load_mpvit`]).
-#[derive(Debug, thiserror::Error)]
-pub enum HrWeightsError {
-    /// A tensor the decoder needs is not in the state dict.
-    #[error("the state dict has no `{key}`")]
-    Missing {
-        /// The authors' key, with the prefix.
-        key: String,
-    },
-    /// A tensor has the wrong shape (both in the authors' layout).
-    #[error("`{key}` has shape {found:?}; the decoder expects {expected:?}")]
-    Shape {
-        /// The authors' key, with the prefix.
-        key: String,
-        /// Its shape in the state dict.
-        found: Vec<usize>,
-        /// The shape the decoder needs.
-        expected: Vec<usize>,
-    },
-    /// Applying the mapped tensors failed.
-    #[error(transparent)]
-    Apply(#[from] WeightsError),
-}
-
-/// PyTorch stores a Linear's weight `[out, in]`, burn `[in, out]`; everything else is alike.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(crate) enum Layout {
-    /// As stored.
-    Same,
-    /// A Linear weight: transposed.
-    Transposed,
-}
-
 /// Every leaf module's path here, mapped to the authors' module path and how its tensors
 /// convert. Tensor names (`weight`, `bias`, `running_mean`, `running_var`) are the same on
 /// both sides, so `nodes.0.up.conv.conv.weight` is `convs.X_10_Conv_0.conv.conv.weight`.
@@ -371,21 +338,6 @@ impl AuthorsNames {
     }
 }
 
-/// A 2-D tensor transposed on the host.
-pub(crate) fn transposed(data: &TensorData) -> TensorData {
-    let [rows, cols] = [data.shape[0], data.shape[1]];
-    let values = data
-        .clone()
-        .convert::<f32>()
-        .to_vec::<f32>()
-        .expect("f32 data");
-    let t = (0..cols)
-        .flat_map(|c| (0..rows).map(move |r| (r, c)))
-        .map(|(r, c)| values[r * cols + c])
-        .collect();
-    TensorData::new(t, [cols, rows])
-}
-
 /// Load the authors' `DepthDecoder` state dict (keys such as
 /// `convs.X_01_Conv_0.conv.conv.weight`, behind `prefix`) into `decoder`. Keys it does not
 /// use are ignored: the authors' unused `X_00..X_03_Conv_0` and `uncerconv0..3`, the
@@ -395,34 +347,9 @@ pub fn load_hr_decoder<B: Backend>(
     decoder: &mut HrDepthDecoder<B>,
     tensors: &NamedTensors,
     prefix: &str,
-) -> Result<(), HrWeightsError> {
+) -> Result<(), AuthorsWeightsError> {
     let names = AuthorsNames::of_decoder();
-    let mut mapped = NamedTensors::new();
-    for (path, ours) in named_tensors(decoder) {
-        let (key, layout) = names.key(&path);
-        let key = format!("{prefix}{key}");
-        let data = tensors
-            .get(&key)
-            .ok_or_else(|| HrWeightsError::Missing { key: key.clone() })?;
-        let mut expected = ours.shape.to_vec();
-        if layout == Layout::Transposed {
-            expected.reverse();
-        }
-        if data.shape.to_vec() != expected {
-            let found = data.shape.to_vec();
-            return Err(HrWeightsError::Shape {
-                key,
-                found,
-                expected,
-            });
-        }
-        let data = match layout {
-            Layout::Same => data.clone(),
-            Layout::Transposed => transposed(data),
-        };
-        mapped.insert(path, data);
-    }
-    Ok(apply_named(decoder, mapped)?)
+    authors_keys::load(decoder, tensors, prefix, |path, _| names.key(path))
 }
 
 /// The decoder's tensors under the authors' keys (without the modules they leave unused): what
@@ -432,13 +359,7 @@ pub fn load_hr_decoder<B: Backend>(
 /// such a decoder (burn's `RunningState` keeps the update aside until then).
 pub fn authors_state_dict<B: Backend>(decoder: &HrDepthDecoder<B>) -> NamedTensors {
     let names = AuthorsNames::of_decoder();
-    named_tensors(decoder)
-        .into_iter()
-        .map(|(path, data)| match names.key(&path) {
-            (key, Layout::Same) => (key, data),
-            (key, Layout::Transposed) => (key, transposed(&data)),
-        })
-        .collect()
+    authors_keys::export(decoder, |path, _| names.key(path))
 }
 
 #[cfg(test)]
@@ -447,6 +368,8 @@ mod tests {
     use crate::backend::Cpu;
     use crate::nets::resnet::ResnetEncoderConfig;
     use crate::params::{Select, layout};
+    use crate::weights::named_tensors;
+    use burn::tensor::TensorData;
 
     /// The counts the authors' module gives without its unused convolutions: trainable
     /// parameters, the ones the optimiser sees (burn's `num_params` also counts the BatchNorm
@@ -497,7 +420,7 @@ mod tests {
         missing.remove("net.delta_gen2.1.running_var");
         let err = load_hr_decoder(&mut decoder, &missing, "net.").unwrap_err();
         assert!(
-            matches!(&err, HrWeightsError::Missing { key } if key == "net.delta_gen2.1.running_var"),
+            matches!(&err, AuthorsWeightsError::Missing { key } if key == "net.delta_gen2.1.running_var"),
             "{err}"
         );
 
@@ -508,7 +431,7 @@ mod tests {
             TensorData::new(vec![0f32; 32 * 500], [500, 32]),
         );
         match load_hr_decoder(&mut decoder, &wrong, "net.").unwrap_err() {
-            HrWeightsError::Shape {
+            AuthorsWeightsError::Shape {
                 key: k,
                 found,
                 expected,

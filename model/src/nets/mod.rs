@@ -2,6 +2,7 @@
 //! [`Decoder`]'s) and a pose network (ResNet on two stacked frames + pose decoder).
 
 pub mod architecture;
+pub mod authors_keys;
 pub mod depth_decoder;
 pub mod hr_decoder;
 pub mod hr_layers;

@@ -9,16 +9,13 @@
 
 use burn::config::Config;
 use burn::module::Module;
+use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
 
-use super::hr_decoder::{HrWeightsError, Layout, transposed};
+use super::authors_keys::{self, AuthorsWeightsError, Layout};
 
-/// Why the authors' weights could not be loaded: the same cases as the HR decoder's (a
-/// missing key, a wrong shape with both shapes, or applying failed).
-pub type MpvitWeightsError = HrWeightsError;
 use super::mpvit_layers::{ConvBn, DwConvBn, MhcaEncoder, ResBlock};
-use crate::weights::{NamedTensors, apply_named, named_tensors};
+use crate::weights::NamedTensors;
 
 /// The encoder's shape, per stage (the authors' `MPViT(...)` arguments).
 #[derive(Config, Debug, PartialEq)]
@@ -234,46 +231,15 @@ pub fn load_mpvit<B: Backend>(
     encoder: &mut Mpvit<B>,
     tensors: &NamedTensors,
     prefix: &str,
-) -> Result<(), MpvitWeightsError> {
-    let mut mapped = NamedTensors::new();
-    for (path, ours) in named_tensors(encoder) {
-        let (key, layout) = authors_key(&path, ours.shape.len());
-        let key = format!("{prefix}{key}");
-        let data = tensors
-            .get(&key)
-            .ok_or_else(|| MpvitWeightsError::Missing { key: key.clone() })?;
-        let mut expected = ours.shape.to_vec();
-        if layout == Layout::Transposed {
-            expected.reverse();
-        }
-        if data.shape.to_vec() != expected {
-            let found = data.shape.to_vec();
-            return Err(MpvitWeightsError::Shape {
-                key,
-                found,
-                expected,
-            });
-        }
-        let data: TensorData = match layout {
-            Layout::Same => data.clone(),
-            Layout::Transposed => transposed(data),
-        };
-        mapped.insert(path, data);
-    }
-    Ok(apply_named(encoder, mapped)?)
+) -> Result<(), AuthorsWeightsError> {
+    authors_keys::load(encoder, tensors, prefix, authors_key)
 }
 
 /// The encoder's tensors under the authors' keys (the shared encodings once, at encoder
 /// level): what [`load_mpvit`] reads. Pass `.valid()` of an autodiff encoder to see running
 /// statistics updated in training.
 pub fn authors_state_dict<B: Backend>(encoder: &Mpvit<B>) -> NamedTensors {
-    named_tensors(encoder)
-        .into_iter()
-        .map(|(path, data)| match authors_key(&path, data.shape.len()) {
-            (key, Layout::Same) => (key, data),
-            (key, Layout::Transposed) => (key, transposed(&data)),
-        })
-        .collect()
+    authors_keys::export(encoder, authors_key)
 }
 
 #[cfg(test)]
@@ -281,6 +247,8 @@ mod tests {
     use super::*;
     use crate::backend::Cpu;
     use crate::params::{Select, layout};
+    use crate::weights::named_tensors;
+    use burn::tensor::TensorData;
 
     /// The authors' five-scale encoders without their classification head: trainable
     /// parameters, as the optimiser sees them (not the BatchNorm running statistics).
@@ -343,7 +311,7 @@ mod tests {
         let mut wrong = state.clone();
         wrong.insert(qkv.into(), TensorData::new(vec![0f32; 64 * 192], [64, 192]));
         match load_mpvit(&mut target, &wrong, "").unwrap_err() {
-            MpvitWeightsError::Shape {
+            AuthorsWeightsError::Shape {
                 key,
                 found,
                 expected,
@@ -358,7 +326,7 @@ mod tests {
         missing.remove(qkv);
         let err = load_mpvit(&mut target, &missing, "").unwrap_err();
         assert!(
-            matches!(&err, MpvitWeightsError::Missing { key } if key == qkv),
+            matches!(&err, AuthorsWeightsError::Missing { key } if key == qkv),
             "{err}"
         );
     }

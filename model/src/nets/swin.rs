@@ -16,15 +16,11 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 
-use super::hr_decoder::{HrWeightsError, Layout, transposed};
+use super::authors_keys::{self, AuthorsWeightsError, Layout};
 use super::layers::{BatchNorm2d, conv2d, elu};
 use super::swin_layers::{PatchEmbed, PatchMerging, SwinBlock, layer_norm, shift_mask};
 use crate::resize::resize_bilinear;
-use crate::weights::{NamedTensors, apply_named, named_tensors};
-
-/// Why the authors' weights could not be loaded: the same cases as the HR decoder's (a
-/// missing key, a wrong shape with both shapes, or applying failed).
-pub type SwinWeightsError = HrWeightsError;
+use crate::weights::NamedTensors;
 
 /// The prefix of the encoder's keys in a `SwinEncoder` state dict (the authors' wrapper holds
 /// the `SwinTransformer` as `self.encoder`): pass it to [`load_swin`].
@@ -253,45 +249,14 @@ pub fn load_swin<B: Backend>(
     encoder: &mut Swin<B>,
     tensors: &NamedTensors,
     prefix: &str,
-) -> Result<(), SwinWeightsError> {
-    let mut mapped = NamedTensors::new();
-    for (path, ours) in named_tensors(encoder) {
-        let (key, layout) = authors_key(&path, ours.shape.len());
-        let key = format!("{prefix}{key}");
-        let data = tensors
-            .get(&key)
-            .ok_or_else(|| SwinWeightsError::Missing { key: key.clone() })?;
-        let mut expected = ours.shape.to_vec();
-        if layout == Layout::Transposed {
-            expected.reverse();
-        }
-        if data.shape.to_vec() != expected {
-            let found = data.shape.to_vec();
-            return Err(SwinWeightsError::Shape {
-                key,
-                found,
-                expected,
-            });
-        }
-        let data: TensorData = match layout {
-            Layout::Same => data.clone(),
-            Layout::Transposed => transposed(data),
-        };
-        mapped.insert(path, data);
-    }
-    Ok(apply_named(encoder, mapped)?)
+) -> Result<(), AuthorsWeightsError> {
+    authors_keys::load(encoder, tensors, prefix, authors_key)
 }
 
 /// The encoder's tensors under the authors' `SwinTransformer` keys: what [`load_swin`] reads.
 /// Pass `.valid()` of an autodiff encoder to see running statistics updated in training.
 pub fn authors_state_dict<B: Backend>(encoder: &Swin<B>) -> NamedTensors {
-    named_tensors(encoder)
-        .into_iter()
-        .map(|(path, data)| match authors_key(&path, data.shape.len()) {
-            (key, Layout::Same) => (key, data),
-            (key, Layout::Transposed) => (key, transposed(&data)),
-        })
-        .collect()
+    authors_keys::export(encoder, authors_key)
 }
 
 #[cfg(test)]
@@ -299,6 +264,7 @@ mod tests {
     use super::*;
     use crate::backend::Cpu;
     use crate::params::{Select, layout};
+    use crate::weights::named_tensors;
 
     /// The authors' Swin-T encoder, whose first output's 3x3 conv takes 96 channels:
     /// trainable parameters, as the optimiser sees them (not the BN running statistics).
@@ -373,7 +339,7 @@ mod tests {
         missing.remove(qkv);
         let err = load_swin(&mut target, &missing, "").unwrap_err();
         assert!(
-            matches!(&err, SwinWeightsError::Missing { key } if key == qkv),
+            matches!(&err, AuthorsWeightsError::Missing { key } if key == qkv),
             "{err}"
         );
     }
