@@ -517,6 +517,14 @@ mod tests {
         Args::try_parse_from(std::iter::once("coordinator").chain(args.iter().copied())).unwrap()
     }
 
+    /// Why a fresh run's configuration from `args` on `data` is refused.
+    fn config_error(data: &Path, args: &[&str]) -> String {
+        parse(args)
+            .train_config(data, false)
+            .unwrap_err()
+            .to_string()
+    }
+
     /// A folder holding an empty split file, and that file's path.
     fn split_file() -> (tempfile::TempDir, String) {
         let dir = tempfile::tempdir().unwrap();
@@ -598,11 +606,7 @@ mod tests {
         assert_eq!(resolve_split(dir.path(), "eigen_zhou").unwrap(), named);
         let err = resolve_split(dir.path(), "nope").unwrap_err().to_string();
         assert!(err.contains("split `nope` is neither a file nor"), "{err}");
-        let args = parse(&["--split", "eigen_zhou", "--height", "100"]);
-        let err = args
-            .train_config(dir.path(), false)
-            .unwrap_err()
-            .to_string();
+        let err = config_error(dir.path(), &["--split", "eigen_zhou", "--height", "100"]);
         assert!(err.contains("multiples of 32"), "{err}");
     }
 
@@ -637,18 +641,18 @@ mod tests {
             .train_config(dir.path(), false)
             .unwrap();
         assert_eq!(config.workers, 4);
-        let err = parse(&[
-            "--spawn-local",
-            "--split",
-            split,
-            "--gpus",
-            "0,1",
-            "--workers",
-            "3",
-        ])
-        .train_config(dir.path(), false)
-        .unwrap_err()
-        .to_string();
+        let err = config_error(
+            dir.path(),
+            &[
+                "--spawn-local",
+                "--split",
+                split,
+                "--gpus",
+                "0,1",
+                "--workers",
+                "3",
+            ],
+        );
         assert!(
             err.contains("--gpus lists 2 devices for 3 workers"),
             "{err}"
@@ -687,17 +691,17 @@ mod tests {
         .unwrap();
         assert_eq!(config.optimizer.weight_decay, 1e-2);
         assert!(config.optimizer.schedule.lr(1.0, 3) < 1.0);
-        let err = parse(&[
-            "--split",
-            split,
-            "--scheduler",
-            "exponential",
-            "--scheduler-step-size",
-            "3",
-        ])
-        .train_config(dir.path(), false)
-        .unwrap_err()
-        .to_string();
+        let err = config_error(
+            dir.path(),
+            &[
+                "--split",
+                split,
+                "--scheduler",
+                "exponential",
+                "--scheduler-step-size",
+                "3",
+            ],
+        );
         assert!(err.contains("applies to --scheduler step"), "{err}");
     }
 

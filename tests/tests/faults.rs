@@ -28,11 +28,7 @@ const EXIT_BOUND: Duration = Duration::from_secs(30);
 fn workers_exit_naming_the_coordinator_when_it_stops_answering() {
     let _one_at_a_time = serial();
     let out = tempfile::tempdir().unwrap();
-    let mut run = LocalRun::start(out.path());
-    let workers = run.worker_pids(2);
-    wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
-        has_step_line(out.path())
-    });
+    let (run, workers) = LocalRun::training(out.path());
 
     // SIGSTOP: the coordinator's sockets stay open and its kernel still accepts what the
     // workers send, but nothing answers: the hang of issue 32.
@@ -65,11 +61,7 @@ fn workers_exit_naming_the_coordinator_when_it_stops_answering() {
 fn the_coordinator_stops_the_run_naming_a_worker_that_stops_answering() {
     let _one_at_a_time = serial();
     let out = tempfile::tempdir().unwrap();
-    let mut run = LocalRun::start(out.path());
-    let workers = run.worker_pids(2);
-    wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
-        has_step_line(out.path())
-    });
+    let (mut run, workers) = LocalRun::training(out.path());
     signal("STOP", workers[1]);
     let stopped = Instant::now();
     // The coordinator gives up after --heartbeat-timeout and tells the other worker through
@@ -103,11 +95,7 @@ fn the_coordinator_stops_the_run_naming_a_worker_that_stops_answering() {
 fn sigterm_stops_the_run_as_cleanly_as_ctrl_c() {
     let _one_at_a_time = serial();
     let out = tempfile::tempdir().unwrap();
-    let mut run = LocalRun::start(out.path());
-    let workers = run.worker_pids(2);
-    wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
-        has_step_line(out.path())
-    });
+    let (mut run, workers) = LocalRun::training(out.path());
     // What Slurm, Kubernetes and `kill` send.
     signal("TERM", run.coordinator.id());
     let sent = Instant::now();
@@ -168,6 +156,16 @@ impl LocalRun {
             lines,
             workers: Vec::new(),
         }
+    }
+
+    /// A run past its first step, and its two workers' process ids.
+    fn training(out: &Path) -> (LocalRun, Vec<u32>) {
+        let mut run = LocalRun::start(out);
+        let workers = run.worker_pids(2);
+        wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
+            has_step_line(out)
+        });
+        (run, workers)
     }
 
     /// The first coordinator log line from now on that contains `text`.
