@@ -226,3 +226,32 @@ fn refuses_an_empty_folder_and_mixed_modes() {
         "{stderr}"
     );
 }
+
+#[test]
+fn a_bare_weights_file_of_another_architecture_names_it_with_flags() {
+    let dir = scratch("picture-bare-mpvit");
+    let config = MonodepthConfig::new()
+        .with_encoder(Some(model::nets::Encoder::MpvitTiny))
+        .with_decoder(model::nets::Decoder::Hr);
+    let net: Monodepth<Cpu> = config.init(&Default::default());
+    let weights = dir.join("mpvit_hr.safetensors");
+    model::weights::save_module(&net, &weights).unwrap();
+    let image = dir.join("photo.png");
+    write_rgb(&image, &picture(70, 40), ImageFormat::Png).unwrap();
+    let (w, s_w, i, s_i) = ("--weights", s(&weights), "--image-path", s(&image));
+    let size = ["--height", "64", "--width", "192"];
+    // Read as the default architecture, the file's keys do not fit: an error, not a guess.
+    let wrong = monodist(&[&["predict", w, &s_w, i, &s_i][..], &size].concat());
+    assert!(!wrong.status.success());
+    let arch = ["--encoder", "mpvit-tiny", "--decoder", "hr"];
+    let right = monodist(&[&["predict", w, &s_w, i, &s_i][..], &size, &arch].concat());
+    assert!(
+        right.status.success(),
+        "{}",
+        String::from_utf8_lossy(&right.stderr)
+    );
+    assert_eq!(
+        read_npy(&dir.join("photo_disp.npy")).unwrap().shape,
+        vec![40, 70]
+    );
+}

@@ -81,10 +81,14 @@ pub struct Checkpoint {
     weights: NamedTensors,
 }
 
-/// Weight names of this project start with the network (`depth.encoder.`); Monodepth2's
-/// state dicts (as converted for its released models) with `encoder.` and `depth.decoder.`.
+/// Weight names of this project start with the network (`depth.encoder.`, `depth.mpvit.`,
+/// `depth.swin.`); Monodepth2's state dicts (as converted for its released models) with
+/// `encoder.` and `depth.decoder.`.
 fn has_project_names(weights: &NamedTensors) -> bool {
-    weights.keys().any(|k| k.starts_with("depth.encoder."))
+    const OUR_ENCODERS: [&str; 3] = ["depth.encoder.", "depth.mpvit.", "depth.swin."];
+    weights
+        .keys()
+        .any(|k| OUR_ENCODERS.iter().any(|prefix| k.starts_with(prefix)))
 }
 
 impl Checkpoint {

@@ -25,7 +25,7 @@ use data::synth::{SynthConfig, generate};
 use eval::predict::{Checkpoint, predict_disparities};
 use eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
 use model::backend::{BackendKind, BackendTask, run_on};
-use model::nets::MonodepthConfig;
+use model::nets::{Decoder, Encoder, MonodepthConfig};
 
 #[derive(Parser)]
 #[command(
@@ -157,10 +157,16 @@ struct InferenceArgs {
     /// Input width for a bare safetensors file.
     #[arg(long, default_value_t = 640)]
     width: usize,
-    /// ResNet depth of the encoder, for a bare safetensors file.
+    /// ResNet depth of the encoder, for a bare weights file.
     #[arg(long, default_value_t = 18)]
     depth_layers: usize,
-    /// The decoder has disparity offset refinement, for a bare safetensors file.
+    /// The depth encoder, for a bare weights file [default: the ResNet of --depth-layers].
+    #[arg(long, value_enum)]
+    encoder: Option<Encoder>,
+    /// The depth decoder, for a bare weights file.
+    #[arg(long, value_enum, default_value = "monodepth2")]
+    decoder: Decoder,
+    /// Monodepth2's decoder has disparity offset refinement, for a bare weights file.
     #[arg(long)]
     offset_refinement: bool,
 }
@@ -528,6 +534,8 @@ fn load_checkpoint(weights: &Path, args: &InferenceArgs) -> Result<Checkpoint> {
     let fallback = (
         MonodepthConfig::new()
             .with_depth_layers(args.depth_layers)
+            .with_encoder(args.encoder)
+            .with_decoder(args.decoder)
             .with_offset_refinement(args.offset_refinement),
         args.height,
         args.width,
