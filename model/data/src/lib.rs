@@ -92,6 +92,13 @@ pub enum DataError {
         /// What is wrong.
         message: String,
     },
+    /// A `.npy` (or an `.npz` member) holds a NumPy object array (`descr '|O'`), which NumPy
+    /// stores as a Python pickle (as Monodepth2's `gt_depths.npz`); pickles are not read.
+    #[error("{} holds a pickled NumPy object array (dtype '|O'), which monodist does not read", path.display())]
+    PickledArray {
+        /// The file.
+        path: PathBuf,
+    },
     /// A file holds something other than its format promises (see [`DataError::format`]).
     #[error("malformed file {}: {message}", path.display())]
     Format {

@@ -101,6 +101,11 @@ pub fn decode(bytes: &[u8], path: &Path) -> Result<Array, DataError> {
     let element = match descr {
         "<f4" => 4,
         "<f8" => 8,
+        "|O" => {
+            return Err(DataError::PickledArray {
+                path: path.to_path_buf(),
+            });
+        }
         other => return Err(bad(format!("dtype `{other}` (expected '<f4' or '<f8')"))),
     };
     if payload.len() != count * element {
@@ -186,8 +191,11 @@ pub fn read_npz(path: &Path) -> Result<Vec<(String, Array)>, DataError> {
         entry
             .read_to_end(&mut bytes)
             .map_err(|e| DataError::io(path, e))?;
-        let array = decode(&bytes, path)
-            .map_err(|e| DataError::format(path, format!("entry `{name}`: {e}")))?;
+        let array = decode(&bytes, path).map_err(|e| match e {
+            // The whole file is then of that kind: said of the file, not of an entry.
+            pickled @ DataError::PickledArray { .. } => pickled,
+            e => DataError::format(path, format!("entry `{name}`: {e}")),
+        })?;
         arrays.push((name, array));
     }
     Ok(arrays)
@@ -196,6 +204,20 @@ pub fn read_npz(path: &Path) -> Result<Vec<(String, Array)>, DataError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_object_array_is_refused_as_a_pickle() {
+        let header = b"{'descr': '|O', 'fortran_order': False, 'shape': (2,), }\n";
+        let npy = [
+            MAGIC,
+            b"\x01\x00",
+            &(header.len() as u16).to_le_bytes(),
+            header,
+        ]
+        .concat();
+        let err = decode(&npy, Path::new("gt.npy")).unwrap_err();
+        assert!(matches!(err, DataError::PickledArray { .. }), "{err}");
+    }
 
     #[test]
     fn npy_round_trip_and_alignment() {
