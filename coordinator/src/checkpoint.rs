@@ -202,8 +202,8 @@ fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
         .map_err(io(path))
 }
 
-/// Writes the checkpoint of `position.epoch` atomically, then prunes to `--keep-last`;
-/// returns its folder. `weights` are the bytes the replicas agreed on.
+/// Writes the checkpoint of `position.epoch` atomically; returns its folder. `weights` are
+/// the bytes the replicas agreed on.
 pub fn write(
     out: &Path,
     config: &TrainConfig,
@@ -220,22 +220,24 @@ pub fn write(
         fs::remove_dir_all(&temp).map_err(io(&temp))?;
     }
     fs::create_dir(&temp).map_err(io(&temp))?;
+    // Hashed once: the same digest goes into state.json and the manifest.
+    let weights_sha256 = sha256(weights);
     let state = State {
         position: position.clone(),
-        weights_sha256: sha256(weights),
+        weights_sha256: weights_sha256.clone(),
     };
     let (config, metrics, state) = (json(config)?, json(metrics)?, json(&state)?);
     let files = [
-        (WEIGHTS, weights),
-        (OPTIMIZER, optimizer),
-        (CONFIG, config.as_bytes()),
-        (METRICS, metrics.as_bytes()),
-        (STATE, state.as_bytes()),
+        (WEIGHTS, weights, weights_sha256),
+        (OPTIMIZER, optimizer, sha256(optimizer)),
+        (CONFIG, config.as_bytes(), sha256(config.as_bytes())),
+        (METRICS, metrics.as_bytes(), sha256(metrics.as_bytes())),
+        (STATE, state.as_bytes(), sha256(state.as_bytes())),
     ];
     let mut manifest = String::new();
-    for (name, bytes) in files {
+    for (name, bytes, digest) in files {
         write_synced(&temp.join(name), bytes)?;
-        let _ = writeln!(manifest, "{}  {name}", sha256(bytes));
+        let _ = writeln!(manifest, "{digest}  {name}");
     }
     write_synced(&temp.join(MANIFEST), manifest.as_bytes())?;
     sync_dir(&temp)?;

@@ -142,8 +142,7 @@ fn fresh(args: &Args) -> Result<Beginning> {
     })
 }
 
-/// Removes what an interrupted checkpoint write left, and sets --keep-last for the writes
-/// to come.
+/// Removes what an interrupted checkpoint write left.
 fn prepare_checkpoints(args: &Args) -> Result<()> {
     let removed = checkpoint::remove_leftovers(&args.out)
         .context("removing leftover temporary checkpoint folders")?;
