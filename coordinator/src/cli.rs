@@ -9,7 +9,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{ArgGroup, Parser};
 use model::backend::BackendKind;
-use model::config::{MaskKind, MvcSources, TrainConfig};
+use model::config::{LossConfigError, MaskKind, MvcSources, TrainConfig};
 use model::nets::{ArchitectureError, Decoder, Encoder};
 use model::precision::Precision;
 
@@ -79,6 +79,18 @@ pub struct Args {
     /// Write no TensorBoard event files.
     #[arg(long, help_heading = "Run")]
     pub no_tensorboard: bool,
+    /// Held-out split the workers validate on after every epoch (the photometric loss; with
+    /// --val-gt the depth metrics too): a file, or NAME for DATA/splits/NAME/val_files.txt
+    /// [default: val_files.txt beside the training split, when there is one].
+    #[arg(long, conflicts_with = "no_validation", help_heading = "Run")]
+    pub val_split: Option<String>,
+    /// Ground truth of the validation split from `monodist export-gt --split VAL`: adds the
+    /// Eigen depth metrics (abs_rel ... a3, median-scaled) to the validation.
+    #[arg(long, conflicts_with = "no_validation", help_heading = "Run")]
+    pub val_gt: Option<PathBuf>,
+    /// No validation after the epochs.
+    #[arg(long, help_heading = "Run")]
+    pub no_validation: bool,
 
     /// File holding the run's shared secret (else $MONODIST_TOKEN; --spawn-local makes one).
     #[arg(long, help_heading = "Security")]
@@ -266,18 +278,71 @@ pub struct Args {
         help_heading = "Method (ablations)"
     )]
     pub gamma: Option<f64>,
+
+    /// Minimum over the warped sources alone, without the auto-mask that drops pixels which
+    /// do not move between frames.
+    #[arg(long, group = "configuration", help_heading = LOSS)]
+    pub disable_automasking: bool,
+    /// The L1 error alone as the photometric error, without SSIM.
+    #[arg(long, group = "configuration", help_heading = LOSS)]
+    pub no_ssim: bool,
+    /// Average the sources' errors per pixel instead of taking their minimum.
+    #[arg(long, group = "configuration", help_heading = LOSS)]
+    pub avg_reprojection: bool,
+    /// Weight of the edge-aware disparity smoothness at scale 0; scale s uses it / 2^s
+    /// [default: 1e-3].
+    #[arg(
+        long,
+        group = "configuration",
+        value_parser = non_negative_finite,
+        allow_negative_numbers = true,
+        help_heading = LOSS
+    )]
+    pub disparity_smoothness: Option<f64>,
+    /// Decoder scales the loss uses, 0 the full resolution: `--scales 0` or `--scales 0,1,2,3`
+    /// (also `--scales 0 1 2 3`, as Monodepth2) [default: 0,1,2,3].
+    #[arg(
+        long,
+        group = "configuration",
+        value_delimiter = ',',
+        num_args = 1..,
+        help_heading = LOSS
+    )]
+    pub scales: Vec<usize>,
+    /// Depth of the network's largest disparity, in its up-to-scale units [default: 0.1].
+    #[arg(
+        long,
+        group = "configuration",
+        value_parser = positive_finite,
+        allow_negative_numbers = true,
+        help_heading = LOSS
+    )]
+    pub min_depth: Option<f64>,
+    /// Depth of the network's smallest disparity [default: 100].
+    #[arg(
+        long,
+        group = "configuration",
+        value_parser = positive_finite,
+        allow_negative_numbers = true,
+        help_heading = LOSS
+    )]
+    pub max_depth: Option<f64>,
 }
+
+/// Help heading of Monodepth2's loss options.
+const LOSS: &str = "Loss (Monodepth2's options)";
 
 impl Args {
     /// The configuration of a fresh run: method, then preset, then explicit flags.
     /// `data` is --data or the demo dataset.
     pub fn train_config(&self, data: &Path, demo: bool) -> Result<TrainConfig> {
         let split = match (&self.split, demo) {
-            (Some(split), _) => resolve_split(data, split)?,
-            (None, true) => resolve_split(data, "synth")?,
+            (Some(split), _) => resolve_split(data, split, SplitPart::Train)?,
+            (None, true) => resolve_split(data, "synth", SplitPart::Train)?,
             (None, false) => bail!("--split is required with --data (e.g. --split eigen_zhou)"),
         };
         let mut config = self.method.config(data.to_path_buf(), split);
+        config.val_split = beside(&config.split, SplitPart::Val);
         let preset = self.preset.or(demo.then_some(Preset::Demo));
         if let Some(preset) = preset {
             preset.apply(&mut config);
@@ -292,7 +357,7 @@ impl Args {
             config.data = data.clone();
         }
         if let Some(split) = &self.split {
-            config.split = resolve_split(&config.data, split)?;
+            config.split = resolve_split(&config.data, split, SplitPart::Train)?;
         }
         self.with_flags(config)
     }
@@ -318,7 +383,8 @@ impl Args {
         config.skip_missing |= self.skip_missing;
         config.skip_bad |= self.skip_bad;
         self.apply_method_switches(&mut config);
-        self.apply_run_shape(&mut config);
+        self.apply_loss_options(&mut config);
+        self.apply_run_shape(&mut config)?;
         validate(&config)?;
         self.check_gpus(&config)?;
         Ok(config)
@@ -327,7 +393,7 @@ impl Args {
     /// On --resume: the checkpoint's configuration, with the run's shape as given (clap has
     /// refused every flag that would change the rest).
     pub fn resume_config(&self, mut config: TrainConfig) -> Result<TrainConfig> {
-        self.apply_run_shape(&mut config);
+        self.apply_run_shape(&mut config)?;
         validate(&config)?;
         self.check_gpus(&config)?;
         Ok(config)
@@ -391,8 +457,29 @@ impl Args {
         set(&mut method.gamma, self.gamma);
     }
 
-    /// What may differ between a run and its resumption: how long, how wide, how fast.
-    fn apply_run_shape(&self, config: &mut TrainConfig) {
+    fn apply_loss_options(&self, config: &mut TrainConfig) {
+        let loss = &mut config.loss;
+        loss.automasking &= !self.disable_automasking;
+        loss.ssim &= !self.no_ssim;
+        loss.avg_reprojection |= self.avg_reprojection;
+        set(&mut loss.disparity_smoothness, self.disparity_smoothness);
+        if !self.scales.is_empty() {
+            loss.scales = self.scales.clone();
+        }
+        set(&mut loss.min_depth, self.min_depth);
+        set(&mut loss.max_depth, self.max_depth);
+    }
+
+    /// What may differ between a run and its resumption: how long, how wide, how fast, and
+    /// what it is validated on.
+    fn apply_run_shape(&self, config: &mut TrainConfig) -> Result<()> {
+        if self.no_validation {
+            (config.val_split, config.val_gt) = (None, None);
+        }
+        if let Some(split) = &self.val_split {
+            config.val_split = Some(resolve_split(&config.data, split, SplitPart::Val)?);
+        }
+        set(&mut config.val_gt, self.val_gt.clone().map(Some));
         let one_per_gpu = (!self.gpus.is_empty()).then_some(self.gpus.len());
         set(&mut config.workers, self.workers.or(one_per_gpu));
         set(
@@ -403,6 +490,7 @@ impl Args {
         if self.steps.is_some() {
             config.steps_per_epoch = self.steps;
         }
+        Ok(())
     }
 }
 
@@ -412,17 +500,40 @@ fn set<T>(field: &mut T, value: Option<T>) {
     }
 }
 
+/// Which part of a split folder a file is.
+#[derive(Clone, Copy)]
+enum SplitPart {
+    Train,
+    Val,
+}
+
+impl SplitPart {
+    /// Monodepth2's file name of the part.
+    fn file_name(self) -> &'static str {
+        match self {
+            SplitPart::Train => "train_files.txt",
+            SplitPart::Val => "val_files.txt",
+        }
+    }
+}
+
 /// A split file, or a split name under `data/splits/`.
-fn resolve_split(data: &Path, split: &str) -> Result<PathBuf> {
+fn resolve_split(data: &Path, split: &str, part: SplitPart) -> Result<PathBuf> {
     let as_file = PathBuf::from(split);
     if as_file.is_file() {
         return Ok(as_file);
     }
-    let named = data.join("splits").join(split).join("train_files.txt");
+    let named = data.join("splits").join(split).join(part.file_name());
     if named.is_file() {
         return Ok(named);
     }
     bail!("split `{split}` is neither a file nor {}", named.display())
+}
+
+/// The `part` file beside a split file, if there is one.
+fn beside(split: &Path, part: SplitPart) -> Option<PathBuf> {
+    let path = split.with_file_name(part.file_name());
+    (path.is_file() && path != split).then_some(path)
 }
 
 /// clap's parser of a count that must be at least 1 (`T` a `NonZero` integer).
@@ -489,6 +600,7 @@ fn validate(config: &TrainConfig) -> Result<()> {
         ("--alpha", method.alpha),
         ("--beta", method.beta),
         ("--gamma", method.gamma),
+        ("--disparity-smoothness", config.loss.disparity_smoothness),
     ];
     for (name, value) in weights {
         if !(value.is_finite() && value >= 0.0) {
@@ -502,9 +614,22 @@ fn validate(config: &TrainConfig) -> Result<()> {
             ArchitectureError::Size { .. } => anyhow!("--height and --width: {err}"),
             other => anyhow!(other),
         })?;
-    if let Some(path) = &config.imagenet_weights {
-        std::fs::metadata(path)
-            .with_context(|| format!("--imagenet-weights {}", path.display()))?;
+    config.loss.check().map_err(|err| match err {
+        LossConfigError::DepthRange { .. } => anyhow!("--min-depth and --max-depth: {err}"),
+        _ => anyhow!("--scales: {err}"),
+    })?;
+    if config.val_gt.is_some() && config.val_split.is_none() {
+        bail!("--val-gt needs a validation split (--val-split)");
+    }
+    let files = [
+        ("--val-split", &config.val_split),
+        ("--val-gt", &config.val_gt),
+        ("--imagenet-weights", &config.imagenet_weights),
+    ];
+    for (flag, path) in files {
+        if let Some(path) = path {
+            std::fs::metadata(path).with_context(|| format!("{flag} {}", path.display()))?;
+        }
     }
     Ok(())
 }
@@ -598,13 +723,97 @@ mod tests {
     }
 
     #[test]
+    fn monodepth2_loss_options_set_the_loss_and_bad_ones_name_their_flag() {
+        let (dir, split) = split_file();
+        let split = split.as_str();
+        let config = parse(&["--split", split])
+            .train_config(dir.path(), false)
+            .unwrap();
+        assert_eq!(config.loss, model::config::LossConfig::new());
+        let config = parse(&[
+            "--split",
+            split,
+            "--disable-automasking",
+            "--no-ssim",
+            "--avg-reprojection",
+            "--disparity-smoothness",
+            "0.01",
+            "--scales",
+            "0",
+            "2",
+            "--min-depth",
+            "0.5",
+            "--max-depth",
+            "80",
+        ])
+        .train_config(dir.path(), false)
+        .unwrap();
+        let loss = &config.loss;
+        assert!(!loss.automasking && !loss.ssim && loss.avg_reprojection);
+        assert_eq!(loss.disparity_smoothness, 0.01);
+        assert_eq!(loss.scales, [0, 2]);
+        assert_eq!((loss.min_depth, loss.max_depth), (0.5, 80.0));
+        let refused = [
+            (
+                &["--scales", "0,4"][..],
+                "--scales: 4 is not a decoder scale",
+            ),
+            (
+                &["--scales", "2,1"],
+                "--scales: scales [2, 1] must be ascending",
+            ),
+            (
+                &["--min-depth", "10", "--max-depth", "5"],
+                "--min-depth and --max-depth",
+            ),
+        ];
+        for (flags, message) in refused {
+            let args: Vec<&str> = ["--split", split].iter().chain(flags).copied().collect();
+            let err = config_error(dir.path(), &args);
+            assert!(err.contains(message), "{flags:?}: {err}");
+        }
+    }
+
+    #[test]
+    fn validation_defaults_to_the_val_split_beside_the_training_split() {
+        let dir = tempfile::tempdir().unwrap();
+        let named = dir.path().join("splits/eigen_zhou");
+        std::fs::create_dir_all(&named).unwrap();
+        for file in ["train_files.txt", "val_files.txt"] {
+            std::fs::write(named.join(file), "").unwrap();
+        }
+        let config = |args: &[&str]| parse(args).train_config(dir.path(), false);
+        let split = ["--split", "eigen_zhou"];
+        let validated = config(&split).unwrap();
+        assert_eq!(validated.val_split, Some(named.join("val_files.txt")));
+        let none = config(&[&split[..], &["--no-validation"]].concat()).unwrap();
+        assert_eq!(none.val_split, None);
+        let gt = dir.path().join("val_gt.npz");
+        let err = config(&[&split[..], &["--val-gt", gt.to_str().unwrap()]].concat());
+        assert!(err.unwrap_err().to_string().starts_with("--val-gt "));
+        std::fs::write(&gt, "").unwrap();
+        let with_gt = config(&[&split[..], &["--val-gt", gt.to_str().unwrap()]].concat());
+        assert_eq!(with_gt.unwrap().val_gt, Some(gt));
+        // On --resume the validation may change, as the run's length may.
+        let resumed = parse(&["--resume", "--no-validation"])
+            .resume_config(validated)
+            .unwrap();
+        assert_eq!(resumed.val_split, None);
+    }
+
+    #[test]
     fn splits_resolve_by_name_and_errors_are_clear() {
         let dir = tempfile::tempdir().unwrap();
         let named = dir.path().join("splits/eigen_zhou/train_files.txt");
         std::fs::create_dir_all(named.parent().unwrap()).unwrap();
         std::fs::write(&named, "").unwrap();
-        assert_eq!(resolve_split(dir.path(), "eigen_zhou").unwrap(), named);
-        let err = resolve_split(dir.path(), "nope").unwrap_err().to_string();
+        assert_eq!(
+            resolve_split(dir.path(), "eigen_zhou", SplitPart::Train).unwrap(),
+            named
+        );
+        let err = resolve_split(dir.path(), "nope", SplitPart::Train)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("split `nope` is neither a file nor"), "{err}");
         let err = config_error(dir.path(), &["--split", "eigen_zhou", "--height", "100"]);
         assert!(err.contains("multiples of 32"), "{err}");

@@ -124,8 +124,7 @@ impl Metrics {
         if r.rank == 0 {
             if let Some(curves) = &mut self.tensorboard {
                 let scalars = step_scalars(r, curves.workers);
-                let tagged = scalars.iter().map(|(tag, v)| (tag.as_str(), *v));
-                curves.events.scalars(r.global_step, tagged)?;
+                curves.events.scalars(r.global_step, scalars)?;
                 curves.events.flush()?;
             }
             self.bar.inc(1);
@@ -170,16 +169,31 @@ impl Metrics {
         let losses = &summary["losses"];
         self.bar.suspend(|| {
             tracing::info!(
-                "epoch {}/{}: loss {:.4}, {:.2} images/s, checkpoint {}",
+                "epoch {}/{}: loss {:.4}{}, {:.2} images/s, checkpoint {}",
                 epoch + 1,
                 self.epochs,
                 losses["total"].as_f64().unwrap_or(f64::NAN),
+                validation_line(&summary["validation"]),
                 summary["images_per_second"].as_f64().unwrap_or(0.0),
                 checkpoint.display()
             )
         });
         Ok(())
     }
+}
+
+/// The validation figures of an epoch's line: its loss and, with ground truth, abs_rel and
+/// a1; nothing when the run does not validate.
+fn validation_line(validation: &serde_json::Value) -> String {
+    let figure = |name: &str| validation[name].as_f64();
+    let mut line = String::new();
+    if let Some(loss) = figure("loss") {
+        line += &format!(", validation loss {loss:.4}");
+    }
+    if let (Some(abs_rel), Some(a1)) = (figure("abs_rel"), figure("a1")) {
+        line += &format!(" (abs_rel {abs_rel:.3}, a1 {a1:.3})");
+    }
+    line
 }
 
 /// A step's curves: its losses, the multiview mask's kept share, the learning rate, the
@@ -214,25 +228,29 @@ fn step_scalars(r: &StepReport, workers: usize) -> Vec<(String, f64)> {
     scalars
 }
 
-/// An epoch's curves, at step epoch + 1: its mean losses and throughput.
-fn epoch_scalars(summary: &serde_json::Value) -> Vec<(&str, f64)> {
-    let mut scalars: Vec<(&str, f64)> = Vec::new();
+/// An epoch's curves, at step epoch + 1: its mean losses, its validation figures and
+/// throughput.
+fn epoch_scalars(summary: &serde_json::Value) -> Vec<(String, f64)> {
+    let mut scalars: Vec<(String, f64)> = Vec::new();
     if let Some(losses) = summary["losses"].as_object() {
         for (name, value) in losses {
             let tag = match name.as_str() {
-                "total" => "epoch/loss_total",
-                "photometric" => "epoch/loss_photometric",
-                "distillation" => "epoch/loss_distillation",
-                "mask_kept" => "epoch/mask_kept",
-                _ => continue,
+                "mask_kept" => "epoch/mask_kept".to_string(),
+                _ => format!("epoch/loss_{name}"),
             };
             scalars.extend(value.as_f64().map(|v| (tag, v)));
         }
     }
+    if let Some(figures) = summary["validation"].as_object() {
+        let figures = figures
+            .iter()
+            .filter_map(|(name, v)| Some((name, v.as_f64()?)));
+        scalars.extend(figures.map(|(name, v)| (format!("val/{name}"), v)));
+    }
     scalars.extend(
         summary["images_per_second"]
             .as_f64()
-            .map(|v| ("epoch/images_per_second", v)),
+            .map(|v| ("epoch/images_per_second".to_string(), v)),
     );
     scalars
 }
@@ -324,7 +342,10 @@ mod tests {
         metrics.record(epoch).unwrap();
         assert_eq!(
             epoch_scalars(&summary),
-            [("epoch/loss_total", 0.5), ("epoch/images_per_second", 4.0)]
+            [
+                ("epoch/loss_total".to_string(), 0.5),
+                ("epoch/images_per_second".to_string(), 4.0)
+            ]
         );
         let events = std::fs::read_dir(dir.path().join("tb"))
             .unwrap()

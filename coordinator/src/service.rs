@@ -187,7 +187,13 @@ impl Coordinator for CoordinatorService {
         let epoch = req.epoch;
         let agreed = self
             .run
-            .update(|state| state.end_epoch(rank, epoch, req.weights_hash))
+            .update(|state| {
+                // Every rank reports the same figures, summed over the ring.
+                if rank == 0 {
+                    state.validated(&req.validation);
+                }
+                state.end_epoch(rank, epoch, req.weights_hash)
+            })
             .map_err(|e| self.stop_with(e))?;
         if let Some(agreed) = agreed {
             spawn_checkpoint(Arc::clone(&self.run), epoch, agreed);

@@ -252,6 +252,11 @@ impl RunState {
         self.tally.add(report);
     }
 
+    /// Records the validation figures of the epoch under way, as a rank reported them.
+    pub fn validated(&mut self, figures: &HashMap<String, f64>) {
+        self.tally.set_validation(figures);
+    }
+
     /// Records `rank`'s weights hash at the end of `epoch`. When it is the last to arrive,
     /// the hashes must agree and rank 0's upload be there; the epoch's tally is then handed
     /// over for the checkpoint (`Ok(None)` while ranks are missing).

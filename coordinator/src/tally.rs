@@ -51,6 +51,8 @@ pub struct EpochTally {
     /// split tells where the step goes.
     rank0: StepTimes,
     rank0_steps: u64,
+    /// The held-out split's figures at the epoch's end, as the workers summed them.
+    validation: BTreeMap<String, f64>,
 }
 
 impl EpochTally {
@@ -67,7 +69,13 @@ impl EpochTally {
         }
     }
 
-    /// Mean losses over all reports, throughput and rank 0's mean time split.
+    /// The held-out split's figures of the epoch's weights.
+    pub fn set_validation(&mut self, figures: &std::collections::HashMap<String, f64>) {
+        self.validation = figures.iter().map(|(k, v)| (k.clone(), *v)).collect();
+    }
+
+    /// Mean losses over all reports, throughput, rank 0's mean time split and the
+    /// validation figures, if any.
     pub fn summary(&self) -> serde_json::Value {
         let n = self.reports.max(1) as f64;
         let losses: BTreeMap<&String, f64> = self.losses.iter().map(|(k, v)| (k, v / n)).collect();
@@ -78,7 +86,7 @@ impl EpochTally {
         } else {
             0.0
         };
-        serde_json::json!({
+        let mut summary = serde_json::json!({
             "losses": losses,
             "images": self.images,
             "images_per_second": images_per_second,
@@ -86,7 +94,11 @@ impl EpochTally {
             "mean_data_seconds": mean.data,
             "mean_compute_seconds": mean.compute,
             "mean_allreduce_seconds": mean.allreduce,
-        })
+        });
+        if !self.validation.is_empty() {
+            summary["validation"] = serde_json::json!(self.validation);
+        }
+        summary
     }
 }
 

@@ -77,15 +77,15 @@ impl EventWriter {
     }
 
     /// Scalars `(tag, value)` at `step`, as one event.
-    pub fn scalars<'a>(
+    pub fn scalars<Tag: Into<String>>(
         &mut self,
         step: u64,
-        values: impl IntoIterator<Item = (&'a str, f64)>,
+        values: impl IntoIterator<Item = (Tag, f64)>,
     ) -> std::io::Result<()> {
         let value = values
             .into_iter()
             .map(|(tag, v)| SummaryValue {
-                tag: tag.to_string(),
+                tag: tag.into(),
                 simple_value: v as f32,
             })
             .collect();

@@ -7,6 +7,7 @@ use burn::config::Config;
 use burn::tensor::DType;
 use serde::{Deserialize, Serialize};
 
+use crate::nets::depth_decoder::NUM_SCALES;
 use crate::nets::{Decoder, MonodepthConfig};
 use crate::precision::Precision;
 
@@ -89,6 +90,76 @@ pub struct OptimizerConfig {
     pub schedule: LrSchedule,
 }
 
+/// Monodepth2's loss options (its `--disable_automasking`, `--no_ssim`, `--avg_reprojection`,
+/// `--disparity_smoothness`, `--scales`, `--min_depth`, `--max_depth`), with its defaults.
+#[derive(Config, Debug, PartialEq)]
+pub struct LossConfig {
+    /// The per-pixel minimum also runs over the unwarped sources, so that pixels that do not
+    /// move (a static camera, objects moving with it) drop out of the loss.
+    #[config(default = true)]
+    pub automasking: bool,
+    /// The photometric error is 0.85 SSIM + 0.15 L1; without, L1 alone.
+    #[config(default = true)]
+    pub ssim: bool,
+    /// The sources' errors are averaged per pixel instead of taking their minimum.
+    #[config(default = false)]
+    pub avg_reprojection: bool,
+    /// Weight of the edge-aware smoothness at scale 0; scale s uses it divided by 2^s.
+    #[config(default = 1e-3)]
+    pub disparity_smoothness: f64,
+    /// The decoder's scales the loss uses, ascending, each below 4 (0 is full resolution).
+    #[config(default = "vec![0, 1, 2, 3]")]
+    pub scales: Vec<usize>,
+    /// Depth of sigmoid disparity 1, in the network's up-to-scale units.
+    #[config(default = "crate::geometry::MIN_DEPTH")]
+    pub min_depth: f64,
+    /// Depth of sigmoid disparity 0.
+    #[config(default = "crate::geometry::MAX_DEPTH")]
+    pub max_depth: f64,
+}
+
+impl LossConfig {
+    /// Refuses options that make no loss.
+    pub fn check(&self) -> Result<(), LossConfigError> {
+        if self.scales.is_empty() {
+            return Err(LossConfigError::NoScales);
+        }
+        if let Some(&scale) = self.scales.iter().find(|&&s| s >= NUM_SCALES) {
+            return Err(LossConfigError::NoSuchScale(scale));
+        }
+        if !self.scales.windows(2).all(|pair| pair[0] < pair[1]) {
+            return Err(LossConfigError::ScalesOrder(self.scales.clone()));
+        }
+        let (min, max) = (self.min_depth, self.max_depth);
+        if !(min > 0.0 && min < max && max.is_finite()) {
+            return Err(LossConfigError::DepthRange { min, max });
+        }
+        Ok(())
+    }
+}
+
+/// Why [`LossConfig`] makes no loss.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LossConfigError {
+    /// No scale to compute the loss at.
+    #[error("the loss needs at least one scale")]
+    NoScales,
+    /// A scale the decoder does not output.
+    #[error("{0} is not a decoder scale (they are 0 to 3, 0 the full resolution)")]
+    NoSuchScale(usize),
+    /// Scales repeated or out of order.
+    #[error("scales {0:?} must be ascending, each once")]
+    ScalesOrder(Vec<usize>),
+    /// Not `0 < min < max < infinity`.
+    #[error("the depth range needs 0 < min < max (got min {min}, max {max})")]
+    DepthRange {
+        /// Depth of disparity 1.
+        min: f64,
+        /// Depth of disparity 0.
+        max: f64,
+    },
+}
+
 /// The paper's additions to Monodepth2, each switchable for the ablations.
 #[derive(Config, Debug, PartialEq)]
 pub struct MethodConfig {
@@ -134,6 +205,13 @@ pub struct TrainConfig {
     pub data: PathBuf,
     /// Training split file in Monodepth2's format.
     pub split: PathBuf,
+    /// Held-out split the workers validate on after every epoch (Monodepth2's
+    /// `val_files.txt`): the photometric loss, and with `val_gt` the depth metrics.
+    #[config(default = "None")]
+    pub val_split: Option<PathBuf>,
+    /// Ground truth of `val_split`'s lines, in order, as `monodist export-gt` writes it.
+    #[config(default = "None")]
+    pub val_gt: Option<PathBuf>,
     /// Network input height, in pixels.
     #[config(default = 192)]
     pub height: usize,
@@ -164,6 +242,9 @@ pub struct TrainConfig {
     pub optimizer: OptimizerConfig,
     /// The paper's additions (distillation, multiview mask) and their settings.
     pub method: MethodConfig,
+    /// Monodepth2's loss options.
+    #[config(default = "LossConfig::new()")]
+    pub loss: LossConfig,
     /// Torchvision ImageNet ResNet weights (`.pth` or safetensors) for both encoders.
     #[config(default = "None")]
     pub imagenet_weights: Option<PathBuf>,

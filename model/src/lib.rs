@@ -20,4 +20,5 @@ pub mod pth;
 pub mod resize;
 pub mod ssim;
 pub mod train;
+pub mod validation;
 pub mod weights;

@@ -4,19 +4,25 @@
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
 
-use crate::geometry::{MAX_DEPTH, MIN_DEPTH, backproject, disp_to_depth, project, warp};
+use crate::config::LossConfig;
+use crate::geometry::{backproject, disp_to_depth, project, warp};
 use crate::resize::resize_bilinear;
 use crate::ssim::ssim_loss;
 
 const SSIM_WEIGHT: f64 = 0.85;
-/// Smoothness weight at scale 0; scale s uses `SMOOTHNESS_WEIGHT / 2^s`.
-pub const SMOOTHNESS_WEIGHT: f64 = 1e-3;
 
-/// `pe(pred, target)`: 0.85 SSIM + 0.15 L1, each averaged over channels, `[B, 1, H, W]`.
-pub fn reprojection_loss<B: Backend>(pred: Tensor<B, 4>, target: Tensor<B, 4>) -> Tensor<B, 4> {
+/// `pe(pred, target)`, `[B, 1, H, W]`: 0.85 SSIM + 0.15 L1, each averaged over channels, or
+/// without `ssim` the L1 alone (Monodepth2's `--no_ssim`).
+pub fn reprojection_loss<B: Backend>(
+    pred: Tensor<B, 4>,
+    target: Tensor<B, 4>,
+    ssim: bool,
+) -> Tensor<B, 4> {
     let l1 = (target.clone() - pred.clone()).abs().mean_dim(1);
-    let ssim = ssim_loss(pred, target).mean_dim(1);
-    ssim * SSIM_WEIGHT + l1 * (1.0 - SSIM_WEIGHT)
+    if !ssim {
+        return l1;
+    }
+    ssim_loss(pred, target).mean_dim(1) * SSIM_WEIGHT + l1 * (1.0 - SSIM_WEIGHT)
 }
 
 /// Edge-aware smoothness of a (mean-normalised) disparity against its image.
@@ -39,19 +45,40 @@ pub fn mean_normalised<B: Backend>(disp: Tensor<B, 4>) -> Tensor<B, 4> {
 /// terms so that a static pixel does not tie between warped and unwarped sources.
 const TIE_BREAK_SCALE: f64 = 1e-5;
 
-/// Per-pixel minimum over the warped sources and, as the auto-mask, the unwarped sources,
-/// each `[B, sources, H, W]`. `identity_noise` (standard normal, one channel per source)
-/// breaks ties as Monodepth2's.
-pub fn min_reprojection<B: Backend>(
+/// The error each pixel contributes, `[B, 1, H, W]`, from the errors of the warped sources
+/// and, for the auto-mask, of the unwarped ones, each `[B, sources, H, W]`: the minimum over
+/// them all, as Monodepth2; with `average`, each group's mean over its sources first.
+/// `identity_noise` (standard normal, one channel per source) breaks ties between a warped
+/// and an unwarped source; averaged identity terms take its first channel.
+pub fn per_pixel_error<B: Backend>(
     warped_losses: Tensor<B, 4>,
-    identity_losses: Tensor<B, 4>,
+    identity_losses: Option<Tensor<B, 4>>,
     identity_noise: Option<Tensor<B, 4>>,
+    average: bool,
 ) -> Tensor<B, 4> {
-    let identity = match identity_noise {
-        Some(noise) => identity_losses + noise * TIE_BREAK_SCALE,
-        None => identity_losses,
+    let reduce = |losses: Tensor<B, 4>| {
+        if average { losses.mean_dim(1) } else { losses }
     };
-    Tensor::cat(vec![identity, warped_losses], 1).min_dim(1)
+    let warped = reduce(warped_losses);
+    let combined = match identity_losses.map(reduce) {
+        None => warped,
+        Some(identity) => {
+            let identity = match identity_noise {
+                Some(noise) => {
+                    let channels = identity.dims()[1];
+                    identity + noise.narrow(1, 0, channels) * TIE_BREAK_SCALE
+                }
+                None => identity,
+            };
+            Tensor::cat(vec![identity, warped], 1)
+        }
+    };
+    // One channel is its own minimum; the reduction would be a kernel for nothing.
+    if combined.dims()[1] == 1 {
+        combined
+    } else {
+        combined.min_dim(1)
+    }
 }
 
 /// A target frame, its source frames with the poses that map target to source, and cameras.
@@ -70,17 +97,26 @@ pub struct LossInputs<B: Backend> {
     pub identity_noise: Option<Tensor<B, 4>>,
 }
 
-/// Per-scale terms of the total loss.
+/// Monodepth2's loss and its two parts.
 pub struct PhotometricLoss<B: Backend> {
-    /// Mean over the four scales of `L_pe + 1e-3 L_s / 2^s`.
+    /// `reprojection + smoothness`.
     pub total: Tensor<B, 1>,
-    /// Depth at full resolution for each scale (for distillation), `[B, 1, H, W]`.
+    /// The per-pixel error's mean over the pixels of every scale used.
+    pub reprojection: Tensor<B, 1>,
+    /// `mean over the scales s used of w L_s / 2^s`, `w` the smoothness weight.
+    pub smoothness: Tensor<B, 1>,
+    /// Depth at full resolution for each scale used (for distillation), `[B, 1, H, W]`.
     pub depths: Vec<Tensor<B, 4>>,
 }
 
 /// Full-resolution depth from a disparity at any scale, as the loss and the teacher use it.
-pub fn full_resolution_depth<B: Backend>(disp: Tensor<B, 4>, size: [usize; 2]) -> Tensor<B, 4> {
-    disp_to_depth(resize_bilinear(disp, size, false), MIN_DEPTH, MAX_DEPTH).1
+pub fn full_resolution_depth<B: Backend>(
+    disp: Tensor<B, 4>,
+    size: [usize; 2],
+    options: &LossConfig,
+) -> Tensor<B, 4> {
+    let disp = resize_bilinear(disp, size, false);
+    disp_to_depth(disp, options.min_depth, options.max_depth).1
 }
 
 /// `n` copies of `t`, one after another along the batch. Not `repeat_dim`: burn 0.21's
@@ -90,30 +126,37 @@ pub(crate) fn tile<B: Backend, const D: usize>(t: Tensor<B, D>, n: usize) -> Ten
     Tensor::cat(vec![t; n], 0)
 }
 
-/// Monodepth2's multi-scale loss for disparities at scales 0..3.
+/// Monodepth2's multi-scale loss, over the decoder's disparities at scales 0..3 of which it
+/// uses `options.scales`.
 pub fn photometric_loss<B: Backend>(
     disps: &[Tensor<B, 4>],
     inputs: &LossInputs<B>,
+    options: &LossConfig,
 ) -> PhotometricLoss<B> {
     let target = inputs.target[0].clone();
     let [_, _, h, w] = target.dims();
-    let (scales, n) = (disps.len(), inputs.sources.len());
+    let (scales, n) = (options.scales.len(), inputs.sources.len());
+    let pe = |pred, target| reprojection_loss(pred, target, options.ssim);
     // Per-pixel losses of a batch ordered source first, `[n * rest, 1, H, W]`, as
     // `[rest, n, H, W]`: one channel per source.
     let by_source = |loss: Tensor<B, 4>| {
         let [batch, _, _, _] = loss.dims();
         loss.reshape([n, batch / n, h, w]).swap_dims(0, 1)
     };
-    let identity = by_source(reprojection_loss(
-        Tensor::cat(inputs.sources.clone(), 0),
-        tile(target.clone(), n),
-    ));
+    let identity = options.automasking.then(|| {
+        let identity = pe(
+            Tensor::cat(inputs.sources.clone(), 0),
+            tile(target.clone(), n),
+        );
+        tile(by_source(identity), scales)
+    });
     // Every scale's disparity is compared at full resolution, so all scales and sources go
     // through the projection, the warp and the SSIM as one batch (source, then scale, then
     // image): each of their kernels runs once a step rather than once per scale and source.
-    let depths: Vec<_> = disps
+    let depths: Vec<_> = options
+        .scales
         .iter()
-        .map(|disp| full_resolution_depth(disp.clone(), [h, w]))
+        .map(|&s| full_resolution_depth(disps[s].clone(), [h, w], options))
         .collect();
     let points = backproject(
         Tensor::cat(depths.clone(), 0),
@@ -129,9 +172,9 @@ pub fn photometric_loss<B: Backend>(
         [h, w],
     );
     let warped = warp(Tensor::cat(sources.collect(), 0), grid);
-    let warped = by_source(reprojection_loss(warped, tile(target, n * scales)));
-    // One draw serves the four scales (Monodepth2 draws anew at each): every scale's identity
-    // terms compare the same full-resolution frames, and four draws would quadruple the
+    let warped = by_source(pe(warped, tile(target, n * scales)));
+    // One draw serves every scale (Monodepth2 draws anew at each): every scale's identity
+    // terms compare the same full-resolution frames, and a draw per scale would multiply the
     // loader's cost of the noise.
     let noise = inputs
         .identity_noise
@@ -139,19 +182,21 @@ pub fn photometric_loss<B: Backend>(
         .map(|noise| tile(noise, scales));
     // All scales have the same number of pixels: the mean over them all is the mean of the
     // per-scale means.
-    let photometric = min_reprojection(warped, tile(identity, scales), noise).mean();
-    let smoothness = disps
+    let reprojection = per_pixel_error(warped, identity, noise, options.avg_reprojection).mean();
+    let smoothness = options
+        .scales
         .iter()
-        .zip(&inputs.target)
-        .enumerate()
-        .map(|(scale, (disp, image))| {
-            smooth_loss(mean_normalised(disp.clone()), image.clone())
-                * (SMOOTHNESS_WEIGHT / (1 << scale) as f64)
+        .map(|&s| {
+            smooth_loss(mean_normalised(disps[s].clone()), inputs.target[s].clone())
+                * (options.disparity_smoothness / (1 << s) as f64)
         })
         .reduce(|a, b| a + b)
-        .expect("at least one scale");
+        .expect("at least one scale")
+        / scales as f64;
     PhotometricLoss {
-        total: photometric + smoothness / scales as f64,
+        total: reprojection.clone() + smoothness.clone(),
+        reprojection,
+        smoothness,
         depths,
     }
 }

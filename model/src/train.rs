@@ -30,33 +30,28 @@ use data::loader::Batch;
 /// The loss and its parts for one (micro-)batch, as plain numbers.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LossTerms {
-    /// The loss the gradient is of: `photometric + gamma * distillation`.
+    /// The loss the gradient is of: `photometric + smoothness + gamma * distillation`.
     pub total: f32,
-    /// Monodepth2's loss: min-reprojection plus smoothness, mean over scales.
+    /// Monodepth2's reprojection term: the per-pixel error's mean over the scales used.
     pub photometric: f32,
+    /// Monodepth2's weighted edge-aware smoothness, mean over the scales used.
+    pub smoothness: f32,
     /// The masked depth L1 against the teacher (0 without a teacher).
     pub distillation: f32,
     /// Fraction of pixels the multiview check kept (1 without distillation).
     pub mask_kept: f32,
 }
 
-/// A step's loss terms still on the device, `[total, photometric, distillation, mask_kept]`.
+/// A step's loss terms still on the device, `[total, photometric, smoothness, distillation,
+/// mask_kept]`.
 /// Reading them waits for the device, so a step queues all its work (backward, flattening,
 /// the optimiser) before anything reads them: a read in the middle would leave the GPU idle
 /// while the host queues the rest.
 pub struct PendingLossTerms<B: Backend>(Tensor<B, 1>);
 
 impl<B: Backend> PendingLossTerms<B> {
-    fn new(
-        total: Tensor<B, 1>,
-        photometric: Tensor<B, 1>,
-        distillation: Tensor<B, 1>,
-        mask_kept: Tensor<B, 1>,
-    ) -> Self {
-        PendingLossTerms(Tensor::cat(
-            vec![total, photometric, distillation, mask_kept],
-            0,
-        ))
+    fn new(terms: [Tensor<B, 1>; 5]) -> Self {
+        PendingLossTerms(Tensor::cat(terms.to_vec(), 0))
     }
 
     /// The mean of several micro-batches' terms.
@@ -65,7 +60,7 @@ impl<B: Backend> PendingLossTerms<B> {
         PendingLossTerms(
             Tensor::stack::<2>(terms.into_iter().map(|t| t.0).collect(), 0)
                 .sum_dim(0)
-                .reshape([4])
+                .reshape([5])
                 / n,
         )
     }
@@ -76,8 +71,9 @@ impl<B: Backend> PendingLossTerms<B> {
         LossTerms {
             total: values[0],
             photometric: values[1],
-            distillation: values[2],
-            mask_kept: values[3],
+            smoothness: values[2],
+            distillation: values[3],
+            mask_kept: values[4],
         }
     }
 }
@@ -232,10 +228,20 @@ fn teacher_targets<B: Backend>(
         .into_iter()
         .map(in_f32)
         .collect();
-    let depths: Vec<_> = disps
+    let target_depth_at =
+        |s: usize| full_resolution_depth(disps[s].clone().narrow(0, 0, b), size, &config.loss);
+    // Distilled at the scales the loss uses; the multiview check sees scale 0, which the loss
+    // uses too unless told otherwise.
+    let depths: Vec<_> = config
+        .loss
+        .scales
         .iter()
-        .map(|d| full_resolution_depth(d.clone().narrow(0, 0, b), size))
+        .map(|&s| target_depth_at(s))
         .collect();
+    let target_depth = match config.loss.scales[0] {
+        0 => depths[0].clone(),
+        _ => target_depth_at(0),
+    };
     phase_done("teacher depth");
     let poses = if method.teacher_pose {
         let poses = poses(&teacher.pose, &frames);
@@ -247,8 +253,8 @@ fn teacher_targets<B: Backend>(
     // The source views are checked as one batch (view, image).
     let views = sources.len();
     let checks = check_views(
-        tile(depths[0].clone(), views),
-        full_resolution_depth(disps[0].clone().narrow(0, b, views * b), size),
+        tile(target_depth, views),
+        full_resolution_depth(disps[0].clone().narrow(0, b, views * b), size, &config.loss),
         Tensor::cat(sources.iter().map(|&f| poses[f / 2].clone()).collect(), 0),
         tile(batch.k.clone(), views),
         tile(batch.inv_k.clone(), views),
@@ -279,7 +285,7 @@ pub fn train_step<B: AutodiffBackend>(
     let student_poses = poses(&student.pose, &batch.frames_aug);
     phase_done("pose forward");
     let inputs = batch.loss_inputs(&student_poses);
-    let photometric = photometric_loss(&disps, &inputs);
+    let photometric = photometric_loss(&disps, &inputs, &config.loss);
     phase_done("loss forward");
 
     let gamma = config.distillation_weight(epoch);
@@ -314,12 +320,13 @@ pub fn train_step<B: AutodiffBackend>(
     };
     let grads = total.backward();
     phase_done("backward");
-    let terms = PendingLossTerms::new(
+    let terms = PendingLossTerms::new([
         total.inner(),
-        photometric.total.inner(),
+        photometric.reprojection.inner(),
+        photometric.smoothness.inner(),
         distillation,
         mask_kept,
-    );
+    ]);
     let gradient = flat_gradients(student, &grads);
     phase_done("flatten gradients");
     (terms, gradient)
@@ -331,6 +338,9 @@ pub enum TrainError {
     /// The networks cannot take the configured images.
     #[error(transparent)]
     Architecture(#[from] crate::nets::ArchitectureError),
+    /// The loss options make no loss.
+    #[error(transparent)]
+    Loss(#[from] crate::config::LossConfigError),
     /// A weights or optimizer file cannot be read or does not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
@@ -375,6 +385,7 @@ impl<B: AutodiffBackend> Replica<B> {
     /// configured.
     pub fn new(config: &TrainConfig, device: &B::Device) -> Result<Self, TrainError> {
         config.model.check(config.height, config.width)?;
+        config.loss.check()?;
         B::seed(device, config.seed);
         let mut student = config.model.init::<B>(device);
         if let Some(path) = &config.imagenet_weights {

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 
 use burn::tensor::backend::Backend;
 use burn::tensor::{ElementConversion, Tensor, TensorData};
+use model::config::LossConfig;
 use model::geometry::{
     MAX_DEPTH, MIN_DEPTH, backproject, disp_to_depth, inverse_intrinsics, project,
     transformation_from_parameters, warp,
@@ -173,7 +174,7 @@ fn losses<B: Backend>(g: &Golden<B>) {
     );
     g.check(
         "reproj.map",
-        reprojection_loss(source, target.clone()),
+        reprojection_loss(source, target.clone(), true),
         LAYER_TOLERANCE,
     );
     let smooth = smooth_loss(mean_normalised(g.get::<4>("disp")), target.clone());
@@ -198,7 +199,7 @@ fn losses<B: Backend>(g: &Golden<B>) {
     };
     g.check(
         "loss.total",
-        photometric_loss(&disps, &inputs).total,
+        photometric_loss(&disps, &inputs, &LossConfig::new()).total,
         LAYER_TOLERANCE,
     );
 }
@@ -348,7 +349,7 @@ fn multiview_check_matches_reference() {
 #[ignore = "needs MONODIST_GOLDEN and a CUDA device"]
 fn cuda_intermediates_against_cpu() {
     use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
-    use model::loss::{full_resolution_depth, min_reprojection};
+    use model::loss::{full_resolution_depth, per_pixel_error};
     use model::resize::resize_bilinear;
     let tensors = golden("md2_golden.safetensors");
     let mvc = golden("mvc_golden.safetensors");
@@ -370,21 +371,23 @@ fn cuda_intermediates_against_cpu() {
         );
         compare(
             &format!("depth {key}"),
-            full_resolution_depth(cpu.get::<4>(&key), [h, w]).into_data(),
-            full_resolution_depth(gpu.get::<4>(&key), [h, w]).into_data(),
+            full_resolution_depth(cpu.get::<4>(&key), [h, w], &LossConfig::new()).into_data(),
+            full_resolution_depth(gpu.get::<4>(&key), [h, w], &LossConfig::new()).into_data(),
         );
     }
-    let m_cpu = min_reprojection(
+    let m_cpu = per_pixel_error(
         cpu.get::<4>("reproj.map") * 0.9,
-        cpu.get::<4>("reproj.map"),
+        Some(cpu.get::<4>("reproj.map")),
         None,
+        false,
     );
-    let m_gpu = min_reprojection(
+    let m_gpu = per_pixel_error(
         gpu.get::<4>("reproj.map") * 0.9,
-        gpu.get::<4>("reproj.map"),
+        Some(gpu.get::<4>("reproj.map")),
         None,
+        false,
     );
-    compare("min_reprojection", m_cpu.into_data(), m_gpu.into_data());
+    compare("per_pixel_error", m_cpu.into_data(), m_gpu.into_data());
     let mean_cpu: Tensor<model::backend::Cpu, 1> = cpu.get::<4>("reproj.map").mean();
     let mean_gpu: Tensor<model::backend::Cuda, 1> = gpu.get::<4>("reproj.map").mean();
     compare("mean", mean_cpu.into_data(), mean_gpu.into_data());

@@ -172,7 +172,8 @@ fn distillation_uses_the_teacher_from_the_second_epoch() {
         epoch1.mask_kept > 0.0 && epoch1.mask_kept <= 1.0,
         "{epoch1:?}"
     );
-    assert!((epoch1.total - epoch1.photometric - 0.1 * epoch1.distillation).abs() < 1e-5);
+    let parts = epoch1.photometric + epoch1.smoothness + 0.1 * epoch1.distillation;
+    assert!((epoch1.total - parts).abs() < 1e-5, "{epoch1:?}");
 }
 
 #[test]
@@ -257,4 +258,84 @@ fn the_phase_profile_follows_the_real_step() {
         ..tiny_config()
     };
     assert_eq!(names(&baseline), [&student[..], &end].concat());
+}
+
+/// Monodepth2's loss options move the loss the way its code does, from the same weights.
+#[test]
+fn monodepth2_loss_options_change_the_terms_as_monodepth2s() {
+    let batch = random_batch(8, 2);
+    // Tests run side by side and the backend's seed is global: the weights travel as bytes.
+    let weights = Replica::<B>::new(&tiny_config(), &Default::default())
+        .unwrap()
+        .state_bytes();
+    let terms = |edit: &dyn Fn(&mut TrainConfig)| {
+        let mut config = tiny_config();
+        config.tie_break_noise = false;
+        edit(&mut config);
+        let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
+        replica.load_state_bytes(&weights).unwrap();
+        replica.gradients(std::slice::from_ref(&batch), 0).0.read()
+    };
+    let default = terms(&|_| {});
+    assert!(default.smoothness > 0.0, "{default:?}");
+    assert!((default.total - default.photometric - default.smoothness).abs() < 1e-6);
+    // The auto-mask's minimum runs over more candidates; the mean is above the minimum.
+    let unmasked = terms(&|c| c.loss.automasking = false);
+    assert!(unmasked.photometric > default.photometric, "{unmasked:?}");
+    let averaged = terms(&|c| c.loss.avg_reprojection = true);
+    assert!(averaged.photometric > default.photometric, "{averaged:?}");
+    let unsmoothed = terms(&|c| c.loss.disparity_smoothness = 0.0);
+    assert_eq!(unsmoothed.smoothness, 0.0);
+    assert_eq!(unsmoothed.photometric, default.photometric);
+    let l1 = terms(&|c| c.loss.ssim = false);
+    assert_ne!(l1.photometric, default.photometric);
+    // Scale 0 alone: the other scales drop out, and the smoothness scales with its weight.
+    let full_resolution = terms(&|c| c.loss.scales = vec![0]);
+    assert_ne!(full_resolution.photometric, default.photometric);
+    let doubled = terms(&|c| {
+        c.loss.scales = vec![0];
+        c.loss.disparity_smoothness *= 2.0;
+    });
+    let ratio = doubled.smoothness / full_resolution.smoothness;
+    assert!((ratio - 2.0).abs() < 1e-5, "{ratio}");
+    let range = terms(&|c| c.loss.max_depth = 50.0);
+    assert_ne!(range.photometric, default.photometric);
+}
+
+#[test]
+fn a_replica_refuses_loss_options_that_make_no_loss() {
+    let mut config = tiny_config();
+    config.loss.scales = vec![1, 4];
+    let err = Replica::<B>::new(&config, &Default::default())
+        .err()
+        .unwrap();
+    assert!(
+        err.to_string().contains("4 is not a decoder scale"),
+        "{err}"
+    );
+}
+
+/// Validation runs the student in eval mode: the same weights give the same figures, and the
+/// disparities are one scale-0 map per sample.
+#[test]
+fn validation_gives_the_loss_and_one_disparity_map_per_sample() {
+    use burn::module::AutodiffModule;
+    let mut config = tiny_config();
+    config.tie_break_noise = false;
+    let mut batch = random_batch(9, 2);
+    batch.identity_noise.clear();
+    let replica = Replica::<B>::new(&config, &Default::default()).unwrap();
+    let networks = replica.student().valid();
+    let device = Default::default();
+    let first = model::validation::validate(&networks, &batch, &config, &device);
+    assert_eq!(first.disparities.len(), 2 * H * W);
+    assert!(first.disparities.iter().all(|d| (0.0..=1.0).contains(d)));
+    assert!(
+        first.photometric > 0.0 && first.smoothness > 0.0,
+        "{first:?}"
+    );
+    assert_eq!(
+        first,
+        model::validation::validate(&networks, &batch, &config, &device)
+    );
 }

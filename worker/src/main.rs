@@ -5,6 +5,7 @@ mod device;
 mod heartbeat;
 mod session;
 mod trainer;
+mod validation;
 
 use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;
@@ -61,6 +62,12 @@ struct Args {
     /// Training split file, when it lies elsewhere than on the coordinator's machine.
     #[arg(long)]
     split: Option<PathBuf>,
+    /// Validation split file, when it lies elsewhere than on the coordinator's machine.
+    #[arg(long)]
+    val_split: Option<PathBuf>,
+    /// Validation ground truth, when it lies elsewhere than on the coordinator's machine.
+    #[arg(long)]
+    val_gt: Option<PathBuf>,
     /// File holding the run's shared secret (else $MONODIST_TOKEN).
     #[arg(long)]
     token_file: Option<PathBuf>,
@@ -199,8 +206,8 @@ async fn serve_peer(args: &Args, token: &Token, tls: Option<&TlsFiles>) -> Resul
     Ok((inbox, advertised))
 }
 
-/// The run's configuration as the coordinator sent it, with this machine's --data and
-/// --split where they lie elsewhere.
+/// The run's configuration as the coordinator sent it, with this machine's --data, --split,
+/// --val-split and --val-gt where they lie elsewhere.
 fn received_config(json: &str, args: &Args) -> Result<TrainConfig> {
     let mut config = TrainConfig::from_recorded_json(json)
         .context("the coordinator sent a configuration this worker cannot read")?;
@@ -209,6 +216,12 @@ fn received_config(json: &str, args: &Args) -> Result<TrainConfig> {
     }
     if let Some(split) = &args.split {
         config.split = split.clone();
+    }
+    if args.val_split.is_some() {
+        config.val_split = args.val_split.clone();
+    }
+    if args.val_gt.is_some() {
+        config.val_gt = args.val_gt.clone();
     }
     Ok(config)
 }

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use allreduce::Ring;
 use anyhow::{Context, Result, anyhow, bail, ensure};
+use burn::module::AutodiffModule;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
@@ -17,6 +18,7 @@ use tokio::runtime::Runtime;
 
 use crate::heartbeat::{Abort, Position};
 use crate::session::Session;
+use crate::validation::{Validator, figures};
 
 /// Everything a replica needs besides its backend.
 pub struct Setup<'a> {
@@ -53,6 +55,9 @@ struct Trainer<'a, B: AutodiffBackend> {
     steps_per_epoch: usize,
     dataset: Arc<TripletDataset>,
     replica: Replica<B>,
+    device: B::Device,
+    /// The held-out split, when the run validates.
+    validator: Option<Validator>,
     ring: Ring,
     position: Arc<Mutex<Position>>,
     /// Optimiser steps done in the run, and at this process's start.
@@ -113,6 +118,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
                     .context("loading the teacher")?;
             }
         }
+        let validator = Validator::open(&config, rank, reg.world_size as usize)?;
         let ring = connect_ring()?;
         let steps_per_epoch = ready.steps_per_epoch as usize;
         tracing::info!(
@@ -130,6 +136,8 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             steps_per_epoch,
             dataset,
             replica,
+            device,
+            validator,
             ring,
             position,
             global_step: reg.global_step,
@@ -305,6 +313,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             .on(async { Ok(ring.all_reduce_mean(&mut stats).await?) })
             .context("averaging the BatchNorm statistics")?;
         self.replica.set_running_stats_host(&stats)?;
+        let validation = self.validate(epoch)?;
         let hash = self.replica.weights_hash();
         if self.rank == 0 {
             let weights = self.replica.state_bytes();
@@ -319,6 +328,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             rank: self.rank as u32,
             epoch: epoch as u32,
             weights_hash: hash,
+            validation,
         }))?;
         tracing::info!(
             "rank {}: epoch {} done, weights {hash:016x}",
@@ -339,6 +349,30 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             started.elapsed().as_secs_f64()
         );
         Ok(end.finished)
+    }
+
+    /// The held-out split's figures for the weights of the end of `epoch`, the same on every
+    /// rank (none when the run does not validate).
+    fn validate(&mut self, epoch: usize) -> Result<std::collections::HashMap<String, f64>> {
+        let Some(validator) = &mut self.validator else {
+            return Ok(Default::default());
+        };
+        let started = Instant::now();
+        let networks = self.replica.student().valid();
+        let mut sums = validator
+            .local_sums(&networks, &self.config, &self.device)
+            .with_context(|| format!("validating epoch {}", epoch + 1))?;
+        let ring = &mut self.ring;
+        self.block
+            .on(async { Ok(ring.all_reduce_mean(&mut sums).await?) })
+            .context("summing the validation figures")?;
+        tracing::info!(
+            "rank {}: validation of epoch {} took {:.2} s",
+            self.rank,
+            epoch + 1,
+            started.elapsed().as_secs_f64()
+        );
+        Ok(figures(&sums))
     }
 
     /// What the heartbeat tells the coordinator this rank is doing.
@@ -393,6 +427,7 @@ fn losses(terms: &LossTerms) -> std::collections::HashMap<String, f64> {
     [
         ("total", terms.total),
         ("photometric", terms.photometric),
+        ("smoothness", terms.smoothness),
         ("distillation", terms.distillation),
         ("mask_kept", terms.mask_kept),
     ]

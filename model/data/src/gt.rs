@@ -9,7 +9,7 @@
 //! `gt_depths.npz`, but readable without pickle, with KITTI's per-day image sizes.
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
@@ -17,7 +17,7 @@ use super::DataError;
 use super::calib::{CameraCalib, VeloToCam};
 use super::image_io::{read_u16_png, write_u16_png};
 use super::kitti::{KittiRaw, SplitEntry};
-use super::npy::{Array, read_npz, write_npz};
+use super::npy::{Array, NpzReader, write_npz};
 
 /// A depth map in metres, row-major; 0 where there is no measurement.
 #[derive(Clone, Debug, PartialEq)]
@@ -258,30 +258,61 @@ pub fn write_ground_truth(path: &Path, depths: &[DepthMap]) -> Result<(), DataEr
 
 /// Reads what [`write_ground_truth`] wrote, in split order.
 pub fn read_ground_truth(path: &Path) -> Result<Vec<DepthMap>, DataError> {
-    let arrays = read_npz(path)?;
-    arrays
-        .into_iter()
-        .enumerate()
-        .map(|(i, (name, array))| {
-            if name != entry_name(i) {
-                return Err(DataError::format(
-                    path,
-                    format!("entry {i} is named `{name}`, expected `{}`", entry_name(i)),
-                ));
-            }
-            let [height, width] = array.shape[..] else {
-                return Err(DataError::format(
-                    path,
-                    format!("entry `{name}` has shape {:?}, expected H x W", array.shape),
-                ));
-            };
-            Ok(DepthMap {
-                height,
-                width,
-                data: array.data,
-            })
+    let mut file = GroundTruthFile::open(path)?;
+    (0..file.len()).map(|i| file.depth(i)).collect()
+}
+
+/// A ground-truth file of [`write_ground_truth`], open, whose maps are read one at a time
+/// (a worker validating its share reads only that share).
+pub struct GroundTruthFile {
+    npz: NpzReader,
+    path: PathBuf,
+}
+
+impl GroundTruthFile {
+    /// Opens `path`.
+    pub fn open(path: &Path) -> Result<Self, DataError> {
+        Ok(GroundTruthFile {
+            npz: NpzReader::open(path)?,
+            path: path.to_path_buf(),
         })
-        .collect()
+    }
+
+    /// Number of maps: the split's number of lines.
+    pub fn len(&self) -> usize {
+        self.npz.len()
+    }
+
+    /// Whether the file holds no map.
+    pub fn is_empty(&self) -> bool {
+        self.npz.is_empty()
+    }
+
+    /// The map of split line `index` (0-based).
+    pub fn depth(&mut self, index: usize) -> Result<DepthMap, DataError> {
+        let (name, array) = self.npz.by_index(index)?;
+        let path = &self.path;
+        if name != entry_name(index) {
+            return Err(DataError::format(
+                path,
+                format!(
+                    "entry {index} is named `{name}`, expected `{}`",
+                    entry_name(index)
+                ),
+            ));
+        }
+        let [height, width] = array.shape[..] else {
+            return Err(DataError::format(
+                path,
+                format!("entry `{name}` has shape {:?}, expected H x W", array.shape),
+            ));
+        };
+        Ok(DepthMap {
+            height,
+            width,
+            data: array.data,
+        })
+    }
 }
 
 #[cfg(test)]

@@ -253,6 +253,20 @@ pub struct LoaderConfig {
     pub skip_bad: bool,
     /// Draw the auto-mask's tie-break noise with each sample (training).
     pub tie_break_noise: bool,
+    /// Which samples this rank visits, in what order.
+    pub order: SampleOrder,
+}
+
+/// Which samples a rank visits in an epoch, and how they are batched.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum SampleOrder {
+    /// Training: every rank shuffles the split with the same (seed, epoch) permutation and
+    /// takes an equal shard of full batches, the tail dropped ([`shard`]).
+    #[default]
+    Shuffled,
+    /// Evaluation: the split in order, rank r of w taking samples r, r + w, r + 2w, ...:
+    /// every sample exactly once over all ranks, the last batch short if need be.
+    InOrder,
 }
 
 impl Default for LoaderConfig {
@@ -269,6 +283,7 @@ impl Default for LoaderConfig {
             prefetch: 4,
             skip_bad: false,
             tie_break_noise: true,
+            order: SampleOrder::Shuffled,
         }
     }
 }
@@ -514,14 +529,15 @@ impl EpochLoader {
         epoch: u64,
     ) -> Result<Self, DataError> {
         config.validate()?;
-        let order = shard(
-            dataset.len(),
-            config.seed,
-            epoch,
-            config.rank,
-            config.world_size,
-        );
-        let num_batches = order.len() / config.batch_size;
+        let (rank, world) = (config.rank, config.world_size);
+        let order: Vec<usize> = match config.order {
+            SampleOrder::Shuffled => shard(dataset.len(), config.seed, epoch, rank, world),
+            SampleOrder::InOrder => (rank..dataset.len()).step_by(world).collect(),
+        };
+        let num_batches = match config.order {
+            SampleOrder::Shuffled => order.len() / config.batch_size,
+            SampleOrder::InOrder => order.len().div_ceil(config.batch_size),
+        };
         let (sender, receiver) = sync_channel(config.prefetch);
         // Every batch in flight can come back: the queue, the one being filled, the consumer's.
         let (recycled, recycled_rx) = sync_channel::<Batch>(config.prefetch + 2);
@@ -530,7 +546,7 @@ impl EpochLoader {
         let worker = std::thread::Builder::new()
             .name("monodist-loader".into())
             .spawn(move || {
-                for indices in order.chunks_exact(config.batch_size) {
+                for indices in order.chunks(config.batch_size).take(num_batches) {
                     let buffers = recycled_rx.try_recv().ok().filter(|b| b.fits(&config));
                     let message = load_batch(&dataset, indices, &config, epoch, buffers, &skipped);
                     let stop = message.is_err();

@@ -5,7 +5,7 @@
 //! versions 1-3; writing produces version 1.0 `<f4`, which every NumPy reads.
 
 use std::io::{Read, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use super::DataError;
 
@@ -178,14 +178,41 @@ pub fn write_npz<'a>(
         .map_err(|e| DataError::io(path, e))
 }
 
-/// Reads every array of an `.npz`, in archive order, with names stripped of `.npy`.
-pub fn read_npz(path: &Path) -> Result<Vec<(String, Array)>, DataError> {
-    let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
-    let zip_error = |e: zip::result::ZipError| DataError::format(path, format!("not an .npz: {e}"));
-    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file)).map_err(zip_error)?;
-    let mut arrays = Vec::with_capacity(zip.len());
-    for i in 0..zip.len() {
-        let mut entry = zip.by_index(i).map_err(zip_error)?;
+/// An open `.npz` whose arrays are read one at a time, by position or name: a file of
+/// thousands of ground-truth maps is never all in memory.
+pub struct NpzReader {
+    path: PathBuf,
+    zip: zip::ZipArchive<std::io::BufReader<std::fs::File>>,
+}
+
+impl NpzReader {
+    /// Opens `path` and reads its directory.
+    pub fn open(path: &Path) -> Result<Self, DataError> {
+        let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+        let zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+            .map_err(|e| DataError::format(path, format!("not an .npz: {e}")))?;
+        Ok(NpzReader {
+            path: path.to_path_buf(),
+            zip,
+        })
+    }
+
+    /// Number of arrays.
+    pub fn len(&self) -> usize {
+        self.zip.len()
+    }
+
+    /// Whether the archive holds no array.
+    pub fn is_empty(&self) -> bool {
+        self.zip.is_empty()
+    }
+
+    /// The `index`-th array in archive order, with its name stripped of `.npy`.
+    pub fn by_index(&mut self, index: usize) -> Result<(String, Array), DataError> {
+        let path = &self.path;
+        let zip_error =
+            |e: zip::result::ZipError| DataError::format(path, format!("not an .npz: {e}"));
+        let mut entry = self.zip.by_index(index).map_err(zip_error)?;
         let name = entry.name().trim_end_matches(".npy").to_string();
         let mut bytes = Vec::with_capacity(entry.size() as usize);
         entry
@@ -196,9 +223,14 @@ pub fn read_npz(path: &Path) -> Result<Vec<(String, Array)>, DataError> {
             pickled @ DataError::PickledArray { .. } => pickled,
             e => DataError::format(path, format!("entry `{name}`: {e}")),
         })?;
-        arrays.push((name, array));
+        Ok((name, array))
     }
-    Ok(arrays)
+}
+
+/// Reads every array of an `.npz`, in archive order, with names stripped of `.npy`.
+pub fn read_npz(path: &Path) -> Result<Vec<(String, Array)>, DataError> {
+    let mut npz = NpzReader::open(path)?;
+    (0..npz.len()).map(|i| npz.by_index(i)).collect()
 }
 
 #[cfg(test)]

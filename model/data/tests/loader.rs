@@ -3,7 +3,7 @@
 mod common;
 
 use common::*;
-use data::loader::{DatasetOptions, LoaderConfig, shard};
+use data::loader::{DatasetOptions, LoaderConfig, SampleOrder, shard};
 
 #[test]
 fn loader_is_deterministic_and_shapes_are_as_documented() {
@@ -134,4 +134,37 @@ fn shards_cover_every_triplet_once() {
         all.dedup();
         assert_eq!(all.len(), 1000 / world * world);
     }
+}
+
+/// Evaluation visits every sample once, in split order, over uneven shards with a short last
+/// batch, the same in every epoch.
+#[test]
+fn in_order_shards_visit_every_sample_once_in_split_order() {
+    let data = open(&split("train"), dataset(), DatasetOptions::default());
+    // Shards of uneven size.
+    let world = (3..).find(|w| data.len() % w != 0).unwrap();
+    let config = LoaderConfig {
+        batch_size: 2,
+        augment: false,
+        order: SampleOrder::InOrder,
+        ..loader_config()
+    };
+    let mut seen = Vec::new();
+    for rank in 0..world {
+        let rank_config = LoaderConfig {
+            rank,
+            world_size: world,
+            ..config.clone()
+        };
+        let batches = collect_epoch(&data, &rank_config, 1);
+        let indices: Vec<usize> = batches.iter().flat_map(|b| b.indices.clone()).collect();
+        let expected: Vec<usize> = (rank..data.len()).step_by(world).collect();
+        assert_eq!(indices, expected, "rank {rank}");
+        assert_eq!(batches.len(), expected.len().div_ceil(2));
+        let other_epoch = collect_epoch(&data, &rank_config, 4);
+        assert_eq!(other_epoch[0].images, batches[0].images);
+        seen.extend(indices);
+    }
+    seen.sort_unstable();
+    assert_eq!(seen, (0..data.len()).collect::<Vec<_>>());
 }
