@@ -530,10 +530,11 @@ fn resolve_split(data: &Path, split: &str, part: SplitPart) -> Result<PathBuf> {
     bail!("split `{split}` is neither a file nor {}", named.display())
 }
 
-/// The `part` file beside a split file, if there is one.
+/// The `part` file beside a split file, if there is one with lines.
 fn beside(split: &Path, part: SplitPart) -> Option<PathBuf> {
     let path = split.with_file_name(part.file_name());
-    (path.is_file() && path != split).then_some(path)
+    let has_lines = std::fs::metadata(&path).is_ok_and(|m| m.is_file() && m.len() > 0);
+    (has_lines && path != split).then_some(path)
 }
 
 /// clap's parser of a count that must be at least 1 (`T` a `NonZero` integer).
@@ -780,7 +781,7 @@ mod tests {
         let named = dir.path().join("splits/eigen_zhou");
         std::fs::create_dir_all(&named).unwrap();
         for file in ["train_files.txt", "val_files.txt"] {
-            std::fs::write(named.join(file), "").unwrap();
+            std::fs::write(named.join(file), "2011_09_26/drive 1 l\n").unwrap();
         }
         let config = |args: &[&str]| parse(args).train_config(dir.path(), false);
         let split = ["--split", "eigen_zhou"];

@@ -280,3 +280,49 @@ fn every_encoder_trains_with_the_hr_decoder() {
         assert_eq!(metrics(out.path(), "step").len(), 2 * 2, "{encoder}");
     }
 }
+
+/// Validation is computed by every worker on its share of the held-out split and summed over
+/// the ring: two workers give the figures one worker accumulating gives, ground-truth metrics
+/// included, in metrics.jsonl and the checkpoint's metrics.json.
+#[test]
+fn validation_figures_are_the_whole_splits_whatever_the_workers() {
+    use data::gt::{GroundTruthSource, export_ground_truth, write_ground_truth};
+    use data::kitti::{KittiRaw, read_split};
+    let _one_at_a_time = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // The training lines serve as the held-out split: 8 lines, uneven over 3 ranks' worth.
+    let train_split = dataset().join("splits/synth/train_files.txt");
+    let lines = std::fs::read_to_string(&train_split).unwrap();
+    let val_split = dir.path().join("val_files.txt");
+    let val_lines: Vec<&str> = lines.lines().take(7).collect();
+    std::fs::write(&val_split, val_lines.join("\n")).unwrap();
+    let entries = read_split(&val_split).unwrap();
+    let source = GroundTruthSource::Velodyne(Default::default());
+    let depths = export_ground_truth(&KittiRaw::new(dataset()), &entries, source, &|| ()).unwrap();
+    let val_gt = dir.path().join("val_gt.npz");
+    write_ground_truth(&val_gt, &depths).unwrap();
+    let validation = |out: &str, shape: &[&str]| {
+        let out = dir.path().join(out);
+        let flags = ["--val-split", val_split.to_str().unwrap()];
+        let gt = ["--val-gt", val_gt.to_str().unwrap(), "--epochs", "1"];
+        train(&out, &[shape, &flags, &gt].concat());
+        let epoch = &metrics(&out, "epoch")[0];
+        let recorded = read_json(&checkpoint(&out, 0).join("metrics.json"));
+        assert_eq!(recorded["validation"], epoch["summary"]["validation"]);
+        epoch["summary"]["validation"].clone()
+    };
+    let two = validation("two", &["--workers", "2", "--batch-size", "1"]);
+    let one = validation(
+        "one",
+        &["--workers", "1", "--batch-size", "1", "--grad-accum", "2"],
+    );
+    for name in ["loss", "photometric", "smoothness", "abs_rel", "rmse", "a1"] {
+        let (a, b) = (two[name].as_f64().unwrap(), one[name].as_f64().unwrap());
+        assert!(a.is_finite() && a >= 0.0, "{name}: {two}");
+        assert!(
+            (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+            "{name}: {two} vs {one}"
+        );
+    }
+    assert!(two["a1"].as_f64().unwrap() <= 1.0, "{two}");
+}

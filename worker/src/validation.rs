@@ -46,6 +46,11 @@ impl Validator {
         };
         let dataset = TripletDataset::open(&config.data, split, options)
             .with_context(|| format!("opening the validation split {}", split.display()))?;
+        ensure!(
+            !dataset.is_empty(),
+            "the validation split {} has no usable lines",
+            split.display()
+        );
         let ground_truth = match &config.val_gt {
             Some(path) => Some(GroundTruth::open(path, split)?),
             None => None,
