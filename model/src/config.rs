@@ -1,13 +1,13 @@
 //! `TrainConfig`: the one description of a training run. The coordinator owns it, every worker
 //! receives it, every checkpoint records it.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use burn::config::Config;
 use burn::tensor::DType;
 use serde::{Deserialize, Serialize};
 
-use crate::nets::{Decoder, MonodepthConfig};
+use crate::nets::{Decoder, Encoder, MonodepthConfig};
 use crate::precision::Precision;
 
 /// How the learning rate decays over epochs.
@@ -164,9 +164,16 @@ pub struct TrainConfig {
     pub optimizer: OptimizerConfig,
     /// The paper's additions (distillation, multiview mask) and their settings.
     pub method: MethodConfig,
-    /// Torchvision ImageNet ResNet weights (`.pth` or safetensors) for both encoders.
+    /// ImageNet weights of the depth encoder, in the official file of `model`'s encoder
+    /// (torchvision's ResNet `.pth`, MPViT's or Swin's `{'model': ...}` checkpoint; see
+    /// [`crate::pretrained`]); also the pose encoder's when that is the same ResNet, as
+    /// Monodepth2's `--weights_init pretrained`. Random initialisation when absent.
     #[config(default = "None")]
-    pub imagenet_weights: Option<PathBuf>,
+    pub pretrained: Option<PathBuf>,
+    /// Torchvision's ImageNet ResNet of the pose encoder, when it is not `pretrained` (a depth
+    /// encoder other than the pose network's ResNet); see [`Self::pose_pretrained_file`].
+    #[config(default = "None")]
+    pub pose_pretrained: Option<PathBuf>,
     /// Flip and colour-jitter augmentation.
     #[config(default = true)]
     pub augment: bool,
@@ -204,6 +211,16 @@ impl TrainConfig {
         config
     }
 
+    /// The file the pose encoder's ImageNet weights come from: `pose_pretrained`, else
+    /// `pretrained` when the depth encoder is the pose network's ResNet (one torchvision file
+    /// serves both, as in Monodepth2); `None` leaves it randomly initialised.
+    pub fn pose_pretrained_file(&self) -> Option<&Path> {
+        let same_resnet = self.model.depth_resnet_layers() == Some(self.model.pose_layers);
+        self.pose_pretrained
+            .as_deref()
+            .or(self.pretrained.as_deref().filter(|_| same_resnet))
+    }
+
     /// Samples each worker consumes per optimiser step.
     pub fn samples_per_step(&self) -> usize {
         self.batch_size * self.grad_accum
@@ -229,6 +246,8 @@ impl TrainConfig {
         {
             return Err(serde::de::Error::missing_field(field));
         }
+        let mut recorded = recorded;
+        read_imagenet_weights(&mut recorded);
         let mut merged = serde_json::to_value(Self::baseline(PathBuf::new(), PathBuf::new()))?;
         fill_in(&mut merged, recorded);
         Ok(merged)
@@ -242,6 +261,30 @@ impl TrainConfig {
             0.0
         }
     }
+}
+
+/// Configurations recorded before `pretrained` name torchvision's ResNet `imagenet_weights`:
+/// it was both encoders' with a ResNet depth encoder, which `pretrained` now is, and the pose
+/// encoder's alone beside a transformer, which is `pose_pretrained`.
+fn read_imagenet_weights(recorded: &mut serde_json::Value) {
+    let Some(fields) = recorded.as_object_mut() else {
+        return;
+    };
+    let Some(path) = fields.remove("imagenet_weights") else {
+        return;
+    };
+    let encoder = fields
+        .get("model")
+        .and_then(|model| model.get("encoder"))
+        .and_then(|encoder| serde_json::from_value::<Option<Encoder>>(encoder.clone()).ok())
+        .flatten();
+    let transformer = encoder.is_some_and(|e| e.resnet_layers().is_none());
+    let field = if transformer {
+        "pose_pretrained"
+    } else {
+        "pretrained"
+    };
+    fields.entry(field).or_insert(path);
 }
 
 /// Overwrites `defaults` with `recorded`, descending into objects both have, so what
@@ -309,6 +352,46 @@ mod tests {
         assert_eq!(read.model.depth_resnet_layers(), Some(50));
         assert_eq!(read.model.decoder, Decoder::Monodepth2);
         assert!(read.model.offset_refinement);
+    }
+
+    /// `imagenet_weights` was torchvision's ResNet for both encoders, or for the pose encoder
+    /// alone beside a transformer.
+    #[test]
+    fn a_config_recorded_with_imagenet_weights_reads_as_the_files_it_loaded() {
+        let read = |encoder: Option<Encoder>| {
+            let mut config = TrainConfig::baseline("d".into(), "s".into());
+            config.model.encoder = encoder;
+            let mut json = recorded(&config);
+            let fields = json.as_object_mut().unwrap();
+            fields.remove("pretrained");
+            fields.remove("pose_pretrained");
+            fields.insert("imagenet_weights".into(), "resnet18.pth".into());
+            TrainConfig::from_recorded_json(&json.to_string()).unwrap()
+        };
+        let file = Some(Path::new("resnet18.pth"));
+        for resnet in [None, Some(Encoder::Resnet18)] {
+            let config = read(resnet);
+            assert_eq!(config.pretrained.as_deref(), file);
+            assert_eq!(config.pose_pretrained_file(), file);
+        }
+        let transformer = read(Some(Encoder::SwinTiny));
+        assert_eq!(transformer.pretrained, None);
+        assert_eq!(transformer.pose_pretrained.as_deref(), file);
+    }
+
+    /// The depth encoder's file serves the pose encoder only when both are the same ResNet.
+    #[test]
+    fn the_pose_encoder_takes_the_depth_encoders_file_only_when_it_fits() {
+        let mut config = TrainConfig::baseline("d".into(), "s".into());
+        config.pretrained = Some("depth.pth".into());
+        assert_eq!(config.pose_pretrained_file(), Some(Path::new("depth.pth")));
+        config.model.encoder = Some(Encoder::Resnet50);
+        assert_eq!(config.pose_pretrained_file(), None);
+        config.pose_pretrained = Some("resnet18.pth".into());
+        assert_eq!(
+            config.pose_pretrained_file(),
+            Some(Path::new("resnet18.pth"))
+        );
     }
 
     #[test]

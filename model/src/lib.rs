@@ -16,6 +16,7 @@ pub mod optim;
 pub mod pad;
 pub mod params;
 pub mod precision;
+pub mod pretrained;
 pub mod pth;
 pub mod resize;
 pub mod ssim;

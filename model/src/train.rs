@@ -21,9 +21,9 @@ use crate::nets::{Monodepth, PoseNet};
 use crate::optim::AdamW;
 use crate::params::{Select, flat_gradients, flatten, layout, require_grad, unflatten};
 use crate::precision::{in_dtype, in_f32};
+use crate::pretrained::{Loaded, PretrainedError, load_configured};
 use crate::weights::{
-    NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors,
-    load_imagenet_encoders, named_tensors, read_weights,
+    NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors, named_tensors,
 };
 use data::loader::Batch;
 
@@ -334,6 +334,9 @@ pub enum TrainError {
     /// A weights or optimizer file cannot be read or does not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
+    /// The configured ImageNet weights cannot be read or do not fit their encoder.
+    #[error(transparent)]
+    Pretrained(#[from] PretrainedError),
     /// A flat vector (gradient, statistics, moment) has the wrong length for this network.
     #[error("{what} has {actual} values; this network needs {expected}")]
     Size {
@@ -362,6 +365,7 @@ pub struct Replica<B: AutodiffBackend> {
     /// The frozen snapshot of the previous epoch, once loaded (for distillation).
     pub teacher: Option<Monodepth<B::InnerBackend>>,
     optimizer: AdamW<B::InnerBackend>,
+    pretrained: Vec<Loaded>,
     /// The flat vector whose slices the student's parameters are, since the last update: the
     /// next update starts from it instead of concatenating every parameter again.
     flat_params: Option<Tensor<B::InnerBackend, 1>>,
@@ -371,15 +375,13 @@ pub struct Replica<B: AutodiffBackend> {
 }
 
 impl<B: AutodiffBackend> Replica<B> {
-    /// A replica with freshly initialised networks (seeded by the config), ImageNet encoders if
-    /// configured.
+    /// A replica with freshly initialised networks (seeded by the config), the encoders from
+    /// the ImageNet files the config names ([`crate::pretrained::load_configured`]).
     pub fn new(config: &TrainConfig, device: &B::Device) -> Result<Self, TrainError> {
         config.model.check(config.height, config.width)?;
         B::seed(device, config.seed);
         let mut student = config.model.init::<B>(device);
-        if let Some(path) = &config.imagenet_weights {
-            load_imagenet_encoders(&mut student, read_weights(path)?)?;
-        }
+        let pretrained = load_configured(&mut student, config)?;
         let num_params = layout(&student, Select::Params)
             .iter()
             .map(|(_, n)| n)
@@ -393,6 +395,7 @@ impl<B: AutodiffBackend> Replica<B> {
             student,
             teacher: None,
             optimizer: AdamW::new(num_params, device),
+            pretrained,
             flat_params: None,
             num_params,
             num_running_stats,
@@ -404,6 +407,12 @@ impl<B: AutodiffBackend> Replica<B> {
     /// slices of one flat vector.
     pub fn student(&self) -> &Monodepth<B> {
         &self.student
+    }
+
+    /// The ImageNet files the encoders were built from, and what of each was left aside: for
+    /// the log of whoever built the replica.
+    pub fn pretrained(&self) -> &[Loaded] {
+        &self.pretrained
     }
 
     /// Number of trainable parameters: the length of a flat gradient.

@@ -230,7 +230,8 @@ pub fn apply_named<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
     }
 }
 
-fn abbreviate(names: &[&str]) -> String {
+/// The first few names, and how many more there are.
+pub(crate) fn abbreviate(names: &[&str]) -> String {
     const SHOWN: usize = 6;
     let mut s = names
         .iter()
@@ -297,7 +298,9 @@ pub fn pose_encoder_from_depth_encoder(tensors: &mut NamedTensors, num_input_ima
     tensors.extend(derived);
 }
 
-fn repeat_input_channels(weight: &TensorData, times: usize) -> TensorData {
+/// A first convolution's weight `[out, in, kh, kw]` over `times` stacked images: each filter
+/// repeated over them and divided by their number, so equal images give the same response.
+pub(crate) fn repeat_input_channels(weight: &TensorData, times: usize) -> TensorData {
     let shape = weight.shape.to_vec();
     let [out_c, in_c, kh, kw] = [shape[0], shape[1], shape[2], shape[3]];
     let values = weight.as_slice::<f32>().expect("weights are f32");
@@ -327,27 +330,6 @@ pub fn load_monodepth2<B: Backend>(
         pose_encoder_from_depth_encoder(&mut mapped, 2);
     }
     apply_named(model, mapped)
-}
-
-/// Load torchvision ImageNet ResNet weights (`conv1.weight`, `layer1.0...`) into both encoders,
-/// leaving the decoders as initialised: Monodepth2's `--weights_init pretrained`.
-pub fn load_imagenet_encoders<B: Backend>(
-    model: &mut Monodepth<B>,
-    resnet: NamedTensors,
-) -> Result<(), WeightsError> {
-    let mut tensors = named_tensors(model);
-    let encoder: NamedTensors = resnet
-        .into_iter()
-        .filter_map(|(k, v)| Some((monodepth2_key(&format!("encoder.encoder.{k}"))?, v)))
-        .collect();
-    tensors.extend(encoder);
-    tensors.retain(|k, _| !k.starts_with("pose.encoder."));
-    pose_encoder_from_depth_encoder(&mut tensors, 2);
-    // A transformer depth encoder keeps its initialisation; the pose ResNet still loads.
-    if model.depth.encoder.is_none() {
-        tensors.retain(|k, _| !k.starts_with("depth.encoder."));
-    }
-    apply_named(model, tensors)
 }
 
 /// Save a module's tensors, by path, as safetensors.

@@ -1,6 +1,7 @@
-//! Weights under the SRD authors' state-dict keys: how the HR decoder, MPViT and Swin read and
-//! write them. Each network gives only its mapping from a tensor's path here to the authors'
-//! key; checking, transposing and applying are done once, here.
+//! Weights under the state-dict keys of the reference PyTorch code (the SRD authors' HR
+//! decoder, MPViT and Swin; torchvision's ResNet): how the networks read and write them. Each
+//! network gives only its mapping from a tensor's path here to the reference key; checking,
+//! transposing and applying are done once, here.
 
 use burn::module::Module;
 use burn::tensor::TensorData;
@@ -66,13 +67,46 @@ pub(crate) fn load<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
     prefix: &str,
     key_of: impl Fn(&str, usize) -> (String, Layout),
 ) -> Result<(), AuthorsWeightsError> {
+    load_reporting(module, tensors, prefix, key_of, |_| false).map(drop)
+}
+
+/// What [`load_reporting`] left aside: nothing is dropped without being named.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct KeyReport {
+    /// Tensors loaded.
+    pub loaded: usize,
+    /// Keys of the state dict (behind the prefix, without it) that no tensor took: classifier
+    /// heads, buffers recomputed here, aliases of shared modules, `num_batches_tracked`.
+    pub unused: Vec<String>,
+    /// Keys (without the prefix) the state dict lacks whose tensors kept their values, as
+    /// `may_lack` allowed.
+    pub kept: Vec<String>,
+}
+
+/// [`load`], except that a tensor whose key (without the prefix) `may_lack` accepts keeps its
+/// value when the state dict lacks it, and what was used and left is reported. Nothing is
+/// applied unless every other tensor is there with its shape.
+pub(crate) fn load_reporting<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
+    module: &mut M,
+    tensors: &NamedTensors,
+    prefix: &str,
+    key_of: impl Fn(&str, usize) -> (String, Layout),
+    may_lack: impl Fn(&str) -> bool,
+) -> Result<KeyReport, AuthorsWeightsError> {
     let mut mapped = NamedTensors::new();
+    let mut used = std::collections::BTreeSet::new();
+    let mut kept = Vec::new();
     for (path, ours) in named_tensors(module) {
         let (key, layout) = key_of(&path, ours.shape.len());
-        let key = format!("{prefix}{key}");
-        let data = tensors
-            .get(&key)
-            .ok_or_else(|| AuthorsWeightsError::Missing { key: key.clone() })?;
+        let full_key = format!("{prefix}{key}");
+        let Some(data) = tensors.get(&full_key) else {
+            if may_lack(&key) {
+                kept.push(key);
+                mapped.insert(path, ours);
+                continue;
+            }
+            return Err(AuthorsWeightsError::Missing { key: full_key });
+        };
         let mut expected = ours.shape.to_vec();
         if layout == Layout::Transposed {
             expected.reverse();
@@ -80,7 +114,7 @@ pub(crate) fn load<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
         if data.shape.to_vec() != expected {
             let found = data.shape.to_vec();
             return Err(AuthorsWeightsError::Shape {
-                key,
+                key: full_key,
                 found,
                 expected,
             });
@@ -90,8 +124,21 @@ pub(crate) fn load<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
             Layout::Transposed => transposed(data),
         };
         mapped.insert(path, data);
+        used.insert(full_key);
     }
-    Ok(apply_named(module, mapped)?)
+    let unused = tensors
+        .keys()
+        .filter(|k| !used.contains(*k))
+        .filter_map(|k| k.strip_prefix(prefix).map(str::to_string))
+        .collect();
+    let loaded = used.len();
+    apply_named(module, mapped)?;
+    kept.sort();
+    Ok(KeyReport {
+        loaded,
+        unused,
+        kept,
+    })
 }
 
 /// The tensors of `module` under the authors' keys (`key_of` as for [`load`]).

@@ -12,7 +12,7 @@ use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
 
-use super::authors_keys::{self, AuthorsWeightsError, Layout};
+use super::authors_keys::{self, AuthorsWeightsError, KeyReport, Layout};
 
 use super::mpvit_layers::{ConvBn, DwConvBn, MhcaEncoder, ResBlock};
 use crate::weights::NamedTensors;
@@ -233,6 +233,18 @@ pub fn load_mpvit<B: Backend>(
     prefix: &str,
 ) -> Result<(), AuthorsWeightsError> {
     authors_keys::load(encoder, tensors, prefix, authors_key)
+}
+
+/// Load an official MPViT ImageNet checkpoint (the `model` state dict of `mpvit_tiny.pth` or
+/// `mpvit_small.pth`, whose keys are the ones [`load_mpvit`] reads, unprefixed) into
+/// `encoder`. The classifier shares every tensor of this encoder, so each must be there with
+/// its shape; its head `cls_head.*`, the per-layer aliases of the shared position encodings
+/// and `num_batches_tracked` are reported unused.
+pub fn load_imagenet<B: Backend>(
+    encoder: &mut Mpvit<B>,
+    tensors: &NamedTensors,
+) -> Result<KeyReport, AuthorsWeightsError> {
+    authors_keys::load_reporting(encoder, tensors, "", authors_key, |_| false)
 }
 
 /// The encoder's tensors under the authors' keys (the shared encodings once, at encoder

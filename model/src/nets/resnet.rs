@@ -11,7 +11,9 @@ use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::module::max_pool2d;
 
+use super::authors_keys::{self, AuthorsWeightsError, KeyReport, Layout};
 use super::layers::{BatchNorm2d, conv2d};
+use crate::weights::NamedTensors;
 
 /// Which ResNet, and how many RGB images are stacked on its input (2 for the pose network).
 #[derive(Config, Debug, PartialEq)]
@@ -194,4 +196,24 @@ impl<B: Backend> Block<B> {
         }
         relu(out + identity)
     }
+}
+
+/// Torchvision's key of the tensor at our `path`: the same but for the shortcut, whose
+/// `downsample.conv`/`downsample.bn` torchvision's `nn.Sequential` names `downsample.0`/`.1`.
+fn torchvision_key(path: &str, _rank: usize) -> (String, Layout) {
+    let key = path
+        .replace("downsample.conv.", "downsample.0.")
+        .replace("downsample.bn.", "downsample.1.");
+    (key, Layout::Same)
+}
+
+/// Load torchvision's ImageNet weights of the same ResNet (`resnet18-f37072fd.pth`,
+/// `resnet50-0676ba61.pth`, as torchvision downloads them) into a single-image `encoder`.
+/// Every tensor must be there with its shape; the classifier `fc.*` (and any other key the
+/// encoder has no tensor for) is reported unused.
+pub fn load_imagenet<B: Backend>(
+    encoder: &mut ResnetEncoder<B>,
+    tensors: &NamedTensors,
+) -> Result<KeyReport, AuthorsWeightsError> {
+    authors_keys::load_reporting(encoder, tensors, "", torchvision_key, |_| false)
 }

@@ -16,7 +16,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 
-use super::authors_keys::{self, AuthorsWeightsError, Layout};
+use super::authors_keys::{self, AuthorsWeightsError, KeyReport, Layout};
 use super::layers::{BatchNorm2d, conv2d, elu};
 use super::swin_layers::{PatchEmbed, PatchMerging, SwinBlock, layer_norm, shift_mask};
 use crate::resize::resize_bilinear;
@@ -253,6 +253,36 @@ pub fn load_swin<B: Backend>(
     authors_keys::load(encoder, tensors, prefix, authors_key)
 }
 
+/// Load the official Swin ImageNet checkpoint (the `model` state dict of
+/// `swin_tiny_patch4_window7_224_22k.pth`, keys as [`load_swin`] reads them, unprefixed) into
+/// `encoder`. The classifier lacks what the SRD authors add for dense prediction, the
+/// per-stage output norms `norm0..` and the first output's `conv.*`: absent from the file,
+/// those keep their initialisation, as the authors' non-strict load leaves them. Every other
+/// tensor must be there with its shape; the classifier's `norm.*` and `head.*`, and the
+/// `relative_position_index` and `attn_mask` buffers (computed here) are reported unused.
+pub fn load_imagenet<B: Backend>(
+    encoder: &mut Swin<B>,
+    tensors: &NamedTensors,
+) -> Result<KeyReport, AuthorsWeightsError> {
+    authors_keys::load_reporting(
+        encoder,
+        tensors,
+        "",
+        authors_key,
+        is_dense_prediction_addition,
+    )
+}
+
+/// Whether an authors' key belongs to their additions to the classification network:
+/// `norm<i>.*` and `conv.*`.
+fn is_dense_prediction_addition(key: &str) -> bool {
+    let module = key.split('.').next().unwrap_or_default();
+    let stage_norm = module
+        .strip_prefix("norm")
+        .is_some_and(|i| !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()));
+    module == "conv" || stage_norm
+}
+
 /// The encoder's tensors under the authors' `SwinTransformer` keys: what [`load_swin`] reads.
 /// Pass `.valid()` of an autodiff encoder to see running statistics updated in training.
 pub fn authors_state_dict<B: Backend>(encoder: &Swin<B>) -> NamedTensors {
@@ -342,5 +372,52 @@ mod tests {
             matches!(&err, AuthorsWeightsError::Missing { key } if key == qkv),
             "{err}"
         );
+    }
+    /// An ImageNet classifier's state dict: no per-stage norms nor first-output conv (those
+    /// keep their initialisation and are named), a final norm, a head and the attention
+    /// buffers (named unused); every other tensor loads.
+    #[test]
+    fn swin_imagenet_keeps_the_dense_additions_and_names_the_classifier() {
+        let device = Default::default();
+        let config = small_config();
+        let source = config.init::<Cpu>(&device);
+        let mut state = authors_state_dict(&source);
+        let additions: Vec<String> = state
+            .keys()
+            .filter(|k| k.starts_with("norm") || k.starts_with("conv."))
+            .cloned()
+            .collect();
+        assert_eq!(
+            additions.len(),
+            4 * 2 + 2 + 4,
+            "norm0..3, conv.0, conv.1 (BN)"
+        );
+        for key in &additions {
+            state.remove(key);
+        }
+        let extras = [
+            "head.bias",
+            "layers.0.blocks.1.attn.relative_position_index",
+            "layers.0.blocks.1.attn_mask",
+            "norm.weight",
+        ];
+        for key in extras {
+            state.insert(key.into(), TensorData::zeros::<f32, _>([1]));
+        }
+        let mut target = config.init::<Cpu>(&device);
+        let report = load_imagenet(&mut target, &state).unwrap();
+        assert_eq!(report.unused, extras);
+        assert_eq!(report.kept, additions);
+        let (ours, theirs) = (authors_state_dict(&target), authors_state_dict(&source));
+        for (key, value) in &ours {
+            if !additions.contains(key) {
+                assert_eq!(value, &theirs[key], "{key}");
+            }
+        }
+        assert!(is_dense_prediction_addition("norm12.weight"));
+        assert!(!is_dense_prediction_addition("norm.weight"));
+        assert!(!is_dense_prediction_addition(
+            "layers.0.blocks.0.norm1.weight"
+        ));
     }
 }

@@ -1,0 +1,340 @@
+//! ImageNet weights for the encoders, read straight from the files their authors publish, and
+//! which file serves which network.
+//!
+//! - **The depth encoder** takes the file of its own architecture ([`TrainConfig::pretrained`]):
+//!   torchvision's ResNet18 or ResNet50 (`resnet18-f37072fd.pth`, `resnet50-0676ba61.pth`),
+//!   MPViT's `mpvit_tiny.pth` or `mpvit_small.pth`, Swin's
+//!   `swin_tiny_patch4_window7_224_22k.pth` (the last three `{'model': state dict}`), under
+//!   their official key names. Where they come from: [`official_url`].
+//! - **The pose encoder** is Monodepth2's ResNet on two stacked frames, built from
+//!   torchvision's ImageNet ResNet with the first convolution repeated over the frames and
+//!   halved ([`TrainConfig::pose_pretrained_file`]: the depth encoder's file when that is the
+//!   same ResNet, else [`TrainConfig::pose_pretrained`]).
+//!
+//! Nothing is dropped without being named: keys of a file no tensor takes (classifier heads,
+//! buffers computed here, aliases) and tensors that keep their initialisation (Swin's
+//! additions for dense prediction, which the classifier lacks) are listed in [`Loaded`]. A
+//! tensor the encoder needs that the file lacks, or has with another shape, is an error naming
+//! the key (and both shapes); nothing of that file is then applied.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::backend::Backend;
+
+use crate::config::TrainConfig;
+use crate::nets::authors_keys::{AuthorsWeightsError, KeyReport};
+use crate::nets::resnet::{self, ResnetEncoder, ResnetEncoderConfig};
+use crate::nets::{DepthNet, Encoder, Monodepth, MonodepthConfig, mpvit, swin};
+use crate::weights::{
+    NamedTensors, WeightsError, abbreviate, apply_named, named_tensors, read_weights,
+    repeat_input_channels,
+};
+
+/// Torchvision's ImageNet ResNet18, the pose encoder's weights (and Monodepth2's encoder's).
+pub const TORCHVISION_RESNET18_URL: &str =
+    "https://download.pytorch.org/models/resnet18-f37072fd.pth";
+
+/// Where the official ImageNet weights of `model`'s depth encoder are downloaded from: the
+/// file itself where its authors link one, else the page listing it.
+pub fn official_url(model: &MonodepthConfig) -> &'static str {
+    match model.encoder {
+        // The links of MPViT's README (github.com/youngwanLEE/MPViT, "ImageNet-1K").
+        Some(Encoder::MpvitTiny) => "https://dl.dropbox.com/s/1cmquqyjmaeeg1n/mpvit_tiny.pth",
+        Some(Encoder::MpvitSmall) => "https://dl.dropbox.com/s/y3dnmmy8h4npz7a/mpvit_small.pth",
+        // The link of Swin's README (github.com/microsoft/Swin-Transformer, ImageNet-22K).
+        Some(Encoder::SwinTiny) => {
+            "https://github.com/SwinTransformer/storage/releases/download/v1.0.8/swin_tiny_patch4_window7_224_22k.pth"
+        }
+        Some(Encoder::Resnet18 | Encoder::Resnet50) | None => match model.depth_resnet_layers() {
+            Some(18) => TORCHVISION_RESNET18_URL,
+            Some(50) => "https://download.pytorch.org/models/resnet50-0676ba61.pth",
+            _ => "https://pytorch.org/vision/stable/models.html",
+        },
+    }
+}
+
+/// Which network a file was for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Network {
+    /// The depth network's encoder.
+    DepthEncoder,
+    /// The pose network's ResNet.
+    PoseEncoder,
+}
+
+impl fmt::Display for Network {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Network::DepthEncoder => "depth encoder",
+            Network::PoseEncoder => "pose encoder",
+        })
+    }
+}
+
+/// Why ImageNet weights could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum PretrainedError {
+    /// The file cannot be read (the error names it).
+    #[error(transparent)]
+    Read(#[from] WeightsError),
+    /// The file does not hold the network's weights.
+    #[error("{} does not fit the {network}: {source}", path.display())]
+    Fit {
+        /// The file.
+        path: PathBuf,
+        /// The network it was for.
+        network: Network,
+        /// The key missing or of the wrong shape.
+        source: AuthorsWeightsError,
+    },
+}
+
+/// One file loaded into one network, and what of it was left aside.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Loaded {
+    /// The network.
+    pub network: Network,
+    /// The file.
+    pub path: PathBuf,
+    /// Tensors taken, keys unused, tensors that kept their initialisation.
+    pub report: KeyReport,
+}
+
+impl fmt::Display for Loaded {
+    /// One line naming the file, what it gave, and (abbreviated) what it did not.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let KeyReport {
+            loaded,
+            unused,
+            kept,
+        } = &self.report;
+        write!(
+            f,
+            "{}: {loaded} tensors from {}",
+            self.network,
+            self.path.display()
+        )?;
+        let names =
+            |keys: &[String]| abbreviate(&keys.iter().map(String::as_str).collect::<Vec<_>>());
+        if !kept.is_empty() {
+            let n = kept.len();
+            write!(
+                f,
+                "; {n} not in the file kept their initialisation: {}",
+                names(kept)
+            )?;
+        }
+        if !unused.is_empty() {
+            let n = unused.len();
+            write!(f, "; {n} keys of the file unused: {}", names(unused))?;
+        }
+        Ok(())
+    }
+}
+
+/// Load the official ImageNet weights of the depth network's encoder (see the [module
+/// documentation](self)) from `file`, leaving the decoder as it is.
+pub fn load_depth_encoder<B: Backend>(
+    net: &mut DepthNet<B>,
+    file: &NamedTensors,
+) -> Result<KeyReport, AuthorsWeightsError> {
+    if let Some(encoder) = &mut net.encoder {
+        resnet::load_imagenet(encoder, file)
+    } else if let Some(encoder) = &mut net.mpvit {
+        mpvit::load_imagenet(encoder, file)
+    } else {
+        let encoder = net.swin.as_mut().expect("a depth encoder");
+        swin::load_imagenet(encoder, file)
+    }
+}
+
+/// Load torchvision's ImageNet ResNet of `layers` from `file` into the pose encoder, as
+/// Monodepth2 builds it: checked as a single-image ResNet's, then the first convolution
+/// repeated over the stacked frames and divided by their number.
+pub fn load_pose_encoder<B: Backend>(
+    encoder: &mut ResnetEncoder<B>,
+    layers: usize,
+    file: &NamedTensors,
+) -> Result<KeyReport, AuthorsWeightsError> {
+    let device = encoder.conv1.weight.device();
+    let frames = encoder.conv1.weight.dims()[1] / 3;
+    let mut single = ResnetEncoderConfig::new()
+        .with_layers(layers)
+        .init::<B>(&device);
+    let report = resnet::load_imagenet(&mut single, file)?;
+    let mut tensors = named_tensors(&single);
+    let conv1 = tensors.get_mut("conv1.weight").expect("a ResNet has conv1");
+    *conv1 = repeat_input_channels(conv1, frames);
+    apply_named(encoder, tensors)?;
+    Ok(report)
+}
+
+/// Load the ImageNet weights `config` names into freshly built networks: the depth encoder
+/// from [`TrainConfig::pretrained`], the pose encoder from
+/// [`TrainConfig::pose_pretrained_file`], each file read once. What each file gave is
+/// returned, to be logged; networks without a file keep their initialisation.
+pub fn load_configured<B: Backend>(
+    model: &mut Monodepth<B>,
+    config: &TrainConfig,
+) -> Result<Vec<Loaded>, PretrainedError> {
+    let depth_file = match config.pretrained.as_deref() {
+        Some(path) => Some((path, read_weights(path)?)),
+        None => None,
+    };
+    let mut loaded = Vec::new();
+    if let Some((path, tensors)) = &depth_file {
+        let report = load_depth_encoder(&mut model.depth, tensors)
+            .map_err(|source| fit(path, Network::DepthEncoder, source))?;
+        loaded.push(done(Network::DepthEncoder, path, report));
+    }
+    if let Some(path) = config.pose_pretrained_file() {
+        let read_here;
+        let tensors = match &depth_file {
+            Some((depth_path, tensors)) if *depth_path == path => tensors,
+            _ => {
+                read_here = read_weights(path)?;
+                &read_here
+            }
+        };
+        let layers = config.model.pose_layers;
+        let report = load_pose_encoder(&mut model.pose.encoder, layers, tensors)
+            .map_err(|source| fit(path, Network::PoseEncoder, source))?;
+        loaded.push(done(Network::PoseEncoder, path, report));
+    }
+    Ok(loaded)
+}
+
+fn fit(path: &Path, network: Network, source: AuthorsWeightsError) -> PretrainedError {
+    PretrainedError::Fit {
+        path: path.into(),
+        network,
+        source,
+    }
+}
+
+fn done(network: Network, path: &Path, report: KeyReport) -> Loaded {
+    Loaded {
+        network,
+        path: path.into(),
+        report,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+    use burn::tensor::TensorData;
+
+    /// A torchvision ResNet18 state dict (random weights under torchvision's names, with its
+    /// classifier), as `resnet18-f37072fd.pth` holds one.
+    fn torchvision_resnet18() -> NamedTensors {
+        let encoder = ResnetEncoderConfig::new().init::<Cpu>(&Default::default());
+        let mut state: NamedTensors = named_tensors(&encoder)
+            .into_iter()
+            .map(|(k, v)| {
+                let k = k
+                    .replace("downsample.conv.", "downsample.0.")
+                    .replace("downsample.bn.", "downsample.1.");
+                (k, v)
+            })
+            .collect();
+        state.insert("fc.weight".into(), TensorData::zeros::<f32, _>([1000, 512]));
+        state.insert("fc.bias".into(), TensorData::zeros::<f32, _>([1000]));
+        state
+    }
+
+    fn under(tensors: &NamedTensors, prefix: &str) -> NamedTensors {
+        tensors
+            .iter()
+            .filter_map(|(k, v)| Some((k.strip_prefix(prefix)?.to_string(), v.clone())))
+            .collect()
+    }
+
+    /// One torchvision file gives both encoders of a ResNet18 network: the depth encoder as it
+    /// is (`downsample.0/1` mapped), the pose encoder with conv1 repeated over both frames and
+    /// halved; the classifier is named, not dropped silently.
+    #[test]
+    fn a_torchvision_file_builds_both_encoders_as_monodepth2_does() {
+        let file = torchvision_resnet18();
+        let dir = std::env::temp_dir().join(format!("monodist-pretrained-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("resnet18.safetensors");
+        std::fs::write(
+            &path,
+            crate::weights::encode_safetensors(&file, None).unwrap(),
+        )
+        .unwrap();
+        let mut config = TrainConfig::baseline("d".into(), "s".into());
+        config.pretrained = Some(path.clone());
+        let mut model = config.model.init::<Cpu>(&Default::default());
+        let loaded = load_configured(&mut model, &config).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+
+        let networks: Vec<_> = loaded.iter().map(|l| l.network).collect();
+        assert_eq!(networks, [Network::DepthEncoder, Network::PoseEncoder]);
+        for l in &loaded {
+            assert_eq!(l.report.unused, ["fc.bias", "fc.weight"], "{l}");
+            assert!(l.report.kept.is_empty(), "{l}");
+            assert_eq!(l.report.loaded, file.len() - 2);
+        }
+        let ours = named_tensors(&model);
+        let key = "layer2.0.downsample.0.weight";
+        assert_eq!(
+            ours["depth.encoder.layer2.0.downsample.conv.weight"],
+            file[key]
+        );
+        let pose = under(&ours, "pose.encoder.");
+        let stacked = repeat_input_channels(&file["conv1.weight"], 2);
+        assert_eq!(pose["conv1.weight"].shape.to_vec(), [64, 6, 7, 7]);
+        assert_eq!(pose["conv1.weight"], stacked);
+        assert_eq!(
+            pose["layer4.1.bn2.running_var"],
+            file["layer4.1.bn2.running_var"]
+        );
+    }
+
+    /// A key the encoder needs that the file lacks, or has with another shape, is an error
+    /// naming it (and both shapes), and nothing of the file is applied.
+    #[test]
+    fn a_file_that_does_not_fit_is_named_and_loads_nothing() {
+        let mut net = MonodepthConfig::new()
+            .init::<Cpu>(&Default::default())
+            .depth;
+        let before = named_tensors(&net);
+        let mut missing = torchvision_resnet18();
+        missing.remove("layer3.1.conv2.weight");
+        let err = load_depth_encoder(&mut net, &missing).unwrap_err();
+        assert!(
+            matches!(&err, AuthorsWeightsError::Missing { key } if key == "layer3.1.conv2.weight"),
+            "{err}"
+        );
+        let mut reshaped = torchvision_resnet18();
+        reshaped.insert("bn1.weight".into(), TensorData::zeros::<f32, _>([32]));
+        let err = load_depth_encoder(&mut net, &reshaped).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "`bn1.weight` has shape [32]; the network expects [64]"
+        );
+        assert_eq!(named_tensors(&net), before, "nothing applied");
+    }
+
+    #[test]
+    fn a_report_names_the_file_and_what_it_left() {
+        let loaded = Loaded {
+            network: Network::DepthEncoder,
+            path: "swin.pth".into(),
+            report: KeyReport {
+                loaded: 3,
+                unused: vec!["head.weight".into(), "norm.bias".into()],
+                kept: vec!["conv.0.weight".into()],
+            },
+        };
+        assert_eq!(
+            loaded.to_string(),
+            "depth encoder: 3 tensors from swin.pth; 1 not in the file kept their \
+             initialisation: conv.0.weight; 2 keys of the file unused: head.weight, norm.bias"
+        );
+    }
+}
