@@ -4,10 +4,11 @@
 //! workspace). Every shape is read from the files, so any golden set with the same names passes.
 //! Each check runs on every backend compiled in (CPU always; CUDA/wgpu with their features).
 
-use std::path::PathBuf;
+mod common;
 
 use burn::tensor::backend::Backend;
 use burn::tensor::{ElementConversion, Tensor, TensorData};
+use common::{golden_dir, mpvit_golden_config, swin_golden_config};
 use model::geometry::{
     MAX_DEPTH, MIN_DEPTH, backproject, disp_to_depth, inverse_intrinsics, project,
     transformation_from_parameters, warp,
@@ -21,14 +22,6 @@ use model::weights::{NamedTensors, load_monodepth2, read_safetensors};
 const LAYER_TOLERANCE: f64 = 1e-4;
 /// Whole networks through ~20 layers.
 const NETWORK_TOLERANCE: f64 = 1e-3;
-
-fn golden_dir() -> PathBuf {
-    std::env::var_os("MONODIST_GOLDEN")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/golden"))
-        })
-}
 
 fn golden(file: &str) -> NamedTensors {
     let path = golden_dir().join(file);
@@ -542,23 +535,6 @@ fn mpvit<B: Backend>(g: &Golden<B>, config: &model::nets::mpvit::MpvitConfig) {
     }
 }
 
-/// The reduced configuration the golden set was made with, from its metadata.
-fn mpvit_golden_config() -> model::nets::mpvit::MpvitConfig {
-    let path = golden_dir().join("srd_nets_golden.safetensors");
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path:?}: {e}"));
-    let (_, metadata) = model::weights::decode_with_metadata(&bytes).unwrap();
-    let json: serde_json::Value = serde_json::from_str(&metadata["mpvit.config"]).unwrap();
-    let list = |key: &str| -> Vec<usize> { serde_json::from_value(json[key].clone()).unwrap() };
-    model::nets::mpvit::MpvitConfig::new(
-        json["num_stages"].as_u64().unwrap() as usize,
-        list("num_path"),
-        list("num_layers"),
-        list("embed_dims"),
-        list("mlp_ratios"),
-        list("num_heads"),
-    )
-}
-
 #[test]
 #[ignore = "needs MONODIST_GOLDEN"]
 fn mpvit_matches_reference() {
@@ -610,22 +586,6 @@ fn swin<B: Backend>(g: &Golden<B>, config: &model::nets::swin::SwinConfig) {
         let ours = state[&name[prefix.len()..]].clone();
         g.check::<1>(name, Tensor::from_data(ours, &g.device), tol);
     }
-}
-
-/// The reduced Swin configuration the golden set was made with, from its metadata.
-fn swin_golden_config() -> model::nets::swin::SwinConfig {
-    let path = golden_dir().join("srd_nets_golden.safetensors");
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path:?}: {e}"));
-    let (_, metadata) = model::weights::decode_with_metadata(&bytes).unwrap();
-    let json: serde_json::Value = serde_json::from_str(&metadata["swin.config"]).unwrap();
-    let list = |key: &str| -> Vec<usize> { serde_json::from_value(json[key].clone()).unwrap() };
-    let number = |key: &str| json[key].as_u64().unwrap() as usize;
-    // The generated set's one change to the authors' code: `conv.0` takes `embed_dim`.
-    assert_eq!(number("conv0_in_channels"), number("embed_dim"));
-    model::nets::swin::SwinConfig::new(number("embed_dim"), list("depths"), list("num_heads"))
-        .with_window_size(number("window_size"))
-        .with_mlp_ratio(json["mlp_ratio"].as_f64().unwrap())
-        .with_patch_size(number("patch_size"))
 }
 
 #[test]

@@ -1,21 +1,22 @@
 //! `.pth` files read by `model::pth::read_pth` equal the golden safetensors they were written
-//! from, tensor for tensor and bit for bit (see the golden README, section "pth/").
+//! from, tensor for tensor and bit for bit (see the golden README, section "pth/"), and the
+//! MPViT and Swin files, laid out as the official ImageNet checkpoints are, load through
+//! `model::pretrained` (what `--pretrained` does) into their encoders exactly.
 //!
 //! The folder comes from `MONODIST_GOLDEN` (default `../shared/golden`, relative to the
 //! workspace).
 
+mod common;
+
 use std::path::PathBuf;
 
+use common::{golden_dir, mpvit_golden_config, swin_golden_config};
+use model::backend::Cpu;
+use model::nets::DepthNet;
+use model::nets::authors_keys::AuthorsWeightsError;
+use model::pretrained::load_depth_encoder;
 use model::pth::{PthError, read_pth};
 use model::weights::{NamedTensors, read_safetensors, read_weights};
-
-fn golden_dir() -> PathBuf {
-    std::env::var_os("MONODIST_GOLDEN")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/golden"))
-        })
-}
 
 fn pth(file: &str) -> NamedTensors {
     let path = golden_dir().join("pth").join(file);
@@ -165,4 +166,89 @@ fn read_weights_dispatches_on_extension() {
     let from_safetensors = read_weights(&golden_dir().join("srd_nets_golden.safetensors")).unwrap();
     let want = read_safetensors(&golden_dir().join("srd_nets_golden.safetensors")).unwrap();
     assert_identical(&from_safetensors, &want);
+}
+
+/// A depth network of the golden reduced MPViT or Swin encoder alone, as `--pretrained` loads
+/// it (no decoder: it keeps its initialisation either way).
+fn golden_encoder_net(mpvit: bool) -> DepthNet<Cpu> {
+    let device = Default::default();
+    DepthNet {
+        encoder: None,
+        mpvit: mpvit.then(|| mpvit_golden_config().init(&device)),
+        swin: (!mpvit).then(|| swin_golden_config().init(&device)),
+        decoder: None,
+        hr_decoder: None,
+    }
+}
+
+/// The `.pth` file through `read_weights` and `load_depth_encoder`, the `--pretrained` path.
+fn load_pretrained(net: &mut DepthNet<Cpu>, file: &str) -> Result<(), AuthorsWeightsError> {
+    let tensors = read_weights(&golden_dir().join("pth").join(file)).unwrap();
+    let report = load_depth_encoder(net, &tensors)?;
+    assert!(report.kept.is_empty(), "{report:?}");
+    assert!(report.unused.is_empty(), "{report:?}");
+    assert_eq!(report.loaded, tensors.len());
+    Ok(())
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn mpvit_pth_through_pretrained_gives_the_golden_parameters() {
+    let mut net = golden_encoder_net(true);
+    load_pretrained(&mut net, "mpvit_golden.pth").unwrap();
+    let ours = model::nets::mpvit::authors_state_dict(net.mpvit.as_ref().unwrap());
+    let want = safetensors_under("srd_nets_golden.safetensors", "mpvit.param.");
+    assert_identical(&ours, &want);
+}
+
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn swin_pth_through_pretrained_gives_the_golden_parameters() {
+    let mut net = golden_encoder_net(false);
+    load_pretrained(&mut net, "swin_golden.pth").unwrap();
+    let ours = model::nets::swin::authors_state_dict(net.swin.as_ref().unwrap());
+    let want = safetensors_under("srd_nets_golden.safetensors", "swin.param.");
+    assert_identical(&ours, &want);
+}
+
+/// Each encoder refuses the other's file, naming the first key it needs and does not find.
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn the_other_encoders_pth_is_refused_naming_a_key() {
+    for (mpvit, file) in [(true, "swin_golden.pth"), (false, "mpvit_golden.pth")] {
+        let mut net = golden_encoder_net(mpvit);
+        let err = load_pretrained(&mut net, file).unwrap_err();
+        let AuthorsWeightsError::Missing { key } = &err else {
+            panic!("{file}: {err}");
+        };
+        let message = err.to_string();
+        assert!(message.contains(&format!("`{key}`")), "{message}");
+        println!("{file}: {message}");
+    }
+}
+
+/// The reduced MPViT's file does not fit the real MPViT-tiny: a key of another shape is
+/// refused with both shapes.
+#[test]
+#[ignore = "needs MONODIST_GOLDEN"]
+fn a_pth_of_other_sizes_is_refused_naming_the_key_and_both_shapes() {
+    let config = model::nets::MonodepthConfig::new()
+        .with_encoder(Some(model::nets::Encoder::MpvitTiny))
+        .with_decoder(model::nets::Decoder::Hr);
+    let mut net = config.init::<Cpu>(&Default::default()).depth;
+    let err = load_pretrained(&mut net, "mpvit_golden.pth").unwrap_err();
+    let AuthorsWeightsError::Shape {
+        key,
+        found,
+        expected,
+    } = &err
+    else {
+        panic!("{err}");
+    };
+    assert_ne!(found, expected);
+    let message = err.to_string();
+    for part in [key.clone(), format!("{found:?}"), format!("{expected:?}")] {
+        assert!(message.contains(&part), "{message}");
+    }
+    println!("{message}");
 }
