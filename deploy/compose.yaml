@@ -4,6 +4,10 @@
 #   head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > deploy/token.txt
 #   KITTI=/path/to/kitti_raw docker compose -f deploy/compose.yaml up
 #
+# The encoders start from torchvision's ImageNet ResNet18, which every container reads from
+# the KITTI root: download it there first
+# (curl -o $KITTI/resnet18-f37072fd.pth https://download.pytorch.org/models/resnet18-f37072fd.pth).
+#
 # The run folder (checkpoints, metrics.jsonl) lands in the `runs` volume; rerun with
 # `--resume` appended to the coordinator's command to continue it.
 
@@ -29,6 +33,7 @@ services:
       - --data=/data
       - --split=/data/splits/eigen_zhou/train_files.txt
       - --preset=paper-640x192
+      - --pretrained=/data/resnet18-f37072fd.pth
       - --batch-size=6
       - --out=/runs/compose
       - --listen=0.0.0.0:50051

@@ -15,8 +15,10 @@
 # default target/release), OUT (run folder), DATA and SPLIT (KITTI raw root and split; default a
 # `monodist synth` dataset at 1242x375 in OUT/data of SYNTH_DRIVES drives x SYNTH_FRAMES frames,
 # default 4 x 120), EPOCHS, STEPS (per epoch), KERNEL_CACHE (shared by the workers so only the
-# first compiles), BACKEND (default cuda; cpu for a smoke test), and any extra coordinator flags
-# as arguments. A run folder with checkpoints resumes.
+# first compiles), BACKEND (default cuda; cpu for a smoke test), PRETRAINED (torchvision's
+# resnet18-f37072fd.pth, from https://download.pytorch.org/models/: needed with DATA; the
+# synthetic run trains from scratch without it), and any extra coordinator flags as arguments.
+# A run folder with checkpoints resumes.
 set -euo pipefail
 bin="${BIN:-target/release}"
 out="${OUT:-four-gpu-out}"
@@ -31,14 +33,17 @@ token="$out/token"
 if compgen -G "$out/checkpoints/epoch-*" > /dev/null; then
   run=(--resume ${EPOCHS:+--epochs $EPOCHS} ${STEPS:+--steps $STEPS})
 else
+  weights=()
+  [ -z "${PRETRAINED:-}" ] || weights=(--pretrained "$PRETRAINED")
   if [ -z "${DATA:-}" ]; then
     DATA="$out/data"
     [ -d "$DATA/splits/synth" ] || "$bin/monodist" synth --out "$DATA" --seed 3 \
       --drives "${SYNTH_DRIVES:-4}" --frames "${SYNTH_FRAMES:-120}" --image-format jpg
     SPLIT=synth
+    [ -n "${PRETRAINED:-}" ] || weights=(--from-scratch)
   fi
   run=(--preset paper-1024x320-4gpu --data "$DATA" --split "${SPLIT:?set SPLIT with DATA}"
-    ${EPOCHS:+--epochs $EPOCHS} ${STEPS:+--steps $STEPS})
+    "${weights[@]}" ${EPOCHS:+--epochs $EPOCHS} ${STEPS:+--steps $STEPS})
 fi
 "$bin/coordinator" "${run[@]}" --workers "${#gpus[@]}" --out "$out" \
   --listen "127.0.0.1:$port" --token-file "$token" "$@" &

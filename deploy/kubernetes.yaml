@@ -5,6 +5,8 @@
 #
 # Expects the image monodist:cuda (deploy/Dockerfile with FEATURES=cuda) and two claims:
 # `kitti` (the KITTI raw root, read by every pod) and `monodist-runs` (checkpoints, metrics).
+# The encoders start from torchvision's ImageNet ResNet18, read by every pod from the `kitti`
+# claim: put https://download.pytorch.org/models/resnet18-f37072fd.pth in its root.
 # To continue after a failure, add --resume to the coordinator's args and apply again.
 apiVersion: v1
 kind: Service
@@ -35,6 +37,7 @@ spec:
           args:
             - coordinator
             - --preset=paper-1024x320-4gpu
+            - --pretrained=/data/resnet18-f37072fd.pth
             - --data=/data
             - --split=/data/splits/eigen_zhou/train_files.txt
             - --out=/runs/paper-1024x320

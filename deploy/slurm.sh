@@ -1,10 +1,12 @@
 #!/bin/bash
 # The paper's 1024x320 run on Slurm: one task per GPU, the coordinator on the first node.
 #
-#   DATA=/path/to/kitti_raw SPLIT=/path/to/eigen_zhou/train_files.txt sbatch deploy/slurm.sh
+#   DATA=/path/to/kitti_raw SPLIT=/path/to/eigen_zhou/train_files.txt \
+#     PRETRAINED=/path/to/resnet18-f37072fd.pth sbatch deploy/slurm.sh
 #
 # `coordinator` and `worker` (built with --features cuda) must be on PATH on every node, and
-# DATA readable from every node. A requeued job resumes from its newest checkpoint.
+# DATA and PRETRAINED (torchvision's ImageNet ResNet18, from
+# https://download.pytorch.org/models/resnet18-f37072fd.pth) readable from every node. A requeued job resumes from its newest checkpoint.
 #SBATCH --job-name=monodist
 #SBATCH --nodes=1
 #SBATCH --ntasks=4
@@ -16,6 +18,7 @@ set -euo pipefail
 
 : "${DATA:?set DATA to the KITTI raw root}"
 : "${SPLIT:?set SPLIT to the training split file}"
+: "${PRETRAINED:?set PRETRAINED to the torchvision file resnet18-f37072fd.pth}"
 OUT=${OUT:-$PWD/runs/monodist-$SLURM_JOB_ID}
 HEAD=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 PORT=${PORT:-50051}
@@ -26,7 +29,7 @@ mkdir -p "$OUT"
 if compgen -G "$OUT/checkpoints/epoch-*" > /dev/null; then
     RUN=(--resume)
 else
-    RUN=(--preset paper-1024x320-4gpu --data "$DATA" --split "$SPLIT")
+    RUN=(--preset paper-1024x320-4gpu --data "$DATA" --split "$SPLIT" --pretrained "$PRETRAINED")
 fi
 coordinator "${RUN[@]}" --workers "$SLURM_NTASKS" --out "$OUT" \
     --listen "0.0.0.0:$PORT" --token-file "$TOKEN_FILE" &

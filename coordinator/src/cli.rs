@@ -7,11 +7,12 @@ use std::str::FromStr;
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
-use clap::{ArgGroup, Parser};
+use clap::{ArgGroup, Parser, ValueEnum};
 use model::backend::BackendKind;
 use model::config::{MaskKind, MvcSources, TrainConfig};
 use model::nets::{ArchitectureError, Decoder, Encoder};
 use model::precision::Precision;
+use model::pretrained::{TORCHVISION_RESNET18_URL, official_url};
 
 use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
 
@@ -175,11 +176,34 @@ pub struct Args {
         help_heading = "Training"
     )]
     pub scheduler_step_size: Option<usize>,
-    /// Torchvision's ImageNet ResNet weights for both encoders (the pose encoder alone with a
-    /// transformer --encoder): the `.pth` torchvision
-    /// downloads (e.g. resnet18-f37072fd.pth from download.pytorch.org/models/), or safetensors.
+    /// ImageNet weights of the --encoder: its official file, read as it is downloaded
+    /// (torchvision's resnet18-f37072fd.pth or resnet50-0676ba61.pth from
+    /// download.pytorch.org/models/, MPViT's mpvit_tiny.pth or mpvit_small.pth from
+    /// github.com/youngwanLEE/MPViT, Swin's swin_tiny_patch4_window7_224_22k.pth from
+    /// github.com/microsoft/Swin-Transformer), or safetensors under the same names. A ResNet18
+    /// file builds the pose network's ResNet18 too, as Monodepth2 does. Every worker reads it
+    /// from this path. The paper presets need it, or --from-scratch [default: random weights].
+    #[arg(
+        long,
+        alias = "imagenet-weights",
+        group = "configuration",
+        help_heading = "Training"
+    )]
+    pub pretrained: Option<PathBuf>,
+    /// Torchvision's ImageNet ResNet18 (resnet18-f37072fd.pth) for the pose network, where
+    /// --pretrained is not a ResNet18 [default: --pretrained's file with a ResNet18 --encoder,
+    /// else random weights].
     #[arg(long, group = "configuration", help_heading = "Training")]
-    pub imagenet_weights: Option<PathBuf>,
+    pub pose_pretrained: Option<PathBuf>,
+    /// Let a paper --preset train from random weights instead of ImageNet ones.
+    #[arg(
+        long,
+        group = "configuration",
+        requires = "preset",
+        conflicts_with_all = ["pretrained", "pose_pretrained"],
+        help_heading = "Training"
+    )]
+    pub from_scratch: bool,
     /// No flips or colour jitter.
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub no_augment: bool,
@@ -282,7 +306,13 @@ impl Args {
         if let Some(preset) = preset {
             preset.apply(&mut config);
         }
-        self.with_flags(config)
+        let config = self.with_flags(config)?;
+        if let Some(preset) = preset.filter(|p| p.trains_from_imagenet())
+            && !self.from_scratch
+        {
+            require_pretrained(preset, &config)?;
+        }
+        Ok(config)
     }
 
     /// A fresh run's configuration from --config FILE, with the flags given beside it.
@@ -308,9 +338,10 @@ impl Args {
         set(&mut config.seed, self.seed);
         set(&mut config.optimizer.lr, self.lr);
         self.apply_optimizer(&mut config)?;
+        set(&mut config.pretrained, self.pretrained.clone().map(Some));
         set(
-            &mut config.imagenet_weights,
-            self.imagenet_weights.clone().map(Some),
+            &mut config.pose_pretrained,
+            self.pose_pretrained.clone().map(Some),
         );
         // Switches only turn their setting one way, so a file's setting stands without them.
         config.augment &= !self.no_augment;
@@ -412,6 +443,34 @@ fn set<T>(field: &mut T, value: Option<T>) {
     }
 }
 
+/// A paper preset trains both encoders from ImageNet weights, as the paper does: refuse to
+/// start without their files, saying where the official ones are downloaded from.
+fn require_pretrained(preset: Preset, config: &TrainConfig) -> Result<()> {
+    let mut missing = Vec::new();
+    if config.pretrained.is_none() {
+        missing.push(format!(
+            "--pretrained FILE, the depth encoder's official ImageNet weights ({})",
+            official_url(&config.model)
+        ));
+    }
+    if config.pose_pretrained.is_none() && !config.pretrained_serves_pose() {
+        missing.push(format!(
+            "--pose-pretrained FILE, torchvision's ResNet18 for the pose network \
+             ({TORCHVISION_RESNET18_URL})"
+        ));
+    }
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let name = preset.to_possible_value().expect("presets are named");
+    bail!(
+        "--preset {} trains from ImageNet weights, as the paper does: give {}, or \
+         --from-scratch to start from random weights",
+        name.get_name(),
+        missing.join(" and ")
+    )
+}
+
 /// A split file, or a split name under `data/splits/`.
 fn resolve_split(data: &Path, split: &str) -> Result<PathBuf> {
     let as_file = PathBuf::from(split);
@@ -502,9 +561,14 @@ fn validate(config: &TrainConfig) -> Result<()> {
             ArchitectureError::Size { .. } => anyhow!("--height and --width: {err}"),
             other => anyhow!(other),
         })?;
-    if let Some(path) = &config.imagenet_weights {
-        std::fs::metadata(path)
-            .with_context(|| format!("--imagenet-weights {}", path.display()))?;
+    let files = [
+        ("--pretrained", &config.pretrained),
+        ("--pose-pretrained", &config.pose_pretrained),
+    ];
+    for (flag, path) in files {
+        if let Some(path) = path {
+            std::fs::metadata(path).with_context(|| format!("{flag} {}", path.display()))?;
+        }
     }
     Ok(())
 }
@@ -548,6 +612,7 @@ mod tests {
             "3",
             "--method",
             "baseline",
+            "--from-scratch",
         ]);
         let config = args.train_config(dir.path(), false).unwrap();
         assert_eq!(
@@ -619,6 +684,7 @@ mod tests {
             ["--no-augment", ""],
             ["--encoder", "swin-tiny"],
             ["--decoder", "hr"],
+            ["--pretrained", "resnet18-f37072fd.pth"],
         ];
         for flag in flags {
             let args = ["coordinator", "--resume", flag[0], flag[1]];
@@ -765,6 +831,83 @@ mod tests {
             (chosen.encoder, chosen.decoder),
             (Some(Encoder::MpvitSmall), Decoder::Hr)
         );
+    }
+
+    /// The paper presets train from ImageNet weights: without the files they refuse to start,
+    /// naming each missing flag and where its official file is downloaded, unless
+    /// --from-scratch; the demo needs none.
+    #[test]
+    fn paper_presets_need_imagenet_weights_or_from_scratch() {
+        let (dir, split) = split_file();
+        let weights = dir.path().join("weights.pth");
+        std::fs::write(&weights, "").unwrap();
+        let weights = weights.to_str().unwrap();
+        let preset = ["--preset", "paper-640x192", "--split", split.as_str()];
+        fn joined<'a>(a: &[&'a str], b: &[&'a str]) -> Vec<&'a str> {
+            [a, b].concat()
+        }
+        let refused = |args: &[&str]| config_error(dir.path(), &joined(&preset, args));
+        let resnet = refused(&[]);
+        assert!(resnet.starts_with("--preset paper-640x192 trains from ImageNet"));
+        for part in [
+            "--pretrained FILE",
+            "https://download.pytorch.org/models/resnet18-f37072fd.pth",
+            "--from-scratch",
+        ] {
+            assert!(resnet.contains(part), "{resnet}");
+        }
+        assert!(!resnet.contains("--pose-pretrained"), "{resnet}");
+        let mpvit = refused(&["--encoder", "mpvit-small"]);
+        assert!(mpvit.contains("mpvit_small.pth"), "{mpvit}");
+        assert!(mpvit.contains("--pose-pretrained FILE"), "{mpvit}");
+        let swin = refused(&["--encoder", "swin-tiny", "--pretrained", weights]);
+        assert!(!swin.contains("--pretrained FILE"), "{swin}");
+        assert!(swin.contains("--pose-pretrained FILE"), "{swin}");
+        assert!(swin.contains("resnet18-f37072fd.pth"), "{swin}");
+
+        let config = |args: &[&str]| parse(&joined(&preset, args)).train_config(dir.path(), false);
+        let both = config(&["--pretrained", weights]).unwrap();
+        assert_eq!(both.pretrained.as_deref(), Some(Path::new(weights)));
+        assert_eq!(both.pose_pretrained_file(), Some(Path::new(weights)));
+        let swin = config(&[
+            "--encoder",
+            "swin-tiny",
+            "--pretrained",
+            weights,
+            "--pose-pretrained",
+            weights,
+        ]);
+        assert_eq!(
+            swin.unwrap().pose_pretrained_file(),
+            Some(Path::new(weights))
+        );
+        let alias = config(&["--imagenet-weights", weights]).unwrap();
+        assert_eq!(alias.pretrained.as_deref(), Some(Path::new(weights)));
+        let scratch = config(&["--encoder", "mpvit-tiny", "--from-scratch"]).unwrap();
+        assert_eq!((scratch.pretrained, scratch.pose_pretrained), (None, None));
+        let demo = ["--preset", "demo", "--split", split.as_str()];
+        assert!(parse(&demo).train_config(dir.path(), false).is_ok());
+
+        let err = config_error(
+            dir.path(),
+            &joined(&preset, &["--pretrained", "/nonexistent/r18.pth"]),
+        );
+        assert!(
+            err.starts_with("--pretrained /nonexistent/r18.pth"),
+            "{err}"
+        );
+        let conflict = [
+            "coordinator",
+            "--preset",
+            "demo",
+            "--from-scratch",
+            "--pretrained",
+            "w",
+        ];
+        let err = Args::try_parse_from(conflict).unwrap_err();
+        assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
+        let err = Args::try_parse_from(["coordinator", "--from-scratch"]).unwrap_err();
+        assert_eq!(err.kind(), clap::error::ErrorKind::MissingRequiredArgument);
     }
 
     #[test]

@@ -224,6 +224,14 @@ fn log_plan(config: &TrainConfig, start: &Start) {
             .steps_per_epoch
             .map_or(String::new(), |s| format!(", at most {s} steps each"))
     );
+    if config.pretrained.is_some() && config.pose_pretrained_file().is_none() {
+        tracing::warn!(
+            "--pretrained builds the depth encoder only: the pose network's ResNet{} starts from \
+             random weights (--pose-pretrained takes torchvision's file, {})",
+            config.model.pose_layers,
+            model::pretrained::TORCHVISION_RESNET18_URL
+        );
+    }
 }
 
 /// The Coordinator service, serving until stopped.

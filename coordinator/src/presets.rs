@@ -103,6 +103,15 @@ impl Method {
 }
 
 impl Preset {
+    /// The paper's setups start from ImageNet weights, as the paper trains; the demo from
+    /// random ones, so that it needs no download.
+    pub fn trains_from_imagenet(self) -> bool {
+        match self {
+            Preset::Paper640x192 | Preset::Paper1024x320x4 => true,
+            Preset::Demo => false,
+        }
+    }
+
     pub fn apply(self, config: &mut TrainConfig) {
         let (width, height, workers, batch, epochs, steps) = match self {
             Preset::Paper640x192 => (640, 192, 1, 12, 20, None),

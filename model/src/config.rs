@@ -215,10 +215,16 @@ impl TrainConfig {
     /// `pretrained` when the depth encoder is the pose network's ResNet (one torchvision file
     /// serves both, as in Monodepth2); `None` leaves it randomly initialised.
     pub fn pose_pretrained_file(&self) -> Option<&Path> {
-        let same_resnet = self.model.depth_resnet_layers() == Some(self.model.pose_layers);
-        self.pose_pretrained
+        self.pose_pretrained.as_deref().or(self
+            .pretrained
             .as_deref()
-            .or(self.pretrained.as_deref().filter(|_| same_resnet))
+            .filter(|_| self.pretrained_serves_pose()))
+    }
+
+    /// Whether the depth encoder is the pose network's ResNet, so that `pretrained` builds
+    /// both.
+    pub fn pretrained_serves_pose(&self) -> bool {
+        self.model.depth_resnet_layers() == Some(self.model.pose_layers)
     }
 
     /// Samples each worker consumes per optimiser step.

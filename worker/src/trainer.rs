@@ -87,6 +87,20 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         let rank = reg.rank as usize;
         let dataset = Arc::new(open_dataset(&config)?);
         let mut replica = Replica::<B>::new(&config, &device).context("building the networks")?;
+        for loaded in replica.pretrained() {
+            tracing::info!("{loaded}");
+            let report = &loaded.report;
+            tracing::debug!(
+                "{}: unused keys: {}",
+                loaded.network,
+                report.unused.join(", ")
+            );
+            tracing::debug!(
+                "{}: kept their initialisation: {}",
+                loaded.network,
+                report.kept.join(", ")
+            );
+        }
         if reg.upload_initial_weights {
             let id = blob(BlobKind::InitialWeights, 0);
             block.on(session.put_blob(id, replica.state_bytes()))?;
