@@ -26,18 +26,25 @@ const NET: (usize, usize) = (64, 192);
 /// A random-init network and a checkpoint folder holding it, as the coordinator writes one.
 fn checkpoint(dir: &Path) -> (Monodepth<Cpu>, PathBuf) {
     let net: Monodepth<Cpu> = MonodepthConfig::new().init(&Default::default());
+    let folder = save_checkpoint(dir, &net, MonodepthConfig::new());
+    (net, folder)
+}
+
+/// A checkpoint folder holding `net`, of architecture `model`, at the input size [`NET`].
+fn save_checkpoint(dir: &Path, net: &Monodepth<Cpu>, model: MonodepthConfig) -> PathBuf {
     let folder = dir.join("epoch-0001");
     std::fs::create_dir_all(&folder).unwrap();
-    model::weights::save_module(&net, &folder.join("weights.safetensors")).unwrap();
+    model::weights::save_module(net, &folder.join("weights.safetensors")).unwrap();
     // Prediction reads only the architecture and input size; the data paths go unused.
     let mut config = TrainConfig::baseline("unused".into(), "unused.txt".into());
     (config.height, config.width) = NET;
+    config.model = model;
     std::fs::write(
         folder.join("config.json"),
         serde_json::to_string(&config).unwrap(),
     )
     .unwrap();
-    (net, folder)
+    folder
 }
 
 /// A picture with structure in both directions, so the network's output varies.
@@ -254,4 +261,120 @@ fn a_bare_weights_file_of_another_architecture_names_it_with_flags() {
         read_npy(&dir.join("photo_disp.npy")).unwrap().shape,
         vec![40, 70]
     );
+}
+
+/// Monodepth2's decoder with offset refinement, its zero-initialised offset convolutions given
+/// weights so that the offsets vary (about a pixel) as a trained network's do.
+fn refining_net() -> (Monodepth<Cpu>, MonodepthConfig) {
+    let config = MonodepthConfig::new().with_offset_refinement(true);
+    let mut net: Monodepth<Cpu> = config.init(&Default::default());
+    let mut tensors = model::weights::named_tensors(&net);
+    for (name, data) in tensors.iter_mut() {
+        if name.contains(".offset_heads.") && name.ends_with(".offset.conv.weight") {
+            let values = (0..data.num_elements())
+                .map(|i| (i as f32 * 0.7).sin())
+                .collect();
+            *data = TensorData::new(values, data.shape.clone());
+        }
+    }
+    model::weights::apply_named(&mut net, tensors).unwrap();
+    (net, config)
+}
+
+/// --save-offsets writes the decoder's full-resolution offsets as the library computes them,
+/// at the network's size, and their red-blue picture (x above y).
+#[test]
+fn save_offsets_writes_the_decoders_offsets_and_their_picture() {
+    let dir = scratch("picture-offsets");
+    let (net, config) = refining_net();
+    let weights = save_checkpoint(&dir, &net, config);
+    let image = dir.join("photo.png");
+    write_rgb(&image, &picture(150, 100), ImageFormat::Png).unwrap();
+    let out = dir.join("out");
+    let run = monodist(&[
+        "predict",
+        "--weights",
+        &s(&weights),
+        "--image-path",
+        &s(&image),
+        "--out",
+        &s(&out),
+        "--save-offsets",
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+
+    let (h, w) = NET;
+    let path = out.join("photo_offsets.npy");
+    let header = npy_header(&path);
+    assert!(header.contains("'<f4'"), "{header}");
+    assert!(header.contains(&format!("(2, {h}, {w})")), "{header}");
+    let offsets = read_npy(&path).unwrap();
+    let (input, _) = load_image(&image, h, w).unwrap();
+    let images =
+        Tensor::<Cpu, 4>::from_data(TensorData::new(input, [1, 3, h, w]), &Default::default());
+    let expected: Vec<f32> = net.depth.forward(images).offsets[0]
+        .clone()
+        .into_data()
+        .into_vec()
+        .unwrap();
+    let largest = expected.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(largest > 0.1, "offsets of about a pixel, not {largest}");
+    for (i, (a, b)) in offsets.data.iter().zip(&expected).enumerate() {
+        assert!((a - b).abs() <= 1e-5 * largest, "offset {i}: {a} vs {b}");
+    }
+
+    let colours = read_rgb(&out.join("photo_offsets.png")).unwrap();
+    assert_eq!(colours.dimensions(), (w as u32, 2 * h as u32), "x above y");
+    let distinct: std::collections::HashSet<_> = colours.pixels().map(|p| p.0).collect();
+    assert!(distinct.len() > 10, "{} colours", distinct.len());
+    assert!(out.join("photo_disp.png").exists() && out.join("photo_disp.npy").exists());
+    // Run again on the output folder: neither picture is taken for an input.
+    let again = monodist(&[
+        "predict",
+        "--weights",
+        &s(&weights),
+        "--image-path",
+        &s(&out),
+    ]);
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(!again.status.success(), "no inputs left: {stderr}");
+    assert!(stderr.contains("holds no images"), "{stderr}");
+}
+
+/// Without offset refinement there are no offsets: refused before anything is predicted.
+#[test]
+fn save_offsets_is_refused_for_a_network_without_refinement() {
+    let dir = scratch("picture-no-offsets");
+    let (_, weights) = checkpoint(&dir);
+    let image = dir.join("photo.png");
+    write_rgb(&image, &picture(80, 50), ImageFormat::Png).unwrap();
+    let args = [
+        "predict",
+        "--weights",
+        &s(&weights),
+        "--image-path",
+        &s(&image),
+    ];
+    let run = monodist(&[&args[..], &["--save-offsets"]].concat());
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success());
+    assert!(stderr.contains("--save-offsets"), "{stderr}");
+    assert!(stderr.contains("no offset refinement"), "{stderr}");
+    assert!(!dir.join("photo_disp.png").exists(), "nothing predicted");
+
+    let split = monodist(&[
+        "predict",
+        "--weights",
+        "w",
+        "--split-file",
+        "t.txt",
+        "--save-offsets",
+    ]);
+    let stderr = String::from_utf8_lossy(&split.stderr);
+    assert_eq!(split.status.code(), Some(2), "a usage error: {stderr}");
+    assert!(stderr.contains("cannot be used with"), "{stderr}");
 }

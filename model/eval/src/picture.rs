@@ -4,7 +4,10 @@
 //!
 //! `test_simple.py` resizes the sigmoid output and scales it afterwards; here the scaled
 //! disparity is resized. Bilinear weights sum to one, so the two orders agree to rounding, and
-//! this way the split path's forward pass ([`scaled_disparities`]) serves both.
+//! this way the split path's forward pass ([`predict_batch`]) serves both.
+//!
+//! The offsets of offset refinement stay at the network's resolution: they are distances in
+//! its output's pixels, which a resize would not rescale.
 
 use std::path::PathBuf;
 
@@ -12,22 +15,32 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
-use crate::predict::{PredictError, check_input_size, load_image, scaled_disparities};
+use crate::predict::{PredictError, check_input_size, load_image, predict_batch};
 use data::npy::Array;
 use model::nets::DepthNet;
 use model::resize::resize_bilinear;
 
-/// One scaled-disparity map `[H, W]` per path, in order, at each image's own resolution; an
-/// image that cannot be read is an error in its slot and leaves the others alone. `size` is
-/// the network's input `(height, width)`; the whole call fails only if the encoder cannot
-/// take it.
+/// What the network gives for one picture.
+pub struct Picture {
+    /// The scaled disparity `[H, W]` at the picture's own resolution.
+    pub disp: Array,
+    /// The decoder's full-resolution offsets `[2, height, width]` at the network's input size
+    /// (x then y, in its output's pixels), when asked for and the network refines.
+    pub offsets: Option<Array>,
+}
+
+/// One [`Picture`] per path, in order; an image that cannot be read is an error in its slot
+/// and leaves the others alone. `size` is the network's input `(height, width)`; the whole
+/// call fails only if the encoder cannot take it. `offsets` asks for the decoder's offsets
+/// too (none come from a network without offset refinement).
 pub fn predict_pictures<B: Backend>(
     net: &DepthNet<B>,
     device: &B::Device,
     paths: &[PathBuf],
     (height, width): (usize, usize),
     post_process: bool,
-) -> Result<Vec<Result<Array, PredictError>>, PredictError> {
+    offsets: bool,
+) -> Result<Vec<Result<Picture, PredictError>>, PredictError> {
     check_input_size(height, width)?;
     let mut loaded: Vec<_> = paths
         .par_iter()
@@ -38,18 +51,27 @@ pub fn predict_pictures<B: Backend>(
         batch.append(input);
     }
     let plane = height * width;
-    let disps = if batch.is_empty() {
-        Vec::new()
-    } else {
-        scaled_disparities(net, device, batch, (height, width), post_process)
+    let prediction = (!batch.is_empty())
+        .then(|| predict_batch(net, device, batch, (height, width), post_process, offsets));
+    let (disps, offset_maps) = match &prediction {
+        Some(p) => (&p.disps[..], p.offsets.as_deref()),
+        None => (&[][..], None),
     };
     let mut maps = disps.chunks_exact(plane);
+    let mut offset_maps = offset_maps.map(|o| o.chunks_exact(2 * plane));
     Ok(loaded
         .into_iter()
         .map(|image| {
             let (_, original) = image?;
             let disp = maps.next().expect("one map per readable image");
-            Ok(resize_to::<B>(disp, (height, width), original, device))
+            let offsets = offset_maps.as_mut().map(|maps| {
+                let map = maps.next().expect("offsets per readable image");
+                Array::new(vec![2, height, width], map.to_vec())
+            });
+            Ok(Picture {
+                disp: resize_to::<B>(disp, (height, width), original, device),
+                offsets,
+            })
         })
         .collect::<Vec<_>>())
 }

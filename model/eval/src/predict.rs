@@ -2,7 +2,7 @@
 //! `evaluate_depth.py` computes them: frame 0 of each line resized to the network's input
 //! (Lanczos, as the loader), the scale-0 sigmoid output turned into a scaled disparity by
 //! `disp_to_depth(min 0.1, max 100)`, optionally post-processed with the flipped image.
-//! [`load_image`] and [`scaled_disparities`] serve any image too (see [`crate::picture`]).
+//! [`load_image`] and [`predict_batch`] serve any image too (see [`crate::picture`]).
 
 use std::path::{Path, PathBuf};
 
@@ -17,6 +17,7 @@ use data::kitti::{KittiRaw, SplitEntry};
 use data::npy::Array;
 use model::config::TrainConfig;
 use model::nets::{DepthNet, Monodepth, MonodepthConfig};
+use model::train::to_host;
 use model::weights::{
     NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors, read_weights,
 };
@@ -185,16 +186,28 @@ pub(crate) fn check_input_size(height: usize, width: usize) -> Result<(), Predic
     Ok(())
 }
 
-/// Scaled disparities `[n, height, width]` of a batch of `n` planar `[3, height, width]`
-/// inputs, concatenated; with `post_process` the batch runs with its mirror image and the two
+/// What the network gives for a batch of `n` images.
+pub struct BatchPrediction {
+    /// Scaled disparities `[n, height, width]`, concatenated.
+    pub disps: Vec<f32>,
+    /// The decoder's full-resolution offsets `[n, 2, height, width]` (channel 0 along x,
+    /// channel 1 along y, in pixels of the network's output) of the images as given, not of
+    /// post-processing's mirrored pass; `None` unless asked for and the network refines.
+    pub offsets: Option<Vec<f32>>,
+}
+
+/// The network on a batch of `n` planar `[3, height, width]` inputs, concatenated: their scaled
+/// disparities and, with `offsets`, the offsets the decoder computed on the way (no extra
+/// pass). With `post_process` the batch runs with its mirror image and the two disparities
 /// are blended as Monodepth2's `batch_post_process_disparity`.
-pub fn scaled_disparities<B: Backend>(
+pub fn predict_batch<B: Backend>(
     net: &DepthNet<B>,
     device: &B::Device,
     mut batch: Vec<f32>,
     (height, width): (usize, usize),
     post_process: bool,
-) -> Vec<f32> {
+    offsets: bool,
+) -> BatchPrediction {
     let plane = height * width;
     let n = batch.len() / (3 * plane);
     if post_process {
@@ -206,24 +219,26 @@ pub fn scaled_disparities<B: Backend>(
     let rows = batch.len() / (3 * plane);
     let images =
         Tensor::<B, 4>::from_data(TensorData::new(batch, [rows, 3, height, width]), device);
-    let disp = net.forward(images).disps.swap_remove(0);
-    let mut disp: Vec<f32> = disp
-        .into_data()
-        .convert::<f32>()
-        .into_vec()
-        .expect("f32 disparities");
+    let mut out = net.forward(images);
+    let offsets = (offsets && !out.offsets.is_empty())
+        .then(|| to_host(out.offsets.swap_remove(0).narrow(0, 0, n)));
+    let mut disp = to_host(out.disps.swap_remove(0));
     for d in disp.iter_mut() {
         *d = disp_to_depth(*d, MIN_DEPTH, MAX_DEPTH).0;
     }
-    if !post_process {
-        return disp;
+    if post_process {
+        let (left, right) = disp.split_at_mut(n * plane);
+        flip_planes(right, width);
+        disp = left
+            .chunks_exact(plane)
+            .zip(right.chunks_exact(plane))
+            .flat_map(|(l, r)| post_process_disparity(l, r, height, width))
+            .collect();
     }
-    let (left, right) = disp.split_at_mut(n * plane);
-    flip_planes(right, width);
-    left.chunks_exact(plane)
-        .zip(right.chunks_exact(plane))
-        .flat_map(|(l, r)| post_process_disparity(l, r, height, width))
-        .collect()
+    BatchPrediction {
+        disps: disp,
+        offsets,
+    }
 }
 
 /// Scaled disparities `[N, height, width]` for every entry, in order, in batches of
@@ -246,13 +261,9 @@ pub fn predict_disparities<B: Backend>(
             .par_iter()
             .map(|e| load_input(raw, e, height, width))
             .collect::<Result<_, _>>()?;
-        out.extend(scaled_disparities(
-            net,
-            device,
-            inputs.concat(),
-            (height, width),
-            post_process,
-        ));
+        let batch = inputs.concat();
+        let prediction = predict_batch(net, device, batch, (height, width), post_process, false);
+        out.extend(prediction.disps);
         progress(chunk.len());
     }
     Ok(Array::new(vec![entries.len(), height, width], out))

@@ -59,6 +59,12 @@ impl MonodepthConfig {
         }
     }
 
+    /// Whether the depth decoder refines disparities by predicted offsets (the paper's Fig. 4):
+    /// HR-Depth's always does, Monodepth2's with `offset_refinement`.
+    pub fn refines_offsets(&self) -> bool {
+        self.decoder == Decoder::Hr || self.offset_refinement
+    }
+
     /// Whether networks of this architecture take `height` x `width` images: the error to
     /// report at start rather than a shape mismatch deep in the first step.
     pub fn check(&self, height: usize, width: usize) -> Result<(), ArchitectureError> {

@@ -1,9 +1,10 @@
-//! A disparity map as a magma picture, normalised as Monodepth2's `test_simple.py` does:
-//! `Normalize(vmin=disp.min(), vmax=np.percentile(disp, 95))`, values outside clipped.
+//! Maps as pictures. A disparity map in magma, normalised as Monodepth2's `test_simple.py`
+//! does: `Normalize(vmin=disp.min(), vmax=np.percentile(disp, 95))`, values outside clipped.
+//! Signed maps (offsets) in red-blue, symmetric about 0.
 //!
-//! The 256 bins are matplotlib's; the colours are `colorous`' magma (d3's table of
-//! matplotlib's, evaluated through a B-spline), within two levels of what matplotlib's
-//! `(to_rgba(x) * 255).astype(np.uint8)` gives.
+//! The 256 bins are matplotlib's; the colours are `colorous`' (d3's tables of matplotlib's,
+//! evaluated through a B-spline), within two levels of what matplotlib's
+//! `(to_rgba(x) * 255).astype(np.uint8)` gives for magma.
 
 use image::RgbImage;
 
@@ -26,6 +27,28 @@ pub fn magma(disp: &[f32], height: usize, width: usize) -> RgbImage {
         .iter()
         .flat_map(|&d| lut[level(d, vmin, vmax)])
         .collect();
+    RgbImage::from_raw(width as u32, height as u32, pixels).expect("3 bytes a pixel")
+}
+
+/// The picture of a row-major `height x width` signed map in ColorBrewer's red-blue: 0 is
+/// the middle's near-white, the largest magnitude either way the deepest red (negative) or
+/// blue (positive), so that equal magnitudes read alike on both sides.
+pub fn red_blue(values: &[f32], height: usize, width: usize) -> RgbImage {
+    assert_eq!(
+        values.len(),
+        height * width,
+        "map is not {height} x {width}"
+    );
+    let lut: Vec<[u8; 3]> = (0..LEVELS)
+        .map(|i| colorous::RED_BLUE.eval_rational(i, LEVELS).as_array())
+        .collect();
+    let largest = values.iter().fold(0f32, |m, v| m.max(v.abs()));
+    // An all-zero map is all middle, not (as an empty range normalises) all lowest.
+    let middle = |v: f32| match largest > 0.0 {
+        true => level(v, -largest, largest),
+        false => LEVELS / 2,
+    };
+    let pixels = values.iter().flat_map(|&v| lut[middle(v)]).collect();
     RgbImage::from_raw(width as u32, height as u32, pixels).expect("3 bytes a pixel")
 }
 
@@ -96,6 +119,19 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Zero sits in the pale middle, and opposite offsets of one size take the two ends.
+    #[test]
+    fn red_blue_is_symmetric_about_zero() {
+        let img = red_blue(&[-2.0, 0.0, 2.0, 1.0], 1, 4);
+        let [left, zero, right, half] = [0, 1, 2, 3].map(|x| img.get_pixel(x, 0).0);
+        assert!(left[0] > 90 && left[2] < 60, "deep red: {left:?}");
+        assert!(right[2] > 90 && right[0] < 60, "deep blue: {right:?}");
+        assert!(zero.iter().all(|&c| c > 200), "pale: {zero:?}");
+        assert!(half[2] > half[0] && half != right, "paler blue: {half:?}");
+        let flat = red_blue(&[0.0; 4], 2, 2);
+        assert!(flat.pixels().all(|p| p.0 == zero), "all zero is all pale");
     }
 
     #[test]

@@ -183,11 +183,11 @@ struct PredictArgs {
     #[arg(long)]
     split_file: Option<PathBuf>,
     /// An image (JPEG or PNG, any size) or a folder of them (not its subfolders; files named
-    /// *_disp.png, this command's own pictures, are skipped). Each gets, at its own
-    /// resolution: <stem>_disp.png, the disparity in matplotlib's magma colours normalised
-    /// from its minimum to its 95th percentile, and <stem>_disp.npy, the scaled disparity
-    /// (float32 H x W), as Monodepth2's test_simple.py. Unreadable images are named and
-    /// skipped, and make the command fail after the rest are written.
+    /// *_disp.png or *_offsets.png, this command's own pictures, are skipped). Each gets, at
+    /// its own resolution: <stem>_disp.png, the disparity in matplotlib's magma colours
+    /// normalised from its minimum to its 95th percentile, and <stem>_disp.npy, the scaled
+    /// disparity (float32 H x W), as Monodepth2's test_simple.py. Unreadable images are named
+    /// and skipped, and make the command fail after the rest are written.
     #[arg(long, conflicts_with = "data_path")]
     image_path: Option<PathBuf>,
     /// With --split-file: the `.npy` of scaled disparities, N x H x W float32 [default:
@@ -197,8 +197,16 @@ struct PredictArgs {
     out: Option<PathBuf>,
     /// With --image-path: also write <stem>_depth.npy, 1 / the scaled disparity (depth in
     /// the network's 0.1 to 100 range; metres only up to scale for a monocular model).
-    #[arg(long, requires = "image_path")]
+    #[arg(long, conflicts_with = "split_file")]
     save_depth: bool,
+    /// With --image-path: also write the decoder's offsets of disparity offset refinement (the
+    /// paper's Fig. 4) at full resolution, as the network computes them at its input size:
+    /// <stem>_offsets.npy (float32 2 x H x W, x then y, in pixels of the network's output; of
+    /// the image itself, not of --post-process's mirror) and <stem>_offsets.png (x above y,
+    /// red-blue: 0 pale, the largest magnitude deep red leftwards/upwards and deep blue
+    /// rightwards/downwards). A network without offset refinement is refused.
+    #[arg(long, conflicts_with = "split_file")]
+    save_offsets: bool,
     #[command(flatten)]
     inference: InferenceArgs,
 }
@@ -507,6 +515,7 @@ fn predict(args: PredictArgs) -> Result<()> {
             image_path,
             out: args.out.as_deref(),
             save_depth: args.save_depth,
+            save_offsets: args.save_offsets,
             inference: &args.inference,
         });
     }

@@ -7,18 +7,21 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use indicatif::ProgressBar;
 
-use super::colormap::magma;
+use super::colormap::{magma, red_blue};
 use super::{InferenceArgs, load_checkpoint, progress_bar};
 use data::image_io::{ImageFormat, write_rgb};
 use data::npy::{Array, write_npy};
+use eval::picture::Picture;
 use eval::predict::Checkpoint;
 use model::backend::{BackendTask, run_on};
 
 /// Extensions read from a folder, in any case.
 const EXTENSIONS: [&str; 3] = ["jpg", "jpeg", "png"];
-/// What each picture's files are named after its stem; folder listings skip the picture, so
+/// What each picture's files are named after its stem; folder listings skip the pictures, so
 /// that writing into the images' own folder (the default) and running again reads no output.
 const PICTURE_SUFFIX: &str = "_disp.png";
+/// The offsets' picture, with --save-offsets.
+const OFFSETS_SUFFIX: &str = "_offsets.png";
 
 /// What `predict --image-path` was asked to do.
 pub struct PictureJob<'a> {
@@ -26,7 +29,15 @@ pub struct PictureJob<'a> {
     pub image_path: &'a Path,
     pub out: Option<&'a Path>,
     pub save_depth: bool,
+    pub save_offsets: bool,
     pub inference: &'a InferenceArgs,
+}
+
+/// Which files beside `<stem>_disp.png` and `<stem>_disp.npy` each picture gets.
+#[derive(Clone, Copy)]
+struct Extras {
+    depth: bool,
+    offsets: bool,
 }
 
 /// Predicts every image and writes its files; unreadable images are reported on stderr as they
@@ -36,6 +47,12 @@ pub fn predict_pictures(job: PictureJob) -> Result<()> {
     check_unique_stems(&images)?;
     let out = job.out.map_or(folder, Path::to_path_buf);
     let checkpoint = load_checkpoint(job.weights, job.inference)?;
+    if job.save_offsets && !checkpoint.model.refines_offsets() {
+        bail!(
+            "--save-offsets: this depth network has no offset refinement (Monodepth2's decoder \
+             without it), so it predicts no offsets"
+        );
+    }
     println!(
         "-> Predicting {} image(s) at {}x{} on {}",
         images.len(),
@@ -48,7 +65,10 @@ pub fn predict_pictures(job: PictureJob) -> Result<()> {
         show_progress: job.image_path.is_dir(),
         images: &images,
         out: &out,
-        save_depth: job.save_depth,
+        extras: Extras {
+            depth: job.save_depth,
+            offsets: job.save_offsets,
+        },
         inference: job.inference,
     };
     let failed = run_on(job.inference.backend, job.inference.device, task)??;
@@ -104,7 +124,10 @@ fn find_images(path: &Path) -> Result<(Vec<PathBuf>, PathBuf)> {
 fn is_image_name(file: &Path) -> bool {
     let name = file.file_name().unwrap_or_default().to_string_lossy();
     let ext = file.extension().unwrap_or_default().to_string_lossy();
-    EXTENSIONS.iter().any(|e| ext.eq_ignore_ascii_case(e)) && !name.ends_with(PICTURE_SUFFIX)
+    let output = [PICTURE_SUFFIX, OFFSETS_SUFFIX]
+        .iter()
+        .any(|suffix| name.ends_with(suffix));
+    EXTENSIONS.iter().any(|e| ext.eq_ignore_ascii_case(e)) && !output
 }
 
 fn stem(path: &Path) -> String {
@@ -130,24 +153,41 @@ fn check_unique_stems(images: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
-/// Writes `<stem>_disp.png`, `<stem>_disp.npy` and, with `save_depth`, `<stem>_depth.npy`.
-fn write_picture(out: &Path, image: &Path, disp: &Array, save_depth: bool) -> Result<()> {
+/// Writes `<stem>_disp.png`, `<stem>_disp.npy` and, as `extras` asks, `<stem>_depth.npy` and
+/// `<stem>_offsets.npy` and `.png`.
+fn write_picture(out: &Path, image: &Path, picture: &Picture, extras: Extras) -> Result<()> {
+    let disp = &picture.disp;
     let &[height, width] = &disp.shape[..] else {
         unreachable!("a picture's disparity is H x W");
     };
     let stem = stem(image);
-    let picture = magma(&disp.data, height, width);
     write_rgb(
         &out.join(format!("{stem}{PICTURE_SUFFIX}")),
-        &picture,
+        &magma(&disp.data, height, width),
         ImageFormat::Png,
     )?;
     write_npy(&out.join(format!("{stem}_disp.npy")), disp)?;
-    if save_depth {
+    if extras.depth {
         let depth = disp.data.iter().map(|d| 1.0 / d).collect();
         write_npy(
             &out.join(format!("{stem}_depth.npy")),
             &Array::new(disp.shape.clone(), depth),
+        )?;
+    }
+    if extras.offsets {
+        let offsets = picture
+            .offsets
+            .as_ref()
+            .expect("offsets were asked of a network that refines");
+        let &[_, height, width] = &offsets.shape[..] else {
+            unreachable!("offsets are 2 x H x W");
+        };
+        write_npy(&out.join(format!("{stem}_offsets.npy")), offsets)?;
+        // x above y: the two planes are already stacked in that order.
+        write_rgb(
+            &out.join(format!("{stem}{OFFSETS_SUFFIX}")),
+            &red_blue(&offsets.data, 2 * height, width),
+            ImageFormat::Png,
         )?;
     }
     Ok(())
@@ -160,7 +200,7 @@ struct Pictures<'a> {
     show_progress: bool,
     images: &'a [PathBuf],
     out: &'a Path,
-    save_depth: bool,
+    extras: Extras,
     inference: &'a InferenceArgs,
 }
 
@@ -183,10 +223,11 @@ impl BackendTask for Pictures<'_> {
                 chunk,
                 size,
                 self.inference.post_process,
+                self.extras.offsets,
             )?;
             for (image, result) in chunk.iter().zip(results) {
                 match result {
-                    Ok(disp) => write_picture(self.out, image, &disp, self.save_depth)?,
+                    Ok(picture) => write_picture(self.out, image, &picture, self.extras)?,
                     Err(e) => {
                         let name = image.file_name().unwrap_or_default().to_string_lossy();
                         bar.suspend(|| eprintln!("-> Skipped {name}: {e}"));
