@@ -616,8 +616,8 @@ impl<B: AutodiffBackend> Replica<B> {
     }
 }
 
-/// A device tensor's values on the host, as f32 in row-major order.
-pub fn to_host<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+/// A device vector on the host.
+pub fn to_host<B: Backend>(t: Tensor<B, 1>) -> Vec<f32> {
     t.into_data().convert::<f32>().into_vec().expect("f32 data")
 }
 

@@ -221,8 +221,8 @@ pub fn predict_batch<B: Backend>(
         Tensor::<B, 4>::from_data(TensorData::new(batch, [rows, 3, height, width]), device);
     let mut out = net.forward(images);
     let offsets = (offsets && !out.offsets.is_empty())
-        .then(|| to_host(out.offsets.swap_remove(0).narrow(0, 0, n)));
-    let mut disp = to_host(out.disps.swap_remove(0));
+        .then(|| to_host(out.offsets.swap_remove(0).narrow(0, 0, n).flatten(0, 3)));
+    let mut disp = to_host(out.disps.swap_remove(0).flatten(0, 3));
     for d in disp.iter_mut() {
         *d = disp_to_depth(*d, MIN_DEPTH, MAX_DEPTH).0;
     }
