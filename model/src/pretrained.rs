@@ -79,14 +79,15 @@ pub enum PretrainedError {
     #[error(transparent)]
     Read(#[from] WeightsError),
     /// The file does not hold the network's weights.
-    #[error("{} does not fit the {network}: {source}", path.display())]
+    // `problem` is in the message, not the source chain, so that it is said once.
+    #[error("{} does not fit the {network}: {problem}", path.display())]
     Fit {
         /// The file.
         path: PathBuf,
         /// The network it was for.
         network: Network,
         /// The key missing or of the wrong shape.
-        source: AuthorsWeightsError,
+        problem: AuthorsWeightsError,
     },
 }
 
@@ -185,7 +186,7 @@ pub fn load_configured<B: Backend>(
     let mut loaded = Vec::new();
     if let Some((path, tensors)) = &depth_file {
         let report = load_depth_encoder(&mut model.depth, tensors)
-            .map_err(|source| fit(path, Network::DepthEncoder, source))?;
+            .map_err(|problem| fit(path, Network::DepthEncoder, problem))?;
         loaded.push(done(Network::DepthEncoder, path, report));
     }
     if let Some(path) = config.pose_pretrained_file() {
@@ -199,17 +200,17 @@ pub fn load_configured<B: Backend>(
         };
         let layers = config.model.pose_layers;
         let report = load_pose_encoder(&mut model.pose.encoder, layers, tensors)
-            .map_err(|source| fit(path, Network::PoseEncoder, source))?;
+            .map_err(|problem| fit(path, Network::PoseEncoder, problem))?;
         loaded.push(done(Network::PoseEncoder, path, report));
     }
     Ok(loaded)
 }
 
-fn fit(path: &Path, network: Network, source: AuthorsWeightsError) -> PretrainedError {
+fn fit(path: &Path, network: Network, problem: AuthorsWeightsError) -> PretrainedError {
     PretrainedError::Fit {
         path: path.into(),
         network,
-        source,
+        problem,
     }
 }
 
@@ -252,25 +253,37 @@ mod tests {
             .collect()
     }
 
+    /// A folder removed when dropped.
+    struct Scratch(PathBuf);
+
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
+    /// `tensors` as a safetensors file of its own, in a folder removed with the guard.
+    fn written(tensors: &NamedTensors, test: &str) -> (PathBuf, Scratch) {
+        let name = format!("monodist-pretrained-{test}-{}", std::process::id());
+        let dir = std::env::temp_dir().join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("weights.safetensors");
+        let bytes = crate::weights::encode_safetensors(tensors, None).unwrap();
+        std::fs::write(&path, bytes).unwrap();
+        (path, Scratch(dir))
+    }
+
     /// One torchvision file gives both encoders of a ResNet18 network: the depth encoder as it
     /// is (`downsample.0/1` mapped), the pose encoder with conv1 repeated over both frames and
     /// halved; the classifier is named, not dropped silently.
     #[test]
     fn a_torchvision_file_builds_both_encoders_as_monodepth2_does() {
         let file = torchvision_resnet18();
-        let dir = std::env::temp_dir().join(format!("monodist-pretrained-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("resnet18.safetensors");
-        std::fs::write(
-            &path,
-            crate::weights::encode_safetensors(&file, None).unwrap(),
-        )
-        .unwrap();
+        let (path, _dir) = written(&file, "both");
         let mut config = TrainConfig::baseline("d".into(), "s".into());
         config.pretrained = Some(path.clone());
         let mut model = config.model.init::<Cpu>(&Default::default());
         let loaded = load_configured(&mut model, &config).unwrap();
-        std::fs::remove_dir_all(&dir).unwrap();
 
         let networks: Vec<_> = loaded.iter().map(|l| l.network).collect();
         assert_eq!(networks, [Network::DepthEncoder, Network::PoseEncoder]);
@@ -318,6 +331,27 @@ mod tests {
             "`bn1.weight` has shape [32]; the network expects [64]"
         );
         assert_eq!(named_tensors(&net), before, "nothing applied");
+    }
+
+    /// The error of a configured file names the file, the network and the key, once.
+    #[test]
+    fn a_configured_file_of_another_encoder_is_named_with_its_network() {
+        let (path, _dir) = written(&torchvision_resnet18(), "other");
+        let mut config = TrainConfig::baseline("d".into(), "s".into());
+        config.model.encoder = Some(Encoder::MpvitTiny);
+        config.pretrained = Some(path.clone());
+        let mut model = config.model.init::<Cpu>(&Default::default());
+        let err = load_configured(&mut model, &config).unwrap_err();
+        let message = err.to_string();
+        let start = format!(
+            "{} does not fit the depth encoder: the state dict has no `",
+            path.display()
+        );
+        assert!(message.starts_with(&start), "{message}");
+        assert!(
+            std::error::Error::source(&err).is_none(),
+            "said once: {message}"
+        );
     }
 
     #[test]
