@@ -67,6 +67,11 @@ pub enum CheckpointError {
     },
     #[error("{} already exists: use --resume, or another --out", .0.display())]
     Exists(PathBuf),
+    #[error(
+        "rank 0 uploaded weights (sha256 {found}) other than those every replica holds \
+         (sha256 {agreed}): refused"
+    )]
+    NotAgreed { found: String, agreed: String },
 }
 
 /// Why a checkpoint folder is not trusted. Names the file at fault; the folder is the
@@ -202,16 +207,26 @@ fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
         .map_err(io(path))
 }
 
-/// Writes the checkpoint of `position.epoch` atomically; returns its folder. `weights` are
-/// the bytes the replicas agreed on.
+/// Writes the checkpoint of `position.epoch` atomically; returns its folder. `weights` must
+/// be the bytes the replicas agreed on, whose SHA-256 is `agreed_sha256`: other bytes are
+/// refused before anything is written.
 pub fn write(
     out: &Path,
     config: &TrainConfig,
     position: &Position,
     weights: &[u8],
+    agreed_sha256: &str,
     optimizer: &[u8],
     metrics: &serde_json::Value,
 ) -> Result<PathBuf, CheckpointError> {
+    // Hashed once: the digest checked here goes into state.json and the manifest.
+    let weights_sha256 = sha256(weights);
+    if weights_sha256 != agreed_sha256 {
+        return Err(CheckpointError::NotAgreed {
+            found: weights_sha256,
+            agreed: agreed_sha256.to_string(),
+        });
+    }
     let parent = checkpoints_dir(out);
     fs::create_dir_all(&parent).map_err(io(&parent))?;
     let target = epoch_dir(out, position.epoch);
@@ -220,8 +235,6 @@ pub fn write(
         fs::remove_dir_all(&temp).map_err(io(&temp))?;
     }
     fs::create_dir(&temp).map_err(io(&temp))?;
-    // Hashed once: the same digest goes into state.json and the manifest.
-    let weights_sha256 = sha256(weights);
     let state = State {
         position: position.clone(),
         weights_sha256: weights_sha256.clone(),
@@ -474,8 +487,22 @@ mod tests {
         let config = TrainConfig::paper("d".into(), "s".into());
         let metrics = serde_json::json!({"loss": 0.5});
         let weights = [epoch as u8; 3];
-        write(out, &config, &position(epoch), &weights, b"opt", &metrics).unwrap();
+        let agreed = sha256(&weights);
+        write(out, &config, &position(epoch), &weights, &agreed, b"opt", &metrics).unwrap();
         config
+    }
+
+    #[test]
+    fn weights_other_than_the_agreed_are_refused_and_nothing_is_written() {
+        let out = tempfile::tempdir().unwrap();
+        let config = TrainConfig::paper("d".into(), "s".into());
+        let metrics = serde_json::json!({});
+        let agreed = sha256(b"agreed");
+        let written = write(out.path(), &config, &position(0), b"other", &agreed, b"o", &metrics);
+        let refused = written.unwrap_err().to_string();
+        assert!(refused.starts_with("rank 0 uploaded weights (sha256 "), "{refused}");
+        assert!(refused.ends_with(&format!("(sha256 {agreed}): refused")), "{refused}");
+        assert!(names(out.path()).is_empty());
     }
 
     /// Checkpoints of epochs `0..epochs` under `out`.

@@ -92,6 +92,12 @@ pub struct Args {
     /// PEM CA certificate that signed every certificate of the run (passed to local workers).
     #[arg(long, help_heading = "Security")]
     pub tls_ca: Option<PathBuf>,
+    /// Mutual TLS: serve only callers whose certificate (a worker's --tls-cert) this PEM CA
+    /// signed; others fail the handshake [default: any caller that completes TLS, the token
+    /// still gating every call]. Passed to local workers, whose Peer service then requires
+    /// the same of the other workers.
+    #[arg(long, help_heading = "Security")]
+    pub tls_client_ca: Option<PathBuf>,
 
     /// Start the workers on this machine (the `worker` binary next to this one).
     #[arg(long, help_heading = "Local workers")]

@@ -34,7 +34,7 @@ pub struct SpawnOptions<'a> {
     pub backend: &'a str,
     /// Each worker's `--device`, by rank; empty leaves every worker on its default device.
     pub devices: &'a [usize],
-    /// `--tls-cert`, `--tls-key`, `--tls-ca` to hand on.
+    /// `--tls-cert`, `--tls-key`, `--tls-ca` (and `--tls-client-ca`) to hand on.
     pub tls: Vec<(&'static str, PathBuf)>,
     pub logs: &'a Path,
 }

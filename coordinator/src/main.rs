@@ -3,6 +3,7 @@
 mod checkpoint;
 mod cli;
 mod config_file;
+mod credentials;
 mod demo;
 mod local;
 mod metrics;
@@ -77,6 +78,7 @@ async fn run(args: Args) -> Result<()> {
         args.tls_cert.clone(),
         args.tls_key.clone(),
         args.tls_ca.clone(),
+        args.tls_client_ca.clone(),
         None,
     )?;
 
@@ -295,11 +297,15 @@ fn spawn_local(
     };
     let coordinator = format!("{}://127.0.0.1:{port}", proto::tls::scheme(tls));
     let tls_flags = tls.map_or(Vec::new(), |t| {
-        vec![
+        let client_ca = t.client_ca.iter().map(|ca| ("--tls-client-ca", ca.clone()));
+        [
             ("--tls-cert", t.cert.clone()),
             ("--tls-key", t.key.clone()),
             ("--tls-ca", t.ca.clone()),
         ]
+        .into_iter()
+        .chain(client_ca)
+        .collect()
     });
     LocalWorkers::spawn(SpawnOptions {
         count,

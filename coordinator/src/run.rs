@@ -49,7 +49,8 @@ impl Run {
         initial: Option<(Bytes, Bytes)>,
     ) -> Self {
         let config_json = serde_json::to_string(&config).expect("TrainConfig serialises");
-        let state = RunState::new(config.workers, initial);
+        let epochs = start.epoch as u32..config.epochs as u32;
+        let state = RunState::new(config.workers, epochs, initial);
         Run {
             config,
             config_json,

@@ -1,12 +1,13 @@
-//! The Coordinator service: each handler records what its worker says and waits, through
-//! [`Run::wait`], for what it needs from the others. The rules live in [`crate::state`].
+//! The Coordinator service: each handler checks who calls, records what its worker says and
+//! waits, through [`Run::wait`], for what it needs from the others. The rules live in
+//! [`crate::state`].
 
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
 use bytes::Bytes;
-use proto::blob::{chunks, collect, describe};
+use proto::blob::{IncomingBlob, chunks, describe};
 use proto::coordinator_server::Coordinator;
 use proto::*;
 use tokio_stream::Stream;
@@ -15,7 +16,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 use crate::checkpoint::{self, Position};
 use crate::metrics::Event;
 use crate::run::Run;
-use crate::state::{AgreedEpoch, BlobKey, Progress, StateError, check_upload};
+use crate::state::{AgreedEpoch, BlobKey, Fingerprint, Progress, StateError};
 
 pub struct CoordinatorService {
     run: Arc<Run>,
@@ -26,8 +27,14 @@ impl CoordinatorService {
         CoordinatorService { run }
     }
 
-    fn rank(&self, rank: u32) -> Result<usize, Status> {
-        Ok(self.run.read(|state| state.rank(rank))?)
+    /// The rank `request` speaks for, once its credential shows that it may.
+    fn caller<T>(&self, request: &Request<T>, rank: u32) -> Result<usize, Status> {
+        Ok(self.run.read(|state| state.caller(request.metadata(), rank))?)
+    }
+
+    /// The rank whose credential `request`, which names no rank, carries.
+    fn holder<T>(&self, request: &Request<T>) -> Result<usize, Status> {
+        Ok(self.run.read(|state| state.holder(request.metadata()))?)
     }
 
     /// Stops the run for a reason every worker must hear, and answers the caller with it.
@@ -43,11 +50,17 @@ impl From<StateError> for Status {
             StateError::Stopped(_) | StateError::Diverged { .. } | StateError::MissingUpload(_) => {
                 Code::Aborted
             }
-            StateError::Full(_) => Code::ResourceExhausted,
-            StateError::UnknownRank(_) | StateError::NoBlobKind | StateError::UploadRefused(_) => {
-                Code::InvalidArgument
+            StateError::Full(_) | StateError::TooLarge { .. } => Code::ResourceExhausted,
+            StateError::UnknownRank(_)
+            | StateError::NoBlobKind
+            | StateError::UploadRefused { .. }
+            | StateError::WrongEpoch { .. }
+            | StateError::MalformedDigest(_) => Code::InvalidArgument,
+            StateError::NoCredential(_) => Code::Unauthenticated,
+            StateError::WrongCredential(_) | StateError::NotUploader { .. } => {
+                Code::PermissionDenied
             }
-            StateError::NoInitialOptimizer => Code::NotFound,
+            StateError::NotServed(_) => Code::NotFound,
             StateError::Disagree { .. } | StateError::TooFewSamples { .. } => {
                 Code::FailedPrecondition
             }
@@ -72,7 +85,7 @@ impl Coordinator for CoordinatorService {
                 req.protocol_version
             )));
         }
-        let rank = self
+        let (rank, credential) = self
             .run
             .update(|state| state.register(&req.peer_address, &req.hostname))?;
         tracing::info!(
@@ -97,12 +110,13 @@ impl Coordinator for CoordinatorService {
             global_step: start.global_step,
             upload_initial_weights: rank == 0 && !start.resume,
             resume: start.resume,
+            credential: credential.secret().to_string(),
         }))
     }
 
     async fn ready(&self, request: Request<ReadyRequest>) -> Result<Response<ReadyReply>, Status> {
+        let rank = self.caller(&request, request.get_ref().rank)?;
         let req = request.into_inner();
-        let rank = self.rank(req.rank)?;
         self.run.update(|state| state.mark_ready(rank, req));
         // Waiting only for every worker; a plan that fails stops the run for all.
         let plan = self
@@ -120,14 +134,20 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<Streaming<BlobChunk>>,
     ) -> Result<Response<PutBlobReply>, Status> {
-        let (id, data) = collect(request.into_inner())
+        let rank = self.holder(&request)?;
+        let invalid = |e: proto::blob::BlobError| Status::invalid_argument(e.to_string());
+        let incoming = IncomingBlob::open(request.into_inner())
             .await
-            .map_err(|e| Status::invalid_argument(e.to_string()))?;
+            .map_err(invalid)?;
+        let (id, len) = (incoming.id(), incoming.total_len());
         let key = BlobKey::from_wire(&id)?;
-        check_upload(key, self.run.start.resume, self.run.config.epochs)?;
+        // Refused before the rest of it arrives: wrong sender, blob or size.
+        self.run
+            .read(|state| state.admit_upload(rank, key, len))?;
+        let data = incoming.read().await.map_err(invalid)?;
         tracing::debug!("received {} ({} bytes)", describe(&id), data.len());
         self.run
-            .update(|state| state.put_blob(key, Bytes::from(data)));
+            .update(|state| state.put_blob(rank, key, Bytes::from(data)))?;
         Ok(Response::new(PutBlobReply {}))
     }
 
@@ -137,12 +157,11 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<GetBlobRequest>,
     ) -> Result<Response<BlobStream>, Status> {
+        // Only the run's workers download its weights.
+        self.holder(&request)?;
         let id = request.into_inner().id.unwrap_or_default();
         let key = BlobKey::from_wire(&id)?;
-        if key.kind == BlobKind::InitialOptimizer && !self.run.start.resume {
-            return Err(StateError::NoInitialOptimizer.into());
-        }
-        let data = self.run.wait(|state| state.blob(key).map(Ok)).await?;
+        let data = self.run.wait(|state| state.download(key)).await?;
         let stream = tokio_stream::iter(chunks(id, data).map(Ok));
         Ok(Response::new(Box::pin(stream)))
     }
@@ -151,8 +170,8 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<HeartbeatRequest>,
     ) -> Result<Response<HeartbeatReply>, Status> {
+        let rank = self.caller(&request, request.get_ref().rank)?;
         let req = request.into_inner();
-        let rank = self.rank(req.rank)?;
         let progress = Progress {
             phase: Phase::try_from(req.phase).unwrap_or(Phase::Unspecified),
             epoch: req.epoch,
@@ -171,8 +190,8 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<StepReport>,
     ) -> Result<Response<StepReply>, Status> {
+        self.caller(&request, request.get_ref().rank)?;
         let report = request.into_inner();
-        self.rank(report.rank)?;
         self.run.update(|state| state.tally(&report));
         let _ = self.run.events.send(Event::Step(report));
         Ok(Response::new(StepReply {}))
@@ -182,12 +201,18 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<EpochEndRequest>,
     ) -> Result<Response<EpochEndReply>, Status> {
+        let rank = self.caller(&request, request.get_ref().rank)?;
         let req = request.into_inner();
-        let rank = self.rank(req.rank)?;
+        // A call that is not where the run is, is refused; the run goes on.
+        self.run.read(|state| state.check_epoch_end(rank, &req))?;
         let epoch = req.epoch;
+        let fingerprint = Fingerprint {
+            hash: req.weights_hash,
+            sha256: req.weights_sha256,
+        };
         let agreed = self
             .run
-            .update(|state| state.end_epoch(rank, epoch, req.weights_hash))
+            .update(|state| state.end_epoch(rank, epoch, fingerprint))
             .map_err(|e| self.stop_with(e))?;
         if let Some(agreed) = agreed {
             spawn_checkpoint(Arc::clone(&self.run), epoch, agreed);
@@ -206,8 +231,8 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<ShutdownRequest>,
     ) -> Result<Response<ShutdownReply>, Status> {
+        let rank = self.caller(&request, request.get_ref().rank)?;
         let req = request.into_inner();
-        let rank = self.rank(req.rank)?;
         if req.error.is_empty() {
             tracing::info!("rank {rank} finished");
             self.run.update(|state| state.finish(rank));
@@ -240,6 +265,7 @@ fn spawn_checkpoint(run: Arc<Run>, epoch: u32, agreed: AgreedEpoch) {
             &run.config,
             &position,
             &agreed.weights,
+            &agreed.weights_sha256,
             &agreed.optimizer,
             &summary,
         );

@@ -1,16 +1,20 @@
-//! What the coordinator knows about a run, and every rule of how it changes: registration,
-//! the agreed epoch length, blobs, the epoch-end agreement, heartbeats and the stop. Plain
-//! data with methods, so each rule is tested without a server; [`crate::run::Run`] shares
-//! it between the handlers.
+//! What the coordinator knows about a run, and every rule of how it changes: registration
+//! and credentials, the agreed epoch length, who uploads which blob and how large it may be,
+//! the epoch-end agreement, heartbeats and the stop. Plain data with methods, so each rule is
+//! tested without a server; [`crate::run::Run`] shares it between the handlers.
 
 use std::collections::HashMap;
+use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use model::config::TrainConfig;
 use proto::blob::describe;
-use proto::{BlobId, BlobKind, Phase, ReadyRequest, StepReport};
+use proto::credential::Credential;
+use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, StepReport};
+use tonic::metadata::MetadataMap;
 
+use crate::credentials::Credentials;
 use crate::tally::EpochTally;
 
 /// A training worker whose position has not moved for this many times `--heartbeat-timeout`
@@ -40,6 +44,58 @@ impl BlobKey {
             Ok(kind) => Ok(BlobKey::new(kind, id.epoch)),
         }
     }
+
+    /// `kind (epoch N)`, for messages.
+    fn describe(self) -> String {
+        describe(&BlobId {
+            kind: self.kind as i32,
+            epoch: self.epoch,
+        })
+    }
+}
+
+/// Room in a blob beyond its 4 bytes a value: the safetensors header (names, shapes,
+/// offsets: some 100 bytes a tensor, a few hundred kilobytes for the largest network) and
+/// any integer buffers a network keeps outside its parameters.
+pub const BLOB_SLACK_BYTES: u64 = 16 << 20;
+
+/// The model's size, as every worker reported it when ready: what bounds each blob.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ModelSize {
+    pub parameters: u64,
+    pub statistics: u64,
+}
+
+impl ModelSize {
+    /// The most bytes a blob of `kind` holds for this model: weights and BatchNorm
+    /// statistics, or the optimizer's two moments a parameter, as f32, and the slack.
+    pub fn max_blob_bytes(self, kind: BlobKind) -> u64 {
+        let values = match kind {
+            BlobKind::InitialWeights | BlobKind::EpochWeights => {
+                self.parameters.saturating_add(self.statistics)
+            }
+            BlobKind::InitialOptimizer | BlobKind::EpochOptimizer => {
+                self.parameters.saturating_mul(2)
+            }
+            BlobKind::Unspecified => 0,
+        };
+        values.saturating_mul(4).saturating_add(BLOB_SLACK_BYTES)
+    }
+}
+
+/// What a replica says its weights are at an epoch's end: their `weights_hash`, and the
+/// SHA-256 of the bytes rank 0 uploads of them (64 lowercase hex digits).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Fingerprint {
+    pub hash: u64,
+    pub sha256: String,
+}
+
+impl Fingerprint {
+    fn describe(&self) -> String {
+        let short = self.sha256.get(..16).unwrap_or(&self.sha256);
+        format!("{:016x} sha256 {short}..", self.hash)
+    }
 }
 
 /// Why a worker's request cannot be granted (or the run cannot go on).
@@ -51,6 +107,21 @@ pub enum StateError {
     Full(usize),
     #[error("rank {0} is not registered in this run")]
     UnknownRank(u32),
+    #[error(
+        "no credential for {}: every call after Register carries the {} its RegisterReply gave",
+        for_rank(.0), proto::credential::CREDENTIAL_HEADER
+    )]
+    NoCredential(Option<u32>),
+    #[error("wrong credential for {}", for_rank(.0))]
+    WrongCredential(Option<u32>),
+    #[error("rank {rank} ended epoch {epoch}, the run is in epoch {expected}")]
+    WrongEpoch {
+        rank: usize,
+        epoch: u64,
+        expected: u64,
+    },
+    #[error("rank {0}'s weights_sha256 is not 64 lowercase hex digits")]
+    MalformedDigest(usize),
     #[error(
         "the workers disagree on the number of {what} ({listing}): do they read the same data and configuration?"
     )]
@@ -66,14 +137,31 @@ pub enum StateError {
     },
     #[error("no blob kind given")]
     NoBlobKind,
-    #[error("the coordinator does not take uploads of {0} in this run")]
-    UploadRefused(String),
-    #[error("a fresh run has no initial optimizer state")]
-    NoInitialOptimizer,
+    #[error("rank {rank} may not upload {blob}: only rank 0 uploads")]
+    NotUploader { rank: usize, blob: String },
+    #[error("the coordinator does not take {blob} now: {why}")]
+    UploadRefused { blob: String, why: String },
+    #[error(
+        "{blob} of {len} bytes is refused: a model of {} parameters and {} statistics needs \
+         at most {cap}",
+        size.parameters, size.statistics
+    )]
+    TooLarge {
+        blob: String,
+        len: u64,
+        cap: u64,
+        size: ModelSize,
+    },
+    #[error("{0} is not served in this run")]
+    NotServed(String),
     #[error("the replicas diverged: their weights differ at the end of epoch {epoch} ({listing})")]
     Diverged { epoch: u32, listing: String },
     #[error("epoch {0} ended without rank 0's checkpoint upload")]
     MissingUpload(u32),
+}
+
+fn for_rank(rank: &Option<u32>) -> String {
+    rank.map_or("this call".to_string(), |r| format!("rank {r}"))
 }
 
 /// Where a worker said it was in a heartbeat.
@@ -106,6 +194,8 @@ impl Registration {
 #[derive(Debug)]
 pub struct AgreedEpoch {
     pub weights_hash: u64,
+    /// What `weights` must hash to: the bytes every replica says it holds.
+    pub weights_sha256: String,
     pub weights: Bytes,
     pub optimizer: Bytes,
     pub tally: EpochTally,
@@ -116,14 +206,22 @@ pub struct AgreedEpoch {
 #[derive(Debug)]
 pub struct RunState {
     world: usize,
+    /// The epochs this start of the run trains, 0-based.
+    epochs: Range<u32>,
+    /// A checkpoint provided the initial weights and optimizer state.
+    resume: bool,
     workers: Vec<Registration>,
+    credentials: Credentials,
     ready: Vec<Option<ReadyRequest>>,
     steps_per_epoch: Option<u64>,
     num_samples: u64,
+    /// The model's size once every worker is ready and they agree on it.
+    model_size: Option<ModelSize>,
     blobs: HashMap<BlobKey, Bytes>,
-    /// Per epoch, each rank's weights hash once it has reported it.
-    hashes: HashMap<u32, Vec<Option<u64>>>,
-    /// The newest epoch whose checkpoint is written.
+    /// Each rank's fingerprint at the end of the epoch in progress, once it has reported it.
+    fingerprints: Vec<Option<Fingerprint>>,
+    /// The newest epoch whose replicas agreed, and the newest whose checkpoint is written.
+    agreed: Option<u32>,
     checkpointed: Option<u32>,
     tally: EpochTally,
     finished: Vec<bool>,
@@ -131,9 +229,10 @@ pub struct RunState {
 }
 
 impl RunState {
-    /// A run of `world` workers; a resumed one starts holding the checkpoint's weights and
-    /// optimizer state.
-    pub fn new(world: usize, initial: Option<(Bytes, Bytes)>) -> Self {
+    /// A run of `world` workers training `epochs`; a resumed one starts holding the
+    /// checkpoint's weights and optimizer state.
+    pub fn new(world: usize, epochs: Range<u32>, initial: Option<(Bytes, Bytes)>) -> Self {
+        let resume = initial.is_some();
         let mut blobs = HashMap::new();
         if let Some((weights, optimizer)) = initial {
             blobs.insert(BlobKey::new(BlobKind::InitialWeights, 0), weights);
@@ -141,12 +240,17 @@ impl RunState {
         }
         RunState {
             world,
+            epochs,
+            resume,
             workers: Vec::new(),
+            credentials: Credentials::default(),
             ready: vec![None; world],
             steps_per_epoch: None,
             num_samples: 0,
+            model_size: None,
             blobs,
-            hashes: HashMap::new(),
+            fingerprints: vec![None; world],
+            agreed: None,
             checkpointed: None,
             tally: EpochTally::default(),
             finished: vec![false; world],
@@ -154,8 +258,12 @@ impl RunState {
         }
     }
 
-    /// Gives the next rank to a worker.
-    pub fn register(&mut self, peer_address: &str, hostname: &str) -> Result<usize, StateError> {
+    /// Gives the next rank to a worker, and the credential its later calls carry.
+    pub fn register(
+        &mut self,
+        peer_address: &str,
+        hostname: &str,
+    ) -> Result<(usize, Credential), StateError> {
         if self.workers.len() == self.world {
             return Err(StateError::Full(self.world));
         }
@@ -176,7 +284,7 @@ impl RunState {
                 worker.moved = now;
             }
         }
-        Ok(self.workers.len() - 1)
+        Ok((self.workers.len() - 1, self.credentials.issue()))
     }
 
     pub fn registered(&self) -> usize {
@@ -193,14 +301,19 @@ impl RunState {
         })
     }
 
-    /// The rank a request speaks for, if it is registered.
-    pub fn rank(&self, rank: u32) -> Result<usize, StateError> {
+    /// The rank a call speaks for, if it is registered and the call carries its credential.
+    pub fn caller(&self, metadata: &MetadataMap, rank: u32) -> Result<usize, StateError> {
         let index = rank as usize;
-        if index < self.workers.len() {
-            Ok(index)
-        } else {
-            Err(StateError::UnknownRank(rank))
+        if index >= self.workers.len() {
+            return Err(StateError::UnknownRank(rank));
         }
+        self.credentials.check(metadata, index)?;
+        Ok(index)
+    }
+
+    /// The rank whose credential a call that names no rank carries.
+    pub fn holder(&self, metadata: &MetadataMap) -> Result<usize, StateError> {
+        self.credentials.holder(metadata)
     }
 
     pub fn mark_ready(&mut self, rank: usize, request: ReadyRequest) {
@@ -231,6 +344,10 @@ impl RunState {
             }
             self.num_samples = samples;
             self.steps_per_epoch = Some(steps as u64);
+            self.model_size = Some(ModelSize {
+                parameters: ready[0].num_parameters,
+                statistics: ready[0].num_bn_stats,
+            });
             Ok(steps as u64)
         });
         Some(result)
@@ -240,54 +357,141 @@ impl RunState {
         self.steps_per_epoch
     }
 
-    pub fn put_blob(&mut self, key: BlobKey, data: Bytes) {
-        self.blobs.insert(key, data);
+    /// Whether `rank` may upload `len` bytes as `key`: rank 0 alone, once every worker is
+    /// ready, each blob once (the initial weights of a fresh run, the weights and optimizer
+    /// state of the epoch in progress), no larger than the model needs.
+    pub fn admit_upload(&self, rank: usize, key: BlobKey, len: u64) -> Result<(), StateError> {
+        let blob = key.describe();
+        if rank != 0 {
+            return Err(StateError::NotUploader { rank, blob });
+        }
+        let refused = |why: String| StateError::UploadRefused {
+            blob: key.describe(),
+            why,
+        };
+        let Some(size) = self.model_size else {
+            return Err(refused("not before every worker is ready".into()));
+        };
+        let in_progress = self.epoch_in_progress();
+        match key.kind {
+            BlobKind::InitialWeights if self.resume => {
+                return Err(refused("a resumed run starts from its checkpoint".into()));
+            }
+            BlobKind::InitialWeights if key.epoch == 0 => {}
+            BlobKind::EpochWeights | BlobKind::EpochOptimizer if key.epoch == in_progress => {}
+            _ => return Err(refused(format!("the run is in epoch {}", in_progress + 1))),
+        }
+        if self.blobs.contains_key(&key) {
+            return Err(refused("it is uploaded already".into()));
+        }
+        let cap = size.max_blob_bytes(key.kind);
+        if len > cap {
+            return Err(StateError::TooLarge {
+                blob,
+                len,
+                cap,
+                size,
+            });
+        }
+        Ok(())
     }
 
-    pub fn blob(&self, key: BlobKey) -> Option<Bytes> {
-        self.blobs.get(&key).cloned()
+    /// Stores an upload [`admit_upload`](Self::admit_upload) still admits.
+    pub fn put_blob(&mut self, rank: usize, key: BlobKey, data: Bytes) -> Result<(), StateError> {
+        self.admit_upload(rank, key, data.len() as u64)?;
+        self.blobs.insert(key, data);
+        Ok(())
+    }
+
+    /// The blob `key` once it may be served (`None` until then): the initial weights, the
+    /// initial optimizer state of a resumed run, and an epoch's weights (the next epoch's
+    /// teacher) once its checkpoint is written, so never bytes the replicas did not agree on.
+    pub fn download(&self, key: BlobKey) -> Option<Result<Bytes, StateError>> {
+        let served = match key.kind {
+            BlobKind::InitialWeights => key.epoch == 0,
+            BlobKind::InitialOptimizer => self.resume && key.epoch == 0,
+            BlobKind::EpochWeights => self.epochs.contains(&key.epoch),
+            BlobKind::EpochOptimizer | BlobKind::Unspecified => false,
+        };
+        if !served {
+            return Some(Err(StateError::NotServed(key.describe())));
+        }
+        if key.kind == BlobKind::EpochWeights && !self.is_checkpointed(key.epoch) {
+            return None;
+        }
+        match self.blobs.get(&key) {
+            Some(data) => Some(Ok(data.clone())),
+            // Once a checkpoint is written only its weights stay: the rest never comes back.
+            None if self.checkpointed.is_some() => {
+                Some(Err(StateError::NotServed(key.describe())))
+            }
+            None => None,
+        }
+    }
+
+    /// The epoch whose end the replicas are to agree on next, 0-based.
+    fn epoch_in_progress(&self) -> u32 {
+        self.agreed.map_or(self.epochs.start, |epoch| epoch + 1)
     }
 
     pub fn tally(&mut self, report: &StepReport) {
         self.tally.add(report);
     }
 
-    /// Records `rank`'s weights hash at the end of `epoch`. When it is the last to arrive,
-    /// the hashes must agree and rank 0's upload be there; the epoch's tally is then handed
-    /// over for the checkpoint (`Ok(None)` while ranks are missing).
+    /// Refuses an epoch end that is not of the epoch in progress, or whose digest is not one.
+    pub fn check_epoch_end(&self, rank: usize, request: &EpochEndRequest) -> Result<(), StateError> {
+        let expected = self.epoch_in_progress();
+        if request.epoch != expected {
+            return Err(StateError::WrongEpoch {
+                rank,
+                epoch: u64::from(request.epoch) + 1,
+                expected: u64::from(expected) + 1,
+            });
+        }
+        let digest = &request.weights_sha256;
+        let hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
+        if digest.len() != 64 || !digest.bytes().all(hex) {
+            return Err(StateError::MalformedDigest(rank));
+        }
+        Ok(())
+    }
+
+    /// Records `rank`'s fingerprint at the end of `epoch` (the one in progress, as
+    /// [`check_epoch_end`](Self::check_epoch_end) checked). When it is the last to arrive, the
+    /// fingerprints must agree and rank 0's uploads be there; the epoch's tally is then
+    /// handed over for the checkpoint (`Ok(None)` while ranks are missing).
     pub fn end_epoch(
         &mut self,
         rank: usize,
         epoch: u32,
-        weights_hash: u64,
+        fingerprint: Fingerprint,
     ) -> Result<Option<AgreedEpoch>, StateError> {
-        let world = self.world;
-        let hashes = self
-            .hashes
-            .entry(epoch)
-            .or_insert_with(|| vec![None; world]);
-        hashes[rank] = Some(weights_hash);
-        let Some(hashes) = hashes.iter().copied().collect::<Option<Vec<u64>>>() else {
+        self.fingerprints[rank] = Some(fingerprint);
+        let Some(all) = self.fingerprints.iter().cloned().collect::<Option<Vec<_>>>() else {
             return Ok(None);
         };
-        if hashes.iter().any(|h| *h != hashes[0]) {
-            let listing: Vec<String> = hashes
+        self.fingerprints = vec![None; self.world];
+        self.agreed = Some(epoch);
+        if all.iter().any(|f| *f != all[0]) {
+            let listing: Vec<String> = all
                 .iter()
                 .enumerate()
-                .map(|(r, h)| format!("rank {r}: {h:016x}"))
+                .map(|(r, f)| format!("rank {r}: {}", f.describe()))
                 .collect();
             return Err(StateError::Diverged {
                 epoch: epoch + 1,
                 listing: listing.join(", "),
             });
         }
-        let weights = self.blob(BlobKey::new(BlobKind::EpochWeights, epoch));
-        let optimizer = self.blob(BlobKey::new(BlobKind::EpochOptimizer, epoch));
-        let (Some(weights), Some(optimizer)) = (weights, optimizer) else {
+        let weights = self.blobs.get(&BlobKey::new(BlobKind::EpochWeights, epoch));
+        let optimizer = self.blobs.get(&BlobKey::new(BlobKind::EpochOptimizer, epoch));
+        let (Some(weights), Some(optimizer)) = (weights.cloned(), optimizer.cloned()) else {
             return Err(StateError::MissingUpload(epoch + 1));
         };
+        let Fingerprint { hash, sha256 } = all.into_iter().next().expect("a world of ranks");
         Ok(Some(AgreedEpoch {
-            weights_hash: hashes[0],
+            weights_hash: hash,
+            weights_sha256: sha256,
             weights,
             optimizer,
             tally: std::mem::take(&mut self.tally),
@@ -419,24 +623,6 @@ fn agree(ready: &[&ReadyRequest]) -> Result<u64, StateError> {
     Ok(first.num_samples)
 }
 
-/// What an upload of `key` may be in a run that starts fresh or resumes, of `epochs` epochs.
-pub fn check_upload(key: BlobKey, resume: bool, epochs: usize) -> Result<(), StateError> {
-    let accepted = match key.kind {
-        BlobKind::InitialWeights => !resume,
-        BlobKind::EpochWeights | BlobKind::EpochOptimizer => (key.epoch as usize) < epochs,
-        BlobKind::InitialOptimizer | BlobKind::Unspecified => false,
-    };
-    if accepted {
-        Ok(())
-    } else {
-        let id = BlobId {
-            kind: key.kind as i32,
-            epoch: key.epoch,
-        };
-        Err(StateError::UploadRefused(describe(&id)))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -459,31 +645,67 @@ mod tests {
         }
     }
 
+    /// A fresh run of two workers and three epochs.
+    fn fresh() -> RunState {
+        RunState::new(2, 0..3, None)
+    }
+
+    fn rank_of(registered: Result<(usize, Credential), StateError>) -> Result<usize, StateError> {
+        registered.map(|(rank, _)| rank)
+    }
+
     /// Two workers registered and ready with `samples` each.
     fn two_ready(samples: [u64; 2]) -> RunState {
-        let mut state = RunState::new(2, None);
+        let mut state = fresh();
         for (rank, n) in samples.into_iter().enumerate() {
-            assert_eq!(state.register(&format!("w{rank}:1"), "host"), Ok(rank));
+            assert_eq!(rank_of(state.register(&format!("w{rank}:1"), "host")), Ok(rank));
             state.mark_ready(rank, ready(rank as u32, n));
         }
         state
     }
 
+    /// Two workers that agreed on an epoch of 20 samples each in batches of 2.
+    fn two_planned() -> RunState {
+        let mut state = two_ready([20, 20]);
+        state.plan(&config(2, None)).unwrap().unwrap();
+        state
+    }
+
+    fn carrying(credential: &Credential) -> MetadataMap {
+        let mut metadata = MetadataMap::new();
+        credential.attach_to(&mut metadata);
+        metadata
+    }
+
     #[test]
     fn ranks_follow_registration_and_the_run_fills_up() {
-        let mut state = RunState::new(2, None);
-        assert_eq!(state.register("a:1", "ha"), Ok(0));
+        let mut state = fresh();
+        let (zero, first) = state.register("a:1", "ha").unwrap();
+        assert_eq!(zero, 0);
         assert_eq!(state.peers(), None);
-        assert_eq!(state.register("b:1", "hb"), Ok(1));
-        assert_eq!(state.register("c:1", "hc"), Err(StateError::Full(2)));
+        let (one, second) = state.register("b:1", "hb").unwrap();
+        assert_eq!(one, 1);
+        assert_ne!(first, second);
+        assert_eq!(
+            rank_of(state.register("c:1", "hc")),
+            Err(StateError::Full(2))
+        );
         assert_eq!(state.peers().unwrap(), ["a:1", "b:1"]);
-        assert_eq!(state.rank(1), Ok(1));
-        assert_eq!(state.rank(2), Err(StateError::UnknownRank(2)));
+        assert_eq!(state.caller(&carrying(&second), 1), Ok(1));
+        assert_eq!(state.holder(&carrying(&second)), Ok(1));
+        assert_eq!(
+            state.caller(&carrying(&first), 1),
+            Err(StateError::WrongCredential(Some(1)))
+        );
+        assert_eq!(
+            state.caller(&carrying(&first), 2),
+            Err(StateError::UnknownRank(2))
+        );
     }
 
     #[test]
     fn the_plan_waits_for_every_worker_then_splits_the_samples() {
-        let mut state = RunState::new(2, None);
+        let mut state = fresh();
         state.register("a:1", "h").unwrap();
         state.mark_ready(0, ready(0, 20));
         assert_eq!(state.plan(&config(2, None)), None);
@@ -513,53 +735,100 @@ mod tests {
         );
     }
 
+    fn fingerprint(hash: u64) -> Fingerprint {
+        Fingerprint {
+            hash,
+            sha256: format!("{hash:064x}"),
+        }
+    }
+
+    fn epoch_end(epoch: u32, hash: u64) -> EpochEndRequest {
+        EpochEndRequest {
+            rank: 0,
+            epoch,
+            weights_hash: hash,
+            weights_sha256: fingerprint(hash).sha256,
+        }
+    }
+
+    /// Rank 0's uploads at the end of `epoch`.
+    fn upload_epoch(state: &mut RunState, epoch: u32) {
+        let weights = BlobKey::new(BlobKind::EpochWeights, epoch);
+        state.put_blob(0, weights, Bytes::from_static(b"w")).unwrap();
+        let optimizer = BlobKey::new(BlobKind::EpochOptimizer, epoch);
+        state.put_blob(0, optimizer, Bytes::from_static(b"o")).unwrap();
+    }
+
     #[test]
-    fn an_epoch_ends_when_every_hash_agrees_and_the_upload_is_there() {
-        let mut state = two_ready([20, 20]);
-        state.put_blob(
-            BlobKey::new(BlobKind::EpochWeights, 0),
-            Bytes::from_static(b"w"),
-        );
-        state.put_blob(
-            BlobKey::new(BlobKind::EpochOptimizer, 0),
-            Bytes::from_static(b"o"),
-        );
+    fn an_epoch_ends_when_every_fingerprint_agrees_and_the_upload_is_there() {
+        let mut state = two_planned();
+        upload_epoch(&mut state, 0);
         state.tally(&StepReport::default());
-        assert!(state.end_epoch(1, 0, 7).unwrap().is_none());
-        let agreed = state.end_epoch(0, 0, 7).unwrap().unwrap();
+        assert!(state.end_epoch(1, 0, fingerprint(7)).unwrap().is_none());
+        let agreed = state.end_epoch(0, 0, fingerprint(7)).unwrap().unwrap();
         assert_eq!((agreed.weights_hash, &agreed.weights[..]), (7, &b"w"[..]));
+        assert_eq!(agreed.weights_sha256, fingerprint(7).sha256);
         assert_eq!(agreed.tally.summary()["images"], 0);
-        assert!(!state.is_checkpointed(0));
+        // The agreed epoch is over: its end is not taken twice; the next one's is.
+        let again = state.check_epoch_end(1, &epoch_end(0, 7));
+        assert!(matches!(again, Err(StateError::WrongEpoch { epoch: 1, expected: 2, .. })));
+        assert_eq!(state.check_epoch_end(1, &epoch_end(1, 7)), Ok(()));
+        // Its weights are served once the checkpoint is written, never before.
+        let teacher = BlobKey::new(BlobKind::EpochWeights, 0);
+        assert!(state.download(teacher).is_none());
         state.checkpoint_written(0);
         assert!(state.is_checkpointed(0));
         // The teacher of the next epoch stays; the optimizer state goes.
+        assert_eq!(state.download(teacher), Some(Ok(Bytes::from_static(b"w"))));
         assert!(
             state
-                .blob(BlobKey::new(BlobKind::EpochWeights, 0))
-                .is_some()
-        );
-        assert!(
-            state
-                .blob(BlobKey::new(BlobKind::EpochOptimizer, 0))
+                .blobs
+                .get(&BlobKey::new(BlobKind::EpochOptimizer, 0))
                 .is_none()
         );
     }
 
     #[test]
     fn diverged_replicas_and_a_missing_upload_end_the_epoch_in_error() {
-        let mut state = two_ready([20, 20]);
-        state.end_epoch(0, 0, 1).unwrap();
-        let err = state.end_epoch(1, 0, 2).unwrap_err();
+        let mut state = two_planned();
+        state.end_epoch(0, 0, fingerprint(1)).unwrap();
+        let err = state.end_epoch(1, 0, fingerprint(2)).unwrap_err();
         assert_eq!(
             err.to_string(),
             "the replicas diverged: their weights differ at the end of epoch 1 \
-             (rank 0: 0000000000000001, rank 1: 0000000000000002)"
+             (rank 0: 0000000000000001 sha256 0000000000000000.., \
+             rank 1: 0000000000000002 sha256 0000000000000000..)"
         );
-        state.end_epoch(0, 1, 5).unwrap();
+        state.end_epoch(0, 1, fingerprint(5)).unwrap();
         assert_eq!(
-            state.end_epoch(1, 1, 5).unwrap_err(),
+            state.end_epoch(1, 1, fingerprint(5)).unwrap_err(),
             StateError::MissingUpload(2)
         );
+    }
+
+    #[test]
+    fn an_epoch_end_names_the_epoch_in_progress_and_a_digest() {
+        let state = two_planned();
+        assert_eq!(state.check_epoch_end(1, &epoch_end(0, 3)), Ok(()));
+        assert_eq!(
+            state.check_epoch_end(1, &epoch_end(u32::MAX, 3)),
+            Err(StateError::WrongEpoch {
+                rank: 1,
+                epoch: 1 << 32,
+                expected: 1
+            })
+        );
+        for digest in ["", "ABCD", &"0".repeat(63), &"g".repeat(64)] {
+            let request = EpochEndRequest {
+                weights_sha256: digest.to_string(),
+                ..epoch_end(0, 3)
+            };
+            assert_eq!(
+                state.check_epoch_end(1, &request),
+                Err(StateError::MalformedDigest(1)),
+                "{digest}"
+            );
+        }
     }
 
     #[test]
@@ -609,7 +878,7 @@ mod tests {
 
     #[test]
     fn silence_counts_only_once_every_worker_has_registered() {
-        let mut state = RunState::new(2, None);
+        let mut state = fresh();
         state.register("a:1", "h").unwrap();
         // Rank 0 waits for rank 1 without heartbeating: a late joiner is no failure.
         let minute = Duration::from_secs(60);
@@ -660,20 +929,78 @@ mod tests {
     }
 
     #[test]
-    fn uploads_are_taken_only_where_the_run_expects_them() {
+    fn only_rank_0_uploads_each_blob_once_and_no_larger_than_the_model_needs() {
         let initial = BlobKey::new(BlobKind::InitialWeights, 0);
-        assert_eq!(check_upload(initial, false, 3), Ok(()));
-        assert!(check_upload(initial, true, 3).is_err());
+        let mut state = two_ready([20, 20]);
+        let early = state.admit_upload(0, initial, 1).unwrap_err().to_string();
+        assert!(early.ends_with("not before every worker is ready"), "{early}");
+        state.plan(&config(2, None)).unwrap().unwrap();
+        // 10 parameters and 4 statistics (see `ready`): 56 bytes of weights, 80 of moments.
+        let size = ModelSize {
+            parameters: 10,
+            statistics: 4,
+        };
+        assert_eq!(size.max_blob_bytes(BlobKind::EpochWeights), 56 + BLOB_SLACK_BYTES);
+        assert_eq!(size.max_blob_bytes(BlobKind::EpochOptimizer), 80 + BLOB_SLACK_BYTES);
         assert_eq!(
-            check_upload(BlobKey::new(BlobKind::EpochWeights, 2), false, 3),
-            Ok(())
+            state.admit_upload(1, initial, 1),
+            Err(StateError::NotUploader {
+                rank: 1,
+                blob: "initial_weights (epoch 0)".into()
+            })
         );
-        assert!(check_upload(BlobKey::new(BlobKind::EpochOptimizer, 3), false, 3).is_err());
-        assert!(check_upload(BlobKey::new(BlobKind::InitialOptimizer, 0), true, 3).is_err());
+        let cap = 56 + BLOB_SLACK_BYTES;
+        assert_eq!(state.admit_upload(0, initial, cap), Ok(()));
+        let large = state.admit_upload(0, initial, cap + 1).unwrap_err();
+        assert!(matches!(large, StateError::TooLarge { cap: c, .. } if c == cap), "{large}");
+        state.put_blob(0, initial, Bytes::from_static(b"i")).unwrap();
+        let twice = state.admit_upload(0, initial, 1).unwrap_err().to_string();
+        assert!(twice.ends_with("it is uploaded already"), "{twice}");
+        // Epoch blobs of the epoch in progress only; the initial optimizer state never.
+        let epoch = |kind, epoch| BlobKey::new(kind, epoch);
+        assert_eq!(state.admit_upload(0, epoch(BlobKind::EpochWeights, 0), 1), Ok(()));
+        for refused in [
+            epoch(BlobKind::EpochWeights, 1),
+            epoch(BlobKind::EpochOptimizer, u32::MAX),
+            epoch(BlobKind::InitialOptimizer, 0),
+            epoch(BlobKind::InitialWeights, 1),
+        ] {
+            let err = state.admit_upload(0, refused, 1).unwrap_err().to_string();
+            assert!(err.ends_with("the run is in epoch 1"), "{err}");
+        }
+        let resumed = RunState::new(2, 1..3, Some((Bytes::new(), Bytes::new())));
+        assert!(matches!(
+            resumed.admit_upload(0, initial, 1),
+            Err(StateError::UploadRefused { .. })
+        ));
         let unspecified = BlobId { kind: 0, epoch: 0 };
         assert_eq!(
             BlobKey::from_wire(&unspecified),
             Err(StateError::NoBlobKind)
         );
+    }
+
+    #[test]
+    fn only_blobs_that_exist_or_will_are_waited_for() {
+        let mut state = two_planned();
+        let key = |kind, epoch| BlobKey::new(kind, epoch);
+        let initial = key(BlobKind::InitialWeights, 0);
+        assert_eq!(state.download(initial), None);
+        state.put_blob(0, initial, Bytes::from_static(b"i")).unwrap();
+        assert_eq!(state.download(initial), Some(Ok(Bytes::from_static(b"i"))));
+        for never in [
+            key(BlobKind::InitialOptimizer, 0),
+            key(BlobKind::EpochOptimizer, 0),
+            key(BlobKind::EpochWeights, 3),
+            key(BlobKind::InitialWeights, 1),
+        ] {
+            assert!(matches!(state.download(never), Some(Err(StateError::NotServed(_)))));
+        }
+        // What a written checkpoint let go of is not waited for.
+        upload_epoch(&mut state, 0);
+        state.end_epoch(0, 0, fingerprint(1)).unwrap();
+        state.end_epoch(1, 0, fingerprint(1)).unwrap().unwrap();
+        state.checkpoint_written(0);
+        assert!(matches!(state.download(initial), Some(Err(StateError::NotServed(_)))));
     }
 }

@@ -87,70 +87,109 @@ pub fn chunks(id: BlobId, data: Bytes) -> impl Iterator<Item = BlobChunk> + Send
     })
 }
 
-/// Reassembles a stream of chunks, checking that they name one blob and tile it exactly.
-pub async fn collect<S>(mut stream: S) -> Result<(BlobId, Vec<u8>), BlobError>
+/// A blob stream whose first chunk has arrived: what it names and announces, for the receiver
+/// to rule on before it takes in any more (an upload too large for its kind is refused here,
+/// not after buffering it).
+pub struct IncomingBlob<S> {
+    stream: S,
+    first: BlobChunk,
+    id: BlobId,
+}
+
+impl<S> IncomingBlob<S>
 where
     S: Stream<Item = Result<BlobChunk, Status>> + Unpin,
 {
-    let transport = |status: Status, id: Option<&BlobId>| {
-        let name = id.map(describe).unwrap_or_else(|| "blob".to_string());
-        BlobError::Transport(status, name)
-    };
-    let first = match stream.next().await {
-        Some(chunk) => chunk.map_err(|s| transport(s, None))?,
-        None => return Err(BlobError::Empty("blob".to_string())),
-    };
-    let id = first.id.unwrap_or_default();
-    let name = describe(&id);
-    let total = first.total_len;
-    if total > MAX_BLOB_BYTES {
-        return Err(BlobError::TooLarge {
-            blob: name,
-            len: total,
-        });
-    }
-    let mut data = Vec::with_capacity(total as usize);
-    let mut next = Some(first);
-    loop {
-        let chunk = match next.take() {
-            Some(chunk) => chunk,
-            None => match stream.next().await {
-                Some(chunk) => chunk.map_err(|s| transport(s, Some(&id)))?,
-                None => break,
-            },
+    /// Waits for the first chunk; refuses a length above [`MAX_BLOB_BYTES`].
+    pub async fn open(mut stream: S) -> Result<Self, BlobError> {
+        let first = match stream.next().await {
+            Some(chunk) => chunk.map_err(|s| BlobError::Transport(s, "blob".to_string()))?,
+            None => return Err(BlobError::Empty("blob".to_string())),
         };
-        let chunk_id = chunk.id.unwrap_or_default();
-        if chunk_id != id || chunk.total_len != total {
-            return Err(BlobError::MixedIds {
-                found: format!("{} of {} bytes", describe(&chunk_id), chunk.total_len),
-                expected: format!("{name} of {total} bytes"),
-                blob: name,
+        let id = first.id.unwrap_or_default();
+        if first.total_len > MAX_BLOB_BYTES {
+            return Err(BlobError::TooLarge {
+                blob: describe(&id),
+                len: first.total_len,
             });
         }
-        if chunk.offset != data.len() as u64 {
-            return Err(BlobError::Offset {
-                blob: name,
-                found: chunk.offset,
-                expected: data.len() as u64,
-            });
+        Ok(IncomingBlob { stream, first, id })
+    }
+
+    /// The blob the first chunk names.
+    pub fn id(&self) -> BlobId {
+        self.id
+    }
+
+    /// The length the first chunk announces, in bytes.
+    pub fn total_len(&self) -> u64 {
+        self.first.total_len
+    }
+
+    /// Receives the rest, checking that every chunk names this blob and that they tile its
+    /// announced length exactly (so that it never holds more than announced).
+    pub async fn read(self) -> Result<Vec<u8>, BlobError> {
+        let IncomingBlob {
+            mut stream,
+            first,
+            id,
+        } = self;
+        let name = describe(&id);
+        let total = first.total_len;
+        let mut data = Vec::with_capacity(total as usize);
+        let mut next = Some(first);
+        loop {
+            let chunk = match next.take() {
+                Some(chunk) => chunk,
+                None => match stream.next().await {
+                    Some(chunk) => chunk.map_err(|s| BlobError::Transport(s, name.clone()))?,
+                    None => break,
+                },
+            };
+            let chunk_id = chunk.id.unwrap_or_default();
+            if chunk_id != id || chunk.total_len != total {
+                return Err(BlobError::MixedIds {
+                    found: format!("{} of {} bytes", describe(&chunk_id), chunk.total_len),
+                    expected: format!("{name} of {total} bytes"),
+                    blob: name,
+                });
+            }
+            if chunk.offset != data.len() as u64 {
+                return Err(BlobError::Offset {
+                    blob: name,
+                    found: chunk.offset,
+                    expected: data.len() as u64,
+                });
+            }
+            if data.len() as u64 + chunk.data.len() as u64 > total {
+                return Err(BlobError::Length {
+                    blob: name,
+                    received: data.len() as u64 + chunk.data.len() as u64,
+                    total,
+                });
+            }
+            data.extend_from_slice(&chunk.data);
         }
-        if data.len() as u64 + chunk.data.len() as u64 > total {
+        if data.len() as u64 != total {
             return Err(BlobError::Length {
                 blob: name,
-                received: data.len() as u64 + chunk.data.len() as u64,
+                received: data.len() as u64,
                 total,
             });
         }
-        data.extend_from_slice(&chunk.data);
+        Ok(data)
     }
-    if data.len() as u64 != total {
-        return Err(BlobError::Length {
-            blob: name,
-            received: data.len() as u64,
-            total,
-        });
-    }
-    Ok((id, data))
+}
+
+/// Reassembles a stream of chunks whose announced length needs no ruling beyond
+/// [`MAX_BLOB_BYTES`] (a download from the coordinator).
+pub async fn collect<S>(stream: S) -> Result<(BlobId, Vec<u8>), BlobError>
+where
+    S: Stream<Item = Result<BlobChunk, Status>> + Unpin,
+{
+    let incoming = IncomingBlob::open(stream).await?;
+    let id = incoming.id();
+    Ok((id, incoming.read().await?))
 }
 
 #[cfg(test)]

@@ -1,13 +1,14 @@
 //! The monodist wire protocol (`proto/monodist.proto`, package `monodist.v1`): the generated
 //! messages and tonic services, and what both ends of every connection must agree on — the
-//! protocol version, the message size limit, the shared token, TLS and blob streaming — and
-//! how the two daemons start and end ([`daemon`]).
+//! protocol version, the message size limit, the shared token and the per-rank credentials,
+//! TLS and blob streaming — and how the two daemons start and end ([`daemon`]).
 
 #![warn(missing_docs)]
 
 pub mod auth;
 pub mod blob;
 pub mod codec;
+pub mod credential;
 pub mod daemon;
 pub mod tls;
 pub mod transport;
@@ -23,7 +24,7 @@ pub use v1::*;
 
 /// Version of the protocol; a worker whose version differs is refused at registration.
 /// Bump it on every incompatible change of `monodist.proto` or of the semantics around it.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest message either end accepts (tonic's default is 4 MiB); chunks stay well below it.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;

@@ -1,5 +1,7 @@
 //! Optional TLS (rustls, through tonic's `tls-ring` feature): every process of a run gets the
-//! same CA, and each server its own certificate and key.
+//! same CA, and each its own certificate and key, which it serves with and presents as a
+//! client. Mutual TLS is a server's option: given a client CA, it takes only callers whose
+//! certificate that CA signed.
 
 use std::path::{Path, PathBuf};
 
@@ -19,13 +21,16 @@ pub enum TlsError {
         #[source]
         source: std::io::Error,
     },
-    /// Some but not all of the three files were given; holds the missing options.
+    /// Some but not all of the three files were given (or `--tls-client-ca` without them);
+    /// holds the missing options.
     #[error("TLS needs --tls-cert, --tls-key and --tls-ca together; missing: {0}")]
     Incomplete(String),
 }
 
-/// PEM files of one process: its own certificate and key (for the service it serves) and the
-/// CA that signed every certificate of the run (to verify the services it calls).
+/// PEM files of one process: its own certificate and key (for the service it serves, and its
+/// identity where a service it calls asks for one), the CA that signed every certificate of
+/// the run (to verify the services it calls) and, for mutual TLS, the CA its own service
+/// requires its callers' certificates to be signed by.
 #[derive(Clone, Debug)]
 pub struct TlsFiles {
     /// This process's certificate (PEM).
@@ -34,25 +39,31 @@ pub struct TlsFiles {
     pub key: PathBuf,
     /// The run's CA certificate (PEM).
     pub ca: PathBuf,
+    /// The CA certificate (PEM) that must have signed every caller's certificate; `None`
+    /// serves any caller that completes the handshake (the token still gates every call).
+    pub client_ca: Option<PathBuf>,
     /// Name to verify servers' certificates against instead of the host dialled (useful when
     /// peers are dialled by IP address and the certificates name the run).
     pub domain: Option<String>,
 }
 
 impl TlsFiles {
-    /// TLS when all three files are given, plain text when none is; an error otherwise.
+    /// TLS when all three files are given, plain text when none is (nor `client_ca`); an
+    /// error otherwise.
     pub fn from_options(
         cert: Option<PathBuf>,
         key: Option<PathBuf>,
         ca: Option<PathBuf>,
+        client_ca: Option<PathBuf>,
         domain: Option<String>,
     ) -> Result<Option<Self>, TlsError> {
         match (cert, key, ca) {
-            (None, None, None) => Ok(None),
+            (None, None, None) if client_ca.is_none() => Ok(None),
             (Some(cert), Some(key), Some(ca)) => Ok(Some(TlsFiles {
                 cert,
                 key,
                 ca,
+                client_ca,
                 domain,
             })),
             (cert, key, ca) => {
@@ -69,24 +80,37 @@ impl TlsFiles {
         }
     }
 
-    /// The server side: this process's certificate and key; reads both files.
+    /// The server side: this process's certificate and key, and the client CA when set;
+    /// reads those files.
     pub fn server(&self) -> Result<ServerTlsConfig, TlsError> {
-        let identity = Identity::from_pem(
-            read(&self.cert, "certificate")?,
-            read(&self.key, "private key")?,
-        );
-        Ok(ServerTlsConfig::new().identity(identity))
+        let config = ServerTlsConfig::new().identity(self.identity()?);
+        Ok(match &self.client_ca {
+            Some(path) => {
+                config.client_ca_root(Certificate::from_pem(read(path, "client CA certificate")?))
+            }
+            None => config,
+        })
     }
 
-    /// The client side: the run's CA, and the name to verify if [`domain`](Self::domain) is set;
-    /// reads the CA file.
+    /// The client side: the run's CA, this process's identity for servers that ask for one,
+    /// and the name to verify if [`domain`](Self::domain) is set; reads those files.
     pub fn client(&self) -> Result<ClientTlsConfig, TlsError> {
         let ca = Certificate::from_pem(read(&self.ca, "CA certificate")?);
-        let config = ClientTlsConfig::new().ca_certificate(ca);
+        let config = ClientTlsConfig::new()
+            .ca_certificate(ca)
+            .identity(self.identity()?);
         Ok(match &self.domain {
             Some(domain) => config.domain_name(domain.clone()),
             None => config,
         })
+    }
+
+    /// This process's certificate and key, as a server serves them and a client presents them.
+    fn identity(&self) -> Result<Identity, TlsError> {
+        Ok(Identity::from_pem(
+            read(&self.cert, "certificate")?,
+            read(&self.key, "private key")?,
+        ))
     }
 }
 
@@ -110,19 +134,27 @@ mod tests {
     #[test]
     fn all_or_none() {
         assert!(
-            TlsFiles::from_options(None, None, None, None)
+            TlsFiles::from_options(None, None, None, None, None)
                 .unwrap()
                 .is_none()
         );
-        let partial = TlsFiles::from_options(Some("c.pem".into()), None, None, None);
+        let partial = TlsFiles::from_options(Some("c.pem".into()), None, None, None, None);
         assert_eq!(
             partial.unwrap_err().to_string(),
             "TLS needs --tls-cert, --tls-key and --tls-ca together; missing: --tls-key, --tls-ca"
+        );
+        let client_ca_alone = TlsFiles::from_options(None, None, None, Some("ca.pem".into()), None);
+        assert!(
+            client_ca_alone
+                .unwrap_err()
+                .to_string()
+                .ends_with("missing: --tls-cert, --tls-key, --tls-ca")
         );
         let missing = TlsFiles::from_options(
             Some("/nonexistent/c.pem".into()),
             Some("k.pem".into()),
             Some("ca.pem".into()),
+            None,
             None,
         )
         .unwrap()

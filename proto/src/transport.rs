@@ -135,4 +135,103 @@ mod tests {
         assert_eq!(status.code(), tonic::Code::Unavailable, "{status}");
         drop(held.join());
     }
+
+    /// A Peer service that acknowledges every stream: something to call over TLS.
+    struct Acknowledge;
+
+    #[tonic::async_trait]
+    impl crate::peer_server::Peer for Acknowledge {
+        async fn ring(
+            &self,
+            _: tonic::Request<tonic::Streaming<crate::RingChunk>>,
+        ) -> Result<tonic::Response<crate::RingAck>, tonic::Status> {
+            Ok(tonic::Response::new(crate::RingAck {}))
+        }
+    }
+
+    /// A CA, and PEM files of a certificate for 127.0.0.1 it signed, under `dir/name.*`.
+    struct Authority {
+        issuer: rcgen::Issuer<'static, rcgen::KeyPair>,
+        ca: std::path::PathBuf,
+    }
+
+    impl Authority {
+        fn new(dir: &std::path::Path, name: &str) -> Authority {
+            let mut params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+            params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+            let key = rcgen::KeyPair::generate().unwrap();
+            let ca = dir.join(format!("{name}-ca.pem"));
+            std::fs::write(&ca, params.self_signed(&key).unwrap().pem()).unwrap();
+            let issuer = rcgen::Issuer::new(params, key);
+            Authority { issuer, ca }
+        }
+
+        /// Certificate and key files of a process whose certificates this CA signs, checking
+        /// servers against `run_ca` and (when given) its callers against `client_ca`.
+        fn files(&self, dir: &std::path::Path, name: &str, run_ca: &Authority) -> TlsFiles {
+            let key = rcgen::KeyPair::generate().unwrap();
+            let params = rcgen::CertificateParams::new(vec!["127.0.0.1".to_string()]).unwrap();
+            let cert = params.signed_by(&key, &self.issuer).unwrap();
+            let (cert_path, key_path) = (dir.join(format!("{name}.pem")), dir.join(format!("{name}.key")));
+            std::fs::write(&cert_path, cert.pem()).unwrap();
+            std::fs::write(&key_path, key.serialize_pem()).unwrap();
+            TlsFiles {
+                cert: cert_path,
+                key: key_path,
+                ca: run_ca.ca.clone(),
+                client_ca: None,
+                domain: None,
+            }
+        }
+    }
+
+    /// Serves [`Acknowledge`] on loopback with `tls`; returns its address.
+    async fn serve(tls: &TlsFiles) -> String {
+        let incoming = tonic::transport::server::TcpIncoming::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let address = incoming.local_addr().unwrap().to_string();
+        let router = server(Some(tls))
+            .unwrap()
+            .add_service(crate::peer_server::PeerServer::new(Acknowledge));
+        tokio::spawn(router.serve_with_incoming(incoming));
+        address
+    }
+
+    /// Whether a Ring call through `endpoint` is answered.
+    async fn answered(endpoint: Endpoint) -> bool {
+        // The handshake completes on the first call (tonic connects lazily), or fails there.
+        let Ok(channel) = endpoint.connect().await else {
+            return false;
+        };
+        let mut client = crate::peer_client::PeerClient::new(channel);
+        client.ring(tokio_stream::iter(Vec::new())).await.is_ok()
+    }
+
+    #[tokio::test]
+    async fn with_a_client_ca_only_callers_it_signed_are_served() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = Authority::new(dir.path(), "run");
+        let outsider = Authority::new(dir.path(), "outsider");
+        let mut server_files = run.files(dir.path(), "server", &run);
+        let open = serve(&server_files).await;
+        server_files.client_ca = Some(run.ca.clone());
+        let mutual = serve(&server_files).await;
+
+        let member = run.files(dir.path(), "member", &run);
+        let stranger = outsider.files(dir.path(), "stranger", &run);
+        let no_identity = |address: &str| {
+            let ca = tonic::transport::Certificate::from_pem(std::fs::read(&run.ca).unwrap());
+            let config = tonic::transport::ClientTlsConfig::new().ca_certificate(ca);
+            Endpoint::from_shared(format!("https://{address}"))
+                .unwrap()
+                .tls_config(config)
+                .unwrap()
+        };
+        // Without a client CA any caller that trusts the server's certificate is served ...
+        assert!(answered(no_identity(&open)).await);
+        assert!(answered(endpoint(&open, Some(&stranger)).unwrap()).await);
+        // ... with one, only callers whose certificate it signed.
+        assert!(answered(endpoint(&mutual, Some(&member)).unwrap()).await);
+        assert!(!answered(endpoint(&mutual, Some(&stranger)).unwrap()).await);
+        assert!(!answered(no_identity(&mutual)).await);
+    }
 }

@@ -64,14 +64,21 @@ struct Args {
     /// File holding the run's shared secret (else $MONODIST_TOKEN).
     #[arg(long)]
     token_file: Option<PathBuf>,
-    /// PEM certificate of this worker's Peer service (TLS needs all three --tls-* files).
+    /// PEM certificate of this worker: its Peer service's, and its identity where a server
+    /// asks for one (--tls-client-ca). TLS needs --tls-cert, --tls-key and --tls-ca.
     #[arg(long)]
     tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
     #[arg(long)]
     tls_key: Option<PathBuf>,
     /// PEM CA certificate that signed the coordinator's and every worker's certificate.
     #[arg(long)]
     tls_ca: Option<PathBuf>,
+    /// Mutual TLS: the Peer service takes ring streams only from workers whose certificate
+    /// this PEM CA signed [default: any caller that completes TLS, the token still gating
+    /// every call].
+    #[arg(long)]
+    tls_client_ca: Option<PathBuf>,
     /// Name the certificates are checked against instead of the host dialled.
     #[arg(long)]
     tls_domain: Option<String>,
@@ -105,6 +112,7 @@ fn run(args: Args) -> Result<()> {
         args.tls_cert.clone(),
         args.tls_key.clone(),
         args.tls_ca.clone(),
+        args.tls_client_ca.clone(),
         args.tls_domain.clone(),
     )?;
     // The Peer service is up before registering, so that its address is real.

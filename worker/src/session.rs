@@ -1,4 +1,5 @@
-//! The worker's side of the Coordinator service, every call under a deadline.
+//! The worker's side of the Coordinator service, every call under a deadline and, once
+//! registered, carrying this rank's credential.
 
 use std::future::Future;
 use std::time::{Duration, Instant};
@@ -8,6 +9,7 @@ use bytes::Bytes;
 use proto::auth::{AttachToken, Token};
 use proto::blob::{chunks, collect, describe};
 use proto::coordinator_client::CoordinatorClient;
+use proto::credential::Credential;
 use proto::tls::TlsFiles;
 use proto::*;
 use tonic::Request;
@@ -42,6 +44,8 @@ pub struct Session {
     client: Client,
     url: String,
     deadlines: Deadlines,
+    /// What registration gave: every later call carries it.
+    credential: Option<Credential>,
 }
 
 impl Session {
@@ -75,25 +79,33 @@ impl Session {
             client,
             url: url.to_string(),
             deadlines,
+            credential: None,
         })
     }
 
+    /// Registers; from then on every call of this session (and of its clones made after)
+    /// carries the credential the reply holds.
     pub async fn register(&mut self, request: RegisterRequest) -> Result<RegisterReply> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
-        let call = async move { unary(client.register(timed(request, limit)).await) };
-        self.within("Register", Kind::Wait, limit, call).await
+        let request = self.request(request, limit);
+        let call = async move { unary(client.register(request).await) };
+        let reply = self.within("Register", Kind::Wait, limit, call).await?;
+        self.credential = Some(Credential::parse(&reply.credential)?);
+        Ok(reply)
     }
 
     pub async fn ready(&mut self, request: ReadyRequest) -> Result<ReadyReply> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
-        let call = async move { unary(client.ready(timed(request, limit)).await) };
+        let request = self.request(request, limit);
+        let call = async move { unary(client.ready(request).await) };
         self.within("Ready", Kind::Wait, limit, call).await
     }
 
     pub async fn put_blob(&mut self, id: BlobId, data: Vec<u8>) -> Result<()> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
         let stream = tokio_stream::iter(chunks(id, Bytes::from(data)));
-        let call = async move { unary(client.put_blob(timed(stream, limit)).await) };
+        let request = self.request(stream, limit);
+        let call = async move { unary(client.put_blob(request).await) };
         self.within("PutBlob", Kind::Wait, limit, call)
             .await
             .with_context(|| format!("uploading {}", describe(&id)))?;
@@ -103,8 +115,8 @@ impl Session {
     pub async fn get_blob(&mut self, id: BlobId) -> Result<Vec<u8>> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
         // The deadline covers the whole download, not only the answer's start.
+        let request = self.request(GetBlobRequest { id: Some(id) }, limit);
         let call = async move {
-            let request = timed(GetBlobRequest { id: Some(id) }, limit);
             let stream = unary(client.get_blob(request).await)?;
             Ok(collect(stream).await?)
         };
@@ -130,20 +142,23 @@ impl Session {
     ) -> Result<HeartbeatReply> {
         let mut client = self.client.clone();
         let limit = limit.min(self.limit(Kind::Short));
-        let call = async move { unary(client.heartbeat(timed(request, limit)).await) };
+        let request = self.request(request, limit);
+        let call = async move { unary(client.heartbeat(request).await) };
         self.within("Heartbeat", Kind::Short, limit, call).await
     }
 
     pub async fn report_step(&mut self, report: StepReport) -> Result<()> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Short));
-        let call = async move { unary(client.report_step(timed(report, limit)).await) };
+        let request = self.request(report, limit);
+        let call = async move { unary(client.report_step(request).await) };
         self.within("ReportStep", Kind::Short, limit, call).await?;
         Ok(())
     }
 
     pub async fn epoch_end(&mut self, request: EpochEndRequest) -> Result<EpochEndReply> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
-        let call = async move { unary(client.epoch_end(timed(request, limit)).await) };
+        let request = self.request(request, limit);
+        let call = async move { unary(client.epoch_end(request).await) };
         self.within("EpochEnd", Kind::Wait, limit, call).await
     }
 
@@ -151,10 +166,24 @@ impl Session {
     pub async fn shutdown(&mut self, rank: u32, error: String, limit: Duration) -> Result<()> {
         let mut client = self.client.clone();
         let limit = limit.min(self.limit(Kind::Short));
-        let request = timed(ShutdownRequest { rank, error }, limit);
+        let request = self.request(ShutdownRequest { rank, error }, limit);
         let call = async move { unary(client.shutdown(request).await) };
         self.within("Shutdown", Kind::Short, limit, call).await?;
         Ok(())
+    }
+
+    /// `message` with this rank's credential (once registered) and its deadline in the
+    /// `grpc-timeout` header, so that the coordinator too gives up a call the worker gave
+    /// up. The header says a second more than the worker's own deadline: tonic enforces it on
+    /// both ends, and the error the worker should see is its own, which names the coordinator
+    /// and the flag.
+    fn request<T>(&self, message: T, limit: Duration) -> Request<T> {
+        let mut request = Request::new(message);
+        request.set_timeout(limit + Duration::from_secs(1));
+        if let Some(credential) = &self.credential {
+            credential.attach_to(request.metadata_mut());
+        }
+        request
     }
 
     fn limit(&self, kind: Kind) -> Duration {
@@ -188,16 +217,6 @@ impl Session {
             }
         }
     }
-}
-
-/// `message` with its deadline in the `grpc-timeout` header, so that the coordinator too
-/// gives up a call the worker gave up. The header says a second more than the worker's own
-/// deadline: tonic enforces it on both ends, and the error the worker should see is its own,
-/// which names the coordinator and the flag.
-fn timed<T>(message: T, limit: Duration) -> Request<T> {
-    let mut request = Request::new(message);
-    request.set_timeout(limit + Duration::from_secs(1));
-    request
 }
 
 /// `limit` as a person reads it: whole seconds, or milliseconds below one.

@@ -13,6 +13,7 @@ use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletData
 use model::config::TrainConfig;
 use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
 use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, RegisterReply, StepReport};
+use sha2::{Digest, Sha256};
 use tokio::runtime::Runtime;
 
 use crate::heartbeat::{Abort, Position};
@@ -87,16 +88,17 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         let rank = reg.rank as usize;
         let dataset = Arc::new(open_dataset(&config)?);
         let mut replica = Replica::<B>::new(&config, &device).context("building the networks")?;
-        if reg.upload_initial_weights {
-            let id = blob(BlobKind::InitialWeights, 0);
-            block.on(session.put_blob(id, replica.state_bytes()))?;
-        }
         let ready = block.on(session.ready(ReadyRequest {
             rank: rank as u32,
             num_samples: dataset.len() as u64,
             num_parameters: replica.num_params() as u64,
             num_bn_stats: replica.running_stats_host().len() as u64,
         }))?;
+        // After Ready: the coordinator sizes uploads by what every worker reported there.
+        if reg.upload_initial_weights {
+            let id = blob(BlobKind::InitialWeights, 0);
+            block.on(session.put_blob(id, replica.state_bytes()))?;
+        }
         let initial = block.on(session.get_blob(blob(BlobKind::InitialWeights, 0)))?;
         replica
             .load_state_bytes(&initial)
@@ -294,8 +296,9 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     }
 
     /// The pause between two epochs: BatchNorm statistics averaged, weights uploaded (rank
-    /// 0), checkpoint written and hashes compared by the coordinator, teacher loaded.
-    /// Returns whether the run is finished.
+    /// 0), checkpoint written and fingerprints compared by the coordinator (each rank's
+    /// weights hash, and the digest of the bytes rank 0 uploads, which the checkpoint must
+    /// be), teacher loaded. Returns whether the run is finished.
     fn end_epoch(&mut self, epoch: usize) -> Result<bool> {
         self.set_position(Phase::EpochEnd, epoch, self.steps_per_epoch);
         let started = Instant::now();
@@ -306,8 +309,9 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             .context("averaging the BatchNorm statistics")?;
         self.replica.set_running_stats_host(&stats)?;
         let hash = self.replica.weights_hash();
+        let weights = self.replica.state_bytes();
+        let weights_sha256 = format!("{:x}", Sha256::digest(&weights));
         if self.rank == 0 {
-            let weights = self.replica.state_bytes();
             let optimizer = self.replica.optimizer_bytes();
             let session = &mut self.session;
             self.block
@@ -319,6 +323,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             rank: self.rank as u32,
             epoch: epoch as u32,
             weights_hash: hash,
+            weights_sha256,
         }))?;
         tracing::info!(
             "rank {}: epoch {} done, weights {hash:016x}",
