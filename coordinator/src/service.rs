@@ -289,3 +289,6 @@ fn spawn_checkpoint(run: Arc<Run>, epoch: u32, agreed: AgreedEpoch) {
         }
     });
 }
+
+#[cfg(test)]
+mod tests;
