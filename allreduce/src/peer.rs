@@ -88,27 +88,25 @@ impl PeerService {
 
 /// Who says they are calling, from the call's metadata.
 struct Caller {
-    rank: Option<u32>,
-    run: Option<String>,
+    rank: u32,
+    run: String,
 }
 
 impl Caller {
-    fn of(headers: &http::HeaderMap) -> Caller {
-        let header = |name: &str| {
-            headers
-                .get(name)
-                .and_then(|v| v.to_str().ok())
-                .map(str::to_string)
-        };
-        Caller {
-            rank: header(RANK_HEADER).and_then(|r| r.parse().ok()),
-            run: header(RUN_HEADER),
+    /// The caller a call names; a call that names none cannot be any rank's predecessor,
+    /// and is refused at once rather than queued for the inbox.
+    fn of(headers: &http::HeaderMap) -> Result<Caller, Status> {
+        let header = |name: &str| headers.get(name).and_then(|v| v.to_str().ok());
+        let rank = header(RANK_HEADER).and_then(|r| r.parse().ok());
+        match (rank, header(RUN_HEADER)) {
+            (Some(rank), Some(run)) => Ok(Caller {
+                rank,
+                run: run.to_string(),
+            }),
+            _ => Err(Status::invalid_argument(format!(
+                "a ring stream names its rank ({RANK_HEADER}, a number) and run ({RUN_HEADER})"
+            ))),
         }
-    }
-
-    /// The rank as the caller gave it, `?` where it did not.
-    fn rank_name(&self) -> String {
-        self.rank.map_or("?".to_string(), |r| r.to_string())
     }
 }
 
@@ -133,7 +131,10 @@ impl Service<http::Request<Body>> for PeerService {
             ));
             return Box::pin(std::future::ready(Ok(status.into_http())));
         }
-        let caller = Caller::of(request.headers());
+        let caller = match Caller::of(request.headers()) {
+            Ok(caller) => caller,
+            Err(refusal) => return Box::pin(std::future::ready(Ok(refusal.into_http()))),
+        };
         let stream = ChunkReader::new(request.into_body());
         let service = self.clone();
         Box::pin(async move {
@@ -187,13 +188,12 @@ impl Inbox {
                 }
             };
             let caller = &offer.caller;
-            if caller.rank == Some(from as u32) && caller.run.as_deref() == Some(run) {
+            if caller.rank == from as u32 && caller.run == run {
                 return Ok(offer.link);
             }
             let refusal = format!(
                 "this worker takes the ring stream of rank {from} of run {run}, not of rank {} of run {}",
-                caller.rank_name(),
-                caller.run.as_deref().unwrap_or("?"),
+                caller.rank, caller.run,
             );
             offer.refuse(Status::permission_denied(refusal));
         }
@@ -206,7 +206,7 @@ impl Inbox {
             while let Some(offer) = self.offers.recv().await {
                 let refusal = format!(
                     "this worker's ring is connected; the stream of rank {} is refused",
-                    offer.caller.rank_name(),
+                    offer.caller.rank,
                 );
                 offer.refuse(Status::failed_precondition(refusal));
             }

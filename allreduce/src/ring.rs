@@ -343,3 +343,132 @@ fn check_finite(data: &[f32]) -> Result<(), RingError> {
         }),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::net::SocketAddr;
+
+    use bytes::{BufMut, BytesMut};
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    use super::*;
+    use crate::local::start_peer;
+
+    /// Values each rank reduces: two segments of 32, one piece each.
+    const VALUES: usize = 64;
+    /// The bytes of the one piece rank 1 expects first (segment 0 of all-reduce 0, step 0).
+    const PIECE_BYTES: usize = VALUES / 2 * 4;
+
+    /// Rank 1 of a ring of two whose rank 0 is this test: `frames` go out as rank 0's
+    /// stream, which then ends; what rank 1's all-reduce makes of them.
+    async fn reduce_after(frames: Vec<Bytes>) -> Result<(), RingError> {
+        let token = Token::generate();
+        let loopback = SocketAddr::from(([127, 0, 0, 1], 0));
+        let (fake, mut fake_inbox) = start_peer(loopback, &token).unwrap();
+        let (real, inbox) = start_peer(loopback, &token).unwrap();
+        let place = Place {
+            rank: 1,
+            world: 2,
+            run: "fuzz".into(),
+            next_address: fake.to_string(),
+            prev_address: fake.to_string(),
+        };
+        let options = RingOptions {
+            read_timeout: Duration::from_secs(10),
+            ..RingOptions::default()
+        };
+        let connecting = tokio::spawn({
+            let token = token.clone();
+            async move { Ring::connect(&place, inbox, &token, None, &options).await }
+        });
+        let channel = proto::transport::endpoint(&real.to_string(), None)
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut metadata = MetadataMap::new();
+        metadata.insert(RANK_HEADER, "0".parse().unwrap());
+        metadata.insert(RUN_HEADER, "fuzz".parse().unwrap());
+        token.attach_to(&mut metadata);
+        let (to_real, outgoing) = mpsc::unbounded_channel();
+        let _call = tokio::spawn(wire::call(channel, metadata, outgoing));
+        let timeout = Duration::from_secs(10);
+        let _from_real = fake_inbox.accept(1, "rank 1", "fuzz", timeout).await.unwrap();
+        let mut ring = connecting.await.unwrap().unwrap();
+        for frame in frames {
+            to_real.send(frame).unwrap();
+        }
+        drop(to_real);
+        ring.all_reduce_mean(&mut [1.0; VALUES]).await
+    }
+
+    /// gRPC's prefix (compression flag, big-endian length) and `body`.
+    fn prefixed(compressed: u8, len: u32, body: &[u8]) -> Bytes {
+        let mut frame = BytesMut::new();
+        frame.put_u8(compressed);
+        frame.put_u32(len);
+        frame.put_slice(body);
+        frame.freeze()
+    }
+
+    fn random_bytes(rng: &mut StdRng, max: usize) -> Vec<u8> {
+        (0..rng.random_range(1..max)).map(|_| rng.random()).collect()
+    }
+
+    /// One kind of garbage a broken or hostile predecessor could send, chosen by `rng`.
+    fn garbage(rng: &mut StdRng) -> Vec<Bytes> {
+        let piece = |len: usize| Bytes::from(vec![0u8; len]);
+        match rng.random_range(0..6) {
+            0 => vec![Bytes::from(random_bytes(rng, 200))],
+            1 => vec![prefixed(rng.random_range(1..=255), 4, &[8, 0, 16, 0])],
+            2 => {
+                let len = rng.random_range(proto::MAX_MESSAGE_BYTES as u32 + 1..=u32::MAX);
+                vec![prefixed(0, len, &random_bytes(rng, 100))]
+            }
+            3 => {
+                let body = random_bytes(rng, 100);
+                let len = body.len() as u32 + rng.random_range(1..1000);
+                vec![prefixed(0, len, &body)]
+            }
+            4 => {
+                let body = random_bytes(rng, PIECE_BYTES);
+                vec![prefixed(0, body.len() as u32, &body)]
+            }
+            _ => {
+                let (round, step) = (rng.random_range(0..3), rng.random_range(0..3));
+                let (segment, piece_index) = (rng.random_range(0..3), rng.random_range(0..2));
+                let in_order = (round, step, segment, piece_index) == (0, 0, 0, 0);
+                // In the right place, so of the wrong size.
+                let len = if in_order {
+                    PIECE_BYTES + 4 * rng.random_range(1..10)
+                } else {
+                    PIECE_BYTES
+                };
+                wire::encode(chunk(round, step, segment, piece_index, piece(len))).into()
+            }
+        }
+    }
+
+    /// Random, truncated, oversized, compressed, malformed and out-of-order messages from
+    /// the predecessor each fail the all-reduce with an error naming it: no panic, no wait
+    /// for the read deadline.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn whatever_the_predecessor_sends_fails_the_all_reduce_with_a_typed_error() {
+        let mut rng = StdRng::seed_from_u64(32);
+        for case in 0..40 {
+            let frames = garbage(&mut rng);
+            let error = reduce_after(frames.clone()).await.unwrap_err();
+            assert!(
+                matches!(
+                    error,
+                    RingError::Receive { rank: 0, .. }
+                        | RingError::Protocol { rank: 0, .. }
+                        | RingError::Size { rank: 0, .. }
+                        | RingError::Closed { rank: 0, .. }
+                ),
+                "case {case} ({frames:?}): {error}"
+            );
+        }
+    }
+}

@@ -375,7 +375,11 @@ mod tests {
                 let link = inbox.accept(0, "a:1", "run", Duration::from_secs(10)).await;
                 (inbox, link)
             });
-            // The inbox refuses a caller that is not its predecessor ...
+            // A call that names no rank is refused at once, before the inbox hears of it ...
+            let nameless = client.clone().ring(tokio_stream::iter(Vec::new())).await;
+            let nameless = nameless.unwrap_err();
+            assert_eq!(nameless.code(), Code::InvalidArgument, "{nameless}");
+            // ... the inbox refuses a caller that is not its predecessor ...
             let refusal = ring("1", Vec::new()).await.unwrap().unwrap_err();
             assert_eq!(refusal.code(), Code::PermissionDenied);
             assert!(
