@@ -394,7 +394,10 @@ mod tests {
         let (to_real, outgoing) = mpsc::unbounded_channel();
         let _call = tokio::spawn(wire::call(channel, metadata, outgoing));
         let timeout = Duration::from_secs(10);
-        let _from_real = fake_inbox.accept(1, "rank 1", "fuzz", timeout).await.unwrap();
+        let _from_real = fake_inbox
+            .accept(1, "rank 1", "fuzz", timeout)
+            .await
+            .unwrap();
         let mut ring = connecting.await.unwrap().unwrap();
         for frame in frames {
             to_real.send(frame).unwrap();
@@ -413,7 +416,9 @@ mod tests {
     }
 
     fn random_bytes(rng: &mut StdRng, max: usize) -> Vec<u8> {
-        (0..rng.random_range(1..max)).map(|_| rng.random()).collect()
+        (0..rng.random_range(1..max))
+            .map(|_| rng.random())
+            .collect()
     }
 
     /// One kind of garbage a broken or hostile predecessor could send, chosen by `rng`.

@@ -488,7 +488,16 @@ mod tests {
         let metrics = serde_json::json!({"loss": 0.5});
         let weights = [epoch as u8; 3];
         let agreed = sha256(&weights);
-        write(out, &config, &position(epoch), &weights, &agreed, b"opt", &metrics).unwrap();
+        write(
+            out,
+            &config,
+            &position(epoch),
+            &weights,
+            &agreed,
+            b"opt",
+            &metrics,
+        )
+        .unwrap();
         config
     }
 
@@ -498,10 +507,24 @@ mod tests {
         let config = TrainConfig::paper("d".into(), "s".into());
         let metrics = serde_json::json!({});
         let agreed = sha256(b"agreed");
-        let written = write(out.path(), &config, &position(0), b"other", &agreed, b"o", &metrics);
+        let written = write(
+            out.path(),
+            &config,
+            &position(0),
+            b"other",
+            &agreed,
+            b"o",
+            &metrics,
+        );
         let refused = written.unwrap_err().to_string();
-        assert!(refused.starts_with("rank 0 uploaded weights (sha256 "), "{refused}");
-        assert!(refused.ends_with(&format!("(sha256 {agreed}): refused")), "{refused}");
+        assert!(
+            refused.starts_with("rank 0 uploaded weights (sha256 "),
+            "{refused}"
+        );
+        assert!(
+            refused.ends_with(&format!("(sha256 {agreed}): refused")),
+            "{refused}"
+        );
         assert!(names(out.path()).is_empty());
     }
 

@@ -29,7 +29,9 @@ impl CoordinatorService {
 
     /// The rank `request` speaks for, once its credential shows that it may.
     fn caller<T>(&self, request: &Request<T>, rank: u32) -> Result<usize, Status> {
-        Ok(self.run.read(|state| state.caller(request.metadata(), rank))?)
+        Ok(self
+            .run
+            .read(|state| state.caller(request.metadata(), rank))?)
     }
 
     /// The rank whose credential `request`, which names no rank, carries.
@@ -142,8 +144,7 @@ impl Coordinator for CoordinatorService {
         let (id, len) = (incoming.id(), incoming.total_len());
         let key = BlobKey::from_wire(&id)?;
         // Refused before the rest of it arrives: wrong sender, blob or size.
-        self.run
-            .read(|state| state.admit_upload(rank, key, len))?;
+        self.run.read(|state| state.admit_upload(rank, key, len))?;
         let data = incoming.read().await.map_err(invalid)?;
         tracing::debug!("received {} ({} bytes)", describe(&id), data.len());
         self.run

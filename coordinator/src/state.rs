@@ -422,9 +422,7 @@ impl RunState {
         match self.blobs.get(&key) {
             Some(data) => Some(Ok(data.clone())),
             // Once a checkpoint is written only its weights stay: the rest never comes back.
-            None if self.checkpointed.is_some() => {
-                Some(Err(StateError::NotServed(key.describe())))
-            }
+            None if self.checkpointed.is_some() => Some(Err(StateError::NotServed(key.describe()))),
             None => None,
         }
     }
@@ -439,7 +437,11 @@ impl RunState {
     }
 
     /// Refuses an epoch end that is not of the epoch in progress, or whose digest is not one.
-    pub fn check_epoch_end(&self, rank: usize, request: &EpochEndRequest) -> Result<(), StateError> {
+    pub fn check_epoch_end(
+        &self,
+        rank: usize,
+        request: &EpochEndRequest,
+    ) -> Result<(), StateError> {
         let expected = self.epoch_in_progress();
         if request.epoch != expected {
             return Err(StateError::WrongEpoch {
@@ -467,7 +469,12 @@ impl RunState {
         fingerprint: Fingerprint,
     ) -> Result<Option<AgreedEpoch>, StateError> {
         self.fingerprints[rank] = Some(fingerprint);
-        let Some(all) = self.fingerprints.iter().cloned().collect::<Option<Vec<_>>>() else {
+        let Some(all) = self
+            .fingerprints
+            .iter()
+            .cloned()
+            .collect::<Option<Vec<_>>>()
+        else {
             return Ok(None);
         };
         self.fingerprints = vec![None; self.world];
@@ -484,7 +491,9 @@ impl RunState {
             });
         }
         let weights = self.blobs.get(&BlobKey::new(BlobKind::EpochWeights, epoch));
-        let optimizer = self.blobs.get(&BlobKey::new(BlobKind::EpochOptimizer, epoch));
+        let optimizer = self
+            .blobs
+            .get(&BlobKey::new(BlobKind::EpochOptimizer, epoch));
         let (Some(weights), Some(optimizer)) = (weights.cloned(), optimizer.cloned()) else {
             return Err(StateError::MissingUpload(epoch + 1));
         };
@@ -658,7 +667,10 @@ mod tests {
     fn two_ready(samples: [u64; 2]) -> RunState {
         let mut state = fresh();
         for (rank, n) in samples.into_iter().enumerate() {
-            assert_eq!(rank_of(state.register(&format!("w{rank}:1"), "host")), Ok(rank));
+            assert_eq!(
+                rank_of(state.register(&format!("w{rank}:1"), "host")),
+                Ok(rank)
+            );
             state.mark_ready(rank, ready(rank as u32, n));
         }
         state
@@ -754,9 +766,13 @@ mod tests {
     /// Rank 0's uploads at the end of `epoch`.
     fn upload_epoch(state: &mut RunState, epoch: u32) {
         let weights = BlobKey::new(BlobKind::EpochWeights, epoch);
-        state.put_blob(0, weights, Bytes::from_static(b"w")).unwrap();
+        state
+            .put_blob(0, weights, Bytes::from_static(b"w"))
+            .unwrap();
         let optimizer = BlobKey::new(BlobKind::EpochOptimizer, epoch);
-        state.put_blob(0, optimizer, Bytes::from_static(b"o")).unwrap();
+        state
+            .put_blob(0, optimizer, Bytes::from_static(b"o"))
+            .unwrap();
     }
 
     #[test]
@@ -771,7 +787,14 @@ mod tests {
         assert_eq!(agreed.tally.summary()["images"], 0);
         // The agreed epoch is over: its end is not taken twice; the next one's is.
         let again = state.check_epoch_end(1, &epoch_end(0, 7));
-        assert!(matches!(again, Err(StateError::WrongEpoch { epoch: 1, expected: 2, .. })));
+        assert!(matches!(
+            again,
+            Err(StateError::WrongEpoch {
+                epoch: 1,
+                expected: 2,
+                ..
+            })
+        ));
         assert_eq!(state.check_epoch_end(1, &epoch_end(1, 7)), Ok(()));
         // Its weights are served once the checkpoint is written, never before.
         let teacher = BlobKey::new(BlobKind::EpochWeights, 0);
@@ -933,15 +956,24 @@ mod tests {
         let initial = BlobKey::new(BlobKind::InitialWeights, 0);
         let mut state = two_ready([20, 20]);
         let early = state.admit_upload(0, initial, 1).unwrap_err().to_string();
-        assert!(early.ends_with("not before every worker is ready"), "{early}");
+        assert!(
+            early.ends_with("not before every worker is ready"),
+            "{early}"
+        );
         state.plan(&config(2, None)).unwrap().unwrap();
         // 10 parameters and 4 statistics (see `ready`): 56 bytes of weights, 80 of moments.
         let size = ModelSize {
             parameters: 10,
             statistics: 4,
         };
-        assert_eq!(size.max_blob_bytes(BlobKind::EpochWeights), 56 + BLOB_SLACK_BYTES);
-        assert_eq!(size.max_blob_bytes(BlobKind::EpochOptimizer), 80 + BLOB_SLACK_BYTES);
+        assert_eq!(
+            size.max_blob_bytes(BlobKind::EpochWeights),
+            56 + BLOB_SLACK_BYTES
+        );
+        assert_eq!(
+            size.max_blob_bytes(BlobKind::EpochOptimizer),
+            80 + BLOB_SLACK_BYTES
+        );
         assert_eq!(
             state.admit_upload(1, initial, 1),
             Err(StateError::NotUploader {
@@ -952,13 +984,21 @@ mod tests {
         let cap = 56 + BLOB_SLACK_BYTES;
         assert_eq!(state.admit_upload(0, initial, cap), Ok(()));
         let large = state.admit_upload(0, initial, cap + 1).unwrap_err();
-        assert!(matches!(large, StateError::TooLarge { cap: c, .. } if c == cap), "{large}");
-        state.put_blob(0, initial, Bytes::from_static(b"i")).unwrap();
+        assert!(
+            matches!(large, StateError::TooLarge { cap: c, .. } if c == cap),
+            "{large}"
+        );
+        state
+            .put_blob(0, initial, Bytes::from_static(b"i"))
+            .unwrap();
         let twice = state.admit_upload(0, initial, 1).unwrap_err().to_string();
         assert!(twice.ends_with("it is uploaded already"), "{twice}");
         // Epoch blobs of the epoch in progress only; the initial optimizer state never.
         let epoch = |kind, epoch| BlobKey::new(kind, epoch);
-        assert_eq!(state.admit_upload(0, epoch(BlobKind::EpochWeights, 0), 1), Ok(()));
+        assert_eq!(
+            state.admit_upload(0, epoch(BlobKind::EpochWeights, 0), 1),
+            Ok(())
+        );
         for refused in [
             epoch(BlobKind::EpochWeights, 1),
             epoch(BlobKind::EpochOptimizer, u32::MAX),
@@ -986,7 +1026,9 @@ mod tests {
         let key = |kind, epoch| BlobKey::new(kind, epoch);
         let initial = key(BlobKind::InitialWeights, 0);
         assert_eq!(state.download(initial), None);
-        state.put_blob(0, initial, Bytes::from_static(b"i")).unwrap();
+        state
+            .put_blob(0, initial, Bytes::from_static(b"i"))
+            .unwrap();
         assert_eq!(state.download(initial), Some(Ok(Bytes::from_static(b"i"))));
         for never in [
             key(BlobKind::InitialOptimizer, 0),
@@ -994,13 +1036,19 @@ mod tests {
             key(BlobKind::EpochWeights, 3),
             key(BlobKind::InitialWeights, 1),
         ] {
-            assert!(matches!(state.download(never), Some(Err(StateError::NotServed(_)))));
+            assert!(matches!(
+                state.download(never),
+                Some(Err(StateError::NotServed(_)))
+            ));
         }
         // What a written checkpoint let go of is not waited for.
         upload_epoch(&mut state, 0);
         state.end_epoch(0, 0, fingerprint(1)).unwrap();
         state.end_epoch(1, 0, fingerprint(1)).unwrap().unwrap();
         state.checkpoint_written(0);
-        assert!(matches!(state.download(initial), Some(Err(StateError::NotServed(_)))));
+        assert!(matches!(
+            state.download(initial),
+            Some(Err(StateError::NotServed(_)))
+        ));
     }
 }

@@ -172,7 +172,10 @@ mod tests {
             let key = rcgen::KeyPair::generate().unwrap();
             let params = rcgen::CertificateParams::new(vec!["127.0.0.1".to_string()]).unwrap();
             let cert = params.signed_by(&key, &self.issuer).unwrap();
-            let (cert_path, key_path) = (dir.join(format!("{name}.pem")), dir.join(format!("{name}.key")));
+            let (cert_path, key_path) = (
+                dir.join(format!("{name}.pem")),
+                dir.join(format!("{name}.key")),
+            );
             std::fs::write(&cert_path, cert.pem()).unwrap();
             std::fs::write(&key_path, key.serialize_pem()).unwrap();
             TlsFiles {
@@ -187,7 +190,8 @@ mod tests {
 
     /// Serves [`Acknowledge`] on loopback with `tls`; returns its address.
     async fn serve(tls: &TlsFiles) -> String {
-        let incoming = tonic::transport::server::TcpIncoming::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let incoming =
+            tonic::transport::server::TcpIncoming::bind("127.0.0.1:0".parse().unwrap()).unwrap();
         let address = incoming.local_addr().unwrap().to_string();
         let router = server(Some(tls))
             .unwrap()

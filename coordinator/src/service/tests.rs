@@ -14,9 +14,9 @@ use proto::coordinator_server::CoordinatorServer;
 use proto::credential::Credential;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use tokio_stream::StreamExt;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
-use tokio_stream::StreamExt;
 use tonic::transport::server::TcpIncoming;
 
 use super::*;
@@ -92,7 +92,10 @@ impl Loopback {
         let reply = self.client().heartbeat(carrying(self.of(1), request)).await;
         let reply = reply.unwrap().into_inner();
         assert!(!reply.stop, "the run stopped: {}", reply.reason);
-        assert_eq!(self.run.read(|state| state.stopped().map(str::to_string)), None);
+        assert_eq!(
+            self.run.read(|state| state.stopped().map(str::to_string)),
+            None
+        );
     }
 }
 
@@ -143,7 +146,14 @@ async fn refusal<T: std::fmt::Debug>(call: impl Future<Output = Result<T, Status
 }
 
 fn upload(kind: BlobKind, epoch: u32, data: &'static [u8]) -> Vec<BlobChunk> {
-    chunks(BlobId { kind: kind as i32, epoch }, Bytes::from_static(data)).collect()
+    chunks(
+        BlobId {
+            kind: kind as i32,
+            epoch,
+        },
+        Bytes::from_static(data),
+    )
+    .collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -160,7 +170,10 @@ async fn a_call_without_its_ranks_credential_is_refused_and_the_run_goes_on() {
     let stranger = Credential::generate();
     let missing = refusal(client.report_step(carrying(None, StepReport::default()))).await;
     assert_eq!(missing.code(), Code::Unauthenticated);
-    assert!(missing.message().starts_with("no credential for rank 0"), "{missing}");
+    assert!(
+        missing.message().starts_with("no credential for rank 0"),
+        "{missing}"
+    );
     // Every call that speaks for a rank, or fetches the run's weights, is gated the same.
     let shutdown = ShutdownRequest {
         rank: 0,
@@ -177,7 +190,10 @@ async fn a_call_without_its_ranks_credential_is_refused_and_the_run_goes_on() {
     ];
     for status in refused {
         assert!(
-            matches!(status.code(), Code::PermissionDenied | Code::Unauthenticated),
+            matches!(
+                status.code(),
+                Code::PermissionDenied | Code::Unauthenticated
+            ),
             "{status}"
         );
     }
@@ -204,7 +220,10 @@ async fn only_rank_0_uploads_and_no_more_than_the_model_needs() {
     let open_ended = stream(vec![first]).chain(tokio_stream::pending());
     let large = refusal(client.put_blob(carrying(run.of(0), open_ended))).await;
     assert_eq!(large.code(), Code::ResourceExhausted);
-    assert!(large.message().contains(&format!("needs at most {cap}")), "{large}");
+    assert!(
+        large.message().contains(&format!("needs at most {cap}")),
+        "{large}"
+    );
     // Chunks out of order are refused; the upload in order is taken, once.
     let mut swapped = chunks(
         BlobId {
@@ -222,10 +241,16 @@ async fn only_rank_0_uploads_and_no_more_than_the_model_needs() {
         .await
         .unwrap();
     let twice = refusal(client.put_blob(carrying(run.of(0), stream(weights())))).await;
-    assert!(twice.message().ends_with("it is uploaded already"), "{twice}");
+    assert!(
+        twice.message().ends_with("it is uploaded already"),
+        "{twice}"
+    );
     let later = upload(BlobKind::EpochWeights, 1, b"w");
     let early = refusal(client.put_blob(carrying(run.of(0), stream(later)))).await;
-    assert!(early.message().ends_with("the run is in epoch 1"), "{early}");
+    assert!(
+        early.message().ends_with("the run is in epoch 1"),
+        "{early}"
+    );
     run.goes_on().await;
 }
 
@@ -278,7 +303,10 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
                 let (kind, epoch) = match rng.random_range(0..3) {
                     0 => (rng.random_range(5..=i32::MAX), rng.random()),
                     1 => (BlobKind::EpochOptimizer as i32, rng.random()),
-                    _ => (BlobKind::EpochWeights as i32, rng.random_range(2..=u32::MAX)),
+                    _ => (
+                        BlobKind::EpochWeights as i32,
+                        rng.random_range(2..=u32::MAX),
+                    ),
                 };
                 let request = GetBlobRequest {
                     id: Some(BlobId { kind, epoch }),
