@@ -803,12 +803,8 @@ mod tests {
         assert!(state.is_checkpointed(0));
         // The teacher of the next epoch stays; the optimizer state goes.
         assert_eq!(state.download(teacher), Some(Ok(Bytes::from_static(b"w"))));
-        assert!(
-            state
-                .blobs
-                .get(&BlobKey::new(BlobKind::EpochOptimizer, 0))
-                .is_none()
-        );
+        let optimizer = BlobKey::new(BlobKind::EpochOptimizer, 0);
+        assert!(!state.blobs.contains_key(&optimizer));
     }
 
     #[test]
