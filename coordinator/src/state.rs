@@ -373,12 +373,16 @@ impl RunState {
             return Err(refused("not before every worker is ready".into()));
         };
         let in_progress = self.epoch_in_progress();
+        let of_the_epoch = key.epoch == in_progress && self.epochs.contains(&key.epoch);
         match key.kind {
-            BlobKind::InitialWeights if self.resume => {
+            BlobKind::InitialWeights | BlobKind::InitialOptimizer if self.resume => {
                 return Err(refused("a resumed run starts from its checkpoint".into()));
             }
+            BlobKind::InitialOptimizer => {
+                return Err(refused("a fresh run starts without one".into()));
+            }
             BlobKind::InitialWeights if key.epoch == 0 => {}
-            BlobKind::EpochWeights | BlobKind::EpochOptimizer if key.epoch == in_progress => {}
+            BlobKind::EpochWeights | BlobKind::EpochOptimizer if of_the_epoch => {}
             _ => return Err(refused(format!("the run is in epoch {}", in_progress + 1))),
         }
         if self.blobs.contains_key(&key) {
@@ -998,12 +1002,28 @@ mod tests {
         for refused in [
             epoch(BlobKind::EpochWeights, 1),
             epoch(BlobKind::EpochOptimizer, u32::MAX),
-            epoch(BlobKind::InitialOptimizer, 0),
             epoch(BlobKind::InitialWeights, 1),
         ] {
             let err = state.admit_upload(0, refused, 1).unwrap_err().to_string();
             assert!(err.ends_with("the run is in epoch 1"), "{err}");
         }
+        let optimizer = state.admit_upload(0, epoch(BlobKind::InitialOptimizer, 0), 1);
+        let optimizer = optimizer.unwrap_err().to_string();
+        assert!(
+            optimizer.ends_with("a fresh run starts without one"),
+            "{optimizer}"
+        );
+        // Past the last epoch nothing is taken.
+        for last in 0..3 {
+            upload_epoch(&mut state, last);
+            state.end_epoch(0, last, fingerprint(1)).unwrap();
+            state.end_epoch(1, last, fingerprint(1)).unwrap().unwrap();
+        }
+        let err = state.admit_upload(0, epoch(BlobKind::EpochWeights, 3), 1);
+        assert!(
+            matches!(err, Err(StateError::UploadRefused { .. })),
+            "{err:?}"
+        );
         let resumed = RunState::new(2, 1..3, Some((Bytes::new(), Bytes::new())));
         assert!(matches!(
             resumed.admit_upload(0, initial, 1),
