@@ -6,7 +6,7 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
-use proto::StepReport;
+use proto::{Picture, StepReport};
 use serde_json::json;
 use tokio::sync::mpsc;
 
@@ -23,6 +23,8 @@ pub enum Event {
         hash: u64,
         checkpoint: PathBuf,
         summary: serde_json::Value,
+        /// Validation frames as pictures, for TensorBoard.
+        pictures: Vec<Picture>,
     },
 }
 
@@ -97,7 +99,8 @@ impl Metrics {
                 hash,
                 checkpoint,
                 summary,
-            } => self.record_epoch(epoch, hash, &checkpoint, &summary),
+                pictures,
+            } => self.record_epoch(epoch, hash, &checkpoint, &summary, &pictures),
         }
     }
 
@@ -150,6 +153,7 @@ impl Metrics {
         hash: u64,
         checkpoint: &Path,
         summary: &serde_json::Value,
+        pictures: &[Picture],
     ) -> std::io::Result<()> {
         let line = json!({
             "kind": "epoch",
@@ -161,9 +165,9 @@ impl Metrics {
         writeln!(self.file, "{line}")?;
         self.file.flush()?;
         if let Some(curves) = &mut self.tensorboard {
-            curves
-                .events
-                .scalars(u64::from(epoch) + 1, epoch_scalars(summary))?;
+            let step = u64::from(epoch) + 1;
+            curves.events.scalars(step, epoch_scalars(summary))?;
+            curves.events.pictures(step, pictures)?;
             curves.events.flush()?;
         }
         let losses = &summary["losses"];
@@ -288,6 +292,7 @@ mod tests {
             hash: 0xab,
             checkpoint: dir.path().join("epoch-1"),
             summary,
+            pictures: Vec::new(),
         };
         metrics.record(epoch).unwrap();
         drop(metrics);
@@ -338,6 +343,7 @@ mod tests {
             hash: 1,
             checkpoint: dir.path().join("epoch-1"),
             summary: summary.clone(),
+            pictures: Vec::new(),
         };
         metrics.record(epoch).unwrap();
         assert_eq!(

@@ -203,10 +203,11 @@ impl Coordinator for CoordinatorService {
         request: Request<EpochEndRequest>,
     ) -> Result<Response<EpochEndReply>, Status> {
         let rank = self.caller(&request, request.get_ref().rank)?;
-        let req = request.into_inner();
+        let mut req = request.into_inner();
         // A call that is not where the run is, is refused; the run goes on.
         self.run.read(|state| state.check_epoch_end(rank, &req))?;
         let epoch = req.epoch;
+        let pictures = std::mem::take(&mut req.pictures);
         let fingerprint = Fingerprint {
             hash: req.weights_hash,
             sha256: req.weights_sha256,
@@ -216,7 +217,7 @@ impl Coordinator for CoordinatorService {
             .update(|state| {
                 // Every rank reports the same figures, summed over the ring.
                 if rank == 0 {
-                    state.validated(&req.validation);
+                    state.validated(&req.validation, pictures);
                 }
                 state.end_epoch(rank, epoch, fingerprint)
             })
@@ -252,7 +253,7 @@ impl Coordinator for CoordinatorService {
 
 /// Writes the checkpoint of an agreed epoch off the async threads, then releases the
 /// workers waiting for it.
-fn spawn_checkpoint(run: Arc<Run>, epoch: u32, agreed: AgreedEpoch) {
+fn spawn_checkpoint(run: Arc<Run>, epoch: u32, mut agreed: AgreedEpoch) {
     tokio::task::spawn_blocking(move || {
         let steps = run.read(|state| state.steps_per_epoch()).unwrap_or(0);
         let done = epoch as u64 + 1 - run.start.epoch as u64;
@@ -283,6 +284,7 @@ fn spawn_checkpoint(run: Arc<Run>, epoch: u32, agreed: AgreedEpoch) {
                     hash: agreed.weights_hash,
                     checkpoint: dir,
                     summary,
+                    pictures: std::mem::take(&mut agreed.tally.pictures),
                 });
                 if let Some(count) = run.keep_last {
                     checkpoint::prune(&run.out, epoch as usize, count);

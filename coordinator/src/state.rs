@@ -440,9 +440,10 @@ impl RunState {
         self.tally.add(report);
     }
 
-    /// Records the validation figures of the epoch under way, as a rank reported them.
-    pub fn validated(&mut self, figures: &HashMap<String, f64>) {
-        self.tally.set_validation(figures);
+    /// Records the validation figures and pictures of the epoch under way, as rank 0
+    /// reported them.
+    pub fn validated(&mut self, figures: &HashMap<String, f64>, pictures: Vec<proto::Picture>) {
+        self.tally.set_validation(figures, pictures);
     }
 
     /// Refuses an epoch end that is not of the epoch in progress, or whose digest is not one.
@@ -769,6 +770,7 @@ mod tests {
             epoch,
             weights_hash: hash,
             weights_sha256: fingerprint(hash).sha256,
+            ..Default::default()
         }
     }
 

@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use proto::StepReport;
+use proto::{Picture, StepReport};
 
 /// One step's wall time and how it splits into waiting for data, computing and all-reducing.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -53,6 +53,8 @@ pub struct EpochTally {
     rank0_steps: u64,
     /// The held-out split's figures at the epoch's end, as the workers summed them.
     validation: BTreeMap<String, f64>,
+    /// Rank 0's pictures of a few validation frames, for TensorBoard (not the summary).
+    pub pictures: Vec<Picture>,
 }
 
 impl EpochTally {
@@ -69,9 +71,15 @@ impl EpochTally {
         }
     }
 
-    /// The held-out split's figures of the epoch's weights.
-    pub fn set_validation(&mut self, figures: &std::collections::HashMap<String, f64>) {
+    /// The held-out split's figures of the epoch's weights, and pictures of a few of its
+    /// frames.
+    pub fn set_validation(
+        &mut self,
+        figures: &std::collections::HashMap<String, f64>,
+        pictures: Vec<Picture>,
+    ) {
         self.validation = figures.iter().map(|(k, v)| (k.clone(), *v)).collect();
+        self.pictures = pictures;
     }
 
     /// Mean losses over all reports, throughput, rank 0's mean time split and the

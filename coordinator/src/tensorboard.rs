@@ -3,7 +3,7 @@
 //! An event file is a TFRecord stream of `tensorflow.Event` protocol buffers. Each record is
 //! its length (u64, little-endian), the masked CRC-32C of those 8 bytes, the bytes, and their
 //! masked CRC-32C (`tensorflow/core/lib/io/record_writer.cc`). The first event names the file
-//! format; each later one carries a summary of scalars at a step. Only the fields written
+//! format; each later one carries a summary of scalars, or of PNG pictures, at a step. Only the fields written
 //! here are declared, with TensorFlow's field numbers (`event.proto`, `summary.proto`).
 
 use std::fs::File;
@@ -12,6 +12,7 @@ use std::path::Path;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use prost::Message;
+use proto::Picture;
 
 /// `tensorflow.Event`.
 #[derive(Clone, PartialEq, Message)]
@@ -40,13 +41,37 @@ struct Summary {
     value: Vec<SummaryValue>,
 }
 
-/// `tensorflow.Summary.Value` holding a scalar.
+/// `tensorflow.Summary.Value`: a tag and a scalar or a picture. A `oneof`, as TensorFlow
+/// declares it, so that a scalar of 0 is written too (proto3 leaves out a plain field's
+/// default, and TensorBoard would find a value of no kind).
 #[derive(Clone, PartialEq, Message)]
 struct SummaryValue {
     #[prost(string, tag = "1")]
     tag: String,
+    #[prost(oneof = "Value", tags = "2, 4")]
+    value: Option<Value>,
+}
+
+#[derive(Clone, PartialEq, prost::Oneof)]
+enum Value {
     #[prost(float, tag = "2")]
-    simple_value: f32,
+    SimpleValue(f32),
+    #[prost(message, tag = "4")]
+    Image(Image),
+}
+
+/// `tensorflow.Summary.Image`: an encoded picture.
+#[derive(Clone, PartialEq, Message)]
+struct Image {
+    #[prost(int32, tag = "1")]
+    height: i32,
+    #[prost(int32, tag = "2")]
+    width: i32,
+    /// 1 grey, 3 RGB, 4 RGBA; TensorBoard reads the PNG's own.
+    #[prost(int32, tag = "3")]
+    colorspace: i32,
+    #[prost(bytes = "vec", tag = "4")]
+    encoded_image_string: Vec<u8>,
 }
 
 /// Appends scalar summaries to one new event file in a folder.
@@ -86,9 +111,33 @@ impl EventWriter {
             .into_iter()
             .map(|(tag, v)| SummaryValue {
                 tag: tag.into(),
-                simple_value: v as f32,
+                value: Some(Value::SimpleValue(v as f32)),
             })
             .collect();
+        self.summary(step, value)
+    }
+
+    /// PNG pictures under their tags at `step`, as one event; nothing for none.
+    pub fn pictures(&mut self, step: u64, pictures: &[Picture]) -> std::io::Result<()> {
+        if pictures.is_empty() {
+            return Ok(());
+        }
+        let value = pictures
+            .iter()
+            .map(|p| SummaryValue {
+                tag: p.tag.clone(),
+                value: Some(Value::Image(Image {
+                    height: p.height as i32,
+                    width: p.width as i32,
+                    colorspace: 3,
+                    encoded_image_string: p.png.to_vec(),
+                })),
+            })
+            .collect();
+        self.summary(step, value)
+    }
+
+    fn summary(&mut self, step: u64, value: Vec<SummaryValue>) -> std::io::Result<()> {
         self.write(&Event {
             wall_time: wall_time(),
             step: step as i64,
@@ -181,32 +230,48 @@ mod tests {
         let Some(What::Summary(summary)) = second.what else {
             panic!("a summary")
         };
-        let tags: Vec<(&str, f32)> = summary
+        let tags: Vec<(&str, Option<Value>)> = summary
             .value
             .iter()
-            .map(|v| (v.tag.as_str(), v.simple_value))
+            .map(|v| (v.tag.as_str(), v.value.clone()))
             .collect();
-        assert_eq!(tags, [("loss/total", 0.25), ("lr", 1e-4)]);
+        let scalar = |v: f32| Some(Value::SimpleValue(v));
+        assert_eq!(tags, [("loss/total", scalar(0.25)), ("lr", scalar(1e-4))]);
     }
 
     #[test]
     #[ignore = "needs python3 with the tensorboard package (.ci/run installs it)"]
-    fn tensorboard_itself_reads_the_scalars_back() {
+    fn tensorboard_itself_reads_the_scalars_and_pictures_back() {
         let dir = tempfile::tempdir().unwrap();
         let mut writer = EventWriter::create(dir.path()).unwrap();
         for step in 1..=3u32 {
             let loss = 1.0 / f64::from(step);
             writer
-                .scalars(u64::from(step), [("loss/total", loss), ("lr", 1e-4)])
+                .scalars(
+                    u64::from(step),
+                    [("loss/total", loss), ("lr", 1e-4), ("zero", 0.0)],
+                )
                 .unwrap();
         }
+        // A 1 x 1 PNG (TensorBoard keeps the bytes; its web page decodes them).
+        let png = b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR\0\0\0\x01\0\0\0\x01\x08\x02\0\0\0\x90wS\xde\0\0\0\x0cIDATx\x9cc\xf8\xcf\xc0\0\0\x03\x01\x01\0\xc9\xfe\x92\xef\0\0\0\0IEND\xaeB`\x82";
+        let picture = Picture {
+            tag: "val/0/disparity".into(),
+            height: 1,
+            width: 1,
+            png: png.to_vec().into(),
+        };
+        writer.pictures(2, &[picture]).unwrap();
         writer.flush().unwrap();
         let read = r#"
 import json, sys
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 acc = EventAccumulator(sys.argv[1])
 acc.Reload()
-print(json.dumps({tag: [[e.step, e.value] for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}))
+scalars = {tag: [[e.step, e.value] for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+images = {tag: [[e.step, e.width, e.height, len(e.encoded_image_string)] for e in acc.Images(tag)]
+          for tag in acc.Tags()["images"]}
+print(json.dumps({"scalars": scalars, "images": images}))
 "#;
         let out = std::process::Command::new("python3")
             .args(["-c", read])
@@ -218,7 +283,14 @@ print(json.dumps({tag: [[e.step, e.value] for e in acc.Scalars(tag)] for tag in 
             "{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let scalars: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let read: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let scalars = &read["scalars"];
+        assert_eq!(
+            scalars["zero"][2][1], 0.0,
+            "a scalar of 0 is written: {scalars}"
+        );
+        let images = &read["images"]["val/0/disparity"];
+        assert_eq!(images, &serde_json::json!([[2, 1, 1, png.len()]]));
         let loss: Vec<(u64, f64)> = scalars["loss/total"]
             .as_array()
             .unwrap()

@@ -194,12 +194,12 @@ pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [
 }
 
 /// What the teacher contributes to a step: its depths (pseudo-labels) and the mask.
-struct TeacherTargets<B: Backend> {
-    depths: Vec<Tensor<B, 4>>,
-    mask: Tensor<B, 4>,
+pub(crate) struct TeacherTargets<B: Backend> {
+    pub(crate) depths: Vec<Tensor<B, 4>>,
+    pub(crate) mask: Tensor<B, 4>,
 }
 
-fn teacher_targets<B: Backend>(
+pub(crate) fn teacher_targets<B: Backend>(
     teacher: &Monodepth<B>,
     batch: &BatchTensors<B>,
     student_poses: [Tensor<B, 3>; 2],

@@ -309,6 +309,22 @@ fn validation_figures_are_the_whole_splits_whatever_the_workers() {
         let epoch = &metrics(&out, "epoch")[0];
         let recorded = read_json(&checkpoint(&out, 0).join("metrics.json"));
         assert_eq!(recorded["validation"], epoch["summary"]["validation"]);
+        // TensorBoard's file holds the figures and rank 0's pictures (the coordinator's unit
+        // test reads such a file back with TensorBoard itself).
+        let events = std::fs::read_dir(out.join("tensorboard"))
+            .unwrap()
+            .next()
+            .unwrap();
+        let events = std::fs::read(events.unwrap().path()).unwrap();
+        let holds = |needle: &[u8]| events.windows(needle.len()).any(|w| w == needle);
+        for needle in [
+            &b"val/abs_rel"[..],
+            b"val/0/disparity",
+            b"val/0/offsets",
+            b"\x89PNG",
+        ] {
+            assert!(holds(needle), "{}", String::from_utf8_lossy(needle));
+        }
         epoch["summary"]["validation"].clone()
     };
     let two = validation("two", &["--workers", "2", "--batch-size", "1"]);

@@ -3,6 +3,7 @@
 mod deadlines;
 mod device;
 mod heartbeat;
+mod pictures;
 mod session;
 mod trainer;
 mod validation;

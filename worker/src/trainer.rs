@@ -2,6 +2,7 @@
 //! ring each step, and the epoch-end handshake (BatchNorm averaging, weight hash,
 //! checkpoint upload, teacher download).
 
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -13,11 +14,15 @@ use burn::tensor::backend::AutodiffBackend;
 use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
 use model::config::TrainConfig;
 use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
-use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, RegisterReply, StepReport};
+use model::validation::validation_maps;
+use proto::{
+    BlobId, BlobKind, EpochEndRequest, Phase, Picture, ReadyRequest, RegisterReply, StepReport,
+};
 use sha2::{Digest, Sha256};
 use tokio::runtime::Runtime;
 
 use crate::heartbeat::{Abort, Position};
+use crate::pictures::{SHOWN, pictures};
 use crate::session::Session;
 use crate::validation::{Validator, figures};
 
@@ -330,7 +335,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             .on(async { Ok(ring.all_reduce_mean(&mut stats).await?) })
             .context("averaging the BatchNorm statistics")?;
         self.replica.set_running_stats_host(&stats)?;
-        let validation = self.validate(epoch)?;
+        let (validation, pictures) = self.validate(epoch)?;
         let hash = self.replica.weights_hash();
         let weights = self.replica.state_bytes();
         let weights_sha256 = format!("{:x}", Sha256::digest(&weights));
@@ -348,6 +353,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             weights_hash: hash,
             weights_sha256,
             validation,
+            pictures,
         }))?;
         tracing::info!(
             "rank {}: epoch {} done, weights {hash:016x}",
@@ -371,16 +377,23 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     }
 
     /// The held-out split's figures for the weights of the end of `epoch`, the same on every
-    /// rank (none when the run does not validate).
-    fn validate(&mut self, epoch: usize) -> Result<std::collections::HashMap<String, f64>> {
+    /// rank, and on rank 0 the pictures of its first frames (none when the run does not
+    /// validate).
+    fn validate(&mut self, epoch: usize) -> Result<(HashMap<String, f64>, Vec<Picture>)> {
         let Some(validator) = &mut self.validator else {
             return Ok(Default::default());
         };
         let started = Instant::now();
         let networks = self.replica.student().valid();
-        let mut sums = validator
+        let (mut sums, first) = validator
             .local_sums(&networks, &self.config, &self.device)
             .with_context(|| format!("validating epoch {}", epoch + 1))?;
+        let shown = first.filter(|_| self.rank == 0).map(|batch| {
+            let teacher = self.replica.teacher.as_ref();
+            let n = SHOWN.min(batch.len());
+            let maps = validation_maps(&networks, teacher, &batch, n, &self.config, &self.device);
+            pictures(&maps, n, self.config.height, self.config.width)
+        });
         let ring = &mut self.ring;
         self.block
             .on(async { Ok(ring.all_reduce_mean(&mut sums).await?) })
@@ -391,7 +404,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             epoch + 1,
             started.elapsed().as_secs_f64()
         );
-        Ok(figures(&sums))
+        Ok((figures(&sums), shown.unwrap_or_default()))
     }
 
     /// What the heartbeat tells the coordinator this rank is doing.
@@ -442,7 +455,7 @@ fn blob(kind: BlobKind, epoch: usize) -> BlobId {
     }
 }
 
-fn losses(terms: &LossTerms) -> std::collections::HashMap<String, f64> {
+fn losses(terms: &LossTerms) -> HashMap<String, f64> {
     [
         ("total", terms.total),
         ("photometric", terms.photometric),

@@ -75,18 +75,20 @@ impl Validator {
         }))
     }
 
-    /// This rank's sums, laid out as [`figures`] reads them once the ring has averaged them.
+    /// This rank's sums, laid out as [`figures`] reads them once the ring has averaged them,
+    /// and its first batch (the frames shown in TensorBoard, on rank 0).
     pub fn local_sums<B: Backend>(
         &mut self,
         networks: &Monodepth<B>,
         config: &TrainConfig,
         device: &B::Device,
-    ) -> Result<Vec<f32>> {
+    ) -> Result<(Vec<f32>, Option<Batch>)> {
         let loader = EpochLoader::new(Arc::clone(&self.dataset), self.loader.clone(), 0)?;
         let mut losses = [0.0f64; LOSS_SUMS.len()];
         let mut samples = 0usize;
         let mut metrics = [0.0f64; DepthErrors::NAMES.len()];
         let mut evaluated = 0usize;
+        let mut first = None;
         for batch in loader {
             let batch = batch.context("loading a validation batch")?;
             let out = validate(networks, &batch, config, device);
@@ -105,6 +107,7 @@ impl Validator {
                 }
                 evaluated += n;
             }
+            first.get_or_insert(batch);
         }
         let mut sums: Vec<f32> = losses.iter().map(|&v| v as f32).collect();
         sums.push(samples as f32);
@@ -112,7 +115,7 @@ impl Validator {
             sums.extend(metrics.iter().map(|&v| v as f32));
             sums.push(evaluated as f32);
         }
-        Ok(sums)
+        Ok((sums, first))
     }
 }
 

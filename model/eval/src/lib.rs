@@ -8,6 +8,7 @@
 
 #![warn(missing_docs)]
 
+pub mod colormap;
 pub mod make3d;
 pub mod metrics;
 mod opencv_resize;

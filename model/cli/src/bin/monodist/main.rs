@@ -1,7 +1,6 @@
 //! `monodist`: synthetic KITTI data, ground-truth export, prediction, evaluation and loader
 //! benchmarks.
 
-mod colormap;
 mod eval_split;
 mod gt_file;
 mod pictures;

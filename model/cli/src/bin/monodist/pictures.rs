@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use indicatif::ProgressBar;
 
-use super::colormap::{magma, red_blue};
 use super::{InferenceArgs, load_checkpoint, progress_bar};
 use data::image_io::{ImageFormat, write_rgb};
 use data::npy::{Array, write_npy};
+use eval::colormap::{magma, red_blue};
 use eval::picture::Picture;
 use eval::predict::Checkpoint;
 use model::backend::{BackendTask, run_on};
