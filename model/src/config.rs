@@ -255,6 +255,11 @@ pub struct TrainConfig {
     /// encoder other than the pose network's ResNet); see [`Self::pose_pretrained_file`].
     #[config(default = "None")]
     pub pose_pretrained: Option<PathBuf>,
+    /// The folder every network's weights start from, to fine-tune: a checkpoint of this
+    /// project or a Monodepth2 model (see [`crate::weights_folder`]). Loaded after `pretrained`,
+    /// so it wins (the coordinator refuses both). The optimizer starts afresh.
+    #[config(default = "None")]
+    pub load_weights: Option<PathBuf>,
     /// Flip and colour-jitter augmentation.
     #[config(default = true)]
     pub augment: bool,

@@ -23,3 +23,4 @@ pub mod ssim;
 pub mod train;
 pub mod validation;
 pub mod weights;
+pub mod weights_folder;

@@ -25,6 +25,7 @@ use crate::pretrained::{Loaded, PretrainedError, load_configured};
 use crate::weights::{
     NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors, named_tensors,
 };
+use crate::weights_folder::{WeightsFolder, WeightsFolderError};
 use data::loader::Batch;
 
 /// The loss and its parts for one (micro-)batch, as plain numbers.
@@ -347,6 +348,9 @@ pub enum TrainError {
     /// The configured ImageNet weights cannot be read or do not fit their encoder.
     #[error(transparent)]
     Pretrained(#[from] PretrainedError),
+    /// The configured `load_weights` folder cannot be read or does not hold these networks.
+    #[error(transparent)]
+    WeightsFolder(#[from] WeightsFolderError),
     /// A flat vector (gradient, statistics, moment) has the wrong length for this network.
     #[error("{what} has {actual} values; this network needs {expected}")]
     Size {
@@ -386,13 +390,17 @@ pub struct Replica<B: AutodiffBackend> {
 
 impl<B: AutodiffBackend> Replica<B> {
     /// A replica with freshly initialised networks (seeded by the config), the encoders from
-    /// the ImageNet files the config names ([`crate::pretrained::load_configured`]).
+    /// the ImageNet files the config names ([`crate::pretrained::load_configured`]), then
+    /// every network from the `load_weights` folder, if any.
     pub fn new(config: &TrainConfig, device: &B::Device) -> Result<Self, TrainError> {
         config.model.check(config.height, config.width)?;
         config.loss.check()?;
         B::seed(device, config.seed);
         let mut student = config.model.init::<B>(device);
         let pretrained = load_configured(&mut student, config)?;
+        if let Some(dir) = &config.load_weights {
+            WeightsFolder::open(dir)?.load_into(&mut student, &config.model)?;
+        }
         let num_params = layout(&student, Select::Params)
             .iter()
             .map(|(_, n)| n)

@@ -6,7 +6,11 @@ use data::loader::Batch;
 use model::backend::Cpu;
 use model::config::TrainConfig;
 use model::precision::Precision;
+use model::nets::Decoder;
 use model::train::{Replica, to_host};
+use model::weights::{NamedTensors, decode_named, encode_safetensors, monodepth2_key};
+use model::weights_folder::WeightsFolder;
+use std::collections::BTreeMap;
 
 type B = Autodiff<Cpu>;
 
@@ -338,4 +342,131 @@ fn validation_gives_the_loss_and_one_disparity_map_per_sample() {
         first,
         model::validation::validate(&networks, &batch, &config, &device)
     );
+}
+
+/// A checkpoint folder as the coordinator writes it (weights and configuration; the rest is
+/// the coordinator's), of `replica`.
+fn write_checkpoint(dir: &std::path::Path, replica: &Replica<B>) {
+    std::fs::write(dir.join("weights.safetensors"), replica.state_bytes()).unwrap();
+    let config = serde_json::to_string(&replica.config).unwrap();
+    std::fs::write(dir.join("config.json"), config).unwrap();
+}
+
+/// `--load-weights` from a checkpoint folder: the replica starts from its weights exactly,
+/// whatever its own seed would have given.
+#[test]
+fn a_replica_told_to_load_a_checkpoint_starts_from_its_weights() {
+    let device = Default::default();
+    let folder = tempfile::tempdir().unwrap();
+    let mut trained = Replica::<B>::new(&tiny_config(), &device).unwrap();
+    let (_, grads) = trained.gradients(&[random_batch(7, 2)], 0);
+    trained.apply(grads, 0);
+    write_checkpoint(folder.path(), &trained);
+    // The optimizer state beside it is named, not read.
+    std::fs::write(folder.path().join("optimizer.safetensors"), b"unread").unwrap();
+
+    let mut config = tiny_config();
+    config.seed = 5;
+    let fresh = Replica::<B>::new(&config, &device).unwrap();
+    config.load_weights = Some(folder.path().into());
+    let fine_tuned = Replica::<B>::new(&config, &device).unwrap();
+    assert_ne!(fresh.weights_hash(), trained.weights_hash());
+    assert_eq!(fine_tuned.weights_hash(), trained.weights_hash());
+    let opened = WeightsFolder::open(folder.path()).unwrap();
+    assert_eq!(
+        opened.unused_optimizer(),
+        Some(folder.path().join("optimizer.safetensors"))
+    );
+}
+
+/// A checkpoint of other networks is refused, naming both architectures.
+#[test]
+fn a_checkpoint_of_another_architecture_is_refused_naming_both() {
+    let device = Default::default();
+    let folder = tempfile::tempdir().unwrap();
+    write_checkpoint(folder.path(), &Replica::<B>::new(&tiny_config(), &device).unwrap());
+    let mut config = tiny_config();
+    config.model.decoder = Decoder::Monodepth2;
+    config.load_weights = Some(folder.path().into());
+    let Err(err) = Replica::<B>::new(&config, &device) else {
+        panic!("a checkpoint of the HR decoder loaded into Monodepth2's");
+    };
+    assert_eq!(
+        err.to_string(),
+        format!(
+            "{} holds a resnet18 encoder, hr decoder with offset refinement, ResNet18 pose \
+             network; this run trains a resnet18 encoder, monodepth2 decoder with offset \
+             refinement, ResNet18 pose network",
+            folder.path().display()
+        )
+    );
+}
+
+/// This project's parameter name in Monodepth2's (the file prefix, then its state dict key):
+/// the inverse of `monodepth2_key`.
+fn monodepth2_name(ours: &str) -> String {
+    let resnet = |rest: &str| {
+        rest.replace("downsample.conv.", "downsample.0.")
+            .replace("downsample.bn.", "downsample.1.")
+    };
+    let numbered = |rest: &str, offset: usize| {
+        let (index, tail) = rest.split_once('.').unwrap();
+        format!("{}.{tail}", index.parse::<usize>().unwrap() + offset)
+    };
+    if let Some(rest) = ours.strip_prefix("depth.encoder.") {
+        format!("encoder.encoder.{}", resnet(rest))
+    } else if let Some(rest) = ours.strip_prefix("pose.encoder.") {
+        format!("pose_encoder.encoder.{}", resnet(rest))
+    } else if let Some(rest) = ours.strip_prefix("depth.decoder.upconvs.") {
+        format!("depth.decoder.{}", numbered(rest, 0))
+    } else if let Some(rest) = ours.strip_prefix("depth.decoder.dispconvs.") {
+        format!("depth.decoder.{}", numbered(rest, 10))
+    } else {
+        let rest = ours.strip_prefix("pose.decoder.").unwrap();
+        let (layer, tail) = rest.split_once('.').unwrap();
+        let index = ["squeeze", "pose0", "pose1", "pose2"]
+            .iter()
+            .position(|name| *name == layer)
+            .unwrap();
+        format!("pose.net.{index}.{tail}")
+    }
+}
+
+/// A Monodepth2 model folder (its four files under Monodepth2's keys, here as safetensors)
+/// gives every network; a run of other networks refuses it.
+#[test]
+fn a_monodepth2_folder_gives_every_network() {
+    let device = Default::default();
+    let mut config = TrainConfig::baseline("unused".into(), "unused".into());
+    (config.height, config.width) = (H, W);
+    let source = Replica::<B>::new(&config, &device).unwrap();
+    let mut parts: BTreeMap<String, NamedTensors> = BTreeMap::new();
+    for (ours, data) in decode_named(&source.state_bytes()).unwrap() {
+        let name = monodepth2_name(&ours);
+        assert_eq!(monodepth2_key(&name).as_deref(), Some(ours.as_str()));
+        let (part, key) = name.split_once('.').unwrap();
+        parts.entry(part.into()).or_default().insert(key.into(), data);
+    }
+    let folder = tempfile::tempdir().unwrap();
+    for (part, tensors) in &parts {
+        let bytes = encode_safetensors(tensors, None).unwrap();
+        std::fs::write(folder.path().join(format!("{part}.safetensors")), bytes).unwrap();
+    }
+    assert_eq!(parts.len(), 4);
+    std::fs::write(folder.path().join("adam.pth"), b"unread").unwrap();
+
+    config.seed = 9;
+    config.load_weights = Some(folder.path().into());
+    let loaded = Replica::<B>::new(&config, &device).unwrap();
+    assert_eq!(loaded.weights_hash(), source.weights_hash());
+    let opened = WeightsFolder::open(folder.path()).unwrap();
+    assert_eq!(opened.unused_optimizer(), Some(folder.path().join("adam.pth")));
+
+    let paper = tiny_config().model;
+    let err = opened.check_fits(&paper).unwrap_err().to_string();
+    assert!(err.contains("holds a Monodepth2 model"), "{err}");
+    assert!(err.contains("this run trains a resnet18 encoder, hr decoder"), "{err}");
+    std::fs::remove_file(folder.path().join("pose.safetensors")).unwrap();
+    let err = WeightsFolder::open(folder.path()).unwrap_err().to_string();
+    assert!(err.ends_with("(missing pose.pth)"), "{err}");
 }

@@ -65,6 +65,26 @@ impl MonodepthConfig {
         self.decoder == Decoder::Hr || self.offset_refinement
     }
 
+    /// The architecture in words (`resnet18 encoder, monodepth2 decoder with offset
+    /// refinement, ResNet18 pose network`): two configurations build the same networks
+    /// exactly when their descriptions are equal, however they were recorded.
+    pub fn describe(&self) -> String {
+        let name = |choice: serde_json::Value| choice.as_str().unwrap_or_default().to_string();
+        let encoder = match self.encoder {
+            Some(encoder) => name(serde_json::json!(encoder)),
+            None => format!("resnet{}", self.depth_layers),
+        };
+        let decoder = name(serde_json::json!(self.decoder));
+        let refinement = match self.refines_offsets() {
+            true => " with offset refinement",
+            false => "",
+        };
+        format!(
+            "{encoder} encoder, {decoder} decoder{refinement}, ResNet{} pose network",
+            self.pose_layers
+        )
+    }
+
     /// Whether networks of this architecture take `height` x `width` images: the error to
     /// report at start rather than a shape mismatch deep in the first step.
     pub fn check(&self, height: usize, width: usize) -> Result<(), ArchitectureError> {

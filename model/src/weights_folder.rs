@@ -1,0 +1,225 @@
+//! The folder a run's weights start from ([`TrainConfig::load_weights`], Monodepth2's
+//! `--load_weights_folder`), and the folders prediction reads: a checkpoint of this project
+//! (`checkpoints/epoch-NNNN/`) or a model as Monodepth2's `save_model` writes it.
+//!
+//! Every network's weights come from the folder; an optimizer state beside them
+//! (`optimizer.safetensors`, Monodepth2's `adam.pth`) is not read: fine-tuning starts AdamW
+//! afresh, as Monodepth2 does when the folder has no `adam.pth`.
+//!
+//! [`TrainConfig::load_weights`]: crate::config::TrainConfig::load_weights
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::backend::Backend;
+
+use crate::config::TrainConfig;
+use crate::nets::{Decoder, Monodepth, MonodepthConfig};
+use crate::weights::{
+    NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors, read_weights,
+};
+
+/// A checkpoint's weights, in this project's parameter names.
+pub const CHECKPOINT_WEIGHTS: &str = "weights.safetensors";
+/// A checkpoint's training configuration, which records the architecture.
+pub const CHECKPOINT_CONFIG: &str = "config.json";
+/// Monodepth2's four networks, each saved by `save_model` as `NAME.pth`; their keys are read
+/// as `NAME.` + the state dict's key, the names [`load_monodepth2`] maps.
+pub const MONODEPTH2_PARTS: [&str; 4] = ["encoder", "depth", "pose_encoder", "pose"];
+/// The extensions a Monodepth2 part is looked for under, in order: the `.pth` Monodepth2
+/// writes, then safetensors under the same keys (a converted model).
+const MONODEPTH2_EXTENSIONS: [&str; 2] = ["pth", "safetensors"];
+/// Optimizer states a folder may hold, which fine-tuning does not use.
+const OPTIMIZER_FILES: [&str; 2] = ["optimizer.safetensors", "adam.pth"];
+
+/// What a weights folder holds.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FolderKind {
+    /// A checkpoint of this project, with the configuration it was trained with.
+    Checkpoint(Box<TrainConfig>),
+    /// Monodepth2's `encoder`, `depth`, `pose_encoder` and `pose` files, in that order.
+    Monodepth2(Vec<PathBuf>),
+}
+
+/// A folder of weights, its files found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WeightsFolder {
+    /// The folder.
+    pub dir: PathBuf,
+    /// What it holds.
+    pub kind: FolderKind,
+}
+
+/// Why a weights folder cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsFolderError {
+    /// The path is no folder.
+    #[error("{} is not a folder", .0.display())]
+    NotAFolder(PathBuf),
+    /// The folder holds neither kind of weights.
+    #[error(
+        "{} holds neither a checkpoint ({CHECKPOINT_WEIGHTS} and {CHECKPOINT_CONFIG}) nor \
+         Monodepth2's weights (encoder.pth, depth.pth, pose_encoder.pth and pose.pth){}",
+        dir.display(),
+        missing_list(missing)
+    )]
+    Unrecognised {
+        /// The folder.
+        dir: PathBuf,
+        /// The files of Monodepth2's model it lacks, when it has some of them.
+        missing: Vec<String>,
+    },
+    /// The checkpoint's `config.json` cannot be read.
+    #[error("cannot read the training configuration {}: {message}", path.display())]
+    Config {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        message: String,
+    },
+    /// The folder's networks are not the run's.
+    #[error("{} holds a {found}; this run trains a {wanted}", dir.display())]
+    Architecture {
+        /// The folder.
+        dir: PathBuf,
+        /// Its architecture, in words.
+        found: String,
+        /// The run's.
+        wanted: String,
+    },
+    /// A weights file cannot be read or does not fit the networks.
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+}
+
+fn missing_list(missing: &[String]) -> String {
+    match missing.is_empty() {
+        true => String::new(),
+        false => format!(" (missing {})", missing.join(", ")),
+    }
+}
+
+impl WeightsFolder {
+    /// Finds what `dir` holds: a checkpoint when it has [`CHECKPOINT_WEIGHTS`] and
+    /// [`CHECKPOINT_CONFIG`] (whose configuration is read), else Monodepth2's model when every
+    /// one of [`MONODEPTH2_PARTS`] is there.
+    pub fn open(dir: &Path) -> Result<Self, WeightsFolderError> {
+        if !dir.is_dir() {
+            return Err(WeightsFolderError::NotAFolder(dir.into()));
+        }
+        let config_path = dir.join(CHECKPOINT_CONFIG);
+        let kind = if dir.join(CHECKPOINT_WEIGHTS).is_file() && config_path.is_file() {
+            FolderKind::Checkpoint(Box::new(read_config(&config_path)?))
+        } else {
+            FolderKind::Monodepth2(monodepth2_parts(dir)?)
+        };
+        Ok(WeightsFolder {
+            dir: dir.into(),
+            kind,
+        })
+    }
+
+    /// Refuses a folder whose networks are not `wanted`'s, naming both architectures. A
+    /// Monodepth2 model is a ResNet encoder with Monodepth2's decoder; which ResNet, the
+    /// shapes tell when it loads.
+    pub fn check_fits(&self, wanted: &MonodepthConfig) -> Result<(), WeightsFolderError> {
+        let found = match &self.kind {
+            FolderKind::Checkpoint(config) => config.model.describe(),
+            FolderKind::Monodepth2(_) => {
+                let monodepth2 = wanted.depth_resnet_layers().is_some()
+                    && wanted.decoder == Decoder::Monodepth2
+                    && !wanted.offset_refinement;
+                if monodepth2 {
+                    return Ok(());
+                }
+                "Monodepth2 model (a ResNet encoder, monodepth2 decoder)".to_string()
+            }
+        };
+        if found == wanted.describe() {
+            return Ok(());
+        }
+        Err(WeightsFolderError::Architecture {
+            dir: self.dir.clone(),
+            found,
+            wanted: wanted.describe(),
+        })
+    }
+
+    /// Every tensor of the folder: a checkpoint's in this project's names, a Monodepth2
+    /// model's as [`load_monodepth2`] takes them (each file's keys prefixed by its part).
+    pub fn tensors(&self) -> Result<NamedTensors, WeightsError> {
+        match &self.kind {
+            FolderKind::Checkpoint(_) => read_safetensors(&self.dir.join(CHECKPOINT_WEIGHTS)),
+            FolderKind::Monodepth2(files) => {
+                let mut merged = NamedTensors::new();
+                for (part, file) in MONODEPTH2_PARTS.iter().zip(files) {
+                    let tensors = read_weights(file)?;
+                    merged.extend(tensors.into_iter().map(|(k, v)| (format!("{part}.{k}"), v)));
+                }
+                Ok(merged)
+            }
+        }
+    }
+
+    /// Loads every network of `model` from the folder, after checking that its architecture
+    /// is `wanted`'s (the one `model` was built from).
+    pub fn load_into<B: Backend>(
+        &self,
+        model: &mut Monodepth<B>,
+        wanted: &MonodepthConfig,
+    ) -> Result<(), WeightsFolderError> {
+        self.check_fits(wanted)?;
+        let tensors = self.tensors()?;
+        match self.kind {
+            FolderKind::Checkpoint(_) => apply_named(model, tensors)?,
+            FolderKind::Monodepth2(_) => load_monodepth2(model, tensors)?,
+        }
+        Ok(())
+    }
+
+    /// The optimizer state the folder holds, if any: not used, which whoever starts the run
+    /// says.
+    pub fn unused_optimizer(&self) -> Option<PathBuf> {
+        OPTIMIZER_FILES
+            .iter()
+            .map(|name| self.dir.join(name))
+            .find(|path| path.is_file())
+    }
+}
+
+fn read_config(path: &Path) -> Result<TrainConfig, WeightsFolderError> {
+    std::fs::read_to_string(path)
+        .map_err(|e| e.to_string())
+        .and_then(|json| TrainConfig::from_recorded_json(&json).map_err(|e| e.to_string()))
+        .map_err(|message| WeightsFolderError::Config {
+            path: path.into(),
+            message,
+        })
+}
+
+/// Each of Monodepth2's parts in `dir`, under the first extension it has; the folder is
+/// refused, naming what it lacks, unless all are there.
+fn monodepth2_parts(dir: &Path) -> Result<Vec<PathBuf>, WeightsFolderError> {
+    let found: Vec<Option<PathBuf>> = MONODEPTH2_PARTS
+        .iter()
+        .map(|part| {
+            MONODEPTH2_EXTENSIONS
+                .iter()
+                .map(|ext| dir.join(format!("{part}.{ext}")))
+                .find(|path| path.is_file())
+        })
+        .collect();
+    if found.iter().all(Option::is_some) {
+        return Ok(found.into_iter().flatten().collect());
+    }
+    let some_found = found.iter().any(Option::is_some);
+    let missing = MONODEPTH2_PARTS
+        .iter()
+        .zip(&found)
+        .filter(|(_, path)| path.is_none() && some_found)
+        .map(|(part, _)| format!("{part}.pth"))
+        .collect();
+    Err(WeightsFolderError::Unrecognised {
+        dir: dir.into(),
+        missing,
+    })
+}
