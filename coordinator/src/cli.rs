@@ -13,6 +13,7 @@ use model::config::{LossConfigError, MaskKind, MvcSources, TrainConfig};
 use model::nets::{ArchitectureError, Decoder, Encoder};
 use model::precision::Precision;
 use model::pretrained::{TORCHVISION_RESNET18_URL, official_url};
+use model::weights_folder::{FolderKind, WeightsFolder};
 
 use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
 
@@ -213,12 +214,27 @@ pub struct Args {
     /// else random weights].
     #[arg(long, group = "configuration", help_heading = "Training")]
     pub pose_pretrained: Option<PathBuf>,
+    /// Fine-tune: every network's weights from FOLDER, a checkpoint of this project
+    /// (OUT/checkpoints/epoch-NNNN, whose architecture must be this run's) or a Monodepth2
+    /// model (encoder.pth, depth.pth, pose_encoder.pth and pose.pth as its save_model writes
+    /// them; or .safetensors under the same keys) for --method baseline's networks. The
+    /// optimizer starts afresh, as Monodepth2's --load_weights_folder without adam.pth: an
+    /// optimizer state in FOLDER is not read. Every worker reads it from this path; a paper
+    /// --preset needs no --pretrained beside it [default: --pretrained's or random weights].
+    #[arg(
+        long,
+        value_name = "FOLDER",
+        group = "configuration",
+        conflicts_with_all = ["pretrained", "pose_pretrained"],
+        help_heading = "Training"
+    )]
+    pub load_weights: Option<PathBuf>,
     /// Let a paper --preset train from random weights instead of ImageNet ones.
     #[arg(
         long,
         group = "configuration",
         requires = "preset",
-        conflicts_with_all = ["pretrained", "pose_pretrained"],
+        conflicts_with_all = ["pretrained", "pose_pretrained", "load_weights"],
         help_heading = "Training"
     )]
     pub from_scratch: bool,
@@ -378,8 +394,10 @@ impl Args {
             preset.apply(&mut config);
         }
         let config = self.with_flags(config)?;
+        // Weights from a folder replace ImageNet's.
         if let Some(preset) = preset.filter(|p| p.trains_from_imagenet())
             && !self.from_scratch
+            && config.load_weights.is_none()
         {
             require_pretrained(preset, &config)?;
         }
@@ -414,6 +432,7 @@ impl Args {
             &mut config.pose_pretrained,
             self.pose_pretrained.clone().map(Some),
         );
+        set(&mut config.load_weights, self.load_weights.clone().map(Some));
         // Switches only turn their setting one way, so a file's setting stands without them.
         config.augment &= !self.no_augment;
         config.tie_break_noise &= !self.no_tie_break_noise;
@@ -698,6 +717,24 @@ fn validate(config: &TrainConfig) -> Result<()> {
             std::fs::metadata(path).with_context(|| format!("{flag} {}", path.display()))?;
         }
     }
+    if let Some(dir) = &config.load_weights {
+        check_load_weights(dir, config)
+            .with_context(|| format!("--load-weights {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// The --load-weights folder holds this run's networks (a checkpoint verified against its
+/// manifest, as --resume verifies one), and is the only source of initial weights.
+fn check_load_weights(dir: &Path, config: &TrainConfig) -> Result<()> {
+    if config.pretrained.is_some() || config.pose_pretrained.is_some() {
+        bail!("it gives every network's weights: drop --pretrained and --pose-pretrained");
+    }
+    let folder = WeightsFolder::open(dir)?;
+    folder.check_fits(&config.model)?;
+    if let FolderKind::Checkpoint(_) = folder.kind {
+        crate::checkpoint::load(dir)?;
+    }
     Ok(())
 }
 
@@ -897,6 +934,7 @@ mod tests {
             ["--encoder", "swin-tiny"],
             ["--decoder", "hr"],
             ["--pretrained", "resnet18-f37072fd.pth"],
+            ["--load-weights", "runs/a/checkpoints/epoch-0001"],
         ];
         for flag in flags {
             let args = ["coordinator", "--resume", flag[0], flag[1]];
@@ -1120,6 +1158,70 @@ mod tests {
         assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
         let err = Args::try_parse_from(["coordinator", "--from-scratch"]).unwrap_err();
         assert_eq!(err.kind(), clap::error::ErrorKind::MissingRequiredArgument);
+    }
+
+    /// A checkpoint of `config` under `out` as the coordinator writes it (placeholder
+    /// weights: the coordinator never reads them), and its folder.
+    fn checkpoint_of(out: &Path, config: &TrainConfig) -> PathBuf {
+        use sha2::Digest;
+        let position = crate::checkpoint::Position {
+            epoch: 0,
+            global_step: 4,
+            steps_per_epoch: 4,
+            seed: 0,
+            workers: 1,
+            num_samples: 4,
+            weights_hash: 1,
+            protocol_version: proto::PROTOCOL_VERSION,
+        };
+        let weights = b"weights";
+        let agreed = format!("{:x}", sha2::Sha256::digest(weights));
+        let metrics = serde_json::json!({});
+        crate::checkpoint::write(out, config, &position, weights, &agreed, b"opt", &metrics)
+            .unwrap()
+    }
+
+    /// --load-weights takes a verified checkpoint of the run's networks in place of ImageNet
+    /// weights; another architecture, a damaged checkpoint, a folder of neither kind or
+    /// --pretrained beside it is refused, naming the flag.
+    #[test]
+    fn load_weights_takes_a_verified_checkpoint_of_the_runs_networks() {
+        let (dir, split) = split_file();
+        let earlier = TrainConfig::paper(dir.path().into(), split.clone().into());
+        let folder = checkpoint_of(&dir.path().join("earlier"), &earlier);
+        let folder_arg = folder.to_str().unwrap();
+        let preset = ["--preset", "paper-640x192", "--split", &split];
+        fn joined<'a>(a: &[&'a str], b: &[&'a str]) -> Vec<&'a str> {
+            [a, b].concat()
+        }
+        let config = parse(&joined(&preset, &["--load-weights", folder_arg]))
+            .train_config(dir.path(), false)
+            .unwrap();
+        assert_eq!(config.load_weights.as_deref(), Some(folder.as_path()));
+
+        let refused = |args: &[&str]| {
+            let err = parse(&joined(&preset, args)).train_config(dir.path(), false);
+            format!("{:#}", err.unwrap_err())
+        };
+        let err = refused(&["--load-weights", folder_arg, "--decoder", "monodepth2"]);
+        assert!(err.starts_with(&format!("--load-weights {folder_arg}")), "{err}");
+        assert!(err.contains("holds a resnet18 encoder, hr decoder"), "{err}");
+        assert!(err.contains("this run trains a resnet18 encoder, monodepth2"), "{err}");
+        let empty = dir.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        let err = refused(&["--load-weights", empty.to_str().unwrap()]);
+        assert!(err.contains("holds neither a checkpoint"), "{err}");
+        std::fs::write(folder.join("weights.safetensors"), b"other").unwrap();
+        let err = refused(&["--load-weights", folder_arg]);
+        assert!(err.contains("weights.safetensors does not match"), "{err}");
+
+        let both = ["coordinator", "--load-weights", "a", "--pretrained", "b"];
+        let err = Args::try_parse_from(both).unwrap_err();
+        assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
+        let mut recorded = config;
+        recorded.pretrained = Some(dir.path().join("train.txt"));
+        let err = parse(&["--resume"]).resume_config(recorded).unwrap_err();
+        assert!(format!("{err:#}").contains("drop --pretrained"), "{err:#}");
     }
 
     #[test]

@@ -23,6 +23,7 @@ use anyhow::{Context, Result, bail};
 use bytes::Bytes;
 use clap::Parser;
 use model::config::TrainConfig;
+use model::weights_folder::WeightsFolder;
 use proto::auth::Token;
 use proto::coordinator_server::CoordinatorServer;
 use proto::tls::TlsFiles;
@@ -226,12 +227,29 @@ fn log_plan(config: &TrainConfig, start: &Start) {
             .steps_per_epoch
             .map_or(String::new(), |s| format!(", at most {s} steps each"))
     );
+    if let Some(dir) = config.load_weights.as_deref().filter(|_| !start.resume) {
+        log_load_weights(dir);
+    }
     if config.pretrained.is_some() && config.pose_pretrained_file().is_none() {
         tracing::warn!(
             "--pretrained builds the depth encoder only: the pose network's ResNet{} starts from \
              random weights (--pose-pretrained takes torchvision's file, {})",
             config.model.pose_layers,
             model::pretrained::TORCHVISION_RESNET18_URL
+        );
+    }
+}
+
+/// Where a fine-tuned run's weights come from, and that an optimizer state beside them is
+/// not what it starts from.
+fn log_load_weights(dir: &std::path::Path) {
+    tracing::info!("every network starts from the weights in {}", dir.display());
+    let unused = WeightsFolder::open(dir).ok().and_then(|f| f.unused_optimizer());
+    if let Some(optimizer) = unused {
+        tracing::info!(
+            "{} is not used: the optimizer starts afresh, as Monodepth2's \
+             --load_weights_folder without adam.pth",
+            optimizer.display()
         );
     }
 }

@@ -769,6 +769,7 @@ mod tests {
             epoch,
             weights_hash: hash,
             weights_sha256: fingerprint(hash).sha256,
+            validation: Default::default(),
         }
     }
 
