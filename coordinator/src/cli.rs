@@ -81,6 +81,19 @@ pub struct Args {
     /// Write no TensorBoard event files.
     #[arg(long, help_heading = "Run")]
     pub no_tensorboard: bool,
+    /// Put the steps on TensorBoard and the progress line's loss every N steps: the first,
+    /// then every N-th (Monodepth2's --log_frequency, 250 there); metrics.jsonl records every
+    /// step whatever N is. 1 suits both a tiny demo, whose few steps would otherwise not show,
+    /// and a long KITTI run, whose curves TensorBoard thins for display itself; raise it to
+    /// keep the event files small. May change on --resume.
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = NonZeroU64::MIN,
+        value_parser = count::<NonZeroU64>,
+        help_heading = "Run"
+    )]
+    pub log_frequency: NonZeroU64,
     /// Held-out split the workers validate on after every epoch (the photometric loss; with
     /// --val-gt the depth metrics too): a file, or NAME for DATA/splits/NAME/val_files.txt
     /// [default: val_files.txt beside the training split, when there is one].
@@ -1034,6 +1047,7 @@ mod tests {
             (["--register-timeout", "0"], "must be at least 1"),
             (["--heartbeat-timeout", "0"], "must be at least 1"),
             (["--keep-last", "0"], "must be at least 1"),
+            (["--log-frequency", "0"], "must be at least 1"),
         ];
         for ([flag, value], why) in refused {
             let err = Args::try_parse_from(["coordinator", flag, value]).unwrap_err();
@@ -1050,6 +1064,9 @@ mod tests {
         assert_eq!((args.lr, args.gamma), (Some(2e-4), Some(0.0)));
         assert_eq!(args.backend, "cuda");
         assert_eq!(parse(&["--keep-last", "3"]).keep_last, NonZeroUsize::new(3));
+        assert_eq!(parse(&[]).log_frequency.get(), 1);
+        let resumed = parse(&["--resume", "--log-frequency", "250"]);
+        assert_eq!(resumed.log_frequency.get(), 250);
     }
 
     /// --method picks the decoder (the paper's is HR-Depth's) unless --decoder says; the

@@ -86,7 +86,8 @@ async fn run(args: Args) -> Result<()> {
     let (events, receiver) = tokio::sync::mpsc::unbounded_channel();
     let metrics_path = args.out.join("metrics.jsonl");
     let mut metrics = Metrics::open(&metrics_path, start.epoch, config.epochs)
-        .with_context(|| format!("opening {}", metrics_path.display()))?;
+        .with_context(|| format!("opening {}", metrics_path.display()))?
+        .with_log_frequency(args.log_frequency);
     if let Some(dir) = args.tensorboard_dir() {
         metrics = metrics
             .with_tensorboard(&dir, config.workers)

@@ -3,6 +3,7 @@
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
+use std::num::NonZeroU64;
 use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -32,6 +33,8 @@ pub struct Metrics {
     epochs: usize,
     start_epoch: usize,
     tensorboard: Option<Curves>,
+    /// Rank 0's steps between TensorBoard points and progress-line losses.
+    log_frequency: NonZeroU64,
 }
 
 /// The TensorBoard side: rank 0's steps and every epoch, as scalars.
@@ -60,7 +63,15 @@ impl Metrics {
             epochs,
             start_epoch,
             tensorboard: None,
+            log_frequency: NonZeroU64::MIN,
         })
+    }
+
+    /// Puts rank 0's steps on TensorBoard and the progress line only every `n` (the first,
+    /// then every n-th: Monodepth2's `--log_frequency`); `metrics.jsonl` keeps every step.
+    pub fn with_log_frequency(mut self, n: NonZeroU64) -> Self {
+        self.log_frequency = n;
+        self
     }
 
     /// Also writes TensorBoard event files into `dir` for a run of `workers`.
@@ -122,12 +133,15 @@ impl Metrics {
         // Per step, so that a crash loses no line and `tail -f` shows the run as it goes.
         self.file.flush()?;
         if r.rank == 0 {
+            self.bar.inc(1);
+            if !logged(r.global_step, self.log_frequency) {
+                return Ok(());
+            }
             if let Some(curves) = &mut self.tensorboard {
                 let scalars = step_scalars(r, curves.workers);
                 curves.events.scalars(r.global_step, scalars)?;
                 curves.events.flush()?;
             }
-            self.bar.inc(1);
             let loss = r.losses.get("total").copied().unwrap_or(f64::NAN);
             let share = |t: f64| 100.0 * t / r.step_seconds.max(1e-9);
             self.bar.set_message(format!(
@@ -180,6 +194,13 @@ impl Metrics {
         });
         Ok(())
     }
+}
+
+/// Whether the step of 1-based `global_step` is one of those logged every `n`: the run's
+/// first and every n-th after it, as Monodepth2 logs its 0-based steps that are multiples of
+/// its `--log_frequency`.
+fn logged(global_step: u64, n: NonZeroU64) -> bool {
+    global_step.saturating_sub(1).is_multiple_of(n.get())
 }
 
 /// The validation figures of an epoch's line: its loss and, with ground truth, abs_rel and
@@ -347,12 +368,14 @@ mod tests {
                 ("epoch/images_per_second".to_string(), 4.0)
             ]
         );
-        let events = std::fs::read_dir(dir.path().join("tb"))
-            .unwrap()
-            .next()
-            .unwrap();
-        let bytes = std::fs::read(events.unwrap().path()).unwrap();
         // The version, rank 0's step (not rank 1's) and the epoch: three records.
+        assert_eq!(records(&dir.path().join("tb")), 3);
+    }
+
+    /// The records of the one event file in `dir`.
+    fn records(dir: &Path) -> usize {
+        let events = std::fs::read_dir(dir).unwrap().next().unwrap();
+        let bytes = std::fs::read(events.unwrap().path()).unwrap();
         let mut records = 0;
         let mut rest = &bytes[..];
         while !rest.is_empty() {
@@ -360,6 +383,43 @@ mod tests {
             rest = &rest[12 + n + 4..];
             records += 1;
         }
-        assert_eq!(records, 3);
+        records
+    }
+
+    /// Every third step of rank 0 (the first, the fourth, ...) reaches TensorBoard and the
+    /// progress line; metrics.jsonl and the bar's position take every step.
+    #[test]
+    fn log_frequency_thins_tensorboard_and_the_progress_line_not_the_record() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        let every_third = NonZeroU64::new(3).unwrap();
+        let mut metrics = Metrics::open(&path, 0, 1)
+            .unwrap()
+            .with_tensorboard(&dir.path().join("tb"), 1)
+            .unwrap()
+            .with_log_frequency(every_third);
+        let mut messages = Vec::new();
+        for global_step in 1..=7 {
+            let report = StepReport {
+                global_step,
+                step_seconds: 1.0,
+                losses: [("total".to_string(), global_step as f64)].into(),
+                ..StepReport::default()
+            };
+            metrics.record(Event::Step(report)).unwrap();
+            messages.push(metrics.bar.message());
+        }
+        metrics.tensorboard.as_mut().unwrap().events.flush().unwrap();
+        assert_eq!(lines(&path).len(), 7);
+        assert_eq!(metrics.bar.position(), 7);
+        // The version and steps 1, 4 and 7.
+        assert_eq!(records(&dir.path().join("tb")), 4);
+        let loss_at = |i: usize| messages[i].split(" | ").next().unwrap().to_string();
+        assert_eq!(loss_at(0), "epoch 1/1 loss 1.0000");
+        assert_eq!(loss_at(2), loss_at(0), "step 3 is not shown");
+        assert_eq!(loss_at(3), "epoch 1/1 loss 4.0000");
+        let logged_steps: Vec<u64> = (1..=10).filter(|&s| logged(s, every_third)).collect();
+        assert_eq!(logged_steps, [1, 4, 7, 10]);
+        assert!((1..=10).all(|s| logged(s, NonZeroU64::MIN)));
     }
 }
