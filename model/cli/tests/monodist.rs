@@ -323,6 +323,64 @@ fn predict_runs_the_network_and_feeds_evaluate() {
     );
 }
 
+/// A checkpoint trained with another depth range than Monodepth2's predicts over that range,
+/// as a bare weights file told it with --min-depth/--max-depth does; flags contradicting the
+/// checkpoint's range are refused.
+#[test]
+fn a_checkpoint_predicts_over_the_depth_range_it_was_trained_with() {
+    use model::backend::Cpu;
+    use model::config::TrainConfig;
+    use model::nets::{Monodepth, MonodepthConfig};
+
+    let dir = scratch("depth-range");
+    let net: Monodepth<Cpu> = MonodepthConfig::new().init(&Default::default());
+    let checkpoint = dir.join("epoch-0001");
+    std::fs::create_dir_all(&checkpoint).unwrap();
+    let weights = checkpoint.join("weights.safetensors");
+    model::weights::save_module(&net, &weights).unwrap();
+    let mut config = TrainConfig::baseline(dataset().to_path_buf(), split("train"));
+    (config.height, config.width) = (64, 192);
+    (config.loss.min_depth, config.loss.max_depth) = (0.5, 20.0);
+    let json = serde_json::to_string(&config).unwrap();
+    std::fs::write(checkpoint.join("config.json"), json).unwrap();
+
+    let s = |p: &Path| p.display().to_string();
+    let predicted = |weights: &Path, flags: &[&str], name: &str| {
+        let out = dir.join(name);
+        let common = ["predict", "--split-file", &s(&split("test"))];
+        let data = ["--data-path", &s(dataset()), "--weights", &s(weights)];
+        let size = ["--height", "64", "--width", "192", "--out", &s(&out)];
+        monodist_ok(&[&common[..], &data, &size, flags].concat());
+        data::npy::read_npy(&out).unwrap()
+    };
+    let trained = predicted(&checkpoint, &[], "checkpoint.npy");
+    let told = predicted(&weights, &["--min-depth", "0.5", "--max-depth", "20"], "told.npy");
+    let monodepth2 = predicted(&weights, &[], "monodepth2.npy");
+    assert_eq!(trained.data, told.data);
+    // The same sigmoid output over both ranges: scaled = 1/max + (1/min - 1/max) * sigmoid.
+    let sigmoid = |scaled: f32, (min, max): (f32, f32)| (scaled - 1.0 / max) / (1.0 / min - 1.0 / max);
+    for (ours, theirs) in trained.data.iter().zip(&monodepth2.data).take(500) {
+        assert!((1.0 / 20.0..=1.0 / 0.5).contains(ours), "{ours}");
+        let (a, b) = (sigmoid(*ours, (0.5, 20.0)), sigmoid(*theirs, (MIN_DEPTH, MAX_DEPTH)));
+        assert!((a - b).abs() < 1e-4, "{a} against {b}");
+    }
+
+    let refused = run::monodist(&[
+        "predict",
+        "--split-file",
+        &s(&split("test")),
+        "--data-path",
+        &s(dataset()),
+        "--weights",
+        &s(&checkpoint),
+        "--max-depth",
+        "100",
+    ]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("was trained with depths 0.5 to 20"), "{stderr}");
+}
+
 /// A MATLAB level-5 file holding one double array (uncompressed), as Make3D's
 /// `depth_sph_corr-*.mat` files: `dims` in MATLAB order, `values` column-major.
 fn write_mat(path: &Path, name: &str, dims: &[u32], values: &[f64]) {

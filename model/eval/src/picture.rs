@@ -15,7 +15,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
-use crate::predict::{PredictError, check_input_size, load_image, predict_batch};
+use crate::predict::{DepthRange, PredictError, check_input_size, load_image, predict_batch};
 use data::npy::Array;
 use model::nets::DepthNet;
 use model::resize::resize_bilinear;
@@ -31,13 +31,15 @@ pub struct Picture {
 
 /// One [`Picture`] per path, in order; an image that cannot be read is an error in its slot
 /// and leaves the others alone. `size` is the network's input `(height, width)`; the whole
-/// call fails only if the encoder cannot take it. `offsets` asks for the decoder's offsets
-/// too (none come from a network without offset refinement).
+/// call fails only if the encoder cannot take it. The disparities span `depth_range`.
+/// `offsets` asks for the decoder's offsets too (none come from a network without offset
+/// refinement).
 pub fn predict_pictures<B: Backend>(
     net: &DepthNet<B>,
     device: &B::Device,
     paths: &[PathBuf],
     (height, width): (usize, usize),
+    depth_range: DepthRange,
     post_process: bool,
     offsets: bool,
 ) -> Result<Vec<Result<Picture, PredictError>>, PredictError> {
@@ -51,8 +53,9 @@ pub fn predict_pictures<B: Backend>(
         batch.append(input);
     }
     let plane = height * width;
+    let size = (height, width);
     let prediction = (!batch.is_empty())
-        .then(|| predict_batch(net, device, batch, (height, width), post_process, offsets));
+        .then(|| predict_batch(net, device, batch, size, depth_range, post_process, offsets));
     let (disps, offset_maps) = match &prediction {
         Some(p) => (&p.disps[..], p.offsets.as_deref()),
         None => (&[][..], None),

@@ -1,7 +1,9 @@
 //! Disparities of a trained depth network for the lines of a split, as Monodepth2's
 //! `evaluate_depth.py` computes them: frame 0 of each line resized to the network's input
 //! (Lanczos, as the loader), the scale-0 sigmoid output turned into a scaled disparity by
-//! `disp_to_depth(min 0.1, max 100)`, optionally post-processed with the flipped image.
+//! `disp_to_depth` over the depth range the network was trained with (Monodepth2's 0.1 to
+//! 100 unless its checkpoint records another), optionally post-processed with the flipped
+//! image.
 //! [`load_image`] and [`predict_batch`] serve any image too (see [`crate::picture`]).
 
 use std::path::{Path, PathBuf};
@@ -15,19 +17,56 @@ use data::DataError;
 use data::image_io::{read_rgb, resize_rgb, write_planar};
 use data::kitti::{KittiRaw, SplitEntry};
 use data::npy::Array;
-use model::config::TrainConfig;
+use model::config::LossConfig;
 use model::nets::{DepthNet, Monodepth, MonodepthConfig};
 use model::train::to_host;
-use model::weights::{
-    NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors, read_weights,
-};
+use model::weights::{NamedTensors, WeightsError, apply_named, load_monodepth2, read_weights};
+use model::weights_folder::{FolderKind, WeightsFolder, WeightsFolderError};
 
 /// Lower end of Monodepth2's depth range for turning the sigmoid output into disparity, in
-/// metres.
+/// metres: the range of a bare weights file unless told otherwise.
 pub const MIN_DEPTH: f32 = 0.1;
 /// Upper end of Monodepth2's depth range for turning the sigmoid output into disparity, in
 /// metres.
 pub const MAX_DEPTH: f32 = 100.0;
+
+/// The depths of sigmoid disparities 1 and 0 (Monodepth2's `--min_depth`, `--max_depth`):
+/// prediction must use the range the network was trained with.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthRange {
+    /// Depth of disparity 1.
+    pub min: f32,
+    /// Depth of disparity 0.
+    pub max: f32,
+}
+
+impl Default for DepthRange {
+    /// Monodepth2's 0.1 to 100.
+    fn default() -> Self {
+        DepthRange {
+            min: MIN_DEPTH,
+            max: MAX_DEPTH,
+        }
+    }
+}
+
+impl DepthRange {
+    /// The range `0 < min < max < infinity`; any other is refused.
+    pub fn new(min: f32, max: f32) -> Result<Self, PredictError> {
+        if !(min > 0.0 && min < max && max.is_finite()) {
+            return Err(PredictError::DepthRange { min, max });
+        }
+        Ok(DepthRange { min, max })
+    }
+
+    /// The range a run trained with.
+    pub fn of(loss: &LossConfig) -> Self {
+        DepthRange {
+            min: loss.min_depth as f32,
+            max: loss.max_depth as f32,
+        }
+    }
+}
 
 /// Why disparities could not be predicted.
 #[derive(Debug, thiserror::Error)]
@@ -38,13 +77,16 @@ pub enum PredictError {
     /// The weights cannot be read or do not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
-    /// A checkpoint's `config.json` cannot be read or parsed.
-    #[error("cannot read the training configuration {}: {message}", path.display())]
-    Config {
-        /// The file.
-        path: PathBuf,
-        /// Why it was refused.
-        message: String,
+    /// A weights folder cannot be read.
+    #[error(transparent)]
+    Folder(#[from] WeightsFolderError),
+    /// Not `0 < min < max < infinity`.
+    #[error("the depth range needs 0 < min < max (got min {min}, max {max})")]
+    DepthRange {
+        /// Depth of disparity 1.
+        min: f32,
+        /// Depth of disparity 0.
+        max: f32,
     },
     /// The requested input size does not suit the encoder.
     #[error(
@@ -71,14 +113,24 @@ pub enum PredictError {
     },
 }
 
-/// A trained network: its architecture, the input size it was trained at, and its weights.
-pub struct Checkpoint {
+/// What inference takes from a network's training besides its weights: a checkpoint records
+/// it, a bare weights file is told it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Trained {
     /// Architecture of the network.
     pub model: MonodepthConfig,
     /// Input height it was trained at, in pixels.
     pub height: usize,
     /// Input width it was trained at, in pixels.
     pub width: usize,
+    /// The depth range its disparities span.
+    pub depth_range: DepthRange,
+}
+
+/// A trained network: how it was trained, and its weights.
+pub struct Checkpoint {
+    /// What it was trained with.
+    pub trained: Trained,
     weights: NamedTensors,
 }
 
@@ -94,41 +146,36 @@ fn has_project_names(weights: &NamedTensors) -> bool {
 
 impl Checkpoint {
     /// `path` is a training checkpoint folder (`weights.safetensors` and `config.json`, as the
-    /// coordinator writes them) or a single safetensors file, in this project's names or
-    /// Monodepth2's, whose architecture and input size are then `fallback`.
-    pub fn read(
-        path: &Path,
-        fallback: (MonodepthConfig, usize, usize),
-    ) -> Result<Self, PredictError> {
-        if path.is_dir() {
-            let config_path = path.join("config.json");
-            let config = std::fs::read_to_string(&config_path)
-                .map_err(|e| e.to_string())
-                .and_then(|json| TrainConfig::from_recorded_json(&json).map_err(|e| e.to_string()))
-                .map_err(|message| PredictError::Config {
-                    path: config_path,
-                    message,
-                })?;
+    /// coordinator writes them), which records how it was trained, or else a Monodepth2 model
+    /// folder or a single weights file (safetensors or `.pth`, in this project's names or
+    /// Monodepth2's), trained as `bare` says.
+    pub fn read(path: &Path, bare: Trained) -> Result<Self, PredictError> {
+        if !path.is_dir() {
             return Ok(Checkpoint {
-                model: config.model,
-                height: config.height,
-                width: config.width,
-                weights: read_safetensors(&path.join("weights.safetensors"))?,
+                trained: bare,
+                weights: read_weights(path)?,
             });
         }
-        let (model, height, width) = fallback;
+        let folder = WeightsFolder::open(path)?;
+        let trained = match &folder.kind {
+            FolderKind::Checkpoint(config) => Trained {
+                model: config.model.clone(),
+                height: config.height,
+                width: config.width,
+                depth_range: DepthRange::of(&config.loss),
+            },
+            FolderKind::Monodepth2(_) => bare,
+        };
         Ok(Checkpoint {
-            model,
-            height,
-            width,
-            weights: read_weights(path)?,
+            trained,
+            weights: folder.tensors()?,
         })
     }
 
     /// The depth network with these weights, for inference (BatchNorm uses its statistics on a
     /// backend without autodiff).
     pub fn depth_net<B: Backend>(self, device: &B::Device) -> Result<DepthNet<B>, PredictError> {
-        let mut model: Monodepth<B> = self.model.init(device);
+        let mut model: Monodepth<B> = self.trained.model.init(device);
         if has_project_names(&self.weights) {
             apply_named(&mut model, self.weights)?;
         } else {
@@ -197,14 +244,15 @@ pub struct BatchPrediction {
 }
 
 /// The network on a batch of `n` planar `[3, height, width]` inputs, concatenated: their scaled
-/// disparities and, with `offsets`, the offsets the decoder computed on the way (no extra
-/// pass). With `post_process` the batch runs with its mirror image and the two disparities
-/// are blended as Monodepth2's `batch_post_process_disparity`.
+/// disparities over `depth_range` and, with `offsets`, the offsets the decoder computed on the
+/// way (no extra pass). With `post_process` the batch runs with its mirror image and the two
+/// disparities are blended as Monodepth2's `batch_post_process_disparity`.
 pub fn predict_batch<B: Backend>(
     net: &DepthNet<B>,
     device: &B::Device,
     mut batch: Vec<f32>,
     (height, width): (usize, usize),
+    depth_range: DepthRange,
     post_process: bool,
     offsets: bool,
 ) -> BatchPrediction {
@@ -224,7 +272,7 @@ pub fn predict_batch<B: Backend>(
         .then(|| to_host(out.offsets.swap_remove(0).narrow(0, 0, n).flatten(0, 3)));
     let mut disp = to_host(out.disps.swap_remove(0).flatten(0, 3));
     for d in disp.iter_mut() {
-        *d = disp_to_depth(*d, MIN_DEPTH, MAX_DEPTH).0;
+        *d = disp_to_depth(*d, depth_range.min, depth_range.max).0;
     }
     if post_process {
         let (left, right) = disp.split_at_mut(n * plane);
@@ -241,8 +289,8 @@ pub fn predict_batch<B: Backend>(
     }
 }
 
-/// Scaled disparities `[N, height, width]` for every entry, in order, in batches of
-/// `batch_size`; `progress` is called once per batch with the number of lines done.
+/// Scaled disparities `[N, height, width]` over `depth_range` for every entry, in order, in
+/// batches of `batch_size`; `progress` is called once per batch with the number of lines done.
 #[allow(clippy::too_many_arguments)]
 pub fn predict_disparities<B: Backend>(
     net: &DepthNet<B>,
@@ -250,6 +298,7 @@ pub fn predict_disparities<B: Backend>(
     raw: &KittiRaw,
     entries: &[SplitEntry],
     (height, width): (usize, usize),
+    depth_range: DepthRange,
     batch_size: usize,
     post_process: bool,
     progress: &dyn Fn(usize),
@@ -262,7 +311,8 @@ pub fn predict_disparities<B: Backend>(
             .map(|e| load_input(raw, e, height, width))
             .collect::<Result<_, _>>()?;
         let batch = inputs.concat();
-        let prediction = predict_batch(net, device, batch, (height, width), post_process, false);
+        let size = (height, width);
+        let prediction = predict_batch(net, device, batch, size, depth_range, post_process, false);
         out.extend(prediction.disps);
         progress(chunk.len());
     }

@@ -22,7 +22,9 @@ use data::kitti::{KittiRaw, read_split};
 use data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
 use data::npy::{Array, read_npy, write_npy};
 use data::synth::{SynthConfig, generate};
-use eval::predict::{Checkpoint, predict_disparities};
+use eval::predict::{
+    Checkpoint, DepthRange, MAX_DEPTH, MIN_DEPTH, Trained, predict_disparities,
+};
 use eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
 use model::backend::{BackendKind, BackendTask, run_on};
 use model::nets::{Decoder, Encoder, MonodepthConfig};
@@ -169,14 +171,26 @@ struct InferenceArgs {
     /// Monodepth2's decoder has disparity offset refinement, for a bare weights file.
     #[arg(long)]
     offset_refinement: bool,
+    /// Depth of the network's largest disparity (its training's --min-depth), for a bare
+    /// weights file: a checkpoint folder's config.json records the range it was trained with,
+    /// which is used [default: 0.1].
+    #[arg(long)]
+    min_depth: Option<f32>,
+    /// Depth of the network's smallest disparity (its training's --max-depth), for a bare
+    /// weights file [default: 100].
+    #[arg(long)]
+    max_depth: Option<f32>,
 }
 
 /// Predicts for a split (--split-file) or for pictures (--image-path), never both.
 #[derive(Args)]
 #[command(group(ArgGroup::new("input").required(true).args(["split_file", "image_path"])))]
 struct PredictArgs {
-    /// A training checkpoint folder (weights.safetensors + config.json) or a safetensors file
-    /// (this project's parameter names or Monodepth2's).
+    /// A training checkpoint folder (weights.safetensors + config.json, which records the
+    /// architecture, input size and depth range), a Monodepth2 model folder (encoder.pth,
+    /// depth.pth, pose_encoder.pth, pose.pth) or one weights file (safetensors or .pth, this
+    /// project's parameter names or Monodepth2's); the last two take --height, --width,
+    /// --min-depth etc.
     #[arg(long)]
     weights: PathBuf,
     /// Split file whose lines to predict, in order, from the KITTI root --data-path.
@@ -217,7 +231,7 @@ struct EvaluateArgs {
     /// `--ext_disp_to_eval`; the scaled disparities its `--save_pred_disps` writes).
     #[arg(long, required_unless_present = "weights", conflicts_with = "weights")]
     pred_disps: Option<PathBuf>,
-    /// Predict with this checkpoint instead (a folder or safetensors file, as for `predict`);
+    /// Predict with this checkpoint instead (a folder or weights file, as for `predict`);
     /// needs --split-file (or --eval-split) and --data-path.
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -537,19 +551,39 @@ fn predict(args: PredictArgs) -> Result<()> {
     Ok(())
 }
 
-/// The checkpoint at `weights`; a bare safetensors file takes its architecture and input
-/// size from the flags.
+/// The checkpoint at `weights`; a bare weights file (or a Monodepth2 model folder) takes its
+/// architecture, input size and depth range from the flags. A checkpoint's own depth range is
+/// what its disparities mean: --min-depth or --max-depth saying otherwise is refused.
 fn load_checkpoint(weights: &Path, args: &InferenceArgs) -> Result<Checkpoint> {
-    let fallback = (
-        MonodepthConfig::new()
+    let depth_range = DepthRange::new(
+        args.min_depth.unwrap_or(MIN_DEPTH),
+        args.max_depth.unwrap_or(MAX_DEPTH),
+    )
+    .context("--min-depth and --max-depth")?;
+    let bare = Trained {
+        model: MonodepthConfig::new()
             .with_depth_layers(args.depth_layers)
             .with_encoder(args.encoder)
             .with_decoder(args.decoder)
             .with_offset_refinement(args.offset_refinement),
-        args.height,
-        args.width,
-    );
-    Checkpoint::read(weights, fallback).with_context(|| format!("loading {}", weights.display()))
+        height: args.height,
+        width: args.width,
+        depth_range,
+    };
+    let checkpoint = Checkpoint::read(weights, bare)
+        .with_context(|| format!("loading {}", weights.display()))?;
+    let recorded = checkpoint.trained.depth_range;
+    let flagged = args.min_depth.is_some() || args.max_depth.is_some();
+    if flagged && recorded != depth_range {
+        bail!(
+            "{} was trained with depths {} to {}, which its predictions use: drop --min-depth \
+             and --max-depth (they are for a bare weights file)",
+            weights.display(),
+            recorded.min,
+            recorded.max
+        );
+    }
+    Ok(checkpoint)
 }
 
 /// Loads the checkpoint and predicts every entry on the chosen backend.
@@ -558,9 +592,11 @@ fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> 
         bail!("predicting needs --data-path, the KITTI root holding the split's images");
     };
     let checkpoint = load_checkpoint(weights, args)?;
+    let trained = &checkpoint.trained;
     println!(
-        "-> Computing predictions with size {}x{} on {}",
-        checkpoint.width, checkpoint.height, args.backend
+        "-> Computing predictions with size {}x{}, depths {} to {}, on {}",
+        trained.width, trained.height, trained.depth_range.min, trained.depth_range.max,
+        args.backend
     );
     struct Predict<'a> {
         checkpoint: Checkpoint,
@@ -575,7 +611,7 @@ fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> 
             self,
             device: B::Device,
         ) -> Result<Array> {
-            let size = (self.checkpoint.height, self.checkpoint.width);
+            let trained = self.checkpoint.trained.clone();
             let net = self.checkpoint.depth_net::<B::InnerBackend>(&device)?;
             let bar = progress_bar(self.entries.len(), "predicting");
             let pred = predict_disparities(
@@ -583,7 +619,8 @@ fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> 
                 &device,
                 &self.raw,
                 self.entries,
-                size,
+                (trained.height, trained.width),
+                trained.depth_range,
                 self.args.batch_size,
                 self.args.post_process,
                 &|n| bar.inc(n as u64),

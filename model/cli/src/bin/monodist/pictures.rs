@@ -47,7 +47,7 @@ pub fn predict_pictures(job: PictureJob) -> Result<()> {
     check_unique_stems(&images)?;
     let out = job.out.map_or(folder, Path::to_path_buf);
     let checkpoint = load_checkpoint(job.weights, job.inference)?;
-    if job.save_offsets && !checkpoint.model.refines_offsets() {
+    if job.save_offsets && !checkpoint.trained.model.refines_offsets() {
         bail!(
             "--save-offsets: this depth network has no offset refinement (Monodepth2's decoder \
              without it), so it predicts no offsets"
@@ -56,8 +56,8 @@ pub fn predict_pictures(job: PictureJob) -> Result<()> {
     println!(
         "-> Predicting {} image(s) at {}x{} on {}",
         images.len(),
-        checkpoint.width,
-        checkpoint.height,
+        checkpoint.trained.width,
+        checkpoint.trained.height,
         job.inference.backend
     );
     let task = Pictures {
@@ -209,7 +209,7 @@ impl BackendTask for Pictures<'_> {
 
     // Inference needs no autodiff: the inner backend runs it.
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> Self::Output {
-        let size = (self.checkpoint.height, self.checkpoint.width);
+        let trained = self.checkpoint.trained.clone();
         let net = self.checkpoint.depth_net::<B::InnerBackend>(&device)?;
         let bar = match self.show_progress {
             true => progress_bar(self.images.len(), "pictures"),
@@ -221,7 +221,8 @@ impl BackendTask for Pictures<'_> {
                 &net,
                 &device,
                 chunk,
-                size,
+                (trained.height, trained.width),
+                trained.depth_range,
                 self.inference.post_process,
                 self.extras.offsets,
             )?;
