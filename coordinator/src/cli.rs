@@ -445,7 +445,10 @@ impl Args {
             &mut config.pose_pretrained,
             self.pose_pretrained.clone().map(Some),
         );
-        set(&mut config.load_weights, self.load_weights.clone().map(Some));
+        set(
+            &mut config.load_weights,
+            self.load_weights.clone().map(Some),
+        );
         // Switches only turn their setting one way, so a file's setting stands without them.
         config.augment &= !self.no_augment;
         config.tie_break_noise &= !self.no_tie_break_noise;
@@ -1221,9 +1224,18 @@ mod tests {
             format!("{:#}", err.unwrap_err())
         };
         let err = refused(&["--load-weights", folder_arg, "--decoder", "monodepth2"]);
-        assert!(err.starts_with(&format!("--load-weights {folder_arg}")), "{err}");
-        assert!(err.contains("holds a resnet18 encoder, hr decoder"), "{err}");
-        assert!(err.contains("this run trains a resnet18 encoder, monodepth2"), "{err}");
+        assert!(
+            err.starts_with(&format!("--load-weights {folder_arg}")),
+            "{err}"
+        );
+        assert!(
+            err.contains("holds a resnet18 encoder, hr decoder"),
+            "{err}"
+        );
+        assert!(
+            err.contains("this run trains a resnet18 encoder, monodepth2"),
+            "{err}"
+        );
         let empty = dir.path().join("empty");
         std::fs::create_dir(&empty).unwrap();
         let err = refused(&["--load-weights", empty.to_str().unwrap()]);

@@ -245,7 +245,9 @@ fn log_plan(config: &TrainConfig, start: &Start) {
 /// not what it starts from.
 fn log_load_weights(dir: &std::path::Path) {
     tracing::info!("every network starts from the weights in {}", dir.display());
-    let unused = WeightsFolder::open(dir).ok().and_then(|f| f.unused_optimizer());
+    let unused = WeightsFolder::open(dir)
+        .ok()
+        .and_then(|f| f.unused_optimizer());
     if let Some(optimizer) = unused {
         tracing::info!(
             "{} is not used: the optimizer starts afresh, as Monodepth2's \

@@ -409,7 +409,13 @@ mod tests {
             metrics.record(Event::Step(report)).unwrap();
             messages.push(metrics.bar.message());
         }
-        metrics.tensorboard.as_mut().unwrap().events.flush().unwrap();
+        metrics
+            .tensorboard
+            .as_mut()
+            .unwrap()
+            .events
+            .flush()
+            .unwrap();
         assert_eq!(lines(&path).len(), 7);
         assert_eq!(metrics.bar.position(), 7);
         // The version and steps 1, 4 and 7.

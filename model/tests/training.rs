@@ -5,8 +5,8 @@ use burn::backend::Autodiff;
 use data::loader::Batch;
 use model::backend::Cpu;
 use model::config::TrainConfig;
-use model::precision::Precision;
 use model::nets::Decoder;
+use model::precision::Precision;
 use model::train::{Replica, to_host};
 use model::weights::{NamedTensors, decode_named, encode_safetensors, monodepth2_key};
 use model::weights_folder::WeightsFolder;
@@ -384,7 +384,10 @@ fn a_replica_told_to_load_a_checkpoint_starts_from_its_weights() {
 fn a_checkpoint_of_another_architecture_is_refused_naming_both() {
     let device = Default::default();
     let folder = tempfile::tempdir().unwrap();
-    write_checkpoint(folder.path(), &Replica::<B>::new(&tiny_config(), &device).unwrap());
+    write_checkpoint(
+        folder.path(),
+        &Replica::<B>::new(&tiny_config(), &device).unwrap(),
+    );
     let mut config = tiny_config();
     config.model.decoder = Decoder::Monodepth2;
     config.load_weights = Some(folder.path().into());
@@ -445,7 +448,10 @@ fn a_monodepth2_folder_gives_every_network() {
         let name = monodepth2_name(&ours);
         assert_eq!(monodepth2_key(&name).as_deref(), Some(ours.as_str()));
         let (part, key) = name.split_once('.').unwrap();
-        parts.entry(part.into()).or_default().insert(key.into(), data);
+        parts
+            .entry(part.into())
+            .or_default()
+            .insert(key.into(), data);
     }
     let folder = tempfile::tempdir().unwrap();
     for (part, tensors) in &parts {
@@ -460,12 +466,18 @@ fn a_monodepth2_folder_gives_every_network() {
     let loaded = Replica::<B>::new(&config, &device).unwrap();
     assert_eq!(loaded.weights_hash(), source.weights_hash());
     let opened = WeightsFolder::open(folder.path()).unwrap();
-    assert_eq!(opened.unused_optimizer(), Some(folder.path().join("adam.pth")));
+    assert_eq!(
+        opened.unused_optimizer(),
+        Some(folder.path().join("adam.pth"))
+    );
 
     let paper = tiny_config().model;
     let err = opened.check_fits(&paper).unwrap_err().to_string();
     assert!(err.contains("holds a Monodepth2 model"), "{err}");
-    assert!(err.contains("this run trains a resnet18 encoder, hr decoder"), "{err}");
+    assert!(
+        err.contains("this run trains a resnet18 encoder, hr decoder"),
+        "{err}"
+    );
     std::fs::remove_file(folder.path().join("pose.safetensors")).unwrap();
     let err = WeightsFolder::open(folder.path()).unwrap_err().to_string();
     assert!(err.ends_with("(missing pose.pth)"), "{err}");

@@ -354,14 +354,22 @@ fn a_checkpoint_predicts_over_the_depth_range_it_was_trained_with() {
         data::npy::read_npy(&out).unwrap()
     };
     let trained = predicted(&checkpoint, &[], "checkpoint.npy");
-    let told = predicted(&weights, &["--min-depth", "0.5", "--max-depth", "20"], "told.npy");
+    let told = predicted(
+        &weights,
+        &["--min-depth", "0.5", "--max-depth", "20"],
+        "told.npy",
+    );
     let monodepth2 = predicted(&weights, &[], "monodepth2.npy");
     assert_eq!(trained.data, told.data);
     // The same sigmoid output over both ranges: scaled = 1/max + (1/min - 1/max) * sigmoid.
-    let sigmoid = |scaled: f32, (min, max): (f32, f32)| (scaled - 1.0 / max) / (1.0 / min - 1.0 / max);
+    let sigmoid =
+        |scaled: f32, (min, max): (f32, f32)| (scaled - 1.0 / max) / (1.0 / min - 1.0 / max);
     for (ours, theirs) in trained.data.iter().zip(&monodepth2.data).take(500) {
         assert!((1.0 / 20.0..=1.0 / 0.5).contains(ours), "{ours}");
-        let (a, b) = (sigmoid(*ours, (0.5, 20.0)), sigmoid(*theirs, (MIN_DEPTH, MAX_DEPTH)));
+        let (a, b) = (
+            sigmoid(*ours, (0.5, 20.0)),
+            sigmoid(*theirs, (MIN_DEPTH, MAX_DEPTH)),
+        );
         assert!((a - b).abs() < 1e-4, "{a} against {b}");
     }
 
@@ -378,7 +386,10 @@ fn a_checkpoint_predicts_over_the_depth_range_it_was_trained_with() {
     ]);
     assert!(!refused.status.success());
     let stderr = String::from_utf8_lossy(&refused.stderr);
-    assert!(stderr.contains("was trained with depths 0.5 to 20"), "{stderr}");
+    assert!(
+        stderr.contains("was trained with depths 0.5 to 20"),
+        "{stderr}"
+    );
 }
 
 /// A MATLAB level-5 file holding one double array (uncompressed), as Make3D's

@@ -22,9 +22,7 @@ use data::kitti::{KittiRaw, read_split};
 use data::loader::{DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
 use data::npy::{Array, read_npy, write_npy};
 use data::synth::{SynthConfig, generate};
-use eval::predict::{
-    Checkpoint, DepthRange, MAX_DEPTH, MIN_DEPTH, Trained, predict_disparities,
-};
+use eval::predict::{Checkpoint, DepthRange, MAX_DEPTH, MIN_DEPTH, Trained, predict_disparities};
 use eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
 use model::backend::{BackendKind, BackendTask, run_on};
 use model::nets::{Decoder, Encoder, MonodepthConfig};
@@ -595,7 +593,10 @@ fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> 
     let trained = &checkpoint.trained;
     println!(
         "-> Computing predictions with size {}x{}, depths {} to {}, on {}",
-        trained.width, trained.height, trained.depth_range.min, trained.depth_range.max,
+        trained.width,
+        trained.height,
+        trained.depth_range.min,
+        trained.depth_range.max,
         args.backend
     );
     struct Predict<'a> {
