@@ -142,7 +142,7 @@ fn shards_cover_every_triplet_once() {
 fn in_order_shards_visit_every_sample_once_in_split_order() {
     let data = open(&split("train"), dataset(), DatasetOptions::default());
     // Shards of uneven size.
-    let world = (3..).find(|w| data.len() % w != 0).unwrap();
+    let world = (3..).find(|w| !data.len().is_multiple_of(*w)).unwrap();
     let config = LoaderConfig {
         batch_size: 2,
         augment: false,
