@@ -9,7 +9,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{ArgGroup, Parser, ValueEnum};
 use model::backend::BackendKind;
-use model::config::{LossConfigError, MaskKind, MvcSources, TrainConfig};
+use model::config::{LossConfig, LossConfigError, MaskKind, MvcSources, TrainConfig};
 use model::nets::{ArchitectureError, Decoder, Encoder};
 use model::precision::Precision;
 use model::pretrained::{TORCHVISION_RESNET18_URL, official_url};
@@ -338,15 +338,23 @@ pub struct Args {
     )]
     pub gamma: Option<f64>,
 
+    #[command(flatten)]
+    pub loss: LossFlags,
+}
+
+/// Monodepth2's loss options, under its names; each overrides the method's setting.
+#[derive(Debug, clap::Args)]
+#[command(next_help_heading = "Loss (Monodepth2's options)")]
+pub struct LossFlags {
     /// Minimum over the warped sources alone, without the auto-mask that drops pixels which
     /// do not move between frames.
-    #[arg(long, group = "configuration", help_heading = LOSS)]
+    #[arg(long, group = "configuration")]
     pub disable_automasking: bool,
     /// The L1 error alone as the photometric error, without SSIM.
-    #[arg(long, group = "configuration", help_heading = LOSS)]
+    #[arg(long, group = "configuration")]
     pub no_ssim: bool,
     /// Average the sources' errors per pixel instead of taking their minimum.
-    #[arg(long, group = "configuration", help_heading = LOSS)]
+    #[arg(long, group = "configuration")]
     pub avg_reprojection: bool,
     /// Weight of the edge-aware disparity smoothness at scale 0; scale s uses it / 2^s
     /// [default: 1e-3].
@@ -354,8 +362,7 @@ pub struct Args {
         long,
         group = "configuration",
         value_parser = non_negative_finite,
-        allow_negative_numbers = true,
-        help_heading = LOSS
+        allow_negative_numbers = true
     )]
     pub disparity_smoothness: Option<f64>,
     /// Decoder scales the loss uses, 0 the full resolution: `--scales 0` or `--scales 0,1,2,3`
@@ -364,8 +371,7 @@ pub struct Args {
         long,
         group = "configuration",
         value_delimiter = ',',
-        num_args = 1..,
-        help_heading = LOSS
+        num_args = 1..
     )]
     pub scales: Vec<usize>,
     /// Depth of the network's largest disparity, in its up-to-scale units [default: 0.1].
@@ -373,8 +379,7 @@ pub struct Args {
         long,
         group = "configuration",
         value_parser = positive_finite,
-        allow_negative_numbers = true,
-        help_heading = LOSS
+        allow_negative_numbers = true
     )]
     pub min_depth: Option<f64>,
     /// Depth of the network's smallest disparity [default: 100].
@@ -382,14 +387,25 @@ pub struct Args {
         long,
         group = "configuration",
         value_parser = positive_finite,
-        allow_negative_numbers = true,
-        help_heading = LOSS
+        allow_negative_numbers = true
     )]
     pub max_depth: Option<f64>,
 }
 
-/// Help heading of Monodepth2's loss options.
-const LOSS: &str = "Loss (Monodepth2's options)";
+impl LossFlags {
+    /// The options given, over `loss`.
+    fn apply(&self, loss: &mut LossConfig) {
+        loss.automasking &= !self.disable_automasking;
+        loss.ssim &= !self.no_ssim;
+        loss.avg_reprojection |= self.avg_reprojection;
+        set(&mut loss.disparity_smoothness, self.disparity_smoothness);
+        if !self.scales.is_empty() {
+            loss.scales = self.scales.clone();
+        }
+        set(&mut loss.min_depth, self.min_depth);
+        set(&mut loss.max_depth, self.max_depth);
+    }
+}
 
 impl Args {
     /// The configuration of a fresh run: method, then preset, then explicit flags.
@@ -455,7 +471,7 @@ impl Args {
         config.skip_missing |= self.skip_missing;
         config.skip_bad |= self.skip_bad;
         self.apply_method_switches(&mut config);
-        self.apply_loss_options(&mut config);
+        self.loss.apply(&mut config.loss);
         self.apply_run_shape(&mut config)?;
         validate(&config)?;
         self.check_gpus(&config)?;
@@ -527,19 +543,6 @@ impl Args {
         set(&mut method.alpha, self.alpha);
         set(&mut method.beta, self.beta);
         set(&mut method.gamma, self.gamma);
-    }
-
-    fn apply_loss_options(&self, config: &mut TrainConfig) {
-        let loss = &mut config.loss;
-        loss.automasking &= !self.disable_automasking;
-        loss.ssim &= !self.no_ssim;
-        loss.avg_reprojection |= self.avg_reprojection;
-        set(&mut loss.disparity_smoothness, self.disparity_smoothness);
-        if !self.scales.is_empty() {
-            loss.scales = self.scales.clone();
-        }
-        set(&mut loss.min_depth, self.min_depth);
-        set(&mut loss.max_depth, self.max_depth);
     }
 
     /// What may differ between a run and its resumption: how long, how wide, how fast, and
