@@ -169,7 +169,7 @@ pub fn checkpoints_dir(out: &Path) -> PathBuf {
     out.join("checkpoints")
 }
 
-fn epoch_dir(out: &Path, epoch: usize) -> PathBuf {
+pub fn epoch_dir(out: &Path, epoch: usize) -> PathBuf {
     checkpoints_dir(out).join(format!("epoch-{:04}", epoch + 1))
 }
 

@@ -115,18 +115,31 @@ async fn run(args: Args) -> Result<()> {
         tokio::time::sleep(Duration::from_secs(3)).await;
     }
     server.stop().await;
+    let last_checkpoint = run.last_checkpoint();
     drop(run);
     metrics.await.context("metrics task")??;
     if let (Ok(()), Some(workers)) = (&outcome, workers) {
         workers.wait()?;
     }
-    outcome?;
+    outcome.map_err(|e| with_last_checkpoint(e, last_checkpoint))?;
     eprintln!(
         "done: checkpoints in {}, metrics in {}",
         checkpoint::checkpoints_dir(&args.out).display(),
         metrics_path.display()
     );
     Ok(())
+}
+
+/// A stopped run's error, and where it can go on from.
+fn with_last_checkpoint(error: anyhow::Error, last: Option<std::path::PathBuf>) -> anyhow::Error {
+    match last {
+        Some(dir) => anyhow::anyhow!(
+            "{error:#}; the last good checkpoint is {}: `coordinator --resume --out OUT` \
+             continues from it",
+            dir.display()
+        ),
+        None => anyhow::anyhow!("{error:#}; no checkpoint was written"),
+    }
 }
 
 /// A new run in an empty --out, on --data or the built-in demo dataset.

@@ -112,6 +112,7 @@ impl Metrics {
             "losses": r.losses,
             "learning_rate": r.learning_rate,
             "images": r.images,
+            "skipped_batches": r.skipped_batches,
             "images_per_second": f64::from(r.images) / r.step_seconds.max(1e-9),
             "step_seconds": r.step_seconds,
             "data_seconds": r.data_seconds,

@@ -123,6 +123,18 @@ impl Run {
         })
     }
 
+    /// The newest checkpoint a stopped run can go on from: this start's last one written,
+    /// else the one it resumed.
+    pub fn last_checkpoint(&self) -> Option<PathBuf> {
+        let written = self
+            .read(RunState::checkpointed)
+            .map(|epoch| epoch as usize);
+        let resumed = self.start.resume.then(|| self.start.epoch - 1);
+        written
+            .or(resumed)
+            .map(|epoch| crate::checkpoint::epoch_dir(&self.out, epoch))
+    }
+
     pub fn registered(&self) -> usize {
         self.read(RunState::registered)
     }

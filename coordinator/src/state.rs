@@ -525,6 +525,11 @@ impl RunState {
             .retain(|key, _| *key == BlobKey::new(BlobKind::EpochWeights, epoch));
     }
 
+    /// The newest epoch whose checkpoint this start of the run wrote.
+    pub fn checkpointed(&self) -> Option<u32> {
+        self.checkpointed
+    }
+
     pub fn is_checkpointed(&self, epoch: u32) -> bool {
         self.checkpointed >= Some(epoch)
     }

@@ -44,9 +44,13 @@ impl StepTimes {
 /// Sums over an epoch's step reports.
 #[derive(Debug, Default)]
 pub struct EpochTally {
+    /// Reports that carry losses: a worker whose every micro-batch --skip-bad emptied
+    /// trained on nothing and reports none.
     reports: u64,
     losses: BTreeMap<String, f64>,
     images: u64,
+    /// Micro-batches --skip-bad emptied, so not trained on.
+    skipped_batches: u64,
     /// Rank 0's times: every rank waits for the slowest in the all-reduce, so one rank's
     /// split tells where the step goes.
     rank0: StepTimes,
@@ -58,11 +62,12 @@ pub struct EpochTally {
 impl EpochTally {
     /// Adds one worker's step.
     pub fn add(&mut self, report: &StepReport) {
-        self.reports += 1;
+        self.reports += u64::from(!report.losses.is_empty());
         for (name, value) in &report.losses {
             *self.losses.entry(name.clone()).or_default() += value;
         }
         self.images += u64::from(report.images);
+        self.skipped_batches += u64::from(report.skipped_batches);
         if report.rank == 0 {
             self.rank0_steps += 1;
             self.rank0.add(StepTimes::of(report));
@@ -74,7 +79,7 @@ impl EpochTally {
         self.validation = figures.iter().map(|(k, v)| (k.clone(), *v)).collect();
     }
 
-    /// Mean losses over all reports, throughput, rank 0's mean time split and the
+    /// Mean losses over the reports that have them, the micro-batches skipped, throughput, rank 0's mean time split and the
     /// validation figures, if any.
     pub fn summary(&self) -> serde_json::Value {
         let n = self.reports.max(1) as f64;
@@ -89,6 +94,7 @@ impl EpochTally {
         let mut summary = serde_json::json!({
             "losses": losses,
             "images": self.images,
+            "skipped_batches": self.skipped_batches,
             "images_per_second": images_per_second,
             "mean_step_seconds": mean.step,
             "mean_data_seconds": mean.data,
@@ -134,6 +140,26 @@ mod tests {
         assert_eq!(summary["mean_data_seconds"], 0.75);
         assert_eq!(summary["mean_compute_seconds"], 1.5);
         assert_eq!(summary["mean_allreduce_seconds"], 0.75);
+        assert_eq!(summary["skipped_batches"], 0);
+    }
+
+    #[test]
+    fn a_step_that_skipped_every_batch_counts_but_weighs_on_no_loss() {
+        let mut tally = EpochTally::default();
+        tally.add(&report(0, 1.0, 2.0));
+        tally.add(&StepReport {
+            rank: 1,
+            skipped_batches: 2,
+            ..StepReport::default()
+        });
+        tally.add(&StepReport {
+            skipped_batches: 1,
+            ..report(0, 3.0, 2.0)
+        });
+        let summary = tally.summary();
+        assert_eq!(summary["losses"]["total"], 2.0);
+        assert_eq!(summary["skipped_batches"], 3);
+        assert_eq!(summary["images"], 8);
     }
 
     #[test]

@@ -2,6 +2,7 @@
 
 mod deadlines;
 mod device;
+mod finite;
 mod heartbeat;
 mod session;
 mod trainer;

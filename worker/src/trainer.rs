@@ -3,10 +3,10 @@
 //! checkpoint upload, teacher download).
 
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use allreduce::Ring;
-use anyhow::{Context, Result, anyhow, bail, ensure};
+use allreduce::{Ring, RingError};
+use anyhow::{Context, Result, anyhow, bail};
 use burn::module::AutodiffModule;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
@@ -17,6 +17,7 @@ use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, RegisterRepl
 use sha2::{Digest, Sha256};
 use tokio::runtime::Runtime;
 
+use crate::finite::{self, NonFinite};
 use crate::heartbeat::{Abort, Position};
 use crate::session::Session;
 use crate::validation::{Validator, figures};
@@ -219,10 +220,19 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             })
             .collect::<Result<_>>()?;
         let loaded = Instant::now();
-        let (terms, gradient) = self.replica.gradients(&batches, epoch);
-        let (terms, computed, gradient) = self.reduce(terms, gradient, epoch, step)?;
+        // A micro-batch --skip-bad emptied is not trained on: a batch of nothing has no loss.
+        let (trained, emptied): (Vec<Batch>, Vec<Batch>) =
+            batches.into_iter().partition(|b| !b.is_empty());
+        let own = (!trained.is_empty()).then(|| self.replica.gradients(&trained, epoch));
+        let Reduced {
+            terms,
+            computed,
+            gradient,
+        } = self.reduce(own, epoch, step)?;
         let reduced = Instant::now();
-        self.replica.apply(gradient, epoch);
+        if let Some(gradient) = gradient {
+            self.replica.apply(gradient, epoch);
+        }
         let clock = StepClock {
             started,
             loaded,
@@ -240,60 +250,112 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             );
         }
         self.global_step += 1;
-        let images = batches.iter().map(Batch::len).sum::<usize>() as u32;
-        // Hand the buffers back to be refilled: no page faults on fresh allocations.
-        for (loader, batch) in loaders.iter().zip(batches) {
+        let images = trained.iter().map(Batch::len).sum::<usize>() as u32;
+        let skipped = emptied.len() as u32;
+        let report = self.report(epoch, step, terms.as_ref(), (images, skipped), &clock);
+        // Hand the buffers back to be refilled: no page faults on fresh allocations. Any
+        // loader takes any batch, as they all load batches of one size.
+        for (loader, batch) in loaders
+            .iter()
+            .cycle()
+            .zip(trained.into_iter().chain(emptied))
+        {
             loader.recycle(batch);
         }
-        Ok(self.report(epoch, step, &terms, images, &clock))
+        Ok(report)
     }
 
     /// The gradient averaged over the ring (kept on the device when alone), the step's loss
-    /// terms, and when the computation ended (reading either waits for the device).
+    /// terms, and when the computation ended (reading either waits for the device). `own` is
+    /// this rank's loss terms and gradient, `None` when --skip-bad emptied every micro-batch:
+    /// it then adds a zero gradient, or alone has nothing to apply.
     fn reduce(
         &mut self,
-        terms: PendingLossTerms<B::InnerBackend>,
-        gradient: Tensor<B::InnerBackend, 1>,
+        own: Option<(
+            PendingLossTerms<B::InnerBackend>,
+            Tensor<B::InnerBackend, 1>,
+        )>,
         epoch: usize,
         step: usize,
-    ) -> Result<(LossTerms, Instant, Tensor<B::InnerBackend, 1>)> {
+    ) -> Result<Reduced<B::InnerBackend>> {
         if self.world == 1 {
+            let Some((terms, gradient)) = own else {
+                return Ok(Reduced::nothing());
+            };
             // Alone there is nothing to average: the gradient stays on the device, sparing
             // a round trip of every parameter through host memory each step (twice 100 MB
             // for the ResNet18 pair), and only its sum comes back, finite exactly when
             // every element is (or when the sum overflows, which is as fatal).
-            let sum = to_host(gradient.clone().sum())[0];
-            ensure!(
-                sum.is_finite(),
-                "the gradient of epoch {} step {step} is not finite",
-                epoch + 1
-            );
-            return Ok((terms.read(), Instant::now(), gradient));
+            let sum = to_host(gradient.clone().sum());
+            let terms = terms.read();
+            if let Err(fault) = finite::check(&terms, &sum) {
+                return Err(refused(fault.without_index(), epoch, step));
+            }
+            return Ok(Reduced {
+                terms: Some(terms),
+                computed: Instant::now(),
+                gradient: Some(gradient),
+            });
         }
-        let mut gradient = to_host(gradient);
-        let terms = terms.read();
+        let (terms, mut gradient) = match own {
+            Some((terms, gradient)) => (Some(terms.read()), to_host(gradient)),
+            None => (None, vec![0.0; self.replica.num_params()]),
+        };
         let computed = Instant::now();
-        if let Some(i) = gradient.iter().position(|v| !v.is_finite()) {
-            // Reduce anyway: every rank then sees the non-finite mean and stops alike.
-            tracing::error!(
-                "rank {}: the gradient of epoch {} step {step} is not finite (index {i})",
-                self.rank,
-                epoch + 1
-            );
+        let fault = terms
+            .as_ref()
+            .and_then(|terms| finite::check(terms, &gradient).err());
+        if fault.is_some() {
+            finite::poison(&mut gradient);
         }
         let ring = &mut self.ring;
-        self.block
-            .on(async { Ok(ring.all_reduce_mean(&mut gradient).await?) })
-            .with_context(|| format!("all-reducing the gradient of step {step}"))?;
-        Ok((terms, computed, self.replica.gradient_from_host(&gradient)?))
+        let reduced = self
+            .block
+            .on(async { Ok(ring.all_reduce_mean(&mut gradient).await) })?;
+        match reduced {
+            Ok(()) => {}
+            Err(RingError::NonFinite { .. }) => return Err(self.refuse_step(fault, epoch, step)),
+            Err(e) => {
+                return Err(anyhow::Error::from(e)
+                    .context(format!("all-reducing the gradient of step {}", step + 1)));
+            }
+        }
+        let gradient = self.replica.gradient_from_host(&gradient)?;
+        Ok(Reduced {
+            terms,
+            computed,
+            gradient: Some(gradient),
+        })
+    }
+
+    /// The error that ends a step whose averaged gradient is not finite. The rank where it
+    /// arose says so at once; the others wait for the coordinator's stop, which carries
+    /// that rank's words (the first failure reported is the reason the run keeps).
+    fn refuse_step(&self, fault: Option<NonFinite>, epoch: usize, step: usize) -> anyhow::Error {
+        if let Some(fault) = fault {
+            return refused(fault, epoch, step);
+        }
+        let waited = self.block.on(async {
+            tokio::time::sleep(NON_FINITE_WAIT).await;
+            Ok(())
+        });
+        match waited {
+            Err(stopped) => stopped,
+            Ok(()) => anyhow!(
+                "the averaged gradient of step {} of epoch {} is not finite, though every \
+                 value of this rank's was (the sum overflowed?); the step is not applied",
+                step + 1,
+                epoch + 1
+            ),
+        }
     }
 
     fn report(
         &self,
         epoch: usize,
         step: usize,
-        terms: &LossTerms,
-        images: u32,
+        terms: Option<&LossTerms>,
+        (images, skipped_batches): (u32, u32),
         clock: &StepClock,
     ) -> StepReport {
         let seconds = |from: Instant, to: Instant| (to - from).as_secs_f64();
@@ -303,7 +365,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             step: step as u64,
             steps_per_epoch: self.steps_per_epoch as u64,
             global_step: self.global_step,
-            losses: losses(terms),
+            losses: terms.map(losses).unwrap_or_default(),
             learning_rate: self
                 .config
                 .optimizer
@@ -314,6 +376,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             data_seconds: seconds(clock.started, clock.loaded),
             compute_seconds: seconds(clock.loaded, clock.computed),
             allreduce_seconds: seconds(clock.computed, clock.reduced),
+            skipped_batches,
         }
     }
 
@@ -333,9 +396,11 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         let validation = self.validate(epoch)?;
         let hash = self.replica.weights_hash();
         let weights = self.replica.state_bytes();
+        refuse_non_finite("the weights", &weights, epoch)?;
         let weights_sha256 = format!("{:x}", Sha256::digest(&weights));
         if self.rank == 0 {
             let optimizer = self.replica.optimizer_bytes();
+            refuse_non_finite("the optimizer state", &optimizer, epoch)?;
             let session = &mut self.session;
             self.block
                 .on(session.put_blob(blob(BlobKind::EpochWeights, epoch), weights))?;
@@ -443,14 +508,55 @@ fn blob(kind: BlobKind, epoch: usize) -> BlobId {
 }
 
 fn losses(terms: &LossTerms) -> std::collections::HashMap<String, f64> {
-    [
-        ("total", terms.total),
-        ("photometric", terms.photometric),
-        ("smoothness", terms.smoothness),
-        ("distillation", terms.distillation),
-        ("mask_kept", terms.mask_kept),
-    ]
-    .into_iter()
-    .map(|(name, v)| (name.to_string(), f64::from(v)))
-    .collect()
+    finite::named(terms)
+        .into_iter()
+        .map(|(name, v)| (name.to_string(), f64::from(v)))
+        .collect()
+}
+
+/// How long a rank whose own step was finite waits for the stop that the rank at fault
+/// causes (heartbeats come every 2 s) before it fails with its own, vaguer, words.
+const NON_FINITE_WAIT: Duration = Duration::from_secs(10);
+
+/// The error of a step refused for `fault`.
+fn refused(fault: NonFinite, epoch: usize, step: usize) -> anyhow::Error {
+    anyhow!(
+        "{fault} in step {} of epoch {}; the step is not applied",
+        step + 1,
+        epoch + 1
+    )
+}
+
+/// Fails when `blob` (`what` at the end of `epoch`) holds a value that is not finite: it
+/// must never become a checkpoint.
+fn refuse_non_finite(what: &str, blob: &[u8], epoch: usize) -> Result<()> {
+    let found = finite::first_non_finite(blob)
+        .with_context(|| format!("reading back {what} at the end of epoch {}", epoch + 1))?;
+    match found {
+        None => Ok(()),
+        Some((tensor, index)) => bail!(
+            "{what} at the end of epoch {} hold a value that is not finite ({tensor}, index \
+             {index}): no checkpoint is written of them",
+            epoch + 1
+        ),
+    }
+}
+
+/// What the all-reduce of one step gave.
+struct Reduced<B: burn::tensor::backend::Backend> {
+    /// This rank's loss terms, if it trained.
+    terms: Option<LossTerms>,
+    computed: Instant,
+    /// What to apply; `None` alone with nothing trained.
+    gradient: Option<Tensor<B, 1>>,
+}
+
+impl<B: burn::tensor::backend::Backend> Reduced<B> {
+    fn nothing() -> Self {
+        Reduced {
+            terms: None,
+            computed: Instant::now(),
+            gradient: None,
+        }
+    }
 }
