@@ -87,6 +87,23 @@ pub fn dataset() -> &'static Path {
     .path()
 }
 
+/// A copy of the folder `from` in `to`, which must not exist yet.
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap_or_else(|e| panic!("{}: {e}", to.display()));
+    for entry in std::fs::read_dir(from)
+        .expect("a readable folder")
+        .flatten()
+    {
+        let target = to.join(entry.file_name());
+        if entry.path().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target)
+                .unwrap_or_else(|e| panic!("{}: {e}", target.display()));
+        }
+    }
+}
+
 /// Runs share two cores: one at a time.
 pub fn serial() -> MutexGuard<'static, ()> {
     static LOCK: Mutex<()> = Mutex::new(());
@@ -96,7 +113,12 @@ pub fn serial() -> MutexGuard<'static, ()> {
 /// A fresh run: the coordinator with two-step epochs at 64x64 on the test dataset, its
 /// workers started by itself, plus `extra` flags.
 pub fn train(out: &Path, extra: &[&str]) -> Output {
-    let data = dataset().to_str().expect("a UTF-8 temporary path");
+    train_on(dataset(), out, extra)
+}
+
+/// [`train`] on the dataset at `data` (laid out as [`dataset`]'s).
+pub fn train_on(data: &Path, out: &Path, extra: &[&str]) -> Output {
+    let data = data.to_str().expect("a UTF-8 temporary path");
     let mut args = vec!["--data", data, "--split", "synth"];
     args.extend(["--height", "64", "--width", "64", "--steps", "2"]);
     args.extend(extra);

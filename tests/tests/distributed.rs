@@ -326,3 +326,71 @@ fn validation_figures_are_the_whole_splits_whatever_the_workers() {
     }
     assert!(two["a1"].as_f64().unwrap() <= 1.0, "{two}");
 }
+
+#[test]
+fn batches_emptied_by_skip_bad_are_counted_and_never_trained_on() {
+    let _one_at_a_time = serial();
+    let data = tempfile::tempdir().unwrap();
+    let root = data.path().join("data");
+    copy_dir(dataset(), &root);
+    // One unreadable frame of each camera: each sample it is part of (target or neighbour)
+    // is dropped, and in batches of one that empties the batch.
+    let frames = frames_named(&root, "0000000005.");
+    assert!(!frames.is_empty(), "frame 5 of the synthetic drive");
+    for frame in frames {
+        std::fs::write(&frame, b"not an image").unwrap();
+    }
+    let out = tempfile::tempdir().unwrap();
+    let flags = [
+        "--workers",
+        "2",
+        "--batch-size",
+        "1",
+        "--epochs",
+        "2",
+        "--skip-bad",
+    ];
+    train_on(&root, out.path(), &flags);
+
+    let steps = metrics(out.path(), "step");
+    let skipped: Vec<_> = steps
+        .iter()
+        .filter(|s| s["skipped_batches"].as_u64().unwrap() > 0)
+        .collect();
+    assert!(!skipped.is_empty(), "no batch was emptied: {steps:?}");
+    for step in &skipped {
+        assert_eq!(step["images"], 0, "{step}");
+        assert!(step["losses"].as_object().unwrap().is_empty(), "{step}");
+    }
+    let counted: u64 = metrics(out.path(), "epoch")
+        .iter()
+        .map(|e| {
+            e["summary"]["skipped_batches"]
+                .as_u64()
+                .expect("counted per epoch")
+        })
+        .sum();
+    assert_eq!(counted, skipped.len() as u64);
+    let weights = read_tensors(&checkpoint(out.path(), 1).join("weights.safetensors"));
+    assert!(weights.values().flatten().all(|v| v.is_finite()));
+}
+
+/// The camera images under `dir` whose name starts with `prefix` (not the ground truth).
+fn frames_named(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .flat_map(|entry| {
+            let path = entry.path();
+            if path.is_dir() && entry.file_name() != "proj_depth" {
+                frames_named(&path, prefix)
+            } else if entry.file_name().to_string_lossy().starts_with(prefix) {
+                vec![path]
+            } else {
+                Vec::new()
+            }
+        })
+        .collect()
+}

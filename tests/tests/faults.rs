@@ -1,5 +1,7 @@
 //! Faults end to end: a run whose coordinator stops answering must not leave its workers
-//! waiting. The real coordinator and two CPU worker processes on loopback, tiny data.
+//! waiting, and a run killed anywhere (coordinator or worker, mid-step or mid-checkpoint)
+//! resumes to the weights it would have had. The real coordinator and two CPU worker
+//! processes on loopback, tiny data.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -8,6 +10,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use integration::*;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 
 /// The workers' --heartbeat-patience in these tests (60 s by default), through the
 /// environment the coordinator's local workers inherit.
@@ -121,6 +125,117 @@ fn sigterm_stops_the_run_as_cleanly_as_ctrl_c() {
     );
 }
 
+/// Epochs of the runs that are killed and resumed: the first checkpoint, then more to
+/// interrupt.
+const KILL_EPOCHS: usize = 3;
+
+/// Where a trial kills a run.
+#[derive(Debug)]
+enum Kill {
+    /// SIGKILL to the coordinator this long after its first checkpoint.
+    CoordinatorAfter(Duration),
+    /// SIGKILL to the coordinator as soon as a checkpoint's temporary folder appears.
+    CoordinatorWhileWriting,
+    /// SIGKILL to the worker of this rank this long after the first checkpoint.
+    WorkerAfter(usize, Duration),
+}
+
+#[test]
+fn a_run_killed_anywhere_resumes_to_the_weights_of_one_never_killed() {
+    let _one_at_a_time = serial();
+    let clean = tempfile::tempdir().unwrap();
+    let started = Instant::now();
+    let mut run = LocalRun::start(clean.path(), KILL_EPOCHS);
+    let status = run.coordinator.wait().unwrap();
+    assert!(status.success(), "the clean run fails");
+    let took = started.elapsed();
+    let expected = final_digest(clean.path());
+    drop(run);
+
+    // Delays drawn from a seed, within the clean run's length: they fall mid-step, between
+    // steps and at epoch ends alike.
+    let mut rng = StdRng::seed_from_u64(34);
+    let mut delay = || took.mul_f64(rng.random_range(0.0..0.4));
+    let trials = [
+        Kill::CoordinatorAfter(delay()),
+        Kill::CoordinatorWhileWriting,
+        Kill::WorkerAfter(1, delay()),
+    ];
+    for kill in trials {
+        let out = tempfile::tempdir().unwrap();
+        let interrupted = kill_and_resume(out.path(), &kill);
+        assert_eq!(
+            final_digest(out.path()),
+            expected,
+            "{kill:?}: the resumed run ends elsewhere than the clean one"
+        );
+        eprintln!("{kill:?}: {interrupted}; resumed to the clean run's weights");
+    }
+}
+
+/// Runs, kills as `kill` says, checks that no process of the run is left behind, and
+/// resumes to the end; says how far the killed run had come.
+fn kill_and_resume(out: &Path, kill: &Kill) -> String {
+    let mut run = LocalRun::start(out, KILL_EPOCHS);
+    let workers = run.worker_pids(2);
+    let first = checkpoint(out, 0).join("state.json");
+    wait_for(STARTUP_BOUND, "the first checkpoint", || first.exists());
+    let victim = match *kill {
+        Kill::CoordinatorAfter(delay) => {
+            std::thread::sleep(delay);
+            run.coordinator.id()
+        }
+        Kill::CoordinatorWhileWriting => {
+            // Polled often: the write takes a fraction of a second.
+            while !writing_checkpoint(out) && run.coordinator.try_wait().unwrap().is_none() {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            run.coordinator.id()
+        }
+        Kill::WorkerAfter(rank, delay) => {
+            std::thread::sleep(delay);
+            workers[rank]
+        }
+    };
+    let finished = run.coordinator.try_wait().unwrap().is_some();
+    if !finished {
+        signal("KILL", victim);
+    }
+    // A killed coordinator's workers give up on it after their patience; a killed worker's
+    // run stops and its coordinator ends the other one.
+    let _ = run.coordinator.wait();
+    wait_for(PATIENCE + EXIT_BOUND, "every worker to exit", || {
+        workers.iter().all(|pid| exited(*pid))
+    });
+    let written = (0..KILL_EPOCHS)
+        .filter(|e| checkpoint(out, *e).exists())
+        .count();
+    drop(run);
+    if finished || written == KILL_EPOCHS {
+        return format!("killed after the end, {written} checkpoints");
+    }
+    resume(out, &[]);
+    format!("killed with {written} of {KILL_EPOCHS} checkpoints written")
+}
+
+/// Whether a checkpoint's hidden temporary folder exists under `out`.
+fn writing_checkpoint(out: &Path) -> bool {
+    std::fs::read_dir(out.join("checkpoints"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|entry| entry.file_name().to_string_lossy().ends_with(".tmp"))
+}
+
+/// The last checkpoint's weights hash and SHA-256.
+fn final_digest(out: &Path) -> (serde_json::Value, serde_json::Value) {
+    let state = read_json(&checkpoint(out, KILL_EPOCHS - 1).join("state.json"));
+    (
+        state["weights_hash"].clone(),
+        state["weights_sha256"].clone(),
+    )
+}
+
 /// A coordinator with `--spawn-local`, killed with its workers when dropped.
 struct LocalRun {
     coordinator: Child,
@@ -130,14 +245,15 @@ struct LocalRun {
 }
 
 impl LocalRun {
-    /// Long enough a run that it is still training when the test acts.
-    fn start(out: &Path) -> LocalRun {
+    /// Two workers in batches of 1, two steps an epoch, for `epochs` epochs.
+    fn start(out: &Path, epochs: usize) -> LocalRun {
         let mut coordinator = Command::new(&binaries().coordinator)
             .args(["--spawn-local", "--backend", "cpu", "--workers", "2"])
             .arg("--data")
             .arg(dataset())
             .args(["--split", "synth", "--height", "64", "--width", "64"])
-            .args(["--batch-size", "1", "--steps", "2", "--epochs", "50"])
+            .args(["--batch-size", "1", "--steps", "2"])
+            .args(["--epochs", &epochs.to_string()])
             .args(["--heartbeat-timeout", &HEARTBEAT_TIMEOUT.to_string()])
             .arg("--out")
             .arg(out)
@@ -158,9 +274,10 @@ impl LocalRun {
         }
     }
 
-    /// A run past its first step, and its two workers' process ids.
+    /// A run past its first step, long enough that it is still training when the test
+    /// acts, and its two workers' process ids.
     fn training(out: &Path) -> (LocalRun, Vec<u32>) {
-        let mut run = LocalRun::start(out);
+        let mut run = LocalRun::start(out, 50);
         let workers = run.worker_pids(2);
         wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
             has_step_line(out)
