@@ -774,6 +774,7 @@ mod tests {
             epoch,
             weights_hash: hash,
             weights_sha256: fingerprint(hash).sha256,
+            ..EpochEndRequest::default()
         }
     }
 

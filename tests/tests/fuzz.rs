@@ -182,6 +182,7 @@ fn out_of_range(method: &str, rng: &mut StdRng) -> Vec<Vec<u8>> {
                 epoch: u32::MAX,
                 weights_hash: rng.random(),
                 weights_sha256: "z".repeat(rng.random_range(0..1000)),
+                ..EpochEndRequest::default()
             }
             .encode_to_vec(),
         ],

@@ -128,24 +128,17 @@ mod tests {
     #[test]
     fn a_blob_of_weights_is_searched_for_a_value_that_is_not_finite() {
         use safetensors::tensor::TensorView;
+        fn view(data: &[u8]) -> TensorView<'_> {
+            TensorView::new(safetensors::Dtype::F32, vec![data.len() / 4], data).unwrap()
+        }
         let bytes =
             |values: &[f32]| -> Vec<u8> { values.iter().flat_map(|v| v.to_le_bytes()).collect() };
         let (fine, bad) = (bytes(&[1.0, 2.0]), bytes(&[0.0, 3.0, f32::INFINITY]));
-        let view =
-            |data: &[u8]| TensorView::new(safetensors::Dtype::F32, vec![data.len() / 4], data);
-        let blob =
-            |tensors: Vec<(&str, TensorView<'_>)>| safetensors::serialize(tensors, None).unwrap();
-        let clean = blob(vec![
-            ("a", view(&fine).unwrap()),
-            ("b", view(&fine).unwrap()),
-        ]);
-        assert_eq!(first_non_finite(&clean).unwrap(), None);
-        let broken = blob(vec![
-            ("a", view(&fine).unwrap()),
-            ("b.c", view(&bad).unwrap()),
-        ]);
+        let clean = safetensors::serialize([("a", view(&fine)), ("b", view(&fine))], None);
+        assert_eq!(first_non_finite(&clean.unwrap()).unwrap(), None);
+        let broken = safetensors::serialize([("a", view(&fine)), ("b.c", view(&bad))], None);
         assert_eq!(
-            first_non_finite(&broken).unwrap(),
+            first_non_finite(&broken.unwrap()).unwrap(),
             Some(("b.c".to_string(), 2))
         );
         assert!(first_non_finite(b"not safetensors").is_err());

@@ -271,10 +271,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     /// it then adds a zero gradient, or alone has nothing to apply.
     fn reduce(
         &mut self,
-        own: Option<(
-            PendingLossTerms<B::InnerBackend>,
-            Tensor<B::InnerBackend, 1>,
-        )>,
+        own: Option<OwnStep<B::InnerBackend>>,
         epoch: usize,
         step: usize,
     ) -> Result<Reduced<B::InnerBackend>> {
@@ -541,6 +538,9 @@ fn refuse_non_finite(what: &str, blob: &[u8], epoch: usize) -> Result<()> {
         ),
     }
 }
+
+/// This rank's loss terms and gradient of a step, still on the device.
+type OwnStep<B> = (PendingLossTerms<B>, Tensor<B, 1>);
 
 /// What the all-reduce of one step gave.
 struct Reduced<B: burn::tensor::backend::Backend> {

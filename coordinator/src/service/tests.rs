@@ -283,6 +283,7 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
                     epoch: rng.random_range(1..=u32::MAX),
                     weights_hash: rng.random(),
                     weights_sha256: format!("{:064x}", rng.random::<u128>()),
+                    ..EpochEndRequest::default()
                 };
                 refusal(client.epoch_end(carrying(credential, request))).await
             }
@@ -296,6 +297,7 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
                     epoch: 0,
                     weights_hash: rng.random(),
                     weights_sha256: digest,
+                    ..EpochEndRequest::default()
                 };
                 refusal(client.epoch_end(carrying(credential, request))).await
             }
