@@ -56,16 +56,21 @@ status=0
 wait "$coordinator" || status=$?
 
 echo "exit status $status after $(($(date +%s) - start)) s; samples in $folder/soak.csv"
-# Per process: the first sample after epoch 1 (past the start's allocations), the last, and
-# the largest.
-echo "| process | after epoch 1 | at the end | largest |"
-echo "|---|---|---|---|"
-awk -F, 'NR > 1 && $2 >= 1 {
-    if (!($3 in first)) { first[$3] = $5 " KiB, " $6 " fds at epoch " $2 }
-    last[$3] = $5 " KiB, " $6 " fds at epoch " $2
-    if ($5 > max[$3]) max[$3] = $5
-    if ($6 > maxfd[$3]) maxfd[$3] = $6
-} END {
-    for (p in first) print "| " p " | " first[p] " | " last[p] " | " max[p] " KiB, " maxfd[p] " fds |"
-}' "$folder/soak.csv" | sort
+# Per process and quarter of the epochs (from epoch 1, past the start's allocations): the
+# median and the largest VmRSS, and the open descriptors' range. A sample during a
+# checkpoint holds its blobs, so the largest swings; a leak moves the medians.
+quarter=$(((epochs + 3) / 4))
+echo "| process | epochs | median VmRSS | largest VmRSS | open fds |"
+echo "|---|---|---|---|---|"
+for process in coordinator "${!workers[@]}"; do
+    [ "$process" = coordinator ] || process=worker-$process
+    for q in 0 1 2 3; do
+        awk -F, -v p="$process" -v q="$q" -v n="$quarter" \
+            'NR > 1 && $3 == p && $2 >= 1 && int(($2 - 1) / n) == q {print $5, $6}' \
+            "$folder/soak.csv" | sort -n | awk -v p="$process" -v q="$q" -v n="$quarter" '
+            { rss[NR] = $1; if (NR == 1 || $2 < lo) lo = $2; if ($2 > hi) hi = $2 }
+            END { if (NR) printf "| %s | %d-%d | %.0f MiB | %.0f MiB | %d-%d |\n", p,
+                q * n + 1, (q + 1) * n, rss[int((NR + 1) / 2)] / 1024, rss[NR] / 1024, lo, hi }'
+    done
+done
 exit "$status"
