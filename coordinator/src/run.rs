@@ -206,6 +206,27 @@ mod tests {
         assert_eq!(late, Err(StateError::Stopped("rank 0 failed".into())));
     }
 
+    #[test]
+    fn the_last_checkpoint_is_this_starts_newest_else_the_one_resumed() {
+        let fresh = run(2);
+        assert_eq!(fresh.last_checkpoint(), None);
+        fresh.update(|state| state.checkpoint_written(1));
+        let second = PathBuf::from("out/checkpoints/epoch-0002");
+        assert_eq!(fresh.last_checkpoint(), Some(second));
+        let mut config = TrainConfig::baseline("d".into(), "s".into());
+        config.epochs = 5;
+        let start = Start {
+            epoch: 3,
+            global_step: 12,
+            resume: true,
+        };
+        let (events, _) = mpsc::unbounded_channel();
+        let initial = Some((Bytes::new(), Bytes::new()));
+        let resumed = Run::new(config, start, "out".into(), events, initial);
+        let third = PathBuf::from("out/checkpoints/epoch-0003");
+        assert_eq!(resumed.last_checkpoint(), Some(third));
+    }
+
     #[tokio::test]
     async fn the_run_finishes_when_every_worker_has() {
         let run = run(2);

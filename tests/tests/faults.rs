@@ -145,7 +145,7 @@ fn a_run_killed_anywhere_resumes_to_the_weights_of_one_never_killed() {
     let _one_at_a_time = serial();
     let clean = tempfile::tempdir().unwrap();
     let started = Instant::now();
-    let mut run = LocalRun::start(clean.path(), KILL_EPOCHS);
+    let mut run = LocalRun::start(clean.path(), KILL_EPOCHS, &[]);
     let status = run.coordinator.wait().unwrap();
     assert!(status.success(), "the clean run fails");
     let took = started.elapsed();
@@ -173,10 +173,47 @@ fn a_run_killed_anywhere_resumes_to_the_weights_of_one_never_killed() {
     }
 }
 
+#[test]
+fn a_loss_that_is_not_finite_stops_the_run_naming_rank_step_and_the_last_checkpoint() {
+    let _one_at_a_time = serial();
+    let out = tempfile::tempdir().unwrap();
+    // A learning rate this large (finite, so accepted) throws the weights to around 1e38 in
+    // one step: what follows overflows.
+    let mut run = LocalRun::start(out.path(), KILL_EPOCHS, &["--lr", "1e38"]);
+    let workers = run.worker_pids(2);
+    let status = run.coordinator.wait().unwrap();
+    assert!(!status.success(), "a run that diverged is no success");
+    let last = run
+        .lines
+        .try_iter()
+        .filter(|line| line.starts_with("error: "))
+        .last()
+        .expect("the coordinator's last words");
+    assert!(last.contains("failed: the "), "{last}");
+    assert!(last.contains(" is not finite in step "), "{last}");
+    assert!(last.contains("; the step is not applied"), "{last}");
+    assert!(
+        last.contains("the last good checkpoint is ") || last.contains("no checkpoint was written"),
+        "{last}"
+    );
+    wait_for(EXIT_BOUND, "both workers to exit", || {
+        workers.iter().all(|pid| exited(*pid))
+    });
+    // Whatever was checkpointed before holds finite values only.
+    for epoch in (0..KILL_EPOCHS).filter(|e| checkpoint(out.path(), *e).exists()) {
+        let weights = read_tensors(&checkpoint(out.path(), epoch).join("weights.safetensors"));
+        assert!(
+            weights.values().flatten().all(|v| v.is_finite()),
+            "epoch {epoch}"
+        );
+    }
+    eprintln!("{last}");
+}
+
 /// Runs, kills as `kill` says, checks that no process of the run is left behind, and
 /// resumes to the end; says how far the killed run had come.
 fn kill_and_resume(out: &Path, kill: &Kill) -> String {
-    let mut run = LocalRun::start(out, KILL_EPOCHS);
+    let mut run = LocalRun::start(out, KILL_EPOCHS, &[]);
     let workers = run.worker_pids(2);
     let first = checkpoint(out, 0).join("state.json");
     wait_for(STARTUP_BOUND, "the first checkpoint", || first.exists());
@@ -245,8 +282,9 @@ struct LocalRun {
 }
 
 impl LocalRun {
-    /// Two workers in batches of 1, two steps an epoch, for `epochs` epochs.
-    fn start(out: &Path, epochs: usize) -> LocalRun {
+    /// Two workers in batches of 1, two steps an epoch, for `epochs` epochs, and `extra`
+    /// flags.
+    fn start(out: &Path, epochs: usize, extra: &[&str]) -> LocalRun {
         let mut coordinator = Command::new(&binaries().coordinator)
             .args(["--spawn-local", "--backend", "cpu", "--workers", "2"])
             .arg("--data")
@@ -254,6 +292,7 @@ impl LocalRun {
             .args(["--split", "synth", "--height", "64", "--width", "64"])
             .args(["--batch-size", "1", "--steps", "2"])
             .args(["--epochs", &epochs.to_string()])
+            .args(extra)
             .args(["--heartbeat-timeout", &HEARTBEAT_TIMEOUT.to_string()])
             .arg("--out")
             .arg(out)
@@ -277,7 +316,7 @@ impl LocalRun {
     /// A run past its first step, long enough that it is still training when the test
     /// acts, and its two workers' process ids.
     fn training(out: &Path) -> (LocalRun, Vec<u32>) {
-        let mut run = LocalRun::start(out, 50);
+        let mut run = LocalRun::start(out, 50, &[]);
         let workers = run.worker_pids(2);
         wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
             has_step_line(out)
