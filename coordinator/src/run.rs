@@ -123,6 +123,18 @@ impl Run {
         })
     }
 
+    /// The newest checkpoint a stopped run can go on from: this start's last one written,
+    /// else the one it resumed.
+    pub fn last_checkpoint(&self) -> Option<PathBuf> {
+        let written = self
+            .read(RunState::checkpointed)
+            .map(|epoch| epoch as usize);
+        let resumed = self.start.resume.then(|| self.start.epoch - 1);
+        written
+            .or(resumed)
+            .map(|epoch| crate::checkpoint::epoch_dir(&self.out, epoch))
+    }
+
     pub fn registered(&self) -> usize {
         self.read(RunState::registered)
     }
@@ -192,6 +204,27 @@ mod tests {
         assert_eq!(finished.await.unwrap(), Err("rank 0 failed".to_string()));
         let late = run.wait(|_| Some(Ok(()))).await;
         assert_eq!(late, Err(StateError::Stopped("rank 0 failed".into())));
+    }
+
+    #[test]
+    fn the_last_checkpoint_is_this_starts_newest_else_the_one_resumed() {
+        let fresh = run(2);
+        assert_eq!(fresh.last_checkpoint(), None);
+        fresh.update(|state| state.checkpoint_written(1));
+        let second = PathBuf::from("out/checkpoints/epoch-0002");
+        assert_eq!(fresh.last_checkpoint(), Some(second));
+        let mut config = TrainConfig::baseline("d".into(), "s".into());
+        config.epochs = 5;
+        let start = Start {
+            epoch: 3,
+            global_step: 12,
+            resume: true,
+        };
+        let (events, _) = mpsc::unbounded_channel();
+        let initial = Some((Bytes::new(), Bytes::new()));
+        let resumed = Run::new(config, start, "out".into(), events, initial);
+        let third = PathBuf::from("out/checkpoints/epoch-0003");
+        assert_eq!(resumed.last_checkpoint(), Some(third));
     }
 
     #[tokio::test]
