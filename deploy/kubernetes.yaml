@@ -7,7 +7,9 @@
 # `kitti` (the KITTI raw root, read by every pod) and `monodist-runs` (checkpoints, metrics).
 # The encoders start from torchvision's ImageNet ResNet18, read by every pod from the `kitti`
 # claim: put https://download.pytorch.org/models/resnet18-f37072fd.pth in its root.
-# To continue after a failure, add --resume to the coordinator's args and apply again.
+# A failure restarts the pods (up to backoffLimit times): the coordinator resumes from its
+# newest checkpoint that verifies when the run folder has one, and the workers register
+# with it again, so the run continues as if never stopped (the epoch in flight retrained).
 apiVersion: v1
 kind: Service
 metadata:
@@ -24,25 +26,30 @@ kind: Job
 metadata:
   name: monodist-coordinator
 spec:
-  backoffLimit: 0
+  backoffLimit: 3
   template:
     metadata:
       labels:
         app: monodist-coordinator
     spec:
-      restartPolicy: Never
+      restartPolicy: OnFailure
       containers:
         - name: coordinator
           image: monodist:cuda
+          command: ["sh", "-c"]
+          # A fresh run, or the resumption of the one in /runs (its configuration comes from
+          # the checkpoint).
           args:
-            - coordinator
-            - --preset=paper-1024x320-4gpu
-            - --pretrained=/data/resnet18-f37072fd.pth
-            - --data=/data
-            - --split=/data/splits/eigen_zhou/train_files.txt
-            - --out=/runs/paper-1024x320
-            - --listen=0.0.0.0:50051
-            - --token-file=/secrets/token
+            - |
+              out=/runs/paper-1024x320
+              if ls -d "$out"/checkpoints/epoch-* >/dev/null 2>&1; then
+                run="--resume"
+              else
+                run="--preset=paper-1024x320-4gpu --pretrained=/data/resnet18-f37072fd.pth
+                  --data=/data --split=/data/splits/eigen_zhou/train_files.txt"
+              fi
+              exec coordinator $run --out="$out" --listen=0.0.0.0:50051 \
+                --token-file=/secrets/token
           ports:
             - containerPort: 50051
           volumeMounts:
@@ -67,10 +74,12 @@ spec:
   completionMode: Indexed
   completions: 4
   parallelism: 4
-  backoffLimit: 0
+  backoffLimit: 12
   template:
     spec:
-      restartPolicy: Never
+      # A worker exits when the run stops; restarted, it registers with the resumed
+      # coordinator.
+      restartPolicy: OnFailure
       containers:
         - name: worker
           image: monodist:cuda
