@@ -35,7 +35,7 @@ use tonic::transport::server::TcpIncoming;
 
 use cli::Args;
 use local::{LocalWorkers, SpawnOptions};
-use metrics::Metrics;
+use metrics::{Event, Metrics};
 use run::{Run, Start};
 use service::CoordinatorService;
 
@@ -118,7 +118,7 @@ async fn run(args: Args) -> Result<()> {
     }
     server.stop().await;
     let last_checkpoint = run.last_checkpoint();
-    drop(run);
+    let _ = run.events.send(Event::End);
     metrics.await.context("metrics task")??;
     if let (Ok(()), Some(workers)) = (&outcome, workers) {
         workers.wait()?;

@@ -27,6 +27,10 @@ pub enum Event {
         /// Validation frames as pictures, for TensorBoard.
         pictures: Vec<Picture>,
     },
+    /// The run is over: the files are completed. Not the channel's closing: a handler of a
+    /// connection still open holds the run, and with it the sender, until its peer's
+    /// keepalive gives up (30 s for a stopped worker).
+    End,
 }
 
 pub struct Metrics {
@@ -86,7 +90,10 @@ impl Metrics {
     /// Consumes events until every sender is gone.
     pub async fn run(mut self, mut events: mpsc::UnboundedReceiver<Event>) -> std::io::Result<()> {
         while let Some(event) = events.recv().await {
-            self.record(event)?;
+            match event {
+                Event::End => break,
+                event => self.record(event)?,
+            }
         }
         self.file.flush()?;
         if let Some(curves) = &mut self.tensorboard {
@@ -112,6 +119,7 @@ impl Metrics {
                 summary,
                 pictures,
             } => self.record_epoch(epoch, hash, &checkpoint, &summary, &pictures),
+            Event::End => Ok(()),
         }
     }
 
