@@ -676,8 +676,7 @@ fn finite(s: &str) -> Result<f64, String> {
 
 /// Every backend a worker can be built with: which of them it has, only the worker knows.
 fn backends() -> PossibleValuesParser {
-    let kinds = [BackendKind::Cpu, BackendKind::Cuda, BackendKind::Wgpu];
-    PossibleValuesParser::new(kinds.map(BackendKind::name))
+    PossibleValuesParser::new(BackendKind::ALL.map(BackendKind::name))
 }
 
 /// The configuration as a whole: flags are checked as clap reads them, but presets and, on

@@ -28,6 +28,9 @@ pub enum BackendKind {
 }
 
 impl BackendKind {
+    /// Every backend, compiled in or not.
+    pub const ALL: [BackendKind; 3] = [BackendKind::Cpu, BackendKind::Cuda, BackendKind::Wgpu];
+
     /// The backends compiled into this binary, in order of preference for a default.
     pub fn enabled() -> Vec<BackendKind> {
         let mut kinds = Vec::new();
@@ -63,7 +66,10 @@ impl fmt::Display for BackendKind {
 #[derive(Debug, thiserror::Error)]
 pub enum BackendError {
     /// The name is none of the known backends; holds the name.
-    #[error("unknown backend `{0}`: expected one of cpu, cuda, wgpu")]
+    #[error(
+        "unknown backend `{0}`: expected one of {names}",
+        names = BackendKind::ALL.map(BackendKind::name).join(", ")
+    )]
     Unknown(String),
     /// The backend is known but not compiled into this binary.
     #[error(
@@ -297,6 +303,24 @@ pub fn device_report(kind: BackendKind, index: usize) -> DeviceReport {
 #[cfg(all(test, feature = "cpu"))]
 mod tests {
     use super::*;
+
+    #[test]
+    fn all_lists_every_backend_once_and_the_error_names_them() {
+        for kind in BackendKind::ALL {
+            // A new variant fails this match, and then this test until `ALL` lists it.
+            let position = match kind {
+                BackendKind::Cpu => 0,
+                BackendKind::Cuda => 1,
+                BackendKind::Wgpu => 2,
+            };
+            assert_eq!(BackendKind::ALL[position], kind);
+        }
+        let err = "tpu".parse::<BackendKind>().unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "unknown backend `tpu`: expected one of cpu, cuda, wgpu"
+        );
+    }
 
     struct DeviceName;
     impl BackendTask for DeviceName {
