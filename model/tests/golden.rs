@@ -88,6 +88,38 @@ impl<'a, B: Backend> Golden<'a, B> {
     }
 }
 
+impl<B: Backend> Golden<'_, B> {
+    /// The tolerance against the SRD authors' modules: their f32 against ours is within 4e-6
+    /// on the CPU, so it must reach 1e-5; GPU backends get the network tolerance.
+    fn authors_tolerance(&self) -> f64 {
+        if self.backend == "cpu" {
+            1e-5
+        } else {
+            NETWORK_TOLERANCE
+        }
+    }
+
+    /// Every golden `<group>.bn_after_train.<key>` against `state[key]`: the running
+    /// statistics after one train-mode forward pass.
+    fn check_running_stats(&self, group: &str, state: &NamedTensors) {
+        let prefix = format!("{group}.bn_after_train.");
+        let updated: Vec<&String> = self
+            .tensors
+            .keys()
+            .filter(|k| k.starts_with(&prefix))
+            .collect();
+        assert!(!updated.is_empty(), "no {prefix}* tensors");
+        for name in updated {
+            let ours = state[&name[prefix.len()..]].clone();
+            self.check::<1>(
+                name,
+                Tensor::from_data(ours, &self.device),
+                self.authors_tolerance(),
+            );
+        }
+    }
+}
+
 fn relative_l2(actual: &TensorData, expected: &TensorData) -> f64 {
     assert_eq!(actual.shape, expected.shape, "shape");
     let a = actual.to_vec::<f32>().unwrap();
@@ -448,11 +480,7 @@ fn hr_decoder<B: Backend>(g: &Golden<B>) {
     use model::nets::hr_decoder::{
         HrDepthDecoderConfig, HrOutputs, authors_state_dict, load_hr_decoder,
     };
-    let tol = if g.backend == "cpu" {
-        1e-5
-    } else {
-        NETWORK_TOLERANCE
-    };
+    let tol = g.authors_tolerance();
     let features = || std::array::from_fn::<_, 5, _>(|i| g.get::<4>(&format!("hr18.in.{i}")));
     let num_ch_enc = std::array::from_fn(|i| g.tensors[&format!("hr18.in.{i}")].shape[1]);
     let config = HrDepthDecoderConfig::new(num_ch_enc);
@@ -483,13 +511,7 @@ fn hr_decoder<B: Backend>(g: &Golden<B>) {
     );
     // `valid()` syncs the running statistics the forward pass updated.
     let state = authors_state_dict(&train.valid());
-    let prefix = "hr18.bn_after_train.";
-    let updated: Vec<&String> = g.tensors.keys().filter(|k| k.starts_with(prefix)).collect();
-    assert!(!updated.is_empty(), "no {prefix}* tensors");
-    for name in updated {
-        let ours = state[&name[prefix.len()..]].clone();
-        g.check::<1>(name, Tensor::from_data(ours, &g.device), tol);
-    }
+    g.check_running_stats("hr18", &state);
 }
 
 #[test]
@@ -506,11 +528,7 @@ fn mpvit<B: Backend>(g: &Golden<B>, config: &model::nets::mpvit::MpvitConfig) {
     use burn::backend::Autodiff;
     use burn::module::AutodiffModule;
     use model::nets::mpvit::{authors_state_dict, load_mpvit};
-    let tol = if g.backend == "cpu" {
-        1e-5
-    } else {
-        NETWORK_TOLERANCE
-    };
+    let tol = g.authors_tolerance();
     let check = |mode: &str, outputs: Vec<Tensor<B, 4>>| {
         assert_eq!(outputs.len(), 5, "five feature maps");
         for (i, out) in outputs.into_iter().enumerate() {
@@ -529,13 +547,7 @@ fn mpvit<B: Backend>(g: &Golden<B>, config: &model::nets::mpvit::MpvitConfig) {
     let out = train.forward(Tensor::from_inner(g.get("mpvit.in")));
     check("train", out.into_iter().map(|t| t.inner()).collect());
     let state = authors_state_dict(&train.valid());
-    let prefix = "mpvit.bn_after_train.";
-    let updated: Vec<&String> = g.tensors.keys().filter(|k| k.starts_with(prefix)).collect();
-    assert!(!updated.is_empty(), "no {prefix}* tensors");
-    for name in updated {
-        let ours = state[&name[prefix.len()..]].clone();
-        g.check::<1>(name, Tensor::from_data(ours, &g.device), tol);
-    }
+    g.check_running_stats("mpvit", &state);
 }
 
 #[test]
@@ -555,11 +567,7 @@ fn swin<B: Backend>(g: &Golden<B>, config: &model::nets::swin::SwinConfig) {
     use burn::module::AutodiffModule;
     use model::nets::swin::{authors_state_dict, load_swin};
     use model::nets::swin_layers::relative_position_index;
-    let tol = if g.backend == "cpu" {
-        1e-5
-    } else {
-        NETWORK_TOLERANCE
-    };
+    let tol = g.authors_tolerance();
     let expected = g.tensors["swin.aux.relative_position_index"]
         .to_vec::<f32>()
         .unwrap();
@@ -582,13 +590,7 @@ fn swin<B: Backend>(g: &Golden<B>, config: &model::nets::swin::SwinConfig) {
     let [first, ..] = train.forward(Tensor::from_inner(g.get("swin.in")));
     g.check("swin.out.train.0", first.inner(), tol);
     let state = authors_state_dict(&train.valid());
-    let prefix = "swin.bn_after_train.";
-    let updated: Vec<&String> = g.tensors.keys().filter(|k| k.starts_with(prefix)).collect();
-    assert!(!updated.is_empty(), "no {prefix}* tensors");
-    for name in updated {
-        let ours = state[&name[prefix.len()..]].clone();
-        g.check::<1>(name, Tensor::from_data(ours, &g.device), tol);
-    }
+    g.check_running_stats("swin", &state);
 }
 
 #[test]
@@ -606,11 +608,7 @@ fn swin_matches_reference() {
 fn mpvit_with_hr_decoder<B: Backend>(g: &Golden<B>, config: &model::nets::mpvit::MpvitConfig) {
     use model::nets::hr_decoder::{HrDepthDecoderConfig, load_hr_decoder};
     use model::nets::mpvit::load_mpvit;
-    let tol = if g.backend == "cpu" {
-        1e-5
-    } else {
-        NETWORK_TOLERANCE
-    };
+    let tol = g.authors_tolerance();
     let mut encoder = config.init::<B>(&g.device);
     load_mpvit(&mut encoder, g.tensors, "mpvit.param.").expect("mpvit weights load");
 
