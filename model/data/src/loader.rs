@@ -255,6 +255,10 @@ pub struct LoaderConfig {
     pub tie_break_noise: bool,
     /// Which samples this rank visits, in what order.
     pub order: SampleOrder,
+    /// Batches of the epoch already trained on, which loading skips (a run resumed from a
+    /// checkpoint inside an epoch). Every sample's draws come from its index alone, so the
+    /// batches after them are those a full epoch yields there.
+    pub first_batch: usize,
 }
 
 /// Which samples a rank visits in an epoch, and how they are batched.
@@ -284,6 +288,7 @@ impl Default for LoaderConfig {
             skip_bad: false,
             tie_break_noise: true,
             order: SampleOrder::Shuffled,
+            first_batch: 0,
         }
     }
 }
@@ -538,6 +543,13 @@ impl EpochLoader {
             SampleOrder::Shuffled => order.len() / config.batch_size,
             SampleOrder::InOrder => order.len().div_ceil(config.batch_size),
         };
+        if config.first_batch > num_batches {
+            return Err(DataError::Config(format!(
+                "cannot start at batch {} of an epoch of {num_batches}",
+                config.first_batch + 1
+            )));
+        }
+        let first_batch = config.first_batch;
         let (sender, receiver) = sync_channel(config.prefetch);
         // Every batch in flight can come back: the queue, the one being filled, the consumer's.
         let (recycled, recycled_rx) = sync_channel::<Batch>(config.prefetch + 2);
@@ -546,7 +558,8 @@ impl EpochLoader {
         let worker = std::thread::Builder::new()
             .name("monodist-loader".into())
             .spawn(move || {
-                for indices in order.chunks(config.batch_size).take(num_batches) {
+                let batches = order.chunks(config.batch_size).take(num_batches);
+                for indices in batches.skip(first_batch) {
                     let buffers = recycled_rx.try_recv().ok().filter(|b| b.fits(&config));
                     let message = load_batch(&dataset, indices, &config, epoch, buffers, &skipped);
                     let stop = message.is_err();
@@ -562,11 +575,12 @@ impl EpochLoader {
             recycled,
             worker: Some(worker),
             skipped_bad,
-            num_batches,
+            num_batches: num_batches - first_batch,
         })
     }
 
-    /// Batches this epoch yields (fewer if it ends on an error).
+    /// Batches this loader yields, those before `first_batch` not counted (fewer if it ends
+    /// on an error).
     pub fn num_batches(&self) -> usize {
         self.num_batches
     }

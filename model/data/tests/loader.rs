@@ -168,3 +168,37 @@ fn in_order_shards_visit_every_sample_once_in_split_order() {
     seen.sort_unstable();
     assert_eq!(seen, (0..data.len()).collect::<Vec<_>>());
 }
+
+#[test]
+fn a_loader_started_inside_an_epoch_yields_the_rest_of_it_exactly() {
+    let data = open(&split("train"), dataset(), DatasetOptions::default());
+    let config = LoaderConfig {
+        batch_size: 1,
+        ..loader_config()
+    };
+    let whole = collect_epoch(&data, &config, 2);
+    assert!(whole.len() >= 3, "a few batches to skip");
+    let first_batch = 2;
+    let rest = collect_epoch(
+        &data,
+        &LoaderConfig {
+            first_batch,
+            ..config.clone()
+        },
+        2,
+    );
+    assert_eq!(rest.len(), whole.len() - first_batch);
+    for (a, b) in whole[first_batch..].iter().zip(&rest) {
+        assert_eq!(a.indices, b.indices);
+        assert_eq!(a.images_aug, b.images_aug);
+        assert_eq!(a.flipped, b.flipped);
+        assert_eq!(a.identity_noise, b.identity_noise);
+    }
+    let beyond = LoaderConfig {
+        first_batch: whole.len() + 1,
+        ..config
+    };
+    let refused = data::loader::EpochLoader::new(data, beyond, 2);
+    let message = refused.err().expect("past the epoch's end").to_string();
+    assert!(message.contains("cannot start at batch"), "{message}");
+}
