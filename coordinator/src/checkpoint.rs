@@ -1,4 +1,5 @@
-//! Checkpoints: one folder per completed epoch, written atomically, verified on every load.
+//! Checkpoints: one folder per completed epoch, and with `--save-every-steps` per step
+//! checkpoint inside an epoch, written atomically, verified on every load.
 //!
 //! ```text
 //! OUT/checkpoints/epoch-0003/weights.safetensors    student weights and BatchNorm statistics
@@ -7,12 +8,15 @@
 //!                           /state.json             position: epoch, steps, seed, hashes
 //!                           /metrics.json           the epoch's mean losses and throughput
 //!                           /MANIFEST               the SHA-256 of each file above
+//! OUT/checkpoints/epoch-0004-step-000120/...        120 steps into epoch 4: the same files,
+//!                           /teacher.safetensors    and the epoch's teacher when it distils
 //! ```
 //!
 //! Everything is written into a hidden temporary folder (`.epoch-0003.tmp`), each file
 //! fsynced, and the folder renamed into place (then the parent fsynced): a folder named
-//! `epoch-*` is always complete. The teacher of the next epoch is the student of this
-//! checkpoint, so it is not stored twice.
+//! `epoch-*` is always complete. The teacher of the next epoch is the student of an epoch's
+//! checkpoint, so it is not stored twice; a checkpoint inside an epoch stores its teacher, as
+//! the epoch's own checkpoint may be pruned by then.
 //!
 //! **Digests.** `MANIFEST` holds one line per file, `<sha256>  <name>`: the SHA-256 of the
 //! file's bytes as 64 lowercase hex digits, in the format of `sha256sum` (so
@@ -35,13 +39,16 @@ use model::config::TrainConfig;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::mark::Mark;
+
 const WEIGHTS: &str = "weights.safetensors";
 const OPTIMIZER: &str = "optimizer.safetensors";
 const CONFIG: &str = "config.json";
 const STATE: &str = "state.json";
 const METRICS: &str = "metrics.json";
 const MANIFEST: &str = "MANIFEST";
-/// What a manifest lists, exactly.
+const TEACHER: &str = "teacher.safetensors";
+/// What a manifest lists, besides [`TEACHER`] where there is one.
 const FILES: [&str; 5] = [WEIGHTS, OPTIMIZER, CONFIG, STATE, METRICS];
 
 #[derive(Debug, thiserror::Error)]
@@ -125,12 +132,16 @@ fn listing(skipped: &[Skipped]) -> String {
     })
 }
 
-/// Where the run stands after an epoch: enough to continue as if never stopped (the data
+/// Where the run stands at a checkpoint: enough to continue as if never stopped (the data
 /// order of every epoch follows from `seed` and the epoch index alone).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Position {
-    /// The completed epoch, 0-based.
+    /// The epoch the checkpoint is of, 0-based: completed, unless `step` says otherwise.
     pub epoch: usize,
+    /// The steps of `epoch` done, for a checkpoint inside it (`--save-every-steps`); absent at
+    /// the epoch's end (and in checkpoints written before there were others).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step: Option<u64>,
     /// Optimiser steps taken since the run began.
     pub global_step: u64,
     pub steps_per_epoch: u64,
@@ -140,6 +151,44 @@ pub struct Position {
     pub num_samples: u64,
     pub weights_hash: u64,
     pub protocol_version: u32,
+}
+
+impl Position {
+    /// Where the run goes on from this checkpoint.
+    pub fn mark(&self) -> Mark {
+        match self.step {
+            None => Mark::epoch_start(self.epoch + 1),
+            Some(steps) => Mark {
+                epoch: self.epoch,
+                steps,
+            },
+        }
+    }
+}
+
+/// The checkpoint folder's name: `epoch-0003` after three epochs, `epoch-0004-step-000120`
+/// 120 steps into the fourth (numbered from 1, as the logs do).
+fn dir_name(mark: Mark) -> String {
+    match mark.steps {
+        0 => format!("epoch-{:04}", mark.epoch),
+        steps => format!("epoch-{:04}-step-{steps:06}", mark.epoch + 1),
+    }
+}
+
+/// The mark of a checkpoint folder's name, if it is one.
+fn parse_dir_name(name: &str) -> Option<Mark> {
+    let rest = name.strip_prefix("epoch-")?;
+    let (epoch, steps) = match rest.split_once("-step-") {
+        None => (rest.parse().ok()?, 0),
+        Some((epoch, steps)) => {
+            let epoch: usize = epoch.parse().ok()?;
+            (
+                epoch.checked_sub(1)?,
+                steps.parse().ok().filter(|s| *s > 0)?,
+            )
+        }
+    };
+    Some(Mark { epoch, steps })
 }
 
 /// `state.json`: the position and the digest of the agreed weights.
@@ -157,6 +206,19 @@ pub struct Checkpoint {
     pub position: Position,
     pub weights: Vec<u8>,
     pub optimizer: Vec<u8>,
+    /// The teacher of a checkpoint inside a distilling epoch.
+    pub teacher: Option<Vec<u8>>,
+}
+
+/// What a checkpoint holds besides its configuration and position.
+pub struct Contents<'a> {
+    /// The bytes the replicas agreed on, whose SHA-256 is `agreed_sha256`.
+    pub weights: &'a [u8],
+    pub agreed_sha256: &'a str,
+    pub optimizer: &'a [u8],
+    /// The epoch's teacher, for a checkpoint inside a distilling epoch.
+    pub teacher: Option<&'a [u8]>,
+    pub metrics: &'a serde_json::Value,
 }
 
 /// The checkpoint a resume continues from, and the newer folders passed over.
@@ -169,8 +231,9 @@ pub fn checkpoints_dir(out: &Path) -> PathBuf {
     out.join("checkpoints")
 }
 
-pub fn epoch_dir(out: &Path, epoch: usize) -> PathBuf {
-    checkpoints_dir(out).join(format!("epoch-{:04}", epoch + 1))
+/// The folder of the checkpoint after which the run goes on at `mark`.
+pub fn dir_of(out: &Path, mark: Mark) -> PathBuf {
+    checkpoints_dir(out).join(dir_name(mark))
 }
 
 /// The hidden name a checkpoint folder has while it is written or removed.
@@ -207,18 +270,21 @@ fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
         .map_err(io(path))
 }
 
-/// Writes the checkpoint of `position.epoch` atomically; returns its folder. `weights` must
-/// be the bytes the replicas agreed on, whose SHA-256 is `agreed_sha256`: other bytes are
-/// refused before anything is written.
+/// Writes the checkpoint at `position` atomically; returns its folder. The weights must be
+/// the bytes the replicas agreed on: other bytes are refused before anything is written.
 pub fn write(
     out: &Path,
     config: &TrainConfig,
     position: &Position,
-    weights: &[u8],
-    agreed_sha256: &str,
-    optimizer: &[u8],
-    metrics: &serde_json::Value,
+    contents: &Contents,
 ) -> Result<PathBuf, CheckpointError> {
+    let Contents {
+        weights,
+        agreed_sha256,
+        optimizer,
+        teacher,
+        metrics,
+    } = *contents;
     // Hashed once: the digest checked here goes into state.json and the manifest.
     let weights_sha256 = sha256(weights);
     if weights_sha256 != agreed_sha256 {
@@ -229,7 +295,7 @@ pub fn write(
     }
     let parent = checkpoints_dir(out);
     fs::create_dir_all(&parent).map_err(io(&parent))?;
-    let target = epoch_dir(out, position.epoch);
+    let target = dir_of(out, position.mark());
     let temp = temp_for(&target);
     if temp.exists() {
         fs::remove_dir_all(&temp).map_err(io(&temp))?;
@@ -247,15 +313,16 @@ pub fn write(
         (METRICS, metrics.as_bytes(), sha256(metrics.as_bytes())),
         (STATE, state.as_bytes(), sha256(state.as_bytes())),
     ];
+    let teacher = teacher.map(|bytes| (TEACHER, bytes, sha256(bytes)));
     let mut manifest = String::new();
-    for (name, bytes, digest) in files {
+    for (name, bytes, digest) in files.into_iter().chain(teacher) {
         write_synced(&temp.join(name), bytes)?;
         let _ = writeln!(manifest, "{digest}  {name}");
     }
     write_synced(&temp.join(MANIFEST), manifest.as_bytes())?;
     sync_dir(&temp)?;
     if target.exists() {
-        // A rerun of this epoch after a crash between the rename and a newer checkpoint.
+        // A rerun of this point after a crash between the rename and a newer checkpoint.
         fs::remove_dir_all(&target).map_err(io(&target))?;
     }
     fs::rename(&temp, &target).map_err(io(&target))?;
@@ -275,11 +342,11 @@ fn entries(parent: &Path) -> Result<Vec<(String, PathBuf)>, CheckpointError> {
     }
 }
 
-/// The `epoch-N` folders in `parent` (complete, as written atomically), oldest first.
-fn complete(parent: &Path) -> Result<Vec<(usize, PathBuf)>, CheckpointError> {
+/// The checkpoint folders in `parent` (complete, as written atomically), oldest first.
+fn complete(parent: &Path) -> Result<Vec<(Mark, PathBuf)>, CheckpointError> {
     let mut found: Vec<_> = entries(parent)?
         .into_iter()
-        .filter_map(|(name, path)| Some((name.strip_prefix("epoch-")?.parse().ok()?, path)))
+        .filter_map(|(name, path)| Some((parse_dir_name(&name)?, path)))
         .collect();
     found.sort();
     Ok(found)
@@ -336,12 +403,21 @@ pub fn load(dir: &Path) -> Result<Checkpoint, Rejection> {
     // Fields added since it was written take their defaults.
     let config = TrainConfig::from_recorded_json(&String::from_utf8_lossy(&config))
         .map_err(json_in(CONFIG))?;
+    let position = state.position;
+    let teacher = match digests.contains_key(TEACHER) {
+        true => Some(verified(TEACHER)?),
+        false if position.step.is_some() && config.distillation_weight(position.epoch) > 0.0 => {
+            return Err(Rejection::Missing(TEACHER));
+        }
+        false => None,
+    };
     Ok(Checkpoint {
         dir: dir.to_path_buf(),
         config,
-        position: state.position,
+        position,
         weights,
         optimizer,
+        teacher,
     })
 }
 
@@ -356,7 +432,7 @@ fn json_in(file: &'static str) -> impl FnOnce(serde_json::Error) -> Rejection {
     move |source| Rejection::Json { file, source }
 }
 
-/// The manifest's digest of each of [`FILES`].
+/// The manifest's digest of each of [`FILES`], and of [`TEACHER`] where it lists one.
 fn read_manifest(dir: &Path) -> Result<BTreeMap<&'static str, String>, Rejection> {
     let text = match read_file(dir, MANIFEST) {
         Err(Rejection::Missing(_)) if from_older_release(dir) => Err(Rejection::OlderRelease),
@@ -373,6 +449,7 @@ fn read_manifest(dir: &Path) -> Result<BTreeMap<&'static str, String>, Rejection
             .ok_or_else(|| bad("not `<sha256>  <file>`".into()))?;
         let file = FILES
             .into_iter()
+            .chain([TEACHER])
             .find(|f| *f == name)
             .ok_or_else(|| bad(format!("`{name}` is no file of a checkpoint")))?;
         let hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
@@ -426,11 +503,10 @@ pub fn remove_leftovers(out: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     Ok(removed)
 }
 
-/// `--keep-last`: after the checkpoint of `epoch` (0-based) is written, removes all but the
-/// `count` newest. That checkpoint is safely written by then, so a folder that cannot be
-/// removed is worth a warning, not the run.
-pub fn prune(out: &Path, epoch: usize, count: NonZeroUsize) {
-    let written = epoch + 1;
+/// `--keep-last`: after the checkpoint at `written` is written, removes all but the `count`
+/// newest. That checkpoint is safely written by then, so a folder that cannot be removed is
+/// worth a warning, not the run.
+pub fn prune(out: &Path, written: Mark, count: NonZeroUsize) {
     match remove_older(out, written, count) {
         Ok(removed) => {
             for dir in removed {
@@ -441,11 +517,11 @@ pub fn prune(out: &Path, epoch: usize, count: NonZeroUsize) {
     }
 }
 
-/// Removes all but the `count - 1` newest checkpoints older than `epoch-{written}`. Newer
+/// Removes all but the `count - 1` newest checkpoints older than the one at `written`. Newer
 /// ones (a resume from an older checkpoint leaves them) are replaced as the run catches up.
 fn remove_older(
     out: &Path,
-    written: usize,
+    written: Mark,
     count: NonZeroUsize,
 ) -> Result<Vec<PathBuf>, CheckpointError> {
     let older = complete(&checkpoints_dir(out))?
@@ -472,6 +548,7 @@ mod tests {
     fn position(epoch: usize) -> Position {
         Position {
             epoch,
+            step: None,
             global_step: 10 * (epoch as u64 + 1),
             steps_per_epoch: 10,
             seed: 3,
@@ -488,17 +565,39 @@ mod tests {
         let metrics = serde_json::json!({"loss": 0.5});
         let weights = [epoch as u8; 3];
         let agreed = sha256(&weights);
-        write(
-            out,
-            &config,
-            &position(epoch),
-            &weights,
-            &agreed,
-            b"opt",
-            &metrics,
-        )
-        .unwrap();
+        let contents = Contents {
+            weights: &weights,
+            agreed_sha256: &agreed,
+            optimizer: b"opt",
+            teacher: None,
+            metrics: &metrics,
+        };
+        write(out, &config, &position(epoch), &contents).unwrap();
         config
+    }
+
+    /// The checkpoint `steps` into `epoch` under `out`, its weights `[100 + steps; 3]`, with
+    /// a teacher or not.
+    fn write_inside(out: &Path, epoch: usize, steps: u64, teacher: Option<&[u8]>) -> PathBuf {
+        let config = TrainConfig::paper("d".into(), "s".into());
+        let weights = [100 + steps as u8; 3];
+        let agreed = sha256(&weights);
+        let contents = Contents {
+            weights: &weights,
+            agreed_sha256: &agreed,
+            optimizer: b"opt",
+            teacher,
+            metrics: &serde_json::json!({}),
+        };
+        let position = Position {
+            step: Some(steps),
+            ..position(epoch)
+        };
+        write(out, &config, &position, &contents).unwrap()
+    }
+
+    fn epoch_dir(out: &Path, epoch: usize) -> PathBuf {
+        dir_of(out, Mark::epoch_start(epoch + 1))
     }
 
     #[test]
@@ -507,15 +606,14 @@ mod tests {
         let config = TrainConfig::paper("d".into(), "s".into());
         let metrics = serde_json::json!({});
         let agreed = sha256(b"agreed");
-        let written = write(
-            out.path(),
-            &config,
-            &position(0),
-            b"other",
-            &agreed,
-            b"o",
-            &metrics,
-        );
+        let contents = Contents {
+            weights: b"other",
+            agreed_sha256: &agreed,
+            optimizer: b"o",
+            teacher: None,
+            metrics: &metrics,
+        };
+        let written = write(out.path(), &config, &position(0), &contents);
         let refused = written.unwrap_err().to_string();
         assert!(
             refused.starts_with("rank 0 uploaded weights (sha256 "),
@@ -678,7 +776,8 @@ mod tests {
         let out = tempfile::tempdir().unwrap();
         let write_and_prune = |epoch: usize, count: usize| {
             write_epoch(out.path(), epoch);
-            prune(out.path(), epoch, NonZeroUsize::new(count).unwrap());
+            let written = Mark::epoch_start(epoch + 1);
+            prune(out.path(), written, NonZeroUsize::new(count).unwrap());
         };
         (0..4).for_each(|epoch| write_and_prune(epoch, 2));
         assert_eq!(names(out.path()), ["epoch-0003", "epoch-0004"]);
@@ -703,5 +802,71 @@ mod tests {
         rewrite(&dir, CONFIG, recorded.to_string().as_bytes());
         let read = latest(out.path()).unwrap().checkpoint.config;
         assert_eq!(read, config);
+    }
+
+    #[test]
+    fn checkpoints_inside_epochs_sort_between_the_epochs_and_keep_their_teacher() {
+        let out = tempfile::tempdir().unwrap();
+        write_epochs(out.path(), 1);
+        let inside = write_inside(out.path(), 1, 20, Some(b"teacher"));
+        assert!(inside.ends_with("epoch-0002-step-000020"), "{inside:?}");
+        write_inside(out.path(), 1, 5, Some(b"older"));
+        let found = latest(out.path()).unwrap().checkpoint;
+        assert_eq!(found.dir, inside);
+        assert_eq!(
+            found.position.mark(),
+            Mark {
+                epoch: 1,
+                steps: 20
+            }
+        );
+        assert_eq!(found.teacher.as_deref(), Some(&b"teacher"[..]));
+        assert_eq!(found.weights, vec![120u8; 3]);
+        // The epoch's own checkpoint comes after every one inside it.
+        write_epoch(out.path(), 1);
+        let found = latest(out.path()).unwrap().checkpoint;
+        assert_eq!(found.position.mark(), Mark::epoch_start(2));
+        assert_eq!(found.teacher, None);
+        // A damaged teacher fails its digest; a distilling one without any is refused.
+        flip_four_bytes(&inside.join(TEACHER));
+        let rejection = load(&inside).err().unwrap();
+        assert!(matches!(rejection, Rejection::Digest { file: TEACHER, .. }));
+        let bare = write_inside(out.path(), 1, 30, None);
+        let rejection = load(&bare).err().unwrap();
+        assert!(
+            matches!(rejection, Rejection::Missing(TEACHER)),
+            "{rejection}"
+        );
+        let write_and_prune = |steps: u64| {
+            write_inside(out.path(), 2, steps, Some(b"t"));
+            let written = Mark { epoch: 2, steps };
+            prune(out.path(), written, NonZeroUsize::new(2).unwrap());
+        };
+        write_and_prune(10);
+        write_and_prune(20);
+        let kept = ["epoch-0003-step-000010", "epoch-0003-step-000020"];
+        assert_eq!(names(out.path()), kept);
+    }
+
+    #[test]
+    fn folder_names_and_marks_agree() {
+        for mark in [
+            Mark::epoch_start(3),
+            Mark {
+                epoch: 3,
+                steps: 120,
+            },
+            Mark { epoch: 0, steps: 1 },
+        ] {
+            assert_eq!(parse_dir_name(&dir_name(mark)), Some(mark));
+        }
+        for name in [
+            "epoch-0000-step-000003",
+            "epoch-0002-step-000000",
+            "epoch-x",
+            "e-1",
+        ] {
+            assert_eq!(parse_dir_name(name), None, "{name}");
+        }
     }
 }

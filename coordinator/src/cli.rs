@@ -43,7 +43,8 @@ pub struct Args {
     pub out: PathBuf,
     /// Continue from the newest checkpoint in --out whose files match their digests (newer
     /// ones that do not are skipped, with the reason); the configuration comes from it (only
-    /// --epochs, --steps, --workers and --teacher-precision may change).
+    /// --epochs, --steps, --workers, --save-every-steps, the validation and
+    /// --teacher-precision may change; inside an epoch not --workers or --steps).
     #[arg(long, conflicts_with = "configuration", help_heading = "Run")]
     pub resume: bool,
     /// The run's configuration from a file: TOML as --print-config writes it, or a
@@ -94,6 +95,12 @@ pub struct Args {
         help_heading = "Run"
     )]
     pub log_frequency: NonZeroU64,
+    /// Also checkpoint every N optimiser steps of the run inside epochs, as
+    /// checkpoints/epoch-E-step-S (the epoch's end keeps its own); --resume continues from the
+    /// newest, exactly. The ranks average their BatchNorm statistics there as at an epoch's
+    /// end. May change on --resume [default: at epoch ends only].
+    #[arg(long, value_name = "N", value_parser = count::<NonZeroU64>.map(NonZeroU64::get), help_heading = "Run")]
+    pub save_every_steps: Option<u64>,
     /// Held-out split the workers validate on after every epoch (the photometric loss; with
     /// --val-gt the depth metrics too): a file, or NAME for DATA/splits/NAME/val_files.txt
     /// [default: val_files.txt beside the training split, when there is one].
@@ -562,6 +569,10 @@ impl Args {
             self.teacher_precision.map(Some),
         );
         set(&mut config.epochs, self.epochs);
+        set(
+            &mut config.save_every_steps,
+            self.save_every_steps.map(Some),
+        );
         if self.steps.is_some() {
             config.steps_per_epoch = self.steps;
         }
@@ -688,6 +699,10 @@ fn validate(config: &TrainConfig) -> Result<()> {
         ("--grad-accum", config.grad_accum),
         ("--epochs", config.epochs),
         ("--steps", config.steps_per_epoch.unwrap_or(1)),
+        (
+            "--save-every-steps",
+            config.save_every_steps.unwrap_or(1) as usize,
+        ),
     ];
     for (name, value) in positive {
         if value == 0 {
@@ -1188,6 +1203,7 @@ mod tests {
         use sha2::Digest;
         let position = crate::checkpoint::Position {
             epoch: 0,
+            step: None,
             global_step: 4,
             steps_per_epoch: 4,
             seed: 0,
@@ -1198,9 +1214,14 @@ mod tests {
         };
         let weights = b"weights";
         let agreed = format!("{:x}", sha2::Sha256::digest(weights));
-        let metrics = serde_json::json!({});
-        crate::checkpoint::write(out, config, &position, weights, &agreed, b"opt", &metrics)
-            .unwrap()
+        let contents = crate::checkpoint::Contents {
+            weights,
+            agreed_sha256: &agreed,
+            optimizer: b"opt",
+            teacher: None,
+            metrics: &serde_json::json!({}),
+        };
+        crate::checkpoint::write(out, config, &position, &contents).unwrap()
     }
 
     /// --load-weights takes a verified checkpoint of the run's networks in place of ImageNet

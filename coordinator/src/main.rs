@@ -6,6 +6,7 @@ mod config_file;
 mod credentials;
 mod demo;
 mod local;
+mod mark;
 mod metrics;
 mod presets;
 mod run;
@@ -38,6 +39,7 @@ use local::{LocalWorkers, SpawnOptions};
 use metrics::{Event, Metrics};
 use run::{Run, Start};
 use service::CoordinatorService;
+use state::Initial;
 
 #[tokio::main]
 async fn main() -> ExitCode {
@@ -46,11 +48,11 @@ async fn main() -> ExitCode {
 }
 
 /// Where a run begins: its configuration, its first epoch and, when resuming, the
-/// checkpoint's weights and optimizer state.
+/// checkpoint's blobs.
 struct Beginning {
     config: TrainConfig,
     start: Start,
-    initial: Option<(Bytes, Bytes)>,
+    initial: Option<Initial>,
 }
 
 async fn run(args: Args) -> Result<()> {
@@ -85,7 +87,7 @@ async fn run(args: Args) -> Result<()> {
 
     let (events, receiver) = tokio::sync::mpsc::unbounded_channel();
     let metrics_path = args.out.join("metrics.jsonl");
-    let mut metrics = Metrics::open(&metrics_path, start.epoch, config.epochs)
+    let mut metrics = Metrics::open(&metrics_path, &start, config.epochs)
         .with_context(|| format!("opening {}", metrics_path.display()))?
         .with_log_frequency(args.log_frequency);
     if let Some(dir) = args.tensorboard_dir() {
@@ -150,11 +152,7 @@ fn fresh(args: &Args) -> Result<Beginning> {
     prepare_checkpoints(args)?;
     Ok(Beginning {
         config: fresh_config(args)?,
-        start: Start {
-            epoch: 0,
-            global_step: 0,
-            resume: false,
-        },
+        start: Start::fresh(),
         initial: None,
     })
 }
@@ -198,9 +196,12 @@ fn resumed(args: &Args) -> Result<Beginning> {
     for skip in &skipped {
         tracing::warn!("skipped {}: {}", skip.dir.display(), skip.reason);
     }
+    let recorded_shape = (found.config.workers, found.config.steps_per_epoch);
     let config = args.resume_config(found.config)?;
+    let mark = found.position.mark();
     let start = Start {
-        epoch: found.position.epoch + 1,
+        epoch: mark.epoch,
+        step: mark.steps,
         global_step: found.position.global_step,
         resume: true,
     };
@@ -212,13 +213,27 @@ fn resumed(args: &Args) -> Result<Beginning> {
             config.epochs
         );
     }
+    if start.step > 0 && (config.workers, config.steps_per_epoch) != recorded_shape {
+        bail!(
+            "{} is a checkpoint inside epoch {}: its epoch goes on only with the same \
+             --workers and --steps (resume from an epoch's checkpoint to change them)",
+            found.dir.display(),
+            start.epoch + 1
+        );
+    }
     tracing::info!(
-        "resuming {} at epoch {} (step {})",
+        "resuming {} at step {} of epoch {} (step {} of the run)",
         found.dir.display(),
+        start.step + 1,
         start.epoch + 1,
         start.global_step
     );
-    let initial = Some((Bytes::from(found.weights), Bytes::from(found.optimizer)));
+    let initial = Some(Initial {
+        weights: Bytes::from(found.weights),
+        optimizer: Bytes::from(found.optimizer),
+        teacher: found.teacher.map(Bytes::from),
+        steps: start.step,
+    });
     Ok(Beginning {
         config,
         start,

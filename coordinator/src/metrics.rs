@@ -11,6 +11,8 @@ use proto::{Picture, StepReport};
 use serde_json::json;
 use tokio::sync::mpsc;
 
+use crate::mark::Mark;
+use crate::run::Start;
 use crate::tensorboard::EventWriter;
 
 pub enum Event {
@@ -19,8 +21,11 @@ pub enum Event {
         steps_per_epoch: u64,
     },
     Step(StepReport),
-    Epoch {
-        epoch: u32,
+    /// A checkpoint is written: an epoch's end, or a point inside one.
+    Checkpoint {
+        /// Where the run goes on from it.
+        mark: Mark,
+        global_step: u64,
         hash: u64,
         checkpoint: PathBuf,
         summary: serde_json::Value,
@@ -37,7 +42,7 @@ pub struct Metrics {
     file: BufWriter<File>,
     bar: ProgressBar,
     epochs: usize,
-    start_epoch: usize,
+    start: Start,
     tensorboard: Option<Curves>,
     /// Rank 0's steps between TensorBoard points and progress-line losses.
     log_frequency: NonZeroU64,
@@ -52,8 +57,12 @@ struct Curves {
 }
 
 impl Metrics {
-    /// Appends to `path` (a resumed run continues the file).
-    pub fn open(path: &Path, start_epoch: usize, epochs: usize) -> std::io::Result<Self> {
+    /// Appends to `path`. A resumed run continues the file after the lines of its checkpoint
+    /// and before: what a stopped run recorded past it is trained again, so it goes.
+    pub fn open(path: &Path, start: &Start, epochs: usize) -> std::io::Result<Self> {
+        if start.resume && path.exists() {
+            keep_until(path, start)?;
+        }
         let file = OpenOptions::new().create(true).append(true).open(path)?;
         let bar = ProgressBar::new(0);
         bar.set_style(
@@ -67,7 +76,7 @@ impl Metrics {
             file: BufWriter::new(file),
             bar,
             epochs,
-            start_epoch,
+            start: start.clone(),
             tensorboard: None,
             log_frequency: NonZeroU64::MIN,
         })
@@ -106,19 +115,36 @@ impl Metrics {
     fn record(&mut self, event: Event) -> std::io::Result<()> {
         match event {
             Event::Plan { steps_per_epoch } => {
-                let epochs = (self.epochs - self.start_epoch) as u64;
-                self.bar.set_length(steps_per_epoch * epochs);
+                let epochs = (self.epochs - self.start.epoch) as u64;
+                self.bar
+                    .set_length(steps_per_epoch * epochs - self.start.step);
                 self.bar.set_message("training");
                 Ok(())
             }
             Event::Step(report) => self.record_step(&report),
-            Event::Epoch {
-                epoch,
+            Event::Checkpoint {
+                mark,
+                global_step,
                 hash,
                 checkpoint,
                 summary,
                 pictures,
-            } => self.record_epoch(epoch, hash, &checkpoint, &summary, &pictures),
+            } if mark.steps == 0 => {
+                let epoch = (mark.epoch - 1) as u32;
+                let written = Written {
+                    global_step,
+                    hash,
+                    checkpoint: &checkpoint,
+                };
+                self.record_epoch(epoch, &written, &summary, &pictures)
+            }
+            Event::Checkpoint {
+                mark,
+                global_step,
+                hash,
+                checkpoint,
+                ..
+            } => self.record_inside(mark, global_step, hash, &checkpoint),
             Event::End => Ok(()),
         }
     }
@@ -173,14 +199,19 @@ impl Metrics {
     fn record_epoch(
         &mut self,
         epoch: u32,
-        hash: u64,
-        checkpoint: &Path,
+        written: &Written,
         summary: &serde_json::Value,
         pictures: &[Picture],
     ) -> std::io::Result<()> {
+        let Written {
+            global_step,
+            hash,
+            checkpoint,
+        } = *written;
         let line = json!({
             "kind": "epoch",
             "epoch": epoch,
+            "global_step": global_step,
             "weights_hash": format!("{hash:016x}"),
             "checkpoint": checkpoint,
             "summary": summary,
@@ -207,6 +238,71 @@ impl Metrics {
         });
         Ok(())
     }
+}
+
+/// A checkpoint as its line names it.
+struct Written<'a> {
+    global_step: u64,
+    hash: u64,
+    checkpoint: &'a Path,
+}
+
+impl Metrics {
+    /// The line of a checkpoint inside an epoch (`--save-every-steps`).
+    fn record_inside(
+        &mut self,
+        mark: Mark,
+        global_step: u64,
+        hash: u64,
+        checkpoint: &Path,
+    ) -> std::io::Result<()> {
+        let line = json!({
+            "kind": "checkpoint",
+            "epoch": mark.epoch,
+            "step": mark.steps,
+            "global_step": global_step,
+            "weights_hash": format!("{hash:016x}"),
+            "checkpoint": checkpoint,
+        });
+        writeln!(self.file, "{line}")?;
+        self.file.flush()?;
+        self.bar.suspend(|| {
+            tracing::info!(
+                "step {} of epoch {}: checkpoint {}",
+                mark.steps,
+                mark.epoch + 1,
+                checkpoint.display()
+            )
+        });
+        Ok(())
+    }
+}
+
+/// Rewrites `path` with the lines of the run up to where `start` resumes it: steps and
+/// checkpoints up to its global step, epochs before its first (by their global step, or
+/// their epoch in files from before epoch lines had one). Atomically: a crash leaves the
+/// old file or the new one.
+fn keep_until(path: &Path, start: &Start) -> std::io::Result<()> {
+    let text = std::fs::read_to_string(path)?;
+    let kept = |line: &str| {
+        let Ok(record) = serde_json::from_str::<serde_json::Value>(line) else {
+            // A line a crash cut short.
+            return false;
+        };
+        match (record["global_step"].as_u64(), record["epoch"].as_u64()) {
+            (Some(step), _) => step <= start.global_step,
+            (None, Some(epoch)) => epoch < start.epoch as u64,
+            (None, None) => true,
+        }
+    };
+    let mut kept_text = String::new();
+    for line in text.lines().filter(|line| kept(line)) {
+        kept_text.push_str(line);
+        kept_text.push('\n');
+    }
+    let temp = path.with_extension("jsonl.tmp");
+    std::fs::write(&temp, kept_text)?;
+    std::fs::rename(&temp, path)
 }
 
 /// Whether the step of 1-based `global_step` is one of those logged every `n`: the run's
@@ -293,6 +389,18 @@ fn epoch_scalars(summary: &serde_json::Value) -> Vec<(String, f64)> {
 mod tests {
     use super::*;
 
+    /// The checkpoint event of the end of 0-based `epoch`, after `global_step` steps.
+    fn epoch_end(epoch: usize, global_step: u64, summary: serde_json::Value) -> Event {
+        Event::Checkpoint {
+            mark: Mark::epoch_start(epoch + 1),
+            global_step,
+            hash: 0xab,
+            checkpoint: format!("epoch-{}", epoch + 1).into(),
+            summary,
+            pictures: Vec::new(),
+        }
+    }
+
     fn lines(path: &Path) -> Vec<serde_json::Value> {
         std::fs::read_to_string(path)
             .unwrap()
@@ -305,7 +413,7 @@ mod tests {
     fn steps_and_epochs_become_json_lines_appended_across_runs() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("metrics.jsonl");
-        let mut metrics = Metrics::open(&path, 0, 2).unwrap();
+        let mut metrics = Metrics::open(&path, &Start::fresh(), 2).unwrap();
         let report = StepReport {
             rank: 1,
             global_step: 3,
@@ -317,17 +425,16 @@ mod tests {
         metrics.record(Event::Plan { steps_per_epoch: 4 }).unwrap();
         metrics.record(Event::Step(report)).unwrap();
         let summary = serde_json::json!({"losses": {"total": 0.5}, "images_per_second": 4.0});
-        let epoch = Event::Epoch {
-            epoch: 0,
-            hash: 0xab,
-            checkpoint: dir.path().join("epoch-1"),
-            summary,
-            pictures: Vec::new(),
-        };
-        metrics.record(epoch).unwrap();
+        metrics.record(epoch_end(0, 3, summary)).unwrap();
         drop(metrics);
         // A resumed run appends to the same file.
-        let mut resumed = Metrics::open(&path, 1, 2).unwrap();
+        let start = Start {
+            epoch: 1,
+            global_step: 3,
+            resume: true,
+            ..Start::fresh()
+        };
+        let mut resumed = Metrics::open(&path, &start, 2).unwrap();
         resumed.record(Event::Step(StepReport::default())).unwrap();
         resumed.file.flush().unwrap();
         let lines = lines(&path);
@@ -347,7 +454,7 @@ mod tests {
     #[test]
     fn rank_0_steps_and_epochs_become_tensorboard_scalars() {
         let dir = tempfile::tempdir().unwrap();
-        let metrics = Metrics::open(&dir.path().join("metrics.jsonl"), 0, 1).unwrap();
+        let metrics = Metrics::open(&dir.path().join("metrics.jsonl"), &Start::fresh(), 1).unwrap();
         let mut metrics = metrics.with_tensorboard(&dir.path().join("tb"), 2).unwrap();
         let report = |rank| StepReport {
             rank,
@@ -368,14 +475,7 @@ mod tests {
         metrics.record(Event::Step(report(0))).unwrap();
         metrics.record(Event::Step(report(1))).unwrap();
         let summary = serde_json::json!({"losses": {"total": 0.5}, "images_per_second": 4.0});
-        let epoch = Event::Epoch {
-            epoch: 0,
-            hash: 1,
-            checkpoint: dir.path().join("epoch-1"),
-            summary: summary.clone(),
-            pictures: Vec::new(),
-        };
-        metrics.record(epoch).unwrap();
+        metrics.record(epoch_end(0, 1, summary.clone())).unwrap();
         assert_eq!(
             epoch_scalars(&summary),
             [
@@ -408,7 +508,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("metrics.jsonl");
         let every_third = NonZeroU64::new(3).unwrap();
-        let mut metrics = Metrics::open(&path, 0, 1)
+        let mut metrics = Metrics::open(&path, &Start::fresh(), 1)
             .unwrap()
             .with_tensorboard(&dir.path().join("tb"), 1)
             .unwrap()
@@ -442,5 +542,76 @@ mod tests {
         let logged_steps: Vec<u64> = (1..=10).filter(|&s| logged(s, every_third)).collect();
         assert_eq!(logged_steps, [1, 4, 7, 10]);
         assert!((1..=10).all(|s| logged(s, NonZeroU64::MIN)));
+    }
+
+    /// A run stopped after step 5 and resumed from its checkpoint after step 4 (inside
+    /// epoch 2) records steps 5 on once: the stopped run's lines past step 4 go, a cut line
+    /// too.
+    #[test]
+    fn a_resume_drops_the_lines_past_its_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        let mut metrics = Metrics::open(&path, &Start::fresh(), 3).unwrap();
+        let step = |global_step| {
+            Event::Step(StepReport {
+                global_step,
+                ..StepReport::default()
+            })
+        };
+        for global_step in 1..=2 {
+            metrics.record(step(global_step)).unwrap();
+        }
+        metrics
+            .record(epoch_end(0, 2, serde_json::json!({})))
+            .unwrap();
+        metrics.record(step(3)).unwrap();
+        metrics.record(step(4)).unwrap();
+        let inside = Event::Checkpoint {
+            mark: Mark { epoch: 1, steps: 2 },
+            global_step: 4,
+            hash: 1,
+            checkpoint: "epoch-0002-step-000002".into(),
+            summary: serde_json::Value::Null,
+            pictures: Vec::new(),
+        };
+        metrics.record(inside).unwrap();
+        metrics.record(step(5)).unwrap();
+        drop(metrics);
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap()
+            .write_all(b"{\"kind\": \"st")
+            .unwrap();
+        let start = Start {
+            epoch: 1,
+            step: 2,
+            global_step: 4,
+            resume: true,
+        };
+        let mut resumed = Metrics::open(&path, &start, 3).unwrap();
+        resumed.record(step(5)).unwrap();
+        resumed.file.flush().unwrap();
+        let kinds: Vec<(String, u64)> = lines(&path)
+            .iter()
+            .map(|l| {
+                (
+                    l["kind"].as_str().unwrap().into(),
+                    l["global_step"].as_u64().unwrap(),
+                )
+            })
+            .collect();
+        let expected = [
+            ("step", 1),
+            ("step", 2),
+            ("epoch", 2),
+            ("step", 3),
+            ("step", 4),
+            ("checkpoint", 4),
+            ("step", 5),
+        ];
+        let expected: Vec<(String, u64)> =
+            expected.iter().map(|(k, s)| (k.to_string(), *s)).collect();
+        assert_eq!(kinds, expected);
     }
 }

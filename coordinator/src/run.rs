@@ -6,19 +6,40 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use bytes::Bytes;
 use model::config::TrainConfig;
 use tokio::sync::{mpsc, watch};
 
+use crate::mark::Mark;
 use crate::metrics::Event;
-use crate::state::{RunState, STALL_FACTOR, StateError};
+use crate::state::{Initial, RunState, STALL_FACTOR, StateError};
+
+impl Start {
+    /// A fresh run's: from the start.
+    pub fn fresh() -> Start {
+        Start {
+            epoch: 0,
+            step: 0,
+            global_step: 0,
+            resume: false,
+        }
+    }
+
+    pub fn mark(&self) -> Mark {
+        Mark {
+            epoch: self.epoch,
+            steps: self.step,
+        }
+    }
+}
 
 /// Where training starts.
 #[derive(Clone, Debug)]
 pub struct Start {
     /// First epoch to train, 0-based.
     pub epoch: usize,
-    /// Optimiser steps before it.
+    /// Its steps done before (a resume from a checkpoint inside it).
+    pub step: u64,
+    /// Optimiser steps of the run before this start.
     pub global_step: u64,
     /// A checkpoint provides the initial weights and optimizer state.
     pub resume: bool,
@@ -40,13 +61,13 @@ pub struct Run {
 }
 
 impl Run {
-    /// `initial` holds a checkpoint's weights and optimizer state when resuming.
+    /// `initial` holds a checkpoint's blobs when resuming.
     pub fn new(
         config: TrainConfig,
         start: Start,
         out: PathBuf,
         events: mpsc::UnboundedSender<Event>,
-        initial: Option<(Bytes, Bytes)>,
+        initial: Option<Initial>,
     ) -> Self {
         let config_json = serde_json::to_string(&config).expect("TrainConfig serialises");
         let epochs = start.epoch as u32..config.epochs as u32;
@@ -126,13 +147,11 @@ impl Run {
     /// The newest checkpoint a stopped run can go on from: this start's last one written,
     /// else the one it resumed.
     pub fn last_checkpoint(&self) -> Option<PathBuf> {
-        let written = self
-            .read(RunState::checkpointed)
-            .map(|epoch| epoch as usize);
-        let resumed = self.start.resume.then(|| self.start.epoch - 1);
+        let written = self.read(RunState::checkpointed);
+        let resumed = self.start.resume.then(|| self.start.mark());
         written
             .or(resumed)
-            .map(|epoch| crate::checkpoint::epoch_dir(&self.out, epoch))
+            .map(|mark| crate::checkpoint::dir_of(&self.out, mark))
     }
 
     pub fn registered(&self) -> usize {
@@ -164,18 +183,15 @@ impl Run {
 mod tests {
     use std::sync::Arc;
 
+    use bytes::Bytes;
+
     use super::*;
 
     fn run(workers: usize) -> Arc<Run> {
         let mut config = TrainConfig::baseline("d".into(), "s".into());
         config.workers = workers;
-        let start = Start {
-            epoch: 0,
-            global_step: 0,
-            resume: false,
-        };
         let (events, _) = mpsc::unbounded_channel();
-        Arc::new(Run::new(config, start, "out".into(), events, None))
+        Arc::new(Run::new(config, Start::fresh(), "out".into(), events, None))
     }
 
     #[tokio::test]
@@ -210,21 +226,48 @@ mod tests {
     fn the_last_checkpoint_is_this_starts_newest_else_the_one_resumed() {
         let fresh = run(2);
         assert_eq!(fresh.last_checkpoint(), None);
-        fresh.update(|state| state.checkpoint_written(1));
+        fresh.update(|state| state.checkpoint_written(&agreed(Mark::epoch_start(2))));
         let second = PathBuf::from("out/checkpoints/epoch-0002");
         assert_eq!(fresh.last_checkpoint(), Some(second));
+        let inside = Mark { epoch: 2, steps: 7 };
+        fresh.update(|state| state.checkpoint_written(&agreed(inside)));
+        let third = PathBuf::from("out/checkpoints/epoch-0003-step-000007");
+        assert_eq!(fresh.last_checkpoint(), Some(third));
         let mut config = TrainConfig::baseline("d".into(), "s".into());
         config.epochs = 5;
         let start = Start {
             epoch: 3,
+            step: 0,
             global_step: 12,
             resume: true,
         };
         let (events, _) = mpsc::unbounded_channel();
-        let initial = Some((Bytes::new(), Bytes::new()));
+        let initial = Some(Initial {
+            weights: Bytes::new(),
+            optimizer: Bytes::new(),
+            teacher: None,
+            steps: 0,
+        });
         let resumed = Run::new(config, start, "out".into(), events, initial);
         let third = PathBuf::from("out/checkpoints/epoch-0003");
         assert_eq!(resumed.last_checkpoint(), Some(third));
+    }
+
+    /// An agreement on the checkpoint at `mark`, as far as writing it goes.
+    fn agreed(mark: Mark) -> crate::state::Agreed {
+        crate::state::Agreed {
+            mark,
+            epoch: mark.epoch as u32,
+            step: mark.steps,
+            weights_hash: 0,
+            weights_sha256: String::new(),
+            weights: Bytes::new(),
+            optimizer: Bytes::new(),
+            teacher: None,
+            summary: serde_json::Value::Null,
+            pictures: Vec::new(),
+            num_samples: 0,
+        }
     }
 
     #[tokio::test]

@@ -13,10 +13,10 @@ use proto::*;
 use tokio_stream::Stream;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-use crate::checkpoint::{self, Position};
+use crate::checkpoint::{self, Contents, Position};
 use crate::metrics::Event;
 use crate::run::Run;
-use crate::state::{AgreedEpoch, BlobKey, Fingerprint, Progress, StateError};
+use crate::state::{Agreed, BlobKey, Fingerprint, Progress, StateError};
 
 pub struct CoordinatorService {
     run: Arc<Run>,
@@ -57,6 +57,7 @@ impl From<StateError> for Status {
             | StateError::NoBlobKind
             | StateError::UploadRefused { .. }
             | StateError::WrongEpoch { .. }
+            | StateError::WrongStep { .. }
             | StateError::MalformedDigest(_) => Code::InvalidArgument,
             StateError::NoCredential(_) => Code::Unauthenticated,
             StateError::WrongCredential(_) | StateError::NotUploader { .. } => {
@@ -109,6 +110,7 @@ impl Coordinator for CoordinatorService {
             next_peer: peers[(rank + 1) % world].clone(),
             prev_peer: peers[(rank + world - 1) % world].clone(),
             start_epoch: start.epoch as u32,
+            start_step: start.step,
             global_step: start.global_step,
             upload_initial_weights: rank == 0 && !start.resume,
             resume: start.resume,
@@ -209,6 +211,7 @@ impl Coordinator for CoordinatorService {
         let epoch = req.epoch;
         let pictures = std::mem::take(&mut req.pictures);
         let fingerprint = Fingerprint {
+            step: req.step,
             hash: req.weights_hash,
             sha256: req.weights_sha256,
         };
@@ -222,15 +225,19 @@ impl Coordinator for CoordinatorService {
                 state.end_epoch(rank, epoch, fingerprint)
             })
             .map_err(|e| self.stop_with(e))?;
+        let mark = self.run.read(|state| state.mark_of(epoch, req.step));
         if let Some(agreed) = agreed {
-            spawn_checkpoint(Arc::clone(&self.run), epoch, agreed);
+            spawn_checkpoint(Arc::clone(&self.run), agreed);
         }
         self.run
-            .wait(|state| state.is_checkpointed(epoch).then_some(Ok(())))
+            .wait(|state| state.is_checkpointed(mark).then_some(Ok(())))
             .await?;
-        let last = epoch as usize + 1 >= self.run.config.epochs;
+        // Inside an epoch the run goes on with the same teacher.
+        let next_epoch = (mark.steps == 0).then_some(mark.epoch);
+        let last = next_epoch.is_some_and(|e| e >= self.run.config.epochs);
+        let config = &self.run.config;
         Ok(Response::new(EpochEndReply {
-            load_teacher: !last && self.run.config.distillation_weight(epoch as usize + 1) > 0.0,
+            load_teacher: next_epoch.is_some_and(|e| !last && config.distillation_weight(e) > 0.0),
             finished: last,
         }))
     }
@@ -251,52 +258,65 @@ impl Coordinator for CoordinatorService {
     }
 }
 
-/// Writes the checkpoint of an agreed epoch off the async threads, then releases the
-/// workers waiting for it.
-fn spawn_checkpoint(run: Arc<Run>, epoch: u32, mut agreed: AgreedEpoch) {
+/// Writes the checkpoint of an agreement off the async threads, then releases the workers
+/// waiting for it.
+fn spawn_checkpoint(run: Arc<Run>, mut agreed: Agreed) {
     tokio::task::spawn_blocking(move || {
-        let steps = run.read(|state| state.steps_per_epoch()).unwrap_or(0);
-        let done = epoch as u64 + 1 - run.start.epoch as u64;
-        let position = Position {
-            epoch: epoch as usize,
-            global_step: run.start.global_step + done * steps,
-            steps_per_epoch: steps,
-            seed: run.config.seed,
-            workers: run.world(),
-            num_samples: agreed.num_samples,
-            weights_hash: agreed.weights_hash,
-            protocol_version: PROTOCOL_VERSION,
+        let position = position_of(&run, &agreed);
+        // Only a distilling epoch's checkpoints inside it need its teacher.
+        let teacher = agreed
+            .teacher
+            .as_deref()
+            .filter(|_| run.config.distillation_weight(agreed.epoch as usize) > 0.0);
+        let contents = Contents {
+            weights: &agreed.weights,
+            agreed_sha256: &agreed.weights_sha256,
+            optimizer: &agreed.optimizer,
+            teacher,
+            metrics: &agreed.summary,
         };
-        let summary = agreed.tally.summary();
-        let written = checkpoint::write(
-            &run.out,
-            &run.config,
-            &position,
-            &agreed.weights,
-            &agreed.weights_sha256,
-            &agreed.optimizer,
-            &summary,
-        );
+        let written = checkpoint::write(&run.out, &run.config, &position, &contents);
         match written {
             Ok(dir) => {
-                let _ = run.events.send(Event::Epoch {
-                    epoch,
+                let _ = run.events.send(Event::Checkpoint {
+                    mark: agreed.mark,
+                    global_step: position.global_step,
                     hash: agreed.weights_hash,
                     checkpoint: dir,
-                    summary,
-                    pictures: std::mem::take(&mut agreed.tally.pictures),
+                    summary: std::mem::take(&mut agreed.summary),
+                    pictures: std::mem::take(&mut agreed.pictures),
                 });
                 if let Some(count) = run.keep_last {
-                    checkpoint::prune(&run.out, epoch as usize, count);
+                    checkpoint::prune(&run.out, agreed.mark, count);
                 }
-                run.update(|state| state.checkpoint_written(epoch));
+                run.update(|state| state.checkpoint_written(&agreed));
             }
             Err(e) => run.stop(format!(
-                "cannot write the checkpoint of epoch {}: {e}",
-                epoch + 1
+                "cannot write the checkpoint after step {} of epoch {}: {e}",
+                agreed.step,
+                agreed.epoch + 1
             )),
         }
     });
+}
+
+/// Where the run stands at `agreed`, as its checkpoint records it.
+fn position_of(run: &Run, agreed: &Agreed) -> Position {
+    let steps = run.read(|state| state.steps_per_epoch()).unwrap_or(0);
+    let start = &run.start;
+    // Steps this start took: whole epochs from its first, then into the epoch of `agreed`.
+    let done = (u64::from(agreed.epoch) - start.epoch as u64) * steps + agreed.step - start.step;
+    Position {
+        epoch: agreed.epoch as usize,
+        step: (agreed.mark.steps > 0).then_some(agreed.step),
+        global_step: start.global_step + done,
+        steps_per_epoch: steps,
+        seed: run.config.seed,
+        workers: run.world(),
+        num_samples: agreed.num_samples,
+        weights_hash: agreed.weights_hash,
+        protocol_version: PROTOCOL_VERSION,
+    }
 }
 
 #[cfg(test)]

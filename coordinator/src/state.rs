@@ -15,6 +15,7 @@ use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, StepReport};
 use tonic::metadata::MetadataMap;
 
 use crate::credentials::Credentials;
+use crate::mark::Mark;
 use crate::tally::EpochTally;
 
 /// A training worker whose position has not moved for this many times `--heartbeat-timeout`
@@ -25,23 +26,30 @@ use crate::tally::EpochTally;
 /// trainer stuck in its computation while its heartbeat, a task of its own, goes on.
 pub const STALL_FACTOR: u32 = 20;
 
-/// Names a blob the coordinator holds: its kind and epoch.
+/// Names a blob the coordinator holds: its kind and, for an epoch's blobs, the epoch and
+/// the steps of it done (all of them at its end), as on the wire.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct BlobKey {
     pub kind: BlobKind,
     pub epoch: u32,
+    pub step: u64,
 }
 
 impl BlobKey {
-    pub fn new(kind: BlobKind, epoch: u32) -> Self {
-        BlobKey { kind, epoch }
+    /// An initial blob: no epoch or step.
+    pub fn initial(kind: BlobKind) -> Self {
+        BlobKey::at(kind, 0, 0)
+    }
+
+    pub fn at(kind: BlobKind, epoch: u32, step: u64) -> Self {
+        BlobKey { kind, epoch, step }
     }
 
     /// The key of a blob named on the wire; an unknown or missing kind is an error.
     pub fn from_wire(id: &BlobId) -> Result<Self, StateError> {
         match BlobKind::try_from(id.kind) {
             Ok(BlobKind::Unspecified) | Err(_) => Err(StateError::NoBlobKind),
-            Ok(kind) => Ok(BlobKey::new(kind, id.epoch)),
+            Ok(kind) => Ok(BlobKey::at(kind, id.epoch, id.step)),
         }
     }
 
@@ -50,6 +58,7 @@ impl BlobKey {
         describe(&BlobId {
             kind: self.kind as i32,
             epoch: self.epoch,
+            step: self.step,
         })
     }
 }
@@ -71,7 +80,7 @@ impl ModelSize {
     /// statistics, or the optimizer's two moments a parameter, as f32, and the slack.
     pub fn max_blob_bytes(self, kind: BlobKind) -> u64 {
         let values = match kind {
-            BlobKind::InitialWeights | BlobKind::EpochWeights => {
+            BlobKind::InitialWeights | BlobKind::EpochWeights | BlobKind::InitialTeacher => {
                 self.parameters.saturating_add(self.statistics)
             }
             BlobKind::InitialOptimizer | BlobKind::EpochOptimizer => {
@@ -83,10 +92,12 @@ impl ModelSize {
     }
 }
 
-/// What a replica says its weights are at an epoch's end: their `weights_hash`, and the
-/// SHA-256 of the bytes rank 0 uploads of them (64 lowercase hex digits).
+/// What a replica says its weights are at a checkpoint: the steps of the epoch done, their
+/// `weights_hash`, and the SHA-256 of the bytes rank 0 uploads of them (64 lowercase hex
+/// digits).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Fingerprint {
+    pub step: u64,
     pub hash: u64,
     pub sha256: String,
 }
@@ -94,7 +105,10 @@ pub struct Fingerprint {
 impl Fingerprint {
     fn describe(&self) -> String {
         let short = self.sha256.get(..16).unwrap_or(&self.sha256);
-        format!("{:016x} sha256 {short}..", self.hash)
+        format!(
+            "{:016x} sha256 {short}.. after step {}",
+            self.hash, self.step
+        )
     }
 }
 
@@ -119,6 +133,17 @@ pub enum StateError {
         rank: usize,
         epoch: u64,
         expected: u64,
+    },
+    #[error(
+        "rank {rank} checkpointed after step {step} of the epoch; the run takes one after step \
+         {} up to its {steps_per_epoch} steps",
+        after + 1
+    )]
+    WrongStep {
+        rank: usize,
+        step: u64,
+        after: u64,
+        steps_per_epoch: u64,
     },
     #[error("rank {0}'s weights_sha256 is not 64 lowercase hex digits")]
     MalformedDigest(usize),
@@ -154,9 +179,9 @@ pub enum StateError {
     },
     #[error("{0} is not served in this run")]
     NotServed(String),
-    #[error("the replicas diverged: their weights differ at the end of epoch {epoch} ({listing})")]
+    #[error("the replicas diverged: their weights differ in epoch {epoch} ({listing})")]
     Diverged { epoch: u32, listing: String },
-    #[error("epoch {0} ended without rank 0's checkpoint upload")]
+    #[error("a checkpoint of epoch {0} was agreed without rank 0's upload")]
     MissingUpload(u32),
 }
 
@@ -190,16 +215,37 @@ impl Registration {
     }
 }
 
-/// An epoch every replica ended with the same weights: what its checkpoint needs.
+/// A checkpoint every replica reached with the same weights: what writing it needs.
 #[derive(Debug)]
-pub struct AgreedEpoch {
+pub struct Agreed {
+    /// Where the run goes on from it.
+    pub mark: Mark,
+    /// The epoch it is of, and that epoch's steps done (all at its end).
+    pub epoch: u32,
+    pub step: u64,
     pub weights_hash: u64,
     /// What `weights` must hash to: the bytes every replica says it holds.
     pub weights_sha256: String,
     pub weights: Bytes,
     pub optimizer: Bytes,
-    pub tally: EpochTally,
+    /// The epoch's teacher, for a checkpoint inside it (when the epoch has one).
+    pub teacher: Option<Bytes>,
+    /// The epoch's figures: all of them at its end, its steps so far inside it.
+    pub summary: serde_json::Value,
+    /// Rank 0's validation pictures, at an epoch's end.
+    pub pictures: Vec<proto::Picture>,
     pub num_samples: u64,
+}
+
+/// A checkpoint's blobs a resumed run starts from, and where in its first epoch.
+#[derive(Debug)]
+pub struct Initial {
+    pub weights: Bytes,
+    pub optimizer: Bytes,
+    /// The first epoch's teacher, for a checkpoint inside it.
+    pub teacher: Option<Bytes>,
+    /// The steps of the first epoch done: above 0 for a checkpoint inside it.
+    pub steps: u64,
 }
 
 /// The run's state. Ranks are indices into the registration order.
@@ -208,6 +254,8 @@ pub struct RunState {
     world: usize,
     /// The epochs this start of the run trains, 0-based.
     epochs: Range<u32>,
+    /// Where this start begins: the first epoch, and its steps done before.
+    start: Mark,
     /// A checkpoint provided the initial weights and optimizer state.
     resume: bool,
     workers: Vec<Registration>,
@@ -218,11 +266,13 @@ pub struct RunState {
     /// The model's size once every worker is ready and they agree on it.
     model_size: Option<ModelSize>,
     blobs: HashMap<BlobKey, Bytes>,
-    /// Each rank's fingerprint at the end of the epoch in progress, once it has reported it.
+    /// The teacher of the epoch in progress, for its checkpoints inside it.
+    teacher: Option<Bytes>,
+    /// Each rank's fingerprint at the checkpoint in progress, once it has reported it.
     fingerprints: Vec<Option<Fingerprint>>,
-    /// The newest epoch whose replicas agreed, and the newest whose checkpoint is written.
-    agreed: Option<u32>,
-    checkpointed: Option<u32>,
+    /// The newest checkpoint the replicas agreed on, and the newest written.
+    agreed: Option<Mark>,
+    checkpointed: Option<Mark>,
     tally: EpochTally,
     finished: Vec<bool>,
     stopped: Option<String>,
@@ -230,17 +280,29 @@ pub struct RunState {
 
 impl RunState {
     /// A run of `world` workers training `epochs`; a resumed one starts holding the
-    /// checkpoint's weights and optimizer state.
-    pub fn new(world: usize, epochs: Range<u32>, initial: Option<(Bytes, Bytes)>) -> Self {
+    /// checkpoint's blobs.
+    pub fn new(world: usize, epochs: Range<u32>, initial: Option<Initial>) -> Self {
         let resume = initial.is_some();
+        let mut start = Mark::epoch_start(epochs.start as usize);
         let mut blobs = HashMap::new();
-        if let Some((weights, optimizer)) = initial {
-            blobs.insert(BlobKey::new(BlobKind::InitialWeights, 0), weights);
-            blobs.insert(BlobKey::new(BlobKind::InitialOptimizer, 0), optimizer);
+        let mut teacher = None;
+        if let Some(initial) = initial {
+            start.steps = initial.steps;
+            // At an epoch's start the checkpoint is the student of the epoch before.
+            teacher = initial.teacher.or_else(|| Some(initial.weights.clone()));
+            if let Some(bytes) = teacher.as_ref().filter(|_| initial.steps > 0) {
+                blobs.insert(BlobKey::initial(BlobKind::InitialTeacher), bytes.clone());
+            }
+            blobs.insert(BlobKey::initial(BlobKind::InitialWeights), initial.weights);
+            blobs.insert(
+                BlobKey::initial(BlobKind::InitialOptimizer),
+                initial.optimizer,
+            );
         }
         RunState {
             world,
             epochs,
+            start,
             resume,
             workers: Vec::new(),
             credentials: Credentials::default(),
@@ -249,6 +311,7 @@ impl RunState {
             num_samples: 0,
             model_size: None,
             blobs,
+            teacher,
             fingerprints: vec![None; world],
             agreed: None,
             checkpointed: None,
@@ -374,15 +437,22 @@ impl RunState {
         };
         let in_progress = self.epoch_in_progress();
         let of_the_epoch = key.epoch == in_progress && self.epochs.contains(&key.epoch);
+        let initial = BlobKey::initial(key.kind) == key;
         match key.kind {
-            BlobKind::InitialWeights | BlobKind::InitialOptimizer if self.resume => {
+            BlobKind::InitialWeights | BlobKind::InitialOptimizer | BlobKind::InitialTeacher
+                if self.resume =>
+            {
                 return Err(refused("a resumed run starts from its checkpoint".into()));
             }
-            BlobKind::InitialOptimizer => {
+            BlobKind::InitialOptimizer | BlobKind::InitialTeacher => {
                 return Err(refused("a fresh run starts without one".into()));
             }
-            BlobKind::InitialWeights if key.epoch == 0 => {}
-            BlobKind::EpochWeights | BlobKind::EpochOptimizer if of_the_epoch => {}
+            BlobKind::InitialWeights if initial => {}
+            BlobKind::EpochWeights | BlobKind::EpochOptimizer if of_the_epoch => {
+                if let Err(why) = self.next_checkpoint_step(key.step) {
+                    return Err(refused(why));
+                }
+            }
             _ => return Err(refused(format!("the run is in epoch {}", in_progress + 1))),
         }
         if self.blobs.contains_key(&key) {
@@ -408,19 +478,25 @@ impl RunState {
     }
 
     /// The blob `key` once it may be served (`None` until then): the initial weights, the
-    /// initial optimizer state of a resumed run, and an epoch's weights (the next epoch's
-    /// teacher) once its checkpoint is written, so never bytes the replicas did not agree on.
+    /// initial optimizer state and teacher of a resumed run, and an epoch's weights at its
+    /// end (the next epoch's teacher) once its checkpoint is written, so never bytes the
+    /// replicas did not agree on.
     pub fn download(&self, key: BlobKey) -> Option<Result<Bytes, StateError>> {
+        let initial = BlobKey::initial(key.kind) == key;
+        let epoch_end = Some(key.step) == self.steps_per_epoch;
         let served = match key.kind {
-            BlobKind::InitialWeights => key.epoch == 0,
-            BlobKind::InitialOptimizer => self.resume && key.epoch == 0,
-            BlobKind::EpochWeights => self.epochs.contains(&key.epoch),
+            BlobKind::InitialWeights => initial,
+            BlobKind::InitialOptimizer => self.resume && initial,
+            // Only a resume inside an epoch has a teacher of its own.
+            BlobKind::InitialTeacher => self.resume && initial && self.start.steps > 0,
+            BlobKind::EpochWeights => self.epochs.contains(&key.epoch) && epoch_end,
             BlobKind::EpochOptimizer | BlobKind::Unspecified => false,
         };
         if !served {
             return Some(Err(StateError::NotServed(key.describe())));
         }
-        if key.kind == BlobKind::EpochWeights && !self.is_checkpointed(key.epoch) {
+        let written = Mark::epoch_start(key.epoch as usize + 1);
+        if key.kind == BlobKind::EpochWeights && !self.is_checkpointed(written) {
             return None;
         }
         match self.blobs.get(&key) {
@@ -431,9 +507,40 @@ impl RunState {
         }
     }
 
-    /// The epoch whose end the replicas are to agree on next, 0-based.
+    /// The epoch whose checkpoints the replicas are to agree on next, 0-based.
     fn epoch_in_progress(&self) -> u32 {
-        self.agreed.map_or(self.epochs.start, |epoch| epoch + 1)
+        self.last_agreed().epoch as u32
+    }
+
+    /// The newest point the replicas agreed on, or where this start began.
+    fn last_agreed(&self) -> Mark {
+        self.agreed.unwrap_or(self.start)
+    }
+
+    /// Whether the epoch in progress may be checkpointed after its `step`-th step: one after
+    /// the last agreed on, up to the epoch's end. Says why not.
+    fn next_checkpoint_step(&self, step: u64) -> Result<(), String> {
+        let after = self.last_agreed().steps;
+        let Some(steps_per_epoch) = self.steps_per_epoch else {
+            return Err("not before every worker is ready".into());
+        };
+        if step <= after || step > steps_per_epoch {
+            return Err(format!(
+                "step {step} is not after step {after} and within the epoch's {steps_per_epoch}"
+            ));
+        }
+        Ok(())
+    }
+
+    /// The point after `step` steps of `epoch` (the next epoch's start after its last).
+    pub fn mark_of(&self, epoch: u32, step: u64) -> Mark {
+        match Some(step) == self.steps_per_epoch {
+            true => Mark::epoch_start(epoch as usize + 1),
+            false => Mark {
+                epoch: epoch as usize,
+                steps: step,
+            },
+        }
     }
 
     pub fn tally(&mut self, report: &StepReport) {
@@ -446,7 +553,8 @@ impl RunState {
         self.tally.set_validation(figures, pictures);
     }
 
-    /// Refuses an epoch end that is not of the epoch in progress, or whose digest is not one.
+    /// Refuses a checkpoint that is not of the epoch in progress, not after the last one, or
+    /// whose digest is not one.
     pub fn check_epoch_end(
         &self,
         rank: usize,
@@ -460,6 +568,14 @@ impl RunState {
                 expected: u64::from(expected) + 1,
             });
         }
+        if self.next_checkpoint_step(request.step).is_err() {
+            return Err(StateError::WrongStep {
+                rank,
+                step: request.step,
+                after: self.last_agreed().steps,
+                steps_per_epoch: self.steps_per_epoch.unwrap_or(0),
+            });
+        }
         let digest = &request.weights_sha256;
         let hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
         if digest.len() != 64 || !digest.bytes().all(hex) {
@@ -468,16 +584,16 @@ impl RunState {
         Ok(())
     }
 
-    /// Records `rank`'s fingerprint at the end of `epoch` (the one in progress, as
+    /// Records `rank`'s fingerprint at a checkpoint of `epoch` (the one in progress, as
     /// [`check_epoch_end`](Self::check_epoch_end) checked). When it is the last to arrive, the
-    /// fingerprints must agree and rank 0's uploads be there; the epoch's tally is then
-    /// handed over for the checkpoint (`Ok(None)` while ranks are missing).
+    /// fingerprints must agree and rank 0's uploads be there; what the checkpoint needs is
+    /// then handed over, at an epoch's end its tally too (`Ok(None)` while ranks are missing).
     pub fn end_epoch(
         &mut self,
         rank: usize,
         epoch: u32,
         fingerprint: Fingerprint,
-    ) -> Result<Option<AgreedEpoch>, StateError> {
+    ) -> Result<Option<Agreed>, StateError> {
         self.fingerprints[rank] = Some(fingerprint);
         let Some(all) = self
             .fingerprints
@@ -488,7 +604,9 @@ impl RunState {
             return Ok(None);
         };
         self.fingerprints = vec![None; self.world];
-        self.agreed = Some(epoch);
+        let step = all[0].step;
+        let mark = self.mark_of(epoch, step);
+        self.agreed = Some(mark);
         if all.iter().any(|f| *f != all[0]) {
             let listing: Vec<String> = all
                 .iter()
@@ -500,39 +618,60 @@ impl RunState {
                 listing: listing.join(", "),
             });
         }
-        let weights = self.blobs.get(&BlobKey::new(BlobKind::EpochWeights, epoch));
+        let weights = self
+            .blobs
+            .get(&BlobKey::at(BlobKind::EpochWeights, epoch, step));
         let optimizer = self
             .blobs
-            .get(&BlobKey::new(BlobKind::EpochOptimizer, epoch));
+            .get(&BlobKey::at(BlobKind::EpochOptimizer, epoch, step));
         let (Some(weights), Some(optimizer)) = (weights.cloned(), optimizer.cloned()) else {
             return Err(StateError::MissingUpload(epoch + 1));
         };
-        let Fingerprint { hash, sha256 } = all.into_iter().next().expect("a world of ranks");
-        Ok(Some(AgreedEpoch {
+        let at_end = mark.steps == 0;
+        let (summary, pictures, teacher) = if at_end {
+            let mut tally = std::mem::take(&mut self.tally);
+            (tally.summary(), std::mem::take(&mut tally.pictures), None)
+        } else {
+            (self.tally.summary(), Vec::new(), self.teacher.clone())
+        };
+        let Fingerprint { hash, sha256, .. } = all.into_iter().next().expect("a world of ranks");
+        Ok(Some(Agreed {
+            mark,
+            epoch,
+            step,
             weights_hash: hash,
             weights_sha256: sha256,
             weights,
             optimizer,
-            tally: std::mem::take(&mut self.tally),
+            teacher,
+            summary,
+            pictures,
             num_samples: self.num_samples,
         }))
     }
 
-    /// The checkpoint of `epoch` is on disk: its waiters may go on, and only its weights
-    /// (the next epoch's teacher) stay in memory.
-    pub fn checkpoint_written(&mut self, epoch: u32) {
-        self.checkpointed = Some(epoch);
-        self.blobs
-            .retain(|key, _| *key == BlobKey::new(BlobKind::EpochWeights, epoch));
+    /// The checkpoint of `agreed` is on disk: its waiters may go on, and its blobs leave
+    /// memory, but for an epoch's weights at its end: the next epoch's teacher.
+    pub fn checkpoint_written(&mut self, agreed: &Agreed) {
+        self.checkpointed = Some(agreed.mark);
+        if agreed.mark.steps == 0 {
+            let teacher = BlobKey::at(BlobKind::EpochWeights, agreed.epoch, agreed.step);
+            self.blobs.retain(|key, _| *key == teacher);
+            self.teacher = Some(agreed.weights.clone());
+        } else {
+            let of = |kind| BlobKey::at(kind, agreed.epoch, agreed.step);
+            self.blobs.remove(&of(BlobKind::EpochWeights));
+            self.blobs.remove(&of(BlobKind::EpochOptimizer));
+        }
     }
 
-    /// The newest epoch whose checkpoint this start of the run wrote.
-    pub fn checkpointed(&self) -> Option<u32> {
+    /// The newest checkpoint this start of the run wrote.
+    pub fn checkpointed(&self) -> Option<Mark> {
         self.checkpointed
     }
 
-    pub fn is_checkpointed(&self, epoch: u32) -> bool {
-        self.checkpointed >= Some(epoch)
+    pub fn is_checkpointed(&self, mark: Mark) -> bool {
+        self.checkpointed >= Some(mark)
     }
 
     /// A heartbeat from `rank` at `progress`, received `now`; answers why the run stopped,
@@ -691,7 +830,10 @@ mod tests {
         state
     }
 
-    /// Two workers that agreed on an epoch of 20 samples each in batches of 2.
+    /// The steps of [`two_planned`]'s epochs.
+    const STEPS: u64 = 5;
+
+    /// Two workers that agreed on an epoch of 20 samples, 10 each in batches of 2.
     fn two_planned() -> RunState {
         let mut state = two_ready([20, 20]);
         state.plan(&config(2, None)).unwrap().unwrap();
@@ -762,8 +904,10 @@ mod tests {
         );
     }
 
+    /// A fingerprint at an epoch's end.
     fn fingerprint(hash: u64) -> Fingerprint {
         Fingerprint {
+            step: STEPS,
             hash,
             sha256: format!("{hash:064x}"),
         }
@@ -773,6 +917,7 @@ mod tests {
         EpochEndRequest {
             rank: 0,
             epoch,
+            step: STEPS,
             weights_hash: hash,
             weights_sha256: fingerprint(hash).sha256,
             ..Default::default()
@@ -781,11 +926,16 @@ mod tests {
 
     /// Rank 0's uploads at the end of `epoch`.
     fn upload_epoch(state: &mut RunState, epoch: u32) {
-        let weights = BlobKey::new(BlobKind::EpochWeights, epoch);
+        upload_at(state, epoch, STEPS);
+    }
+
+    /// Rank 0's uploads after `step` steps of `epoch`.
+    fn upload_at(state: &mut RunState, epoch: u32, step: u64) {
+        let weights = BlobKey::at(BlobKind::EpochWeights, epoch, step);
         state
             .put_blob(0, weights, Bytes::from_static(b"w"))
             .unwrap();
-        let optimizer = BlobKey::new(BlobKind::EpochOptimizer, epoch);
+        let optimizer = BlobKey::at(BlobKind::EpochOptimizer, epoch, step);
         state
             .put_blob(0, optimizer, Bytes::from_static(b"o"))
             .unwrap();
@@ -800,7 +950,8 @@ mod tests {
         let agreed = state.end_epoch(0, 0, fingerprint(7)).unwrap().unwrap();
         assert_eq!((agreed.weights_hash, &agreed.weights[..]), (7, &b"w"[..]));
         assert_eq!(agreed.weights_sha256, fingerprint(7).sha256);
-        assert_eq!(agreed.tally.summary()["images"], 0);
+        assert_eq!(agreed.summary["images"], 0);
+        assert_eq!(agreed.mark, Mark::epoch_start(1));
         // The agreed epoch is over: its end is not taken twice; the next one's is.
         let again = state.check_epoch_end(1, &epoch_end(0, 7));
         assert!(matches!(
@@ -813,13 +964,13 @@ mod tests {
         ));
         assert_eq!(state.check_epoch_end(1, &epoch_end(1, 7)), Ok(()));
         // Its weights are served once the checkpoint is written, never before.
-        let teacher = BlobKey::new(BlobKind::EpochWeights, 0);
+        let teacher = BlobKey::at(BlobKind::EpochWeights, 0, STEPS);
         assert!(state.download(teacher).is_none());
-        state.checkpoint_written(0);
-        assert!(state.is_checkpointed(0));
+        state.checkpoint_written(&agreed);
+        assert!(state.is_checkpointed(Mark::epoch_start(1)));
         // The teacher of the next epoch stays; the optimizer state goes.
         assert_eq!(state.download(teacher), Some(Ok(Bytes::from_static(b"w"))));
-        let optimizer = BlobKey::new(BlobKind::EpochOptimizer, 0);
+        let optimizer = BlobKey::at(BlobKind::EpochOptimizer, 0, STEPS);
         assert!(!state.blobs.contains_key(&optimizer));
     }
 
@@ -830,9 +981,9 @@ mod tests {
         let err = state.end_epoch(1, 0, fingerprint(2)).unwrap_err();
         assert_eq!(
             err.to_string(),
-            "the replicas diverged: their weights differ at the end of epoch 1 \
-             (rank 0: 0000000000000001 sha256 0000000000000000.., \
-             rank 1: 0000000000000002 sha256 0000000000000000..)"
+            "the replicas diverged: their weights differ in epoch 1 \
+             (rank 0: 0000000000000001 sha256 0000000000000000.. after step 5, \
+             rank 1: 0000000000000002 sha256 0000000000000000.. after step 5)"
         );
         state.end_epoch(0, 1, fingerprint(5)).unwrap();
         assert_eq!(
@@ -965,7 +1116,7 @@ mod tests {
 
     #[test]
     fn only_rank_0_uploads_each_blob_once_and_no_larger_than_the_model_needs() {
-        let initial = BlobKey::new(BlobKind::InitialWeights, 0);
+        let initial = BlobKey::initial(BlobKind::InitialWeights);
         let mut state = two_ready([20, 20]);
         let early = state.admit_upload(0, initial, 1).unwrap_err().to_string();
         assert!(
@@ -1006,7 +1157,7 @@ mod tests {
         let twice = state.admit_upload(0, initial, 1).unwrap_err().to_string();
         assert!(twice.ends_with("it is uploaded already"), "{twice}");
         // Epoch blobs of the epoch in progress only; the initial optimizer state never.
-        let epoch = |kind, epoch| BlobKey::new(kind, epoch);
+        let epoch = |kind, epoch| BlobKey::at(kind, epoch, STEPS);
         assert_eq!(
             state.admit_upload(0, epoch(BlobKind::EpochWeights, 0), 1),
             Ok(())
@@ -1036,12 +1187,12 @@ mod tests {
             matches!(err, Err(StateError::UploadRefused { .. })),
             "{err:?}"
         );
-        let resumed = RunState::new(2, 1..3, Some((Bytes::new(), Bytes::new())));
+        let resumed = RunState::new(2, 1..3, Some(resumed_at(0)));
         assert!(matches!(
             resumed.admit_upload(0, initial, 1),
             Err(StateError::UploadRefused { .. })
         ));
-        let unspecified = BlobId { kind: 0, epoch: 0 };
+        let unspecified = BlobId::default();
         assert_eq!(
             BlobKey::from_wire(&unspecified),
             Err(StateError::NoBlobKind)
@@ -1051,15 +1202,16 @@ mod tests {
     #[test]
     fn only_blobs_that_exist_or_will_are_waited_for() {
         let mut state = two_planned();
-        let key = |kind, epoch| BlobKey::new(kind, epoch);
-        let initial = key(BlobKind::InitialWeights, 0);
+        let key = |kind, epoch| BlobKey::at(kind, epoch, STEPS);
+        let initial = BlobKey::initial(BlobKind::InitialWeights);
         assert_eq!(state.download(initial), None);
         state
             .put_blob(0, initial, Bytes::from_static(b"i"))
             .unwrap();
         assert_eq!(state.download(initial), Some(Ok(Bytes::from_static(b"i"))));
         for never in [
-            key(BlobKind::InitialOptimizer, 0),
+            BlobKey::initial(BlobKind::InitialOptimizer),
+            BlobKey::initial(BlobKind::InitialTeacher),
             key(BlobKind::EpochOptimizer, 0),
             key(BlobKind::EpochWeights, 3),
             key(BlobKind::InitialWeights, 1),
@@ -1072,11 +1224,107 @@ mod tests {
         // What a written checkpoint let go of is not waited for.
         upload_epoch(&mut state, 0);
         state.end_epoch(0, 0, fingerprint(1)).unwrap();
-        state.end_epoch(1, 0, fingerprint(1)).unwrap().unwrap();
-        state.checkpoint_written(0);
+        let agreed = state.end_epoch(1, 0, fingerprint(1)).unwrap().unwrap();
+        state.checkpoint_written(&agreed);
         assert!(matches!(
             state.download(initial),
             Some(Err(StateError::NotServed(_)))
         ));
+    }
+
+    /// A resumed run's blobs, `steps` into its first epoch.
+    fn resumed_at(steps: u64) -> Initial {
+        Initial {
+            weights: Bytes::from_static(b"student"),
+            optimizer: Bytes::from_static(b"moments"),
+            teacher: (steps > 0).then(|| Bytes::from_static(b"teacher")),
+            steps,
+        }
+    }
+
+    /// Checkpoints inside an epoch come after the last one agreed, up to the epoch's end;
+    /// each carries the epoch's teacher, none is anyone's teacher, and the run stays in the
+    /// epoch until its end.
+    #[test]
+    fn checkpoints_inside_an_epoch_follow_each_other_up_to_its_end() {
+        let mut state = two_planned();
+        let at = |epoch, step| EpochEndRequest {
+            step,
+            ..epoch_end(epoch, 3)
+        };
+        assert_eq!(state.check_epoch_end(1, &at(0, 2)), Ok(()));
+        let fingerprint_at = |step| Fingerprint {
+            step,
+            ..fingerprint(3)
+        };
+        upload_at(&mut state, 0, 2);
+        state.end_epoch(0, 0, fingerprint_at(2)).unwrap();
+        let agreed = state.end_epoch(1, 0, fingerprint_at(2)).unwrap().unwrap();
+        assert_eq!(agreed.mark, Mark { epoch: 0, steps: 2 });
+        assert_eq!(agreed.teacher, None, "epoch 1 has no teacher");
+        state.checkpoint_written(&agreed);
+        assert!(state.is_checkpointed(Mark { epoch: 0, steps: 2 }));
+        assert!(!state.is_checkpointed(Mark::epoch_start(1)));
+        for refused in [at(0, 2), at(0, 1), at(0, STEPS + 1), at(1, 3)] {
+            assert!(
+                state.check_epoch_end(0, &refused).is_err(),
+                "{:?}",
+                (refused.epoch, refused.step)
+            );
+        }
+        let inside = BlobKey::at(BlobKind::EpochWeights, 0, 2);
+        assert!(matches!(
+            state.download(inside),
+            Some(Err(StateError::NotServed(_)))
+        ));
+        assert_eq!(
+            state.check_epoch_end(1, &at(0, 3)),
+            Ok(()),
+            "the next step may checkpoint"
+        );
+        // Its end, then a checkpoint inside the next epoch with the first one's weights as
+        // teacher.
+        upload_epoch(&mut state, 0);
+        state.end_epoch(0, 0, fingerprint(4)).unwrap();
+        let end = state.end_epoch(1, 0, fingerprint(4)).unwrap().unwrap();
+        state.checkpoint_written(&end);
+        upload_at(&mut state, 1, 1);
+        state.end_epoch(0, 1, fingerprint_at(1)).unwrap();
+        let next = state.end_epoch(1, 1, fingerprint_at(1)).unwrap().unwrap();
+        assert_eq!(next.mark, Mark { epoch: 1, steps: 1 });
+        assert_eq!(next.teacher, Some(Bytes::from_static(b"w")));
+    }
+
+    /// A run resumed inside an epoch serves the checkpoint's teacher and takes checkpoints
+    /// after its steps only; one resumed at an epoch's start has its weights as teacher.
+    #[test]
+    fn a_run_resumed_inside_an_epoch_goes_on_after_its_steps_with_its_teacher() {
+        let mut state = RunState::new(2, 1..3, Some(resumed_at(3)));
+        for rank in 0..2 {
+            state.register(&format!("w{rank}:1"), "host").unwrap();
+            state.mark_ready(rank, ready(rank as u32, 20));
+        }
+        state.plan(&config(2, None)).unwrap().unwrap();
+        let teacher = BlobKey::initial(BlobKind::InitialTeacher);
+        assert_eq!(
+            state.download(teacher),
+            Some(Ok(Bytes::from_static(b"teacher")))
+        );
+        let request = |step| EpochEndRequest {
+            step,
+            ..epoch_end(1, 3)
+        };
+        let refused = state.check_epoch_end(0, &request(3)).unwrap_err();
+        assert!(
+            matches!(refused, StateError::WrongStep { after: 3, .. }),
+            "{refused}"
+        );
+        assert_eq!(state.check_epoch_end(0, &request(4)), Ok(()));
+        let at_start = RunState::new(2, 1..3, Some(resumed_at(0)));
+        assert!(matches!(
+            at_start.download(teacher),
+            Some(Err(StateError::NotServed(_)))
+        ));
+        assert_eq!(at_start.teacher, Some(Bytes::from_static(b"student")));
     }
 }

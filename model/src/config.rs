@@ -236,6 +236,13 @@ pub struct TrainConfig {
     /// Seed of the initial weights, the epoch order and the augmentation.
     #[config(default = 0)]
     pub seed: u64,
+    /// Also checkpoint inside epochs, after every optimiser step of the run whose number is a
+    /// multiple of this (an epoch's last step has the epoch's checkpoint). The ranks then
+    /// average their BatchNorm running statistics there as at an epoch's end: each rank's
+    /// statistics are an exponential moving average, linear in its batches, so that changes
+    /// only their rounding, and a resume from such a checkpoint is exact.
+    #[config(default = "None")]
+    pub save_every_steps: Option<u64>,
     /// The networks' architecture.
     pub model: MonodepthConfig,
     /// AdamW's settings and the learning-rate schedule.
@@ -311,6 +318,13 @@ impl TrainConfig {
     /// both.
     pub fn pretrained_serves_pose(&self) -> bool {
         self.model.depth_resnet_layers() == Some(self.model.pose_layers)
+    }
+
+    /// Whether the run checkpoints after its `global_step`-th step (counted from the run's
+    /// start) when that step is inside an epoch: the epoch's last has the epoch's checkpoint.
+    pub fn saves_after(&self, global_step: u64) -> bool {
+        self.save_every_steps
+            .is_some_and(|n| n > 0 && global_step % n == 0)
     }
 
     /// Samples each worker consumes per optimiser step.

@@ -68,7 +68,10 @@ pub fn describe(id: &BlobId) -> String {
                 .to_lowercase()
         })
         .unwrap_or_else(|_| format!("kind {}", id.kind));
-    format!("{kind} (epoch {})", id.epoch)
+    match id.step {
+        0 => format!("{kind} (epoch {})", id.epoch),
+        step => format!("{kind} (epoch {}, step {step})", id.epoch),
+    }
 }
 
 /// `data` cut into chunks of at most [`BLOB_CHUNK_BYTES`] (one empty chunk for empty data).
@@ -200,6 +203,7 @@ mod tests {
         BlobId {
             kind: BlobKind::EpochWeights as i32,
             epoch: 3,
+            step: 12,
         }
     }
 
@@ -242,7 +246,7 @@ mod tests {
         let mut parts: Vec<_> = chunks(id(), data).collect();
         parts[1].id = Some(BlobId {
             kind: BlobKind::EpochOptimizer as i32,
-            epoch: 3,
+            ..id()
         });
         assert!(matches!(
             roundtrip(parts).await,

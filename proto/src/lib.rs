@@ -24,7 +24,7 @@ pub use v1::*;
 
 /// Version of the protocol; a worker whose version differs is refused at registration.
 /// Bump it on every incompatible change of `monodist.proto` or of the semantics around it.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Largest message either end accepts (tonic's default is 4 MiB); chunks stay well below it.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;

@@ -410,3 +410,80 @@ fn frames_named(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> 
         })
         .collect()
 }
+
+/// `--save-every-steps 1` checkpoints inside each two-step epoch too (the second epoch's with
+/// its teacher), and a resume from either of those ends bit-identical to the run straight
+/// through, its metrics.jsonl holding each step once.
+#[test]
+fn checkpoints_inside_epochs_resume_as_if_never_stopped() {
+    let _one_at_a_time = serial();
+    let flags = ["--workers", "2", "--batch-size", "1", "--epochs", "2"];
+    let straight = tempfile::tempdir().unwrap();
+    train(
+        straight.path(),
+        &[&flags[..], &["--save-every-steps", "1"]].concat(),
+    );
+    let checkpoints = straight.path().join("checkpoints");
+    let mut names: Vec<String> = std::fs::read_dir(&checkpoints)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    // In the order the run wrote them.
+    let written = [
+        "epoch-0001-step-000001",
+        "epoch-0001",
+        "epoch-0002-step-000001",
+        "epoch-0002",
+    ];
+    names.sort_by_key(|name| written.iter().position(|w| w == name));
+    assert_eq!(names, written);
+    assert!(
+        checkpoints
+            .join(written[2])
+            .join("teacher.safetensors")
+            .exists()
+    );
+    assert!(
+        !checkpoints
+            .join(written[0])
+            .join("teacher.safetensors")
+            .exists()
+    );
+    let inside = read_json(&checkpoints.join(written[2]).join("state.json"));
+    assert_eq!(
+        (inside["epoch"].as_u64(), inside["step"].as_u64()),
+        (Some(1), Some(1))
+    );
+    assert_eq!(inside["global_step"], 3);
+    assert_eq!(metrics(straight.path(), "checkpoint").len(), 2);
+    let finished = read_json(&checkpoint(straight.path(), 1).join("state.json"));
+
+    for (index, resumed_from) in [(0, written[0]), (2, written[2])] {
+        let out = tempfile::tempdir().unwrap();
+        copy_dir(straight.path(), out.path());
+        // Stopped right after that checkpoint: the newer ones were never written.
+        for newer in &written[index + 1..] {
+            std::fs::remove_dir_all(out.path().join("checkpoints").join(newer)).unwrap();
+        }
+        resume(out.path(), &[]);
+        let state = read_json(&checkpoint(out.path(), 1).join("state.json"));
+        assert_eq!(
+            state["weights_hash"], finished["weights_hash"],
+            "resumed from {resumed_from}"
+        );
+        let mut steps: Vec<(u64, u64)> = metrics(out.path(), "step")
+            .iter()
+            .map(|s| {
+                (
+                    s["rank"].as_u64().unwrap(),
+                    s["global_step"].as_u64().unwrap(),
+                )
+            })
+            .collect();
+        steps.sort();
+        let each_once: Vec<(u64, u64)> =
+            (0..2).flat_map(|r| (1..=4).map(move |s| (r, s))).collect();
+        assert_eq!(steps, each_once, "resumed from {resumed_from}");
+        assert_eq!(metrics(out.path(), "epoch").len(), 2);
+    }
+}

@@ -149,6 +149,7 @@ fn out_of_range(method: &str, rng: &mut StdRng) -> Vec<Vec<u8>> {
     let blob = |rng: &mut StdRng| BlobId {
         kind: rng.random(),
         epoch: rng.random(),
+        step: rng.random(),
     };
     match method {
         "Register" => vec![

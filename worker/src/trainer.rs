@@ -1,6 +1,7 @@
 //! The training loop of one replica: its share of every epoch, gradients averaged over the
-//! ring each step, and the epoch-end handshake (BatchNorm averaging, weight hash,
-//! checkpoint upload, teacher download).
+//! ring each step, and the checkpoint handshake at an epoch's end and every
+//! `--save-every-steps` (BatchNorm averaging, weight hash, checkpoint upload, and at an
+//! epoch's end validation and the teacher download).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -41,11 +42,13 @@ pub struct Setup<'a> {
 
 /// Trains every epoch left of the run; returns when the coordinator ends it.
 pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> {
-    let epochs = setup.registration.start_epoch as usize..setup.config.epochs;
+    let first = setup.registration.start_epoch as usize;
+    let mut first_step = setup.registration.start_step as usize;
+    let epochs = first..setup.config.epochs;
     let mut trainer = Trainer::<B>::start(device, setup)?;
     for epoch in epochs {
-        trainer.train_epoch(epoch)?;
-        if trainer.end_epoch(epoch)? {
+        trainer.train_epoch(epoch, std::mem::take(&mut first_step))?;
+        if trainer.checkpoint(epoch, trainer.steps_per_epoch)? {
             return Ok(());
         }
     }
@@ -121,22 +124,27 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         }))?;
         // After Ready: the coordinator sizes uploads by what every worker reported there.
         if reg.upload_initial_weights {
-            let id = blob(BlobKind::InitialWeights, 0);
+            let id = initial_blob(BlobKind::InitialWeights);
             block.on(session.put_blob(id, replica.state_bytes()))?;
         }
-        let initial = block.on(session.get_blob(blob(BlobKind::InitialWeights, 0)))?;
+        let initial = block.on(session.get_blob(initial_blob(BlobKind::InitialWeights)))?;
         replica
             .load_state_bytes(&initial)
             .context("loading the initial weights")?;
         if reg.resume {
-            let optimizer = block.on(session.get_blob(blob(BlobKind::InitialOptimizer, 0)))?;
+            let optimizer = block.on(session.get_blob(initial_blob(BlobKind::InitialOptimizer)))?;
             replica
                 .load_optimizer_bytes(&optimizer)
                 .context("loading the optimizer state")?;
             if config.distillation_weight(reg.start_epoch as usize) > 0.0 {
-                // The teacher of an epoch is the student at the end of the one before.
+                // The teacher of an epoch is the student at the end of the one before: the
+                // checkpoint's weights at an epoch's start, its own file inside one.
+                let teacher = match reg.start_step {
+                    0 => initial,
+                    _ => block.on(session.get_blob(initial_blob(BlobKind::InitialTeacher)))?,
+                };
                 replica
-                    .load_teacher_bytes(&initial)
+                    .load_teacher_bytes(&teacher)
                     .context("loading the teacher")?;
             }
         }
@@ -167,10 +175,10 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         })
     }
 
-    /// This rank's loaders of `epoch`, one per micro-batch. Micro-batch j of rank r reads
-    /// virtual shard r * k + j of N * k: the same samples land in the same (step,
-    /// micro-batch) whatever the split between workers and accumulation.
-    fn loaders(&self, epoch: usize) -> Result<Vec<EpochLoader>> {
+    /// This rank's loaders of `epoch` from its step `first_step`, one per micro-batch.
+    /// Micro-batch j of rank r reads virtual shard r * k + j of N * k: the same samples land
+    /// in the same (step, micro-batch) whatever the split between workers and accumulation.
+    fn loaders(&self, epoch: usize, first_step: usize) -> Result<Vec<EpochLoader>> {
         let config = &self.config;
         let k = config.grad_accum;
         (0..k)
@@ -186,6 +194,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
                     prefetch: 2,
                     skip_bad: config.skip_bad,
                     tie_break_noise: config.tie_break_noise,
+                    first_batch: first_step,
                     ..LoaderConfig::default()
                 };
                 Ok(EpochLoader::new(
@@ -197,13 +206,19 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             .collect()
     }
 
-    fn train_epoch(&mut self, epoch: usize) -> Result<()> {
-        let mut loaders = self.loaders(epoch)?;
-        for step in 0..self.steps_per_epoch {
+    /// Trains `epoch` from its step `first_step` (above 0 resuming inside it) up to its last,
+    /// checkpointing inside it where the run asks to.
+    fn train_epoch(&mut self, epoch: usize, first_step: usize) -> Result<()> {
+        let mut loaders = self.loaders(epoch, first_step)?;
+        for step in first_step..self.steps_per_epoch {
             self.block.abort.check()?;
             self.set_position(Phase::Training, epoch, step);
             let report = self.step(&mut loaders, epoch, step)?;
             self.block.on(self.session.report_step(report))?;
+            let done = step + 1;
+            if done < self.steps_per_epoch && self.config.saves_after(self.global_step) {
+                self.checkpoint(epoch, done)?;
+            }
         }
         Ok(())
     }
@@ -382,12 +397,14 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         }
     }
 
-    /// The pause between two epochs: BatchNorm statistics averaged, weights uploaded (rank
-    /// 0), checkpoint written and fingerprints compared by the coordinator (each rank's
-    /// weights hash, and the digest of the bytes rank 0 uploads, which the checkpoint must
-    /// be), teacher loaded. Returns whether the run is finished.
-    fn end_epoch(&mut self, epoch: usize) -> Result<bool> {
-        self.set_position(Phase::EpochEnd, epoch, self.steps_per_epoch);
+    /// A checkpoint after `step` steps of `epoch`, the epoch's end when that is all of them:
+    /// BatchNorm statistics averaged, at the end the validation, weights uploaded (rank 0),
+    /// checkpoint written and fingerprints compared by the coordinator (each rank's weights
+    /// hash, and the digest of the bytes rank 0 uploads, which the checkpoint must be), at the
+    /// end the teacher loaded. Returns whether the run is finished.
+    fn checkpoint(&mut self, epoch: usize, step: usize) -> Result<bool> {
+        let at_end = step == self.steps_per_epoch;
+        self.set_position(Phase::EpochEnd, epoch, step);
         let started = Instant::now();
         let mut stats = self.replica.running_stats_host();
         let ring = &mut self.ring;
@@ -395,7 +412,10 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             .on(async { Ok(ring.all_reduce_mean(&mut stats).await?) })
             .context("averaging the BatchNorm statistics")?;
         self.replica.set_running_stats_host(&stats)?;
-        let (validation, pictures) = self.validate(epoch)?;
+        let (validation, pictures) = match at_end {
+            true => self.validate(epoch)?,
+            false => Default::default(),
+        };
         let hash = self.replica.weights_hash();
         let weights = self.replica.state_bytes();
         refuse_non_finite("the weights", &weights, epoch)?;
@@ -403,36 +423,38 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         if self.rank == 0 {
             let optimizer = self.replica.optimizer_bytes();
             refuse_non_finite("the optimizer state", &optimizer, epoch)?;
+            let id = |kind| epoch_blob(kind, epoch, step);
             let session = &mut self.session;
             self.block
-                .on(session.put_blob(blob(BlobKind::EpochWeights, epoch), weights))?;
+                .on(session.put_blob(id(BlobKind::EpochWeights), weights))?;
             self.block
-                .on(session.put_blob(blob(BlobKind::EpochOptimizer, epoch), optimizer))?;
+                .on(session.put_blob(id(BlobKind::EpochOptimizer), optimizer))?;
         }
         let end = self.block.on(self.session.epoch_end(EpochEndRequest {
             rank: self.rank as u32,
             epoch: epoch as u32,
+            step: step as u64,
             weights_hash: hash,
             weights_sha256,
             validation,
             pictures,
         }))?;
-        tracing::info!(
-            "rank {}: epoch {} done, weights {hash:016x}",
-            self.rank,
-            epoch + 1
-        );
+        let point = match at_end {
+            true => format!("epoch {} done", epoch + 1),
+            false => format!("step {step} of epoch {} checkpointed", epoch + 1),
+        };
+        tracing::info!("rank {}: {point}, weights {hash:016x}", self.rank);
         if end.load_teacher {
-            let teacher = self
-                .block
-                .on(self.session.get_blob(blob(BlobKind::EpochWeights, epoch)))?;
+            let id = epoch_blob(BlobKind::EpochWeights, epoch, step);
+            let teacher = self.block.on(self.session.get_blob(id))?;
             self.replica
                 .load_teacher_bytes(&teacher)
                 .context("loading the teacher")?;
         }
         tracing::info!(
-            "rank {}: epoch end (statistics, checkpoint, teacher broadcast) took {:.2} s",
+            "rank {}: checkpoint (statistics, upload{}) took {:.2} s",
             self.rank,
+            if at_end { ", validation, teacher" } else { "" },
             started.elapsed().as_secs_f64()
         );
         Ok(end.finished)
@@ -510,10 +532,17 @@ impl Blocker<'_> {
     }
 }
 
-fn blob(kind: BlobKind, epoch: usize) -> BlobId {
+/// An initial blob: of no epoch.
+fn initial_blob(kind: BlobKind) -> BlobId {
+    epoch_blob(kind, 0, 0)
+}
+
+/// An epoch's blob after `step` of its steps.
+fn epoch_blob(kind: BlobKind, epoch: usize, step: usize) -> BlobId {
     BlobId {
         kind: kind as i32,
         epoch: epoch as u32,
+        step: step as u64,
     }
 }
 

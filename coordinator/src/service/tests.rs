@@ -42,14 +42,15 @@ impl Loopback {
     async fn start() -> Loopback {
         let mut config = TrainConfig::baseline("d".into(), "s".into());
         (config.workers, config.epochs, config.batch_size) = (2, 2, 1);
-        let start = Start {
-            epoch: 0,
-            global_step: 0,
-            resume: false,
-        };
         let out = tempfile::tempdir().unwrap();
         let (events, _) = tokio::sync::mpsc::unbounded_channel();
-        let run = Arc::new(Run::new(config, start, out.path().into(), events, None));
+        let run = Arc::new(Run::new(
+            config,
+            Start::fresh(),
+            out.path().into(),
+            events,
+            None,
+        ));
         let token = Token::generate();
         let incoming = TcpIncoming::bind("127.0.0.1:0".parse().unwrap()).unwrap();
         let address = incoming.local_addr().unwrap().to_string();
@@ -150,6 +151,7 @@ fn upload(kind: BlobKind, epoch: u32, data: &'static [u8]) -> Vec<BlobChunk> {
         BlobId {
             kind: kind as i32,
             epoch,
+            step: 0,
         },
         Bytes::from_static(data),
     )
@@ -229,6 +231,7 @@ async fn only_rank_0_uploads_and_no_more_than_the_model_needs() {
         BlobId {
             kind: BlobKind::InitialWeights as i32,
             epoch: 0,
+            step: 0,
         },
         Bytes::from(vec![1u8; 2 * proto::BLOB_CHUNK_BYTES]),
     )
@@ -303,7 +306,7 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
             }
             3 => {
                 let (kind, epoch) = match rng.random_range(0..3) {
-                    0 => (rng.random_range(5..=i32::MAX), rng.random()),
+                    0 => (rng.random_range(6..=i32::MAX), rng.random()),
                     1 => (BlobKind::EpochOptimizer as i32, rng.random()),
                     _ => (
                         BlobKind::EpochWeights as i32,
@@ -311,7 +314,11 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
                     ),
                 };
                 let request = GetBlobRequest {
-                    id: Some(BlobId { kind, epoch }),
+                    id: Some(BlobId {
+                        kind,
+                        epoch,
+                        step: rng.random(),
+                    }),
                 };
                 refusal(client.get_blob(carrying(credential, request))).await
             }
