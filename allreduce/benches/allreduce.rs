@@ -166,7 +166,7 @@ async fn child(spec: &str, args: Args) -> Result<()> {
     let (rank, world, port) = (rank?, world?, port?);
     let token = Token::new(fields[3], "--child")?;
     let address = |rank: usize| SocketAddr::from(([127, 0, 0, 1], (port + rank % world) as u16));
-    let (_, inbox) = start_peer(address(rank), &token)?;
+    let (_, mut inbox) = start_peer(address(rank), &token)?;
     // The next rank's process may not be listening yet.
     let deadline = Instant::now() + Duration::from_secs(30);
     while TcpStream::connect(address(rank + 1)).await.is_err() {
@@ -188,7 +188,7 @@ async fn child(spec: &str, args: Args) -> Result<()> {
         next_address: address(rank + 1).to_string(),
         prev_address: address(rank + world - 1).to_string(),
     };
-    let mut ring = Ring::connect(&place, inbox, &token, None, &options).await?;
+    let mut ring = Ring::connect(&place, &mut inbox, &token, None, &options).await?;
     let len = args.megabytes * 1_000_000 / 4;
     let mut data: Vec<f32> = (0..len).map(|i| (i % 1000) as f32).collect();
     for _ in 0..=args.rounds {

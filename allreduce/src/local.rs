@@ -23,35 +23,83 @@ pub fn start_peer(address: SocketAddr, token: &Token) -> Result<(SocketAddr, Inb
     Ok((address, inbox))
 }
 
+/// One rank's Peer server on 127.0.0.1: what a worker process keeps from ring to ring.
+pub struct LocalPeer {
+    /// Where it listens.
+    pub address: SocketAddr,
+    /// Where its incoming ring streams arrive.
+    pub inbox: Inbox,
+}
+
+impl LocalPeer {
+    /// A Peer server on a free port of 127.0.0.1, checking `token`.
+    pub fn start(token: &Token) -> Result<LocalPeer, RingError> {
+        let (address, inbox) = start_peer(SocketAddr::from(([127, 0, 0, 1], 0)), token)?;
+        Ok(LocalPeer { address, inbox })
+    }
+}
+
+/// The ranks of rings on loopback, which connect as often as asked: a ring broken by a rank
+/// that died is re-formed by the same servers and the replacement's new one.
+pub struct LocalRanks {
+    /// The run's token.
+    pub token: Token,
+    /// By rank.
+    pub peers: Vec<LocalPeer>,
+}
+
+impl LocalRanks {
+    /// `world` Peer servers, checking a new token.
+    pub fn start(world: usize) -> Result<LocalRanks, RingError> {
+        let token = Token::generate();
+        let peers = (0..world)
+            .map(|_| LocalPeer::start(&token))
+            .collect::<Result<_, _>>()?;
+        Ok(LocalRanks { token, peers })
+    }
+
+    /// Connects every rank into a ring of run `run`; rings in rank order.
+    pub async fn connect(
+        &mut self,
+        run: &str,
+        options: &RingOptions,
+    ) -> Result<Vec<Ring>, RingError> {
+        let world = self.peers.len();
+        let addresses: Vec<_> = self.peers.iter().map(|p| p.address.to_string()).collect();
+        let connecting: Vec<_> = std::mem::take(&mut self.peers)
+            .into_iter()
+            .enumerate()
+            .map(|(rank, mut peer)| {
+                let place = Place {
+                    rank,
+                    world,
+                    run: run.to_string(),
+                    next_address: addresses[(rank + 1) % world].clone(),
+                    prev_address: addresses[(rank + world - 1) % world].clone(),
+                };
+                let (token, options) = (self.token.clone(), options.clone());
+                tokio::spawn(async move {
+                    let ring = Ring::connect(&place, &mut peer.inbox, &token, None, &options).await;
+                    (peer, ring)
+                })
+            })
+            .collect();
+        let mut rings = Vec::with_capacity(world);
+        let mut failure = None;
+        for task in connecting {
+            let (peer, ring) = task.await.expect("connecting does not panic");
+            self.peers.push(peer);
+            match ring {
+                Ok(ring) => rings.push(ring),
+                Err(e) => failure = failure.or(Some(e)),
+            }
+        }
+        failure.map_or(Ok(rings), Err)
+    }
+}
+
 /// Starts `world` Peer servers on 127.0.0.1 and connects them into a ring; ranks in order.
 pub async fn local_ring(world: usize, options: &RingOptions) -> Result<Vec<Ring>, RingError> {
-    let token = Token::generate();
     let run = format!("local-{}", std::process::id());
-    let mut addresses = Vec::with_capacity(world);
-    let mut inboxes = Vec::with_capacity(world);
-    for _ in 0..world {
-        let (address, inbox) = start_peer(SocketAddr::from(([127, 0, 0, 1], 0)), &token)?;
-        addresses.push(address);
-        inboxes.push(inbox);
-    }
-    let connecting: Vec<_> = inboxes
-        .into_iter()
-        .enumerate()
-        .map(|(rank, inbox)| {
-            let place = Place {
-                rank,
-                world,
-                run: run.clone(),
-                next_address: addresses[(rank + 1) % world].to_string(),
-                prev_address: addresses[(rank + world - 1) % world].to_string(),
-            };
-            let (token, options) = (token.clone(), options.clone());
-            tokio::spawn(async move { Ring::connect(&place, inbox, &token, None, &options).await })
-        })
-        .collect();
-    let mut rings = Vec::with_capacity(world);
-    for task in connecting {
-        rings.push(task.await.expect("connecting does not panic")?);
-    }
-    Ok(rings)
+    LocalRanks::start(world)?.connect(&run, options).await
 }

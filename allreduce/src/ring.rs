@@ -58,7 +58,9 @@ pub struct Place {
     pub prev_address: String,
 }
 
-/// One rank's place in the ring.
+/// One rank's place in the ring. Dropping it leaves the ring at once, without waiting for
+/// the next rank as [`Ring::close`] does: what a rank whose neighbour died does, as a dead
+/// neighbour never answers.
 pub struct Ring {
     rank: usize,
     world: usize,
@@ -94,52 +96,52 @@ impl Ring {
     }
 
     /// Opens the stream to the next rank and waits for the one from the previous rank.
+    /// `inbox` outlives the ring: a worker whose ring broke (a rank died) connects a new one
+    /// through it, under a new `place.run`, so that the old ring's streams are refused. It
+    /// refuses every stream from when this returns until the next connect starts.
     pub async fn connect(
         place: &Place,
-        mut inbox: Inbox,
+        inbox: &mut Inbox,
         token: &Token,
         tls: Option<&TlsFiles>,
         options: &RingOptions,
     ) -> Result<Ring, RingError> {
-        let (rank, world, run) = (place.rank, place.world, place.run.as_str());
+        let (rank, world) = (place.rank, place.world);
         assert!(
             rank < world,
             "rank {rank} must be below the world size {world}"
         );
-        if world == 1 {
-            inbox.refuse_the_rest();
-            return Ok(Ring::single());
-        }
+        inbox.hold().await;
+        let ring = if world == 1 {
+            Ok(Ring::single())
+        } else {
+            Ring::link(place, inbox, token, tls, options).await
+        };
+        inbox.refuse();
+        ring
+    }
+
+    /// Connects a ring of several ranks, `inbox` held for the previous rank's stream.
+    async fn link(
+        place: &Place,
+        inbox: &mut Inbox,
+        token: &Token,
+        tls: Option<&TlsFiles>,
+        options: &RingOptions,
+    ) -> Result<Ring, RingError> {
+        let (rank, world) = (place.rank, place.world);
         let next = (rank + 1) % world;
         let prev = (rank + world - 1) % world;
-        let endpoint = proto::transport::endpoint(&place.next_address, tls)
-            .map_err(|source| RingError::Address { rank: next, source })?;
-        let channel = endpoint
-            .connect()
-            .await
-            .map_err(|source| RingError::Connect {
-                rank: next,
-                address: place.next_address.clone(),
-                source,
-            })?;
-        let mut metadata = MetadataMap::new();
-        metadata.insert(RANK_HEADER, rank.to_string().parse().expect("digits"));
-        metadata.insert(
-            RUN_HEADER,
-            run.parse().map_err(|_| RingError::Protocol {
-                rank: next,
-                found: format!("run id `{run}`"),
-                expected: "a run id of visible ASCII".to_string(),
-            })?,
-        );
-        token.attach_to(&mut metadata);
-        let (to_next, outgoing) = mpsc::unbounded_channel();
-        let call = tokio::spawn(wire::call(channel, metadata, outgoing));
+        let (to_next, call) = open_stream(place, next, token, tls).await?;
         let from_prev = inbox
-            .accept(prev, &place.prev_address, run, options.accept_timeout)
+            .accept(
+                prev,
+                &place.prev_address,
+                &place.run,
+                options.accept_timeout,
+            )
             .await?;
-        inbox.refuse_the_rest();
-        tracing::debug!(rank, next, prev, "ring connected");
+        tracing::debug!(rank, next, prev, run = place.run, "ring connected");
         Ok(Ring {
             rank,
             world,
@@ -301,6 +303,46 @@ impl Links {
     }
 }
 
+/// The frames of a stream to rank `next` at `place.next_address`, as rank `place.rank` of
+/// run `place.run`, and the call carrying them (which ends with the next rank's answer).
+pub(crate) async fn open_stream(
+    place: &Place,
+    next: usize,
+    token: &Token,
+    tls: Option<&TlsFiles>,
+) -> Result<Outgoing, RingError> {
+    let endpoint = proto::transport::endpoint(&place.next_address, tls)
+        .map_err(|source| RingError::Address { rank: next, source })?;
+    let channel = endpoint
+        .connect()
+        .await
+        .map_err(|source| RingError::Connect {
+            rank: next,
+            address: place.next_address.clone(),
+            source,
+        })?;
+    let run = &place.run;
+    let mut metadata = MetadataMap::new();
+    metadata.insert(RANK_HEADER, place.rank.to_string().parse().expect("digits"));
+    metadata.insert(
+        RUN_HEADER,
+        run.parse().map_err(|_| RingError::Protocol {
+            rank: next,
+            found: format!("run id `{run}`"),
+            expected: "a run id of visible ASCII".to_string(),
+        })?,
+    );
+    token.attach_to(&mut metadata);
+    let (to_next, outgoing) = mpsc::unbounded_channel();
+    Ok((
+        to_next,
+        tokio::spawn(wire::call(channel, metadata, outgoing)),
+    ))
+}
+
+/// What [`open_stream`] opens: where to put frames, and the call that sends them.
+pub(crate) type Outgoing = (mpsc::UnboundedSender<Bytes>, JoinHandle<Result<(), Status>>);
+
 fn chunk(round: u64, step: usize, segment: usize, piece: usize, data: bytes::Bytes) -> RingChunk {
     RingChunk {
         round,
@@ -366,7 +408,7 @@ mod tests {
         let token = Token::generate();
         let loopback = SocketAddr::from(([127, 0, 0, 1], 0));
         let (fake, mut fake_inbox) = start_peer(loopback, &token).unwrap();
-        let (real, inbox) = start_peer(loopback, &token).unwrap();
+        let (real, mut inbox) = start_peer(loopback, &token).unwrap();
         let place = Place {
             rank: 1,
             world: 2,
@@ -380,19 +422,16 @@ mod tests {
         };
         let connecting = tokio::spawn({
             let token = token.clone();
-            async move { Ring::connect(&place, inbox, &token, None, &options).await }
+            async move { Ring::connect(&place, &mut inbox, &token, None, &options).await }
         });
-        let channel = proto::transport::endpoint(&real.to_string(), None)
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let mut metadata = MetadataMap::new();
-        metadata.insert(RANK_HEADER, "0".parse().unwrap());
-        metadata.insert(RUN_HEADER, "fuzz".parse().unwrap());
-        token.attach_to(&mut metadata);
-        let (to_real, outgoing) = mpsc::unbounded_channel();
-        let _call = tokio::spawn(wire::call(channel, metadata, outgoing));
+        let fake_place = Place {
+            rank: 0,
+            world: 2,
+            run: "fuzz".into(),
+            next_address: real.to_string(),
+            prev_address: real.to_string(),
+        };
+        let (to_real, _call) = open_stream(&fake_place, 1, &token, None).await.unwrap();
         let timeout = Duration::from_secs(10);
         let _from_real = fake_inbox
             .accept(1, "rank 1", "fuzz", timeout)

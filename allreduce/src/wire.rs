@@ -390,10 +390,10 @@ mod tests {
             );
             // ... and takes the stream of the one that is.
             let accepted = ring("0", messages());
-            let (inbox, link) = accepting.await.unwrap();
+            let (mut inbox, link) = accepting.await.unwrap();
             let mut link = link.unwrap();
             // Once connected, any other caller is answered too, not left waiting.
-            inbox.refuse_the_rest();
+            inbox.refuse();
             let late = ring("0", Vec::new()).await.unwrap().unwrap_err();
             assert_eq!(late.code(), Code::FailedPrecondition);
             assert!(late.message().contains("ring is connected"), "{late}");

@@ -1,7 +1,7 @@
 //! Rings of several ranks in one process, over real loopback gRPC streams.
 
-use allreduce::local::local_ring;
-use allreduce::{RingError, RingOptions};
+use allreduce::local::{LocalPeer, LocalRanks, local_ring};
+use allreduce::{Ring, RingError, RingOptions};
 
 fn options(piece_bytes: usize) -> RingOptions {
     RingOptions {
@@ -27,47 +27,81 @@ async fn ranks_agree_bit_for_bit_on_the_mean() {
         (2, 0, 8),
     ] {
         let rings = local_ring(world, &options(piece)).await.unwrap();
-        let tasks: Vec<_> = rings
-            .into_iter()
-            .map(|mut ring| {
-                tokio::spawn(async move {
-                    let mut results = Vec::new();
-                    // Several rounds over one connection.
-                    for round in 0..3 {
-                        let mut data = buffer(ring.rank() + round, len);
-                        ring.all_reduce_mean(&mut data).await.unwrap();
-                        results.push(data);
-                    }
-                    results
-                })
+        assert_ranks_agree_on_the_mean(rings, len).await;
+    }
+}
+
+/// Three all-reduces of [`buffer`]s of `len` values (rank r's shifted by the round) over one
+/// connection of `rings`: every rank's mean is the same bits, and near the exact mean.
+async fn assert_ranks_agree_on_the_mean(rings: Vec<Ring>, len: usize) {
+    let world = rings.len();
+    let tasks: Vec<_> = rings
+        .into_iter()
+        .map(|mut ring| {
+            tokio::spawn(async move {
+                let mut results = Vec::new();
+                for round in 0..3 {
+                    let mut data = buffer(ring.rank() + round, len);
+                    ring.all_reduce_mean(&mut data).await.unwrap();
+                    results.push(data);
+                }
+                results
             })
-            .collect();
-        let mut per_rank = Vec::new();
-        for t in tasks {
-            per_rank.push(t.await.unwrap());
+        })
+        .collect();
+    let mut per_rank = Vec::new();
+    for t in tasks {
+        per_rank.push(t.await.unwrap());
+    }
+    for round in 0..3 {
+        let reference = &per_rank[0][round];
+        for other in &per_rank[1..] {
+            let bits = |v: &Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(reference),
+                bits(&other[round]),
+                "world {world} len {len}"
+            );
         }
-        for round in 0..3 {
-            let reference = &per_rank[0][round];
-            for other in &per_rank[1..] {
-                let bits = |v: &Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(
-                    bits(reference),
-                    bits(&other[round]),
-                    "world {world} len {len}"
-                );
-            }
-            for (i, &got) in reference.iter().enumerate() {
-                let mean: f64 = (0..world)
-                    .map(|r| buffer(r + round, len)[i] as f64)
-                    .sum::<f64>()
-                    / world as f64;
-                assert!(
-                    (got as f64 - mean).abs() < 1e-5,
-                    "index {i}: {got} vs {mean}"
-                );
-            }
+        for (i, &got) in reference.iter().enumerate() {
+            let mean: f64 = (0..world)
+                .map(|r| buffer(r + round, len)[i] as f64)
+                .sum::<f64>()
+                / world as f64;
+            assert!(
+                (got as f64 - mean).abs() < 1e-5,
+                "index {i}: {got} vs {mean}"
+            );
         }
     }
+}
+
+/// Rank 1 dies mid-run: ranks 0 and 2 fail their all-reduce, abandon their rings and keep
+/// their Peer servers; with a replacement rank 1 on a new server they form a ring of a new
+/// run that averages as the first one did.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn survivors_and_a_replacement_re_form_the_ring() {
+    let mut ranks = LocalRanks::start(3).unwrap();
+    let mut rings = ranks.connect("run.0", &options(40)).await.unwrap();
+    let dead = rings.remove(1);
+    drop(dead);
+    let failing: Vec<_> = rings
+        .into_iter()
+        .map(|mut ring| tokio::spawn(async move { ring.all_reduce_mean(&mut [1.0; 100]).await }))
+        .collect();
+    for task in failing {
+        let error = task.await.unwrap().unwrap_err();
+        assert!(
+            matches!(
+                error,
+                RingError::Closed { .. } | RingError::Receive { .. } | RingError::Send { .. }
+            ),
+            "{error}"
+        );
+    }
+    ranks.peers[1] = LocalPeer::start(&ranks.token).unwrap();
+    let rings = ranks.connect("run.1", &options(40)).await.unwrap();
+    assert_ranks_agree_on_the_mean(rings, 1001).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -246,10 +246,15 @@ struct RingJoin {
 }
 
 impl RingJoin {
-    fn connect(self, runtime: &tokio::runtime::Runtime, abort: &heartbeat::Abort) -> Result<Ring> {
+    fn connect(
+        mut self,
+        runtime: &tokio::runtime::Runtime,
+        abort: &heartbeat::Abort,
+    ) -> Result<Ring> {
         let ring = runtime.block_on(abort.guard(async {
             let tls = self.tls.as_ref();
-            Ok(Ring::connect(&self.place, self.inbox, &self.token, tls, &self.options).await?)
+            let inbox = &mut self.inbox;
+            Ok(Ring::connect(&self.place, inbox, &self.token, tls, &self.options).await?)
         }));
         ring.context("connecting the all-reduce ring")
     }
