@@ -219,8 +219,7 @@ impl Inbox {
                 return Ok(offer.link);
             }
             let refusal = format!(
-                "this worker waits for the ring stream of rank {from} of run {run}, not of rank {} of run {} \
-                 (a stream of an earlier ring, or of another run)",
+                "this worker waits for the ring stream of rank {from} of run {run}, not of rank {} of run {}",
                 caller.rank, caller.run,
             );
             offer.refuse(Status::permission_denied(refusal));

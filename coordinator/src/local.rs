@@ -9,8 +9,32 @@ use proto::auth::{TOKEN_ENV, Token};
 
 /// The spawned workers, killed when dropped.
 pub struct LocalWorkers {
-    children: Vec<Child>,
+    workers: Vec<Worker>,
     logs: PathBuf,
+}
+
+/// One worker process: its command line, kept to start it again, and how often it was.
+struct Worker {
+    command: Command,
+    child: Child,
+    restarts: usize,
+}
+
+/// A local worker process that exited unsuccessfully.
+#[derive(Debug)]
+pub struct WorkerFailure {
+    /// Which worker, in the order they were spawned (a worker's rank is the coordinator's
+    /// choice, at registration).
+    #[cfg_attr(
+        not(test),
+        expect(
+            dead_code,
+            reason = "--max-restarts (to come) respawns the worker that failed"
+        )
+    )]
+    pub index: usize,
+    /// What happened and where its log is.
+    pub message: String,
 }
 
 /// The `worker` binary beside this executable.
@@ -39,87 +63,211 @@ pub struct SpawnOptions<'a> {
     pub logs: &'a Path,
 }
 
+impl SpawnOptions<'_> {
+    /// The command line of worker `index`, its output not yet directed.
+    fn command(&self, index: usize) -> Command {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = (cores / self.count).max(1).to_string();
+        let mut command = Command::new(self.bin);
+        command
+            .args(["--coordinator", self.coordinator])
+            .args(["--backend", self.backend])
+            .args(["--listen", "127.0.0.1:0"])
+            .env(TOKEN_ENV, self.token.secret())
+            .stdin(Stdio::null());
+        for (flag, path) in &self.tls {
+            command.arg(flag).arg(path);
+        }
+        if let Some(device) = self.devices.get(index) {
+            command.args(["--device", &device.to_string()]);
+        }
+        // Share the cores instead of every worker's thread pool claiming all of them.
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            command.env("RAYON_NUM_THREADS", &threads);
+        }
+        command
+    }
+}
+
 impl LocalWorkers {
     pub fn spawn(options: SpawnOptions) -> Result<Self> {
         std::fs::create_dir_all(options.logs)
             .with_context(|| format!("creating {}", options.logs.display()))?;
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let threads = (cores / options.count).max(1).to_string();
-        let mut children = Vec::with_capacity(options.count);
-        for i in 0..options.count {
-            let log_path = options.logs.join(format!("worker-{i}.log"));
-            let log = File::create(&log_path)
-                .with_context(|| format!("creating {}", log_path.display()))?;
-            let mut command = Command::new(options.bin);
-            command
-                .args(["--coordinator", options.coordinator])
-                .args(["--backend", options.backend])
-                .args(["--listen", "127.0.0.1:0"])
-                .env(TOKEN_ENV, options.token.secret())
-                .stdin(Stdio::null())
-                .stdout(log.try_clone()?)
-                .stderr(log);
-            for (flag, path) in &options.tls {
-                command.arg(flag).arg(path);
-            }
-            if let Some(device) = options.devices.get(i) {
-                command.args(["--device", &device.to_string()]);
-            }
-            // Share the cores instead of every worker's thread pool claiming all of them.
-            if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-                command.env("RAYON_NUM_THREADS", &threads);
-            }
-            let child = command
-                .spawn()
-                .with_context(|| format!("starting {}", options.bin.display()))?;
-            tracing::info!(
-                "started local worker {i} (pid {}), log {}",
-                child.id(),
-                log_path.display()
-            );
-            children.push(child);
-        }
-        Ok(LocalWorkers {
-            children,
-            logs: options.logs.to_path_buf(),
-        })
+        let logs = options.logs.to_path_buf();
+        let workers = (0..options.count)
+            .map(|index| {
+                let mut command = options.command(index);
+                let child = start(&mut command, index, &log_path(&logs, index, 0))?;
+                Ok(Worker {
+                    command,
+                    child,
+                    restarts: 0,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(LocalWorkers { workers, logs })
     }
 
-    /// A worker process that has exited unsuccessfully, as a message.
-    pub fn failure(&mut self) -> Option<String> {
-        self.children
+    /// Starts worker `index` again with the same command line, killing it first if it still
+    /// runs. Each start logs to a file of its own, `worker-N.restart-K.log` for the Kth
+    /// restart, so that the log of the process that died stays as it ended.
+    #[cfg_attr(
+        not(test),
+        expect(
+            dead_code,
+            reason = "--max-restarts (to come) respawns the worker that failed"
+        )
+    )]
+    pub fn respawn(&mut self, index: usize) -> Result<()> {
+        let logs = &self.logs;
+        let worker = &mut self.workers[index];
+        stop(&mut worker.child);
+        worker.restarts += 1;
+        let log = log_path(logs, index, worker.restarts);
+        worker.child = start(&mut worker.command, index, &log)?;
+        Ok(())
+    }
+
+    /// A worker process that has exited unsuccessfully: which one, and a message naming it
+    /// and its log.
+    pub fn failure(&mut self) -> Option<WorkerFailure> {
+        let logs = &self.logs;
+        self.workers
             .iter_mut()
             .enumerate()
-            .find_map(|(i, child)| match child.try_wait() {
-                Ok(Some(status)) if !status.success() => Some(format!(
-                    "local worker {i} (pid {}) exited with {status}; see {}",
-                    child.id(),
-                    self.logs.join(format!("worker-{i}.log")).display()
-                )),
+            .find_map(|(index, worker)| match worker.child.try_wait() {
+                Ok(Some(status)) if !status.success() => Some(WorkerFailure {
+                    index,
+                    message: format!(
+                        "local worker {index} (pid {}) exited with {status}; see {}",
+                        worker.child.id(),
+                        log_path(logs, index, worker.restarts).display()
+                    ),
+                }),
                 _ => None,
             })
     }
 
     /// Waits for the workers to exit after the run finished.
     pub fn wait(mut self) -> Result<()> {
-        for (i, child) in self.children.iter_mut().enumerate() {
-            let status = child.wait()?;
+        for (i, worker) in self.workers.iter_mut().enumerate() {
+            let status = worker.child.wait()?;
             if !status.success() {
                 bail!("local worker {i} exited with {status}");
             }
         }
-        self.children.clear();
+        self.workers.clear();
         Ok(())
+    }
+}
+
+/// The log of worker `index` after `restarts` restarts.
+fn log_path(logs: &Path, index: usize, restarts: usize) -> PathBuf {
+    match restarts {
+        0 => logs.join(format!("worker-{index}.log")),
+        k => logs.join(format!("worker-{index}.restart-{k}.log")),
+    }
+}
+
+/// Starts `command` as worker `index`, its output going to a new file at `log_path`.
+fn start(command: &mut Command, index: usize, log_path: &Path) -> Result<Child> {
+    let log = File::create(log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let child = command
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .with_context(|| format!("starting {}", command.get_program().display()))?;
+    tracing::info!(
+        "started local worker {index} (pid {}), log {}",
+        child.id(),
+        log_path.display()
+    );
+    Ok(child)
+}
+
+/// Kills `child` unless it has exited, and reaps it.
+fn stop(child: &mut Child) {
+    if let Ok(None) = child.try_wait() {
+        let _ = child.kill();
+        let _ = child.wait();
     }
 }
 
 impl Drop for LocalWorkers {
     fn drop(&mut self) {
-        for child in &mut self.children {
-            if let Ok(None) = child.try_wait() {
-                let _ = child.kill();
-                let _ = child.wait();
-            }
+        for worker in &mut self.workers {
+            stop(&mut worker.child);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::os::unix::fs::PermissionsExt;
+    use std::time::{Duration, Instant};
+
+    use super::*;
+
+    /// A stand-in for the worker binary: worker 1 (`--device 1`) fails with status 3, the
+    /// other waits to be killed; both say how they were started.
+    const FAKE_WORKER: &str = "#!/bin/sh\necho \"started with $*\"\n\
+        case \"$*\" in *\"--device 1\"*) exit 3 ;; esac\nexec sleep 60\n";
+
+    /// The first failure, waiting for it for at most a few seconds.
+    fn next_failure(workers: &mut LocalWorkers) -> WorkerFailure {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            if let Some(failure) = workers.failure() {
+                return failure;
+            }
+            assert!(Instant::now() < deadline, "no worker failed");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    #[test]
+    fn a_failed_worker_is_named_and_respawned_with_the_same_command_line_and_a_new_log() {
+        let dir = tempfile::tempdir().unwrap();
+        let bin = dir.path().join("fake-worker");
+        std::fs::write(&bin, FAKE_WORKER).unwrap();
+        std::fs::set_permissions(&bin, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let logs = dir.path().join("logs");
+        let token = Token::generate();
+        let mut workers = LocalWorkers::spawn(SpawnOptions {
+            count: 2,
+            bin: &bin,
+            coordinator: "http://127.0.0.1:1",
+            token: &token,
+            backend: "ndarray",
+            devices: &[0, 1],
+            tls: Vec::new(),
+            logs: &logs,
+        })
+        .unwrap();
+        let failure = next_failure(&mut workers);
+        assert_eq!(failure.index, 1);
+        assert!(
+            failure.message.starts_with("local worker 1 (pid ")
+                && failure.message.contains("exited with exit status: 3; see ")
+                && failure.message.ends_with("worker-1.log"),
+            "{}",
+            failure.message
+        );
+        workers.respawn(1).unwrap();
+        let again = next_failure(&mut workers);
+        assert_eq!(again.index, 1);
+        assert!(
+            again.message.ends_with("worker-1.restart-1.log"),
+            "{}",
+            again.message
+        );
+        let first = std::fs::read_to_string(logs.join("worker-1.log")).unwrap();
+        let second = std::fs::read_to_string(logs.join("worker-1.restart-1.log")).unwrap();
+        assert_eq!(first, second);
+        assert!(
+            first.contains("--coordinator http://127.0.0.1:1"),
+            "{first}"
+        );
+        assert!(first.contains("--device 1"), "{first}");
     }
 }

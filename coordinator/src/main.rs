@@ -393,7 +393,7 @@ async fn supervise(run: &Run, args: &Args, mut workers: Option<&mut LocalWorkers
                     run.stop(silent);
                 }
                 if let Some(failure) = workers.as_mut().and_then(|w| w.failure()) {
-                    run.stop(failure);
+                    run.stop(failure.message);
                 }
             }
         }
