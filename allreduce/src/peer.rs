@@ -180,8 +180,11 @@ fn acknowledged() -> http::Response<Body> {
 }
 
 impl Inbox {
-    /// Stops refusing: the streams that arrive from now on wait for [`Inbox::accept`].
-    pub(crate) async fn hold(&mut self) {
+    /// Stops refusing: the streams that arrive from now on wait for the next
+    /// [`Ring::connect`](crate::Ring::connect). A rank about to re-form its ring holds before
+    /// it tells the others it is ready, so that a predecessor quicker to dial the new ring is
+    /// not refused.
+    pub async fn hold(&mut self) {
         if let Some(refuser) = self.refuser.take() {
             refuser.abort();
         }

@@ -101,6 +101,16 @@ pub struct Args {
     /// end. May change on --resume [default: at epoch ends only].
     #[arg(long, value_name = "N", value_parser = count::<NonZeroU64>.map(NonZeroU64::get), help_heading = "Run")]
     pub save_every_steps: Option<u64>,
+    /// Replace up to N lost workers and go on (elastic recovery): when a worker dies, the
+    /// others keep the last step every replica completed, --spawn-local starts a worker in
+    /// its place (a remote one is replaced by the next `worker` to register), which starts
+    /// from a survivor's state, and the ring re-forms. The run ends bit-identical to one
+    /// without the fault, at most the step in flight computed twice; the ranks average their
+    /// BatchNorm statistics every step for it. A worker lost during a checkpoint ends the
+    /// run (--resume continues). May change on --resume [default: 0, a lost worker ends
+    /// the run].
+    #[arg(long, value_name = "N", help_heading = "Run")]
+    pub max_restarts: Option<u32>,
     /// Held-out split the workers validate on after every epoch (the photometric loss; with
     /// --val-gt the depth metrics too): a file, or NAME for DATA/splits/NAME/val_files.txt
     /// [default: val_files.txt beside the training split, when there is one].
@@ -573,6 +583,7 @@ impl Args {
             &mut config.save_every_steps,
             self.save_every_steps.map(Some),
         );
+        set(&mut config.max_restarts, self.max_restarts);
         if self.steps.is_some() {
             config.steps_per_epoch = self.steps;
         }

@@ -21,6 +21,14 @@ impl Credentials {
         credential
     }
 
+    /// A fresh credential for `rank`, taken over by a worker that replaces a lost one: the
+    /// lost one's is no longer valid.
+    pub fn reissue(&mut self, rank: usize) -> Credential {
+        let credential = Credential::generate();
+        self.issued[rank] = credential.clone();
+        credential
+    }
+
     /// Refuses a call for `rank` whose `metadata` does not carry that rank's credential.
     pub fn check(&self, metadata: &MetadataMap, rank: usize) -> Result<(), StateError> {
         let named = Some(rank as u32);

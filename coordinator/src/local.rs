@@ -25,14 +25,9 @@ struct Worker {
 pub struct WorkerFailure {
     /// Which worker, in the order they were spawned (a worker's rank is the coordinator's
     /// choice, at registration).
-    #[cfg_attr(
-        not(test),
-        expect(
-            dead_code,
-            reason = "--max-restarts (to come) respawns the worker that failed"
-        )
-    )]
     pub index: usize,
+    /// Its process id.
+    pub pid: u32,
     /// What happened and where its log is.
     pub message: String,
 }
@@ -111,13 +106,6 @@ impl LocalWorkers {
     /// Starts worker `index` again with the same command line, killing it first if it still
     /// runs. Each start logs to a file of its own, `worker-N.restart-K.log` for the Kth
     /// restart, so that the log of the process that died stays as it ended.
-    #[cfg_attr(
-        not(test),
-        expect(
-            dead_code,
-            reason = "--max-restarts (to come) respawns the worker that failed"
-        )
-    )]
     pub fn respawn(&mut self, index: usize) -> Result<()> {
         let logs = &self.logs;
         let worker = &mut self.workers[index];
@@ -138,6 +126,7 @@ impl LocalWorkers {
             .find_map(|(index, worker)| match worker.child.try_wait() {
                 Ok(Some(status)) if !status.success() => Some(WorkerFailure {
                     index,
+                    pid: worker.child.id(),
                     message: format!(
                         "local worker {index} (pid {}) exited with {status}; see {}",
                         worker.child.id(),

@@ -9,6 +9,7 @@ mod local;
 mod mark;
 mod metrics;
 mod presets;
+mod recovery;
 mod run;
 mod service;
 mod state;
@@ -407,8 +408,11 @@ async fn supervise(run: &Run, args: &Args, mut workers: Option<&mut LocalWorkers
                 if let Some(silent) = run.silent_workers(heartbeat_timeout) {
                     run.stop(silent);
                 }
-                if let Some(failure) = workers.as_mut().and_then(|w| w.failure()) {
-                    run.stop(failure.message);
+                if let Some(workers) = workers.as_mut()
+                    && let Some(failure) = workers.failure()
+                    && run.lose_process(failure.pid, &failure.message)
+                {
+                    workers.respawn(failure.index)?;
                 }
             }
         }

@@ -32,6 +32,13 @@ pub enum Event {
         /// Validation frames as pictures, for TensorBoard.
         pictures: Vec<Picture>,
     },
+    /// The ring re-formed after a worker was lost (`--max-restarts`), going on after
+    /// `global_step` from rank `donor`'s state.
+    Restart {
+        generation: u32,
+        global_step: u64,
+        donor: usize,
+    },
     /// The run is over: the files are completed. Not the channel's closing: a handler of a
     /// connection still open holds the run, and with it the sender, until its peer's
     /// keepalive gives up (30 s for a stopped worker).
@@ -145,6 +152,27 @@ impl Metrics {
                 checkpoint,
                 ..
             } => self.record_inside(mark, global_step, hash, &checkpoint),
+            Event::Restart {
+                generation,
+                global_step,
+                donor,
+            } => {
+                let line = json!({
+                    "kind": "restart",
+                    "generation": generation,
+                    "global_step": global_step,
+                    "donor": donor,
+                });
+                writeln!(self.file, "{line}")?;
+                self.file.flush()?;
+                self.bar.suspend(|| {
+                    tracing::warn!(
+                        "ring re-formed (restart {generation}): on after step {global_step}, \
+                         from rank {donor}'s state"
+                    )
+                });
+                Ok(())
+            }
             Event::End => Ok(()),
         }
     }

@@ -71,7 +71,7 @@ impl Run {
     ) -> Self {
         let config_json = serde_json::to_string(&config).expect("TrainConfig serialises");
         let epochs = start.epoch as u32..config.epochs as u32;
-        let state = RunState::new(config.workers, epochs, initial);
+        let state = RunState::with_restarts(config.workers, epochs, initial, config.max_restarts);
         Run {
             config,
             config_json,
@@ -156,6 +156,34 @@ impl Run {
 
     pub fn registered(&self) -> usize {
         self.read(RunState::registered)
+    }
+
+    /// The id of the ring of `generation` in the ring's handshake: the run's, then one for
+    /// each re-formed ring, so that a stream of an older ring is refused.
+    pub fn ring_id(&self, generation: u32) -> String {
+        match generation {
+            0 => self.run_id.clone(),
+            g => format!("{}.{g}", self.run_id),
+        }
+    }
+
+    /// The local worker process `pid` failed (`why`): whether a worker started in its place
+    /// takes its rank; the run is stopped when not.
+    pub fn lose_process(&self, pid: u32, why: &str) -> bool {
+        let lost = self.update(|state| match state.rank_of_pid(pid) {
+            Some(rank) => state.lose(rank, &format!("rank {rank} lost: {why}")),
+            None => Err(why.to_string()),
+        });
+        match lost {
+            Ok(()) => {
+                tracing::warn!("{why}: starting a worker in its place (--max-restarts)");
+                true
+            }
+            Err(reason) => {
+                self.stop(reason);
+                false
+            }
+        }
     }
 
     /// Workers lost to the run, as a message: silent for longer than `timeout`

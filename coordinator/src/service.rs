@@ -15,6 +15,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::checkpoint::{self, Contents, Position};
 use crate::metrics::Event;
+use crate::recovery::{Point, Reformed};
 use crate::run::Run;
 use crate::state::{Agreed, BlobKey, Fingerprint, Progress, StateError};
 
@@ -46,6 +47,82 @@ impl CoordinatorService {
     }
 }
 
+impl CoordinatorService {
+    /// The registration of a worker in place of a lost rank, once the ring re-forms: it
+    /// starts where the survivors go on, from the donor's state.
+    async fn replacement(
+        &self,
+        rank: usize,
+        generation: u32,
+        credential: &str,
+    ) -> Result<RegisterReply, Status> {
+        let reformed = self
+            .run
+            .wait(|state| state.reformed_after(generation - 1).map(Ok))
+            .await?;
+        let (next_peer, prev_peer) = self.neighbours(rank)?;
+        let Point {
+            epoch,
+            step,
+            global_step,
+        } = reformed.point;
+        tracing::info!(
+            "rank {rank} joins ring generation {generation}, from step {step} of epoch {}",
+            epoch + 1
+        );
+        Ok(RegisterReply {
+            rank: rank as u32,
+            world_size: self.run.world() as u32,
+            config_json: self.run.config_json.clone(),
+            run_id: self.run.ring_id(generation),
+            next_peer,
+            prev_peer,
+            start_epoch: epoch,
+            start_step: step,
+            global_step,
+            upload_initial_weights: false,
+            resume: true,
+            credential: credential.to_string(),
+            generation,
+        })
+    }
+
+    /// The ring addresses of `rank`'s successor and predecessor.
+    fn neighbours(&self, rank: usize) -> Result<(String, String), Status> {
+        let world = self.run.world();
+        let peers = self
+            .run
+            .read(|state| state.peers())
+            .ok_or_else(|| Status::unavailable("not every rank is registered"))?;
+        Ok((
+            peers[(rank + 1) % world].clone(),
+            peers[(rank + world - 1) % world].clone(),
+        ))
+    }
+
+    /// A survivor's answer once its ring re-formed: its neighbours, where the run goes on,
+    /// and whether it donates or loads the state.
+    fn recovered(&self, rank: usize, reformed: &Reformed) -> Result<RecoverReply, Status> {
+        let (next_peer, prev_peer) = self.neighbours(rank)?;
+        let Point {
+            epoch,
+            step,
+            global_step,
+        } = reformed.point;
+        Ok(RecoverReply {
+            generation: reformed.generation,
+            run_id: self.run.ring_id(reformed.generation),
+            next_peer,
+            prev_peer,
+            epoch,
+            step,
+            global_step,
+            donate: rank == reformed.donor,
+            load_state: reformed.behind[rank],
+        })
+    }
+}
+
 impl From<StateError> for Status {
     fn from(error: StateError) -> Status {
         let code = match &error {
@@ -58,7 +135,8 @@ impl From<StateError> for Status {
             | StateError::UploadRefused { .. }
             | StateError::WrongEpoch { .. }
             | StateError::WrongStep { .. }
-            | StateError::MalformedDigest(_) => Code::InvalidArgument,
+            | StateError::MalformedDigest(_)
+            | StateError::NotRecovering(_) => Code::InvalidArgument,
             StateError::NoCredential(_) => Code::Unauthenticated,
             StateError::WrongCredential(_) | StateError::NotUploader { .. } => {
                 Code::PermissionDenied
@@ -88,9 +166,11 @@ impl Coordinator for CoordinatorService {
                 req.protocol_version
             )));
         }
-        let (rank, credential) = self
-            .run
-            .update(|state| state.register(&req.peer_address, &req.hostname))?;
+        let (rank, credential) = self.run.update(|state| {
+            let registered = state.register(&req.peer_address, &req.hostname)?;
+            state.note_pid(registered.0, req.pid);
+            Ok::<_, StateError>(registered)
+        })?;
         tracing::info!(
             "rank {rank}: {} ({} device {}) at {}, from {}",
             req.hostname,
@@ -99,6 +179,15 @@ impl Coordinator for CoordinatorService {
             req.peer_address,
             remote.map_or("?".to_string(), |a| a.to_string())
         );
+        let generation = self
+            .run
+            .read(|state| state.registration(rank).map_or(0, |r| r.generation));
+        if generation > 0 {
+            let reply = self
+                .replacement(rank, generation, credential.secret())
+                .await?;
+            return Ok(Response::new(reply));
+        }
         let peers = self.run.wait(|state| state.peers().map(Ok)).await?;
         let world = self.run.world();
         let start = &self.run.start;
@@ -115,6 +204,7 @@ impl Coordinator for CoordinatorService {
             upload_initial_weights: rank == 0 && !start.resume,
             resume: start.resume,
             credential: credential.secret().to_string(),
+            generation: 0,
         }))
     }
 
@@ -240,6 +330,41 @@ impl Coordinator for CoordinatorService {
             load_teacher: next_epoch.is_some_and(|e| !last && config.distillation_weight(e) > 0.0),
             finished: last,
         }))
+    }
+
+    async fn recover(
+        &self,
+        request: Request<RecoverRequest>,
+    ) -> Result<Response<RecoverReply>, Status> {
+        let rank = self.caller(&request, request.get_ref().rank)?;
+        let req = request.into_inner();
+        if self.run.config.max_restarts == 0 {
+            return Err(StateError::NotRecovering(rank).into());
+        }
+        let point = Point {
+            epoch: req.epoch,
+            step: req.step,
+            global_step: req.global_step,
+        };
+        tracing::warn!(
+            "rank {rank}: its ring (generation {}) failed after step {} of the run",
+            req.generation,
+            req.global_step
+        );
+        self.run
+            .update(|state| state.survive(rank, req.generation, point));
+        let reformed = self
+            .run
+            .wait(|state| state.reformed_after(req.generation).map(Ok))
+            .await?;
+        if rank == reformed.donor {
+            let _ = self.run.events.send(Event::Restart {
+                generation: reformed.generation,
+                global_step: reformed.point.global_step,
+                donor: rank,
+            });
+        }
+        Ok(Response::new(self.recovered(rank, &reformed)?))
     }
 
     async fn shutdown(

@@ -16,6 +16,7 @@ use tonic::metadata::MetadataMap;
 
 use crate::credentials::Credentials;
 use crate::mark::Mark;
+use crate::recovery::{Point, Recovery, Reformed};
 use crate::tally::EpochTally;
 
 /// A training worker whose position has not moved for this many times `--heartbeat-timeout`
@@ -80,10 +81,12 @@ impl ModelSize {
     /// statistics, or the optimizer's two moments a parameter, as f32, and the slack.
     pub fn max_blob_bytes(self, kind: BlobKind) -> u64 {
         let values = match kind {
-            BlobKind::InitialWeights | BlobKind::EpochWeights | BlobKind::InitialTeacher => {
-                self.parameters.saturating_add(self.statistics)
-            }
-            BlobKind::InitialOptimizer | BlobKind::EpochOptimizer => {
+            BlobKind::InitialWeights
+            | BlobKind::EpochWeights
+            | BlobKind::InitialTeacher
+            | BlobKind::RecoveryWeights
+            | BlobKind::RecoveryTeacher => self.parameters.saturating_add(self.statistics),
+            BlobKind::InitialOptimizer | BlobKind::EpochOptimizer | BlobKind::RecoveryOptimizer => {
                 self.parameters.saturating_mul(2)
             }
             BlobKind::Unspecified => 0,
@@ -183,6 +186,8 @@ pub enum StateError {
     Diverged { epoch: u32, listing: String },
     #[error("a checkpoint of epoch {0} was agreed without rank 0's upload")]
     MissingUpload(u32),
+    #[error("rank {0} is in no ring that failed: nothing to recover")]
+    NotRecovering(usize),
 }
 
 fn for_rank(rank: &Option<u32>) -> String {
@@ -207,6 +212,13 @@ pub struct Registration {
     /// The position of its last heartbeat, and since when it has not changed.
     progress: Option<Progress>,
     moved: Instant,
+    /// Its process id, as it said.
+    pid: u32,
+    /// The generation of the ring it joined at registration: above 0 for a worker that
+    /// replaced a lost one.
+    pub generation: u32,
+    /// Lost (`--max-restarts`), until a worker registers in its place.
+    lost: bool,
 }
 
 impl Registration {
@@ -276,12 +288,22 @@ pub struct RunState {
     tally: EpochTally,
     finished: Vec<bool>,
     stopped: Option<String>,
+    pub recovery: Recovery,
 }
 
 impl RunState {
-    /// A run of `world` workers training `epochs`; a resumed one starts holding the
-    /// checkpoint's blobs.
+    /// A run of `world` workers training `epochs`, replacing up to `max_restarts` lost ones;
+    /// a resumed one starts holding the checkpoint's blobs.
     pub fn new(world: usize, epochs: Range<u32>, initial: Option<Initial>) -> Self {
+        Self::with_restarts(world, epochs, initial, 0)
+    }
+
+    pub fn with_restarts(
+        world: usize,
+        epochs: Range<u32>,
+        initial: Option<Initial>,
+        max_restarts: u32,
+    ) -> Self {
         let resume = initial.is_some();
         let mut start = Mark::epoch_start(epochs.start as usize);
         let mut blobs = HashMap::new();
@@ -318,26 +340,38 @@ impl RunState {
             tally: EpochTally::default(),
             finished: vec![false; world],
             stopped: None,
+            recovery: Recovery::new(max_restarts),
         }
     }
 
-    /// Gives the next rank to a worker, and the credential its later calls carry.
+    /// Gives the next rank to a worker (a lost one's while the ring re-forms), and the
+    /// credential its later calls carry.
     pub fn register(
         &mut self,
         peer_address: &str,
         hostname: &str,
     ) -> Result<(usize, Credential), StateError> {
-        if self.workers.len() == self.world {
-            return Err(StateError::Full(self.world));
-        }
         let now = Instant::now();
-        self.workers.push(Registration {
+        let registration = |generation| Registration {
             peer_address: peer_address.to_string(),
             hostname: hostname.to_string(),
             last_seen: now,
             progress: None,
             moved: now,
-        });
+            pid: 0,
+            generation,
+            lost: false,
+        };
+        if let Some((rank, generation)) = self.recovery.replace() {
+            self.workers[rank] = registration(generation);
+            self.ready[rank] = None;
+            self.provide_teacher();
+            return Ok((rank, self.credentials.reissue(rank)));
+        }
+        if self.workers.len() == self.world {
+            return Err(StateError::Full(self.world));
+        }
+        self.workers.push(registration(0));
         if self.workers.len() == self.world {
             // The workers heartbeat once their registration is answered, which is when the
             // last one joins: only from then may their silence count against them (the
@@ -352,6 +386,58 @@ impl RunState {
 
     pub fn registered(&self) -> usize {
         self.workers.len()
+    }
+
+    /// Records the process id rank `rank` said it runs as.
+    pub fn note_pid(&mut self, rank: usize, pid: u32) {
+        self.workers[rank].pid = pid;
+    }
+
+    /// The registration of `rank`, if it is registered.
+    pub fn registration(&self, rank: usize) -> Option<&Registration> {
+        self.workers.get(rank)
+    }
+
+    /// The rank of the local worker process `pid`, if it registered.
+    pub fn rank_of_pid(&self, pid: u32) -> Option<usize> {
+        self.workers.iter().position(|w| w.pid == pid && pid != 0)
+    }
+
+    /// Rank `rank` is lost (`why`): a worker that registers takes its place, if a restart
+    /// is left and no checkpoint is under way (its fingerprint would be missing). Otherwise
+    /// says why the run cannot go on.
+    pub fn lose(&mut self, rank: usize, why: &str) -> Result<(), String> {
+        if self.fingerprints.iter().any(Option::is_some) {
+            return Err(format!(
+                "{why}, during a checkpoint: no restart there (--resume continues from the last \
+                 checkpoint)"
+            ));
+        }
+        self.recovery
+            .lose(rank, self.world)
+            .map_err(|no| format!("{why} ({no})"))?;
+        self.workers[rank].lost = true;
+        Ok(())
+    }
+
+    /// Rank `rank`'s ring of `generation` failed with the rank at `point`.
+    pub fn survive(&mut self, rank: usize, generation: u32, point: Point) {
+        self.recovery.survive(rank, self.world, generation, point);
+        self.provide_teacher();
+    }
+
+    /// Once a ring is re-formed: the epoch's teacher, for a replacement that starts inside it.
+    fn provide_teacher(&mut self) {
+        let generation = self.recovery.generation();
+        let key = BlobKey::at(BlobKind::RecoveryTeacher, generation, 0);
+        if let (Some(_), Some(teacher)) = (self.recovery.reformed(generation), &self.teacher) {
+            self.blobs.entry(key).or_insert_with(|| teacher.clone());
+        }
+    }
+
+    /// The re-forming after the ring of `generation`, once every rank is back.
+    pub fn reformed_after(&self, generation: u32) -> Option<Reformed> {
+        self.recovery.reformed_after(generation).cloned()
     }
 
     /// Every worker's ring address in rank order, once all have registered.
@@ -425,13 +511,24 @@ impl RunState {
     /// state of the epoch in progress), no larger than the model needs.
     pub fn admit_upload(&self, rank: usize, key: BlobKey, len: u64) -> Result<(), StateError> {
         let blob = key.describe();
-        if rank != 0 {
-            return Err(StateError::NotUploader { rank, blob });
-        }
         let refused = |why: String| StateError::UploadRefused {
             blob: key.describe(),
             why,
         };
+        let recovery = matches!(
+            key.kind,
+            BlobKind::RecoveryWeights | BlobKind::RecoveryOptimizer
+        );
+        let donor = self.recovery.reformed(key.epoch).map(|r| r.donor);
+        if recovery && donor != Some(rank) {
+            return Err(refused(format!(
+                "rank {rank} is not the donor of ring generation {}",
+                key.epoch
+            )));
+        }
+        if rank != 0 && !recovery {
+            return Err(StateError::NotUploader { rank, blob });
+        }
         let Some(size) = self.model_size else {
             return Err(refused("not before every worker is ready".into()));
         };
@@ -448,6 +545,7 @@ impl RunState {
                 return Err(refused("a fresh run starts without one".into()));
             }
             BlobKind::InitialWeights if initial => {}
+            BlobKind::RecoveryWeights | BlobKind::RecoveryOptimizer => {}
             BlobKind::EpochWeights | BlobKind::EpochOptimizer if of_the_epoch => {
                 if let Err(why) = self.next_checkpoint_step(key.step) {
                     return Err(refused(why));
@@ -490,6 +588,18 @@ impl RunState {
             // Only a resume inside an epoch has a teacher of its own.
             BlobKind::InitialTeacher => self.resume && initial && self.start.steps > 0,
             BlobKind::EpochWeights => self.epochs.contains(&key.epoch) && epoch_end,
+            BlobKind::RecoveryWeights | BlobKind::RecoveryOptimizer => {
+                self.recovery.reformed(key.epoch).is_some()
+            }
+            BlobKind::RecoveryTeacher => {
+                let key = BlobKey::at(BlobKind::RecoveryTeacher, key.epoch, 0);
+                return Some(
+                    self.blobs
+                        .get(&key)
+                        .cloned()
+                        .ok_or_else(|| StateError::NotServed(key.describe())),
+                );
+            }
             BlobKind::EpochOptimizer | BlobKind::Unspecified => false,
         };
         if !served {
@@ -499,10 +609,17 @@ impl RunState {
         if key.kind == BlobKind::EpochWeights && !self.is_checkpointed(written) {
             return None;
         }
+        let of_a_ring = matches!(
+            key.kind,
+            BlobKind::RecoveryWeights | BlobKind::RecoveryOptimizer
+        );
         match self.blobs.get(&key) {
             Some(data) => Some(Ok(data.clone())),
             // Once a checkpoint is written only its weights stay: the rest never comes back.
-            None if self.checkpointed.is_some() => Some(Err(StateError::NotServed(key.describe()))),
+            // A re-formed ring's blobs come later, from its donor.
+            None if !of_a_ring && self.checkpointed.is_some() => {
+                Some(Err(StateError::NotServed(key.describe())))
+            }
             None => None,
         }
     }
@@ -747,7 +864,7 @@ impl RunState {
         self.workers
             .iter()
             .enumerate()
-            .filter(|(rank, w)| !self.finished[*rank] && lost(w))
+            .filter(|(rank, w)| !self.finished[*rank] && !w.lost && lost(w))
             .map(|(rank, w)| match w.progress {
                 Some(p) if p.phase == Phase::Training => format!(
                     "{} in step {} of epoch {}",

@@ -243,6 +243,13 @@ pub struct TrainConfig {
     /// only their rounding, and a resume from such a checkpoint is exact.
     #[config(default = "None")]
     pub save_every_steps: Option<u64>,
+    /// Lost workers the run replaces before it gives up (elastic recovery): the survivors
+    /// keep the last step every replica completed, and the ring re-forms with a replacement
+    /// that starts from a survivor's state. Above 0 the ranks also average their BatchNorm
+    /// running statistics every step (with the gradient, in the same all-reduce), so that
+    /// any survivor holds the whole state.
+    #[config(default = 0)]
+    pub max_restarts: u32,
     /// The networks' architecture.
     pub model: MonodepthConfig,
     /// AdamW's settings and the learning-rate schedule.

@@ -210,6 +210,67 @@ fn a_loss_that_is_not_finite_stops_the_run_naming_rank_step_and_the_last_checkpo
     eprintln!("{last}");
 }
 
+/// `--max-restarts 1`: a worker killed with SIGKILL inside an epoch, at a step drawn from
+/// a seed, is replaced, the ring re-forms and the run ends with the weights of a run never
+/// killed; metrics.jsonl counts the restart and holds each worker's step once.
+#[test]
+fn a_worker_killed_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_killed() {
+    let _one_at_a_time = serial();
+    let restarts = ["--max-restarts", "1"];
+    let clean = tempfile::tempdir().unwrap();
+    let mut run = LocalRun::start(clean.path(), KILL_EPOCHS, &restarts);
+    assert!(
+        run.coordinator.wait().unwrap().success(),
+        "the clean run fails"
+    );
+    let expected = final_digest(clean.path());
+    drop(run);
+
+    // After its first step of an epoch: the second is in flight, no checkpoint under way.
+    let global_step = [1, 3, 5][StdRng::seed_from_u64(32).random_range(0..3)];
+    let out = tempfile::tempdir().unwrap();
+    let mut run = LocalRun::start(out.path(), KILL_EPOCHS, &restarts);
+    let victim = run.worker_pids(2)[1];
+    wait_for(STARTUP_BOUND, "the step before the kill", || {
+        metrics(out.path(), "step")
+            .iter()
+            .any(|s| s["global_step"] == global_step)
+    });
+    signal("KILL", victim);
+    let killed = Instant::now();
+    run.wait_for_line(STARTUP_BOUND, "ring re-formed");
+    let recovered = killed.elapsed();
+    assert!(
+        run.coordinator.wait().unwrap().success(),
+        "the restarted run fails"
+    );
+    assert_eq!(
+        final_digest(out.path()),
+        expected,
+        "killed after step {global_step}: the run ends elsewhere than the clean one"
+    );
+    assert_eq!(metrics(out.path(), "restart").len(), 1);
+    let mut steps: Vec<(u64, u64)> = metrics(out.path(), "step")
+        .iter()
+        .map(|s| {
+            (
+                s["rank"].as_u64().unwrap(),
+                s["global_step"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    steps.sort();
+    let total = 2 * KILL_EPOCHS as u64;
+    let each_once: Vec<(u64, u64)> = (0..2)
+        .flat_map(|r| (1..=total).map(move |s| (r, s)))
+        .collect();
+    assert_eq!(steps, each_once);
+    eprintln!(
+        "worker killed after step {global_step}: ring re-formed {recovered:.1?} later, \
+         the run ended with the clean run's weights"
+    );
+}
+
 /// Runs, kills as `kill` says, checks that no process of the run is left behind, and
 /// resumes to the end; says how far the killed run had come.
 fn kill_and_resume(out: &Path, kill: &Kill) -> String {

@@ -5,6 +5,7 @@ mod device;
 mod finite;
 mod heartbeat;
 mod pictures;
+mod ring_join;
 mod session;
 mod trainer;
 mod validation;
@@ -15,7 +16,7 @@ use std::process::ExitCode;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use allreduce::{Inbox, PeerService, Place, Ring, RingOptions};
+use allreduce::{Inbox, PeerService, Place};
 use anyhow::{Context, Result};
 use clap::Parser;
 use model::backend::BackendKind;
@@ -27,6 +28,7 @@ use tonic::transport::server::TcpIncoming;
 
 use deadlines::Deadlines;
 use heartbeat::Position;
+use ring_join::RingJoin;
 use session::Session;
 use trainer::Setup;
 
@@ -139,6 +141,7 @@ fn run(args: Args) -> Result<()> {
             hostname: std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".to_string()),
             backend: args.backend.to_string(),
             device: args.device as u32,
+            pid: std::process::id(),
         }))
         .context("registering with the coordinator")?;
     let rank = registration.rank;
@@ -169,13 +172,13 @@ fn run(args: Args) -> Result<()> {
         token,
         tls,
     };
-    let (runtime_ref, ring_abort, stopped) = (&runtime, abort.clone(), abort.clone());
+    let stopped = abort.clone();
     let setup = Setup {
         runtime: &runtime,
         session: session.clone(),
         registration,
         config,
-        connect_ring: Box::new(move || ring.connect(runtime_ref, &ring_abort)),
+        ring,
         abort,
         position,
     };
@@ -234,30 +237,6 @@ fn received_config(json: &str, args: &Args) -> Result<TrainConfig> {
         config.val_gt = args.val_gt.clone();
     }
     Ok(config)
-}
-
-/// What joining the ring needs, once every worker is ready.
-struct RingJoin {
-    place: Place,
-    options: RingOptions,
-    inbox: Inbox,
-    token: Token,
-    tls: Option<TlsFiles>,
-}
-
-impl RingJoin {
-    fn connect(
-        mut self,
-        runtime: &tokio::runtime::Runtime,
-        abort: &heartbeat::Abort,
-    ) -> Result<Ring> {
-        let ring = runtime.block_on(abort.guard(async {
-            let tls = self.tls.as_ref();
-            let inbox = &mut self.inbox;
-            Ok(Ring::connect(&self.place, inbox, &self.token, tls, &self.options).await?)
-        }));
-        ring.context("connecting the all-reduce ring")
-    }
 }
 
 /// Tells the coordinator how this worker ended, best effort: it may already be gone.

@@ -162,6 +162,14 @@ impl Session {
         self.within("EpochEnd", Kind::Wait, limit, call).await
     }
 
+    /// Reports a failed ring and waits for the re-formed one (`--max-restarts`).
+    pub async fn recover(&mut self, request: RecoverRequest) -> Result<RecoverReply> {
+        let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
+        let request = self.request(request, limit);
+        let call = async move { unary(client.recover(request).await) };
+        self.within("Recover", Kind::Wait, limit, call).await
+    }
+
     /// Says how this worker ended, waiting at most `limit` or --rpc-timeout.
     pub async fn shutdown(&mut self, rank: u32, error: String, limit: Duration) -> Result<()> {
         let mut client = self.client.clone();

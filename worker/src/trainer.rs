@@ -17,7 +17,8 @@ use model::config::TrainConfig;
 use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
 use model::validation::validation_maps;
 use proto::{
-    BlobId, BlobKind, EpochEndRequest, Phase, Picture, ReadyRequest, RegisterReply, StepReport,
+    BlobId, BlobKind, EpochEndRequest, Phase, Picture, ReadyRequest, RecoverReply, RecoverRequest,
+    RegisterReply, StepReport,
 };
 use sha2::{Digest, Sha256};
 use tokio::runtime::Runtime;
@@ -25,6 +26,7 @@ use tokio::runtime::Runtime;
 use crate::finite::{self, NonFinite};
 use crate::heartbeat::{Abort, Position};
 use crate::pictures::{SHOWN, pictures};
+use crate::ring_join::RingJoin;
 use crate::session::Session;
 use crate::validation::{Validator, figures};
 
@@ -34,25 +36,38 @@ pub struct Setup<'a> {
     pub session: Session,
     pub registration: RegisterReply,
     pub config: TrainConfig,
-    /// Connects the ring once every worker is ready.
-    pub connect_ring: Box<dyn FnOnce() -> Result<Ring> + 'a>,
+    /// Joins the ring once every worker is ready, and again when it re-forms.
+    pub ring: RingJoin,
     pub abort: Abort,
     pub position: Arc<Mutex<Position>>,
 }
 
-/// Trains every epoch left of the run; returns when the coordinator ends it.
+/// Trains every epoch left of the run; returns when the coordinator ends it. With
+/// `--max-restarts`, a ring that fails re-forms and the run goes on where the coordinator
+/// says.
 pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> {
-    let first = setup.registration.start_epoch as usize;
-    let mut first_step = setup.registration.start_step as usize;
-    let epochs = first..setup.config.epochs;
+    let reg = &setup.registration;
+    let mut from = (reg.start_epoch as usize, reg.start_step as usize);
     let mut trainer = Trainer::<B>::start(device, setup)?;
-    for epoch in epochs {
-        trainer.train_epoch(epoch, std::mem::take(&mut first_step))?;
-        if trainer.checkpoint(epoch, trainer.steps_per_epoch)? {
-            return Ok(());
+    loop {
+        match trainer.train_from(from) {
+            Ok(()) => return Ok(()),
+            Err(error) => match error.downcast::<RingFailed>() {
+                Ok(failed) if trainer.config.max_restarts > 0 => from = trainer.recover(failed)?,
+                Ok(failed) => return Err(failed.into()),
+                Err(error) => return Err(error),
+            },
         }
     }
-    bail!("the coordinator did not end the run after the last epoch")
+}
+
+/// The ring failed in an all-reduce: a peer died or stalled.
+#[derive(Debug, thiserror::Error)]
+#[error("{what}: {source}")]
+struct RingFailed {
+    what: String,
+    #[source]
+    source: RingError,
 }
 
 /// One replica between its epochs: the networks, the data, the ring and where it stands.
@@ -73,6 +88,13 @@ struct Trainer<'a, B: AutodiffBackend> {
     /// Optimiser steps done in the run, and at this process's start.
     global_step: u64,
     first_global_step: u64,
+    join: RingJoin,
+    /// The generation of the ring this rank is in.
+    generation: u32,
+    /// The BatchNorm statistics every replica held after the last step (with restarts):
+    /// a step's forward pass moves them before its all-reduce, so a step that fails there
+    /// leaves them past the state the run goes on from.
+    agreed_stats: Vec<f32>,
 }
 
 /// When each phase of a step ended.
@@ -94,7 +116,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             mut session,
             registration: reg,
             config,
-            connect_ring,
+            ring: mut join,
             abort,
             position,
         } = setup;
@@ -127,29 +149,44 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             let id = initial_blob(BlobKind::InitialWeights);
             block.on(session.put_blob(id, replica.state_bytes()))?;
         }
-        let initial = block.on(session.get_blob(initial_blob(BlobKind::InitialWeights)))?;
+        // A replacement of a lost rank starts from the re-formed ring's blobs.
+        let kinds = match reg.generation {
+            0 => [
+                BlobKind::InitialWeights,
+                BlobKind::InitialOptimizer,
+                BlobKind::InitialTeacher,
+            ],
+            _ => [
+                BlobKind::RecoveryWeights,
+                BlobKind::RecoveryOptimizer,
+                BlobKind::RecoveryTeacher,
+            ],
+        };
+        let id = |kind| epoch_blob(kind, reg.generation as usize, 0);
+        let initial = block.on(session.get_blob(id(kinds[0])))?;
         replica
             .load_state_bytes(&initial)
             .context("loading the initial weights")?;
         if reg.resume {
-            let optimizer = block.on(session.get_blob(initial_blob(BlobKind::InitialOptimizer)))?;
+            let optimizer = block.on(session.get_blob(id(kinds[1])))?;
             replica
                 .load_optimizer_bytes(&optimizer)
                 .context("loading the optimizer state")?;
             if config.distillation_weight(reg.start_epoch as usize) > 0.0 {
                 // The teacher of an epoch is the student at the end of the one before: the
                 // checkpoint's weights at an epoch's start, its own file inside one.
-                let teacher = match reg.start_step {
-                    0 => initial,
-                    _ => block.on(session.get_blob(initial_blob(BlobKind::InitialTeacher)))?,
+                let teacher = match (reg.start_step, reg.generation) {
+                    (0, 0) => initial,
+                    _ => block.on(session.get_blob(id(kinds[2])))?,
                 };
                 replica
                     .load_teacher_bytes(&teacher)
                     .context("loading the teacher")?;
             }
         }
+        let replica_stats = replica.running_stats_host();
         let validator = Validator::open(&config, rank, reg.world_size as usize)?;
-        let ring = connect_ring()?;
+        let ring = join.connect(runtime, &block.abort)?;
         let steps_per_epoch = ready.steps_per_epoch as usize;
         tracing::info!(
             "rank {rank} of {}: {} samples, {steps_per_epoch} steps per epoch, {} parameters",
@@ -172,7 +209,86 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             position,
             global_step: reg.global_step,
             first_global_step: reg.global_step,
+            join,
+            generation: reg.generation,
+            agreed_stats: replica_stats,
         })
+    }
+
+    /// Trains from step `step` of epoch `epoch` to the run's end.
+    fn train_from(&mut self, (epoch, step): (usize, usize)) -> Result<()> {
+        let mut first_step = step;
+        for epoch in epoch..self.config.epochs {
+            self.train_epoch(epoch, std::mem::take(&mut first_step))?;
+            if self.checkpoint(epoch, self.steps_per_epoch)? {
+                return Ok(());
+            }
+        }
+        bail!("the coordinator did not end the run after the last epoch")
+    }
+
+    /// After `failed`: reports where this rank stands, waits for the ring to re-form,
+    /// donates or loads the state as the coordinator says, and joins the new ring. Returns
+    /// where the run goes on: the step after the last every replica completed.
+    fn recover(&mut self, failed: RingFailed) -> Result<(usize, usize)> {
+        tracing::warn!("rank {}: {failed:#}; re-forming the ring", self.rank);
+        let started = Instant::now();
+        // Out of the broken ring, and ready for the next before anyone may dial it.
+        self.ring = Ring::single();
+        self.replica.set_running_stats_host(&self.agreed_stats)?;
+        self.join.hold(self.block.runtime);
+        let position = *self.position.lock().expect("no panics under the lock");
+        let reply = self.block.on(self.session.recover(RecoverRequest {
+            rank: self.rank as u32,
+            generation: self.generation,
+            epoch: position.epoch,
+            // The steps done: a step in flight, or the checkpoint after them.
+            step: position.step,
+            global_step: self.global_step,
+        }))?;
+        self.take_state(&reply)?;
+        self.agreed_stats = self.replica.running_stats_host();
+        self.join.reform(&reply);
+        self.ring = self.join.connect(self.block.runtime, &self.block.abort)?;
+        self.generation = reply.generation;
+        self.global_step = reply.global_step;
+        tracing::info!(
+            "rank {}: ring generation {} formed in {:.2} s; on from step {} of epoch {}",
+            self.rank,
+            reply.generation,
+            started.elapsed().as_secs_f64(),
+            reply.step + 1,
+            reply.epoch + 1
+        );
+        Ok((reply.epoch as usize, reply.step as usize))
+    }
+
+    /// Uploads this rank's state when it donates; loads the donor's when behind.
+    fn take_state(&mut self, reply: &RecoverReply) -> Result<()> {
+        let id = |kind| epoch_blob(kind, reply.generation as usize, 0);
+        if reply.donate {
+            let session = &mut self.session;
+            let (weights, optimizer) = (self.replica.state_bytes(), self.replica.optimizer_bytes());
+            self.block
+                .on(session.put_blob(id(BlobKind::RecoveryWeights), weights))?;
+            self.block
+                .on(session.put_blob(id(BlobKind::RecoveryOptimizer), optimizer))?;
+        }
+        if reply.load_state {
+            let weights = self
+                .block
+                .on(self.session.get_blob(id(BlobKind::RecoveryWeights)))?;
+            let optimizer = self
+                .block
+                .on(self.session.get_blob(id(BlobKind::RecoveryOptimizer)))?;
+            self.replica
+                .load_state_bytes(&weights)
+                .context("loading the donor's weights")?;
+            self.replica
+                .load_optimizer_bytes(&optimizer)
+                .context("loading the donor's optimizer state")?;
+        }
+        Ok(())
     }
 
     /// This rank's loaders of `epoch` from its step `first_step`, one per micro-batch.
@@ -325,6 +441,16 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         if fault.is_some() {
             finite::poison(&mut gradient);
         }
+        // With restarts every rank must hold the whole state after each step: the BatchNorm
+        // statistics travel with the gradient, averaged as at an epoch's end.
+        let stats_len = match self.config.max_restarts {
+            0 => 0,
+            _ => {
+                let stats = self.replica.running_stats_host();
+                gradient.extend_from_slice(&stats);
+                stats.len()
+            }
+        };
         let ring = &mut self.ring;
         let reduced = self
             .block
@@ -332,10 +458,14 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         match reduced {
             Ok(()) => {}
             Err(RingError::NonFinite { .. }) => return Err(self.refuse_step(fault, epoch, step)),
-            Err(e) => {
-                return Err(anyhow::Error::from(e)
-                    .context(format!("all-reducing the gradient of step {}", step + 1)));
+            Err(source) => {
+                let what = format!("all-reducing the gradient of step {}", step + 1);
+                return Err(RingFailed { what, source }.into());
             }
+        }
+        if stats_len > 0 {
+            self.agreed_stats = gradient.split_off(gradient.len() - stats_len);
+            self.replica.set_running_stats_host(&self.agreed_stats)?;
         }
         let gradient = self.replica.gradient_from_host(&gradient)?;
         Ok(Reduced {
@@ -412,6 +542,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             .on(async { Ok(ring.all_reduce_mean(&mut stats).await?) })
             .context("averaging the BatchNorm statistics")?;
         self.replica.set_running_stats_host(&stats)?;
+        self.agreed_stats = stats;
         let (validation, pictures) = match at_end {
             true => self.validate(epoch)?,
             false => Default::default(),
