@@ -116,6 +116,11 @@ impl LocalWorkers {
         Ok(())
     }
 
+    /// The index of the worker running as process `pid`, if one does.
+    pub fn index_of(&self, pid: u32) -> Option<usize> {
+        self.workers.iter().position(|w| w.child.id() == pid)
+    }
+
     /// A worker process that has exited unsuccessfully: which one, and a message naming it
     /// and its log.
     pub fn failure(&mut self) -> Option<WorkerFailure> {

@@ -405,6 +405,15 @@ async fn supervise(run: &Run, args: &Args, mut workers: Option<&mut LocalWorkers
                         register_timeout.as_secs()
                     ));
                 }
+                for pid in run.lose_silent(heartbeat_timeout) {
+                    // A hung local worker is killed and started again; a remote one is
+                    // replaced by whoever registers.
+                    if let Some(workers) = workers.as_mut()
+                        && let Some(index) = workers.index_of(pid)
+                    {
+                        workers.respawn(index)?;
+                    }
+                }
                 if let Some(silent) = run.silent_workers(heartbeat_timeout) {
                     run.stop(silent);
                 }

@@ -167,6 +167,39 @@ impl Run {
         }
     }
 
+    /// With `--max-restarts`: the workers silent for longer than `timeout` are lost, for
+    /// workers that register in their place (the run stops when none may). Returns their
+    /// process ids.
+    pub fn lose_silent(&self, timeout: Duration) -> Vec<u32> {
+        if self.config.max_restarts == 0 {
+            return Vec::new();
+        }
+        let now = Instant::now();
+        let lost = self.update(|state| {
+            let silent = state.silent_ranks(timeout, now);
+            for (rank, _) in &silent {
+                let why = format!("rank {rank} lost: no heartbeat for {} s", timeout.as_secs());
+                state.lose(*rank, &why)?;
+            }
+            Ok::<_, String>(silent)
+        });
+        match lost {
+            Ok(silent) => {
+                for (rank, _) in &silent {
+                    tracing::warn!(
+                        "rank {rank} is silent: waiting for a worker to register in its place \
+                         (--max-restarts; `worker --coordinator URL` starts one)"
+                    );
+                }
+                silent.into_iter().map(|(_, pid)| pid).collect()
+            }
+            Err(reason) => {
+                self.stop(reason);
+                Vec::new()
+            }
+        }
+    }
+
     /// The local worker process `pid` failed (`why`): whether a worker started in its place
     /// takes its rank; the run is stopped when not.
     pub fn lose_process(&self, pid: u32, why: &str) -> bool {

@@ -825,6 +825,21 @@ impl RunState {
         self.stopped.as_deref()
     }
 
+    /// The ranks of the unfinished workers silent at `now` for longer than `timeout`, and
+    /// their process ids; none before every worker has registered.
+    pub fn silent_ranks(&self, timeout: Duration, now: Instant) -> Vec<(usize, u32)> {
+        if self.workers.len() < self.world {
+            return Vec::new();
+        }
+        let silent = |w: &Registration| now.saturating_duration_since(w.last_seen) > timeout;
+        self.workers
+            .iter()
+            .enumerate()
+            .filter(|(rank, w)| !self.finished[*rank] && !w.lost && silent(w))
+            .map(|(rank, w)| (rank, w.pid))
+            .collect()
+    }
+
     /// Unfinished workers silent at `now` for longer than `timeout`, as a message; none
     /// before every worker has registered.
     pub fn silent_workers(&self, timeout: Duration, now: Instant) -> Option<String> {
@@ -1443,5 +1458,48 @@ mod tests {
             Some(Err(StateError::NotServed(_)))
         ));
         assert_eq!(at_start.teacher, Some(Bytes::from_static(b"student")));
+    }
+
+    /// `--max-restarts`: a lost rank goes to the next worker that registers, on a new ring,
+    /// from the survivor's point; a rank lost during a checkpoint, or with no restart left,
+    /// says why the run ends.
+    #[test]
+    fn a_lost_rank_is_taken_by_the_next_registration_unless_a_checkpoint_is_under_way() {
+        let planned = || {
+            let mut state = RunState::with_restarts(2, 0..3, None, 1);
+            for rank in 0..2 {
+                state.register(&format!("w{rank}:1"), "host").unwrap();
+                state.note_pid(rank, 100 + rank as u32);
+                state.mark_ready(rank, ready(rank as u32, 20));
+            }
+            state.plan(&config(2, None)).unwrap().unwrap();
+            state
+        };
+        let mut state = planned();
+        assert_eq!(state.rank_of_pid(101), Some(1));
+        state.lose(1, "rank 1 lost").unwrap();
+        let point = Point {
+            epoch: 0,
+            step: 3,
+            global_step: 3,
+        };
+        state.survive(0, 0, point);
+        assert_eq!(state.reformed_after(0), None, "rank 1 is not back");
+        let (rank, _) = state.register("w9:1", "host").unwrap();
+        assert_eq!((rank, state.registration(1).unwrap().generation), (1, 1));
+        let reformed = state.reformed_after(0).unwrap();
+        assert_eq!((reformed.point, reformed.donor), (point, 0));
+        assert_eq!(state.peers().unwrap(), ["w0:1", "w9:1"]);
+        // The donor alone uploads the generation's state.
+        let weights = BlobKey::at(BlobKind::RecoveryWeights, 1, 0);
+        assert!(state.admit_upload(1, weights, 1).is_err());
+        assert_eq!(state.admit_upload(0, weights, 1), Ok(()));
+        let spent = state.lose(0, "rank 0 lost").unwrap_err();
+        assert!(spent.contains("--max-restarts 1 used up"), "{spent}");
+
+        let mut checkpointing = planned();
+        checkpointing.end_epoch(0, 0, fingerprint(1)).unwrap();
+        let refused = checkpointing.lose(1, "rank 1 lost").unwrap_err();
+        assert!(refused.contains("during a checkpoint"), "{refused}");
     }
 }
