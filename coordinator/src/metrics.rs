@@ -36,6 +36,8 @@ pub enum Event {
     /// `global_step` from rank `donor`'s state.
     Restart {
         generation: u32,
+        /// Lost workers replaced so far.
+        restarts: u32,
         global_step: u64,
         donor: usize,
     },
@@ -154,12 +156,14 @@ impl Metrics {
             } => self.record_inside(mark, global_step, hash, &checkpoint),
             Event::Restart {
                 generation,
+                restarts,
                 global_step,
                 donor,
             } => {
                 let line = json!({
                     "kind": "restart",
                     "generation": generation,
+                    "restarts": restarts,
                     "global_step": global_step,
                     "donor": donor,
                 });
@@ -167,8 +171,8 @@ impl Metrics {
                 self.file.flush()?;
                 self.bar.suspend(|| {
                     tracing::warn!(
-                        "ring re-formed (restart {generation}): on after step {global_step}, \
-                         from rank {donor}'s state"
+                        "ring re-formed (generation {generation}, {restarts} workers replaced): \
+                         on after step {global_step}, from rank {donor}'s state"
                     )
                 });
                 Ok(())

@@ -81,11 +81,6 @@ impl Recovery {
         self.restarts
     }
 
-    /// Whether a re-forming is under way.
-    pub fn is_reforming(&self) -> bool {
-        self.reforming.is_some()
-    }
-
     /// Rank `rank` of `world` is lost: it counts as a restart, if one is left.
     pub fn lose(&mut self, rank: usize, world: usize) -> Result<(), NoRestart> {
         if self.max_restarts == 0 {
@@ -203,7 +198,6 @@ mod tests {
     fn a_lost_rank_is_replaced_and_the_survivor_furthest_on_donates() {
         let mut recovery = Recovery::new(1);
         recovery.survive(2, 3, 0, at(6));
-        assert!(recovery.is_reforming());
         assert_eq!(recovery.replace(), None, "nobody lost yet");
         recovery.lose(1, 3).unwrap();
         recovery.survive(0, 3, 0, at(7));
@@ -214,7 +208,6 @@ mod tests {
         assert_eq!(reformed.donor, 0);
         assert_eq!(reformed.behind, [false, true, true]);
         assert_eq!((recovery.generation(), recovery.restarts()), (1, 1));
-        assert!(!recovery.is_reforming());
         // A second loss has no restart left.
         assert_eq!(recovery.lose(0, 3), Err(NoRestart::UsedUp(1)));
         assert_eq!(Recovery::new(0).lose(0, 2), Err(NoRestart::NotAllowed));
@@ -232,8 +225,9 @@ mod tests {
             (0, &[false, false][..])
         );
         assert_eq!(recovery.restarts(), 0);
-        // A late report about the old ring changes nothing.
+        // A late report about the old ring starts no re-forming.
         recovery.survive(1, 2, 0, at(5));
-        assert!(!recovery.is_reforming());
+        recovery.survive(0, 2, 0, at(5));
+        assert_eq!(recovery.generation(), 1);
     }
 }

@@ -71,7 +71,7 @@ impl Run {
     ) -> Self {
         let config_json = serde_json::to_string(&config).expect("TrainConfig serialises");
         let epochs = start.epoch as u32..config.epochs as u32;
-        let state = RunState::with_restarts(config.workers, epochs, initial, config.max_restarts);
+        let state = RunState::new(config.workers, epochs, initial, config.max_restarts);
         Run {
             config,
             config_json,

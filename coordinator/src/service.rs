@@ -360,6 +360,7 @@ impl Coordinator for CoordinatorService {
         if rank == reformed.donor {
             let _ = self.run.events.send(Event::Restart {
                 generation: reformed.generation,
+                restarts: self.run.read(|state| state.recovery.restarts()),
                 global_step: reformed.point.global_step,
                 donor: rank,
             });

@@ -294,11 +294,7 @@ pub struct RunState {
 impl RunState {
     /// A run of `world` workers training `epochs`, replacing up to `max_restarts` lost ones;
     /// a resumed one starts holding the checkpoint's blobs.
-    pub fn new(world: usize, epochs: Range<u32>, initial: Option<Initial>) -> Self {
-        Self::with_restarts(world, epochs, initial, 0)
-    }
-
-    pub fn with_restarts(
+    pub fn new(
         world: usize,
         epochs: Range<u32>,
         initial: Option<Initial>,
@@ -942,7 +938,7 @@ mod tests {
 
     /// A fresh run of two workers and three epochs.
     fn fresh() -> RunState {
-        RunState::new(2, 0..3, None)
+        RunState::new(2, 0..3, None, 0)
     }
 
     fn rank_of(registered: Result<(usize, Credential), StateError>) -> Result<usize, StateError> {
@@ -1319,7 +1315,7 @@ mod tests {
             matches!(err, Err(StateError::UploadRefused { .. })),
             "{err:?}"
         );
-        let resumed = RunState::new(2, 1..3, Some(resumed_at(0)));
+        let resumed = RunState::new(2, 1..3, Some(resumed_at(0)), 0);
         assert!(matches!(
             resumed.admit_upload(0, initial, 1),
             Err(StateError::UploadRefused { .. })
@@ -1431,7 +1427,7 @@ mod tests {
     /// after its steps only; one resumed at an epoch's start has its weights as teacher.
     #[test]
     fn a_run_resumed_inside_an_epoch_goes_on_after_its_steps_with_its_teacher() {
-        let mut state = RunState::new(2, 1..3, Some(resumed_at(3)));
+        let mut state = RunState::new(2, 1..3, Some(resumed_at(3)), 0);
         for rank in 0..2 {
             state.register(&format!("w{rank}:1"), "host").unwrap();
             state.mark_ready(rank, ready(rank as u32, 20));
@@ -1452,7 +1448,7 @@ mod tests {
             "{refused}"
         );
         assert_eq!(state.check_epoch_end(0, &request(4)), Ok(()));
-        let at_start = RunState::new(2, 1..3, Some(resumed_at(0)));
+        let at_start = RunState::new(2, 1..3, Some(resumed_at(0)), 0);
         assert!(matches!(
             at_start.download(teacher),
             Some(Err(StateError::NotServed(_)))
@@ -1466,7 +1462,7 @@ mod tests {
     #[test]
     fn a_lost_rank_is_taken_by_the_next_registration_unless_a_checkpoint_is_under_way() {
         let planned = || {
-            let mut state = RunState::with_restarts(2, 0..3, None, 1);
+            let mut state = RunState::new(2, 0..3, None, 1);
             for rank in 0..2 {
                 state.register(&format!("w{rank}:1"), "host").unwrap();
                 state.note_pid(rank, 100 + rank as u32);

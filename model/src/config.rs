@@ -331,7 +331,7 @@ impl TrainConfig {
     /// start) when that step is inside an epoch: the epoch's last has the epoch's checkpoint.
     pub fn saves_after(&self, global_step: u64) -> bool {
         self.save_every_steps
-            .is_some_and(|n| n > 0 && global_step % n == 0)
+            .is_some_and(|n| n > 0 && global_step.is_multiple_of(n))
     }
 
     /// Samples each worker consumes per optimiser step.
