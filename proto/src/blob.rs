@@ -232,7 +232,7 @@ mod tests {
         assert_eq!(
             short,
             format!(
-                "epoch_weights (epoch 3): {} of {} bytes received",
+                "epoch_weights (epoch 3, step 12): {} of {} bytes received",
                 2 * BLOB_CHUNK_BYTES,
                 2 * BLOB_CHUNK_BYTES + 1
             )

@@ -306,7 +306,7 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
             }
             3 => {
                 let (kind, epoch) = match rng.random_range(0..3) {
-                    0 => (rng.random_range(6..=i32::MAX), rng.random()),
+                    0 => (rng.random_range(9..=i32::MAX), rng.random()),
                     1 => (BlobKind::EpochOptimizer as i32, rng.random()),
                     _ => (
                         BlobKind::EpochWeights as i32,
