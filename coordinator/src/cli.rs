@@ -43,7 +43,7 @@ pub struct Args {
     pub out: PathBuf,
     /// Continue from the newest checkpoint in --out whose files match their digests (newer
     /// ones that do not are skipped, with the reason); the configuration comes from it (only
-    /// --epochs, --steps, --workers, --save-every-steps, the validation and
+    /// --epochs, --steps, --workers, --save-every-steps, --max-restarts, the validation and
     /// --teacher-precision may change; inside an epoch not --workers or --steps).
     #[arg(long, conflicts_with = "configuration", help_heading = "Run")]
     pub resume: bool,
