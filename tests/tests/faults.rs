@@ -210,47 +210,69 @@ fn a_loss_that_is_not_finite_stops_the_run_naming_rank_step_and_the_last_checkpo
     eprintln!("{last}");
 }
 
-/// `--max-restarts 1`: a worker killed with SIGKILL inside an epoch, at a step drawn from
-/// a seed, is replaced, the ring re-forms and the run ends with the weights of a run never
-/// killed; metrics.jsonl counts the restart and holds no worker's step twice.
+/// `--max-restarts 1`: a worker killed with SIGKILL, or stopped with SIGSTOP (silent, so
+/// the coordinator kills it), inside an epoch at a step drawn from a seed, is replaced, the
+/// ring re-forms and the run ends with the weights of a run never faulted; metrics.jsonl
+/// counts the restart and holds no worker's step twice.
 #[test]
-fn a_worker_killed_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_killed() {
+fn a_worker_lost_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_lost() {
     let _one_at_a_time = serial();
-    let restarts = ["--max-restarts", "1"];
     let clean = tempfile::tempdir().unwrap();
-    let mut run = LocalRun::start(clean.path(), KILL_EPOCHS, &restarts);
+    let mut run = LocalRun::start(clean.path(), KILL_EPOCHS, &RESTARTS);
     assert!(
         run.coordinator.wait().unwrap().success(),
         "the clean run fails"
     );
     let expected = final_digest(clean.path());
     drop(run);
-
     // After its first step of an epoch: the second is in flight, no checkpoint under way.
-    let global_step = [1, 3, 5][StdRng::seed_from_u64(32).random_range(0..3)];
-    let out = tempfile::tempdir().unwrap();
-    let mut run = LocalRun::start(out.path(), KILL_EPOCHS, &restarts);
+    let mut rng = StdRng::seed_from_u64(32);
+    for fault in ["KILL", "STOP"] {
+        let global_step = [1, 3, 5][rng.random_range(0..3)];
+        let out = tempfile::tempdir().unwrap();
+        let recovered = lose_a_worker(out.path(), fault, global_step);
+        assert_eq!(
+            final_digest(out.path()),
+            expected,
+            "SIG{fault} after step {global_step}: the run ends elsewhere than the clean one"
+        );
+        assert_eq!(metrics(out.path(), "restart").len(), 1);
+        assert_each_step_recorded(out.path(), global_step);
+        eprintln!(
+            "SIG{fault} to a worker after step {global_step}: ring re-formed {recovered:.1?} \
+             later, the run ended with the clean run's weights"
+        );
+    }
+}
+
+const RESTARTS: [&str; 2] = ["--max-restarts", "1"];
+
+/// A run with a restart whose second local worker gets SIG`fault` once step `global_step`
+/// is recorded, to its end; how long after the signal the ring re-formed.
+fn lose_a_worker(out: &Path, fault: &str, global_step: u64) -> Duration {
+    let mut run = LocalRun::start(out, KILL_EPOCHS, &RESTARTS);
     let victim = run.worker_pids(2)[1];
-    wait_for(STARTUP_BOUND, "the step before the kill", || {
-        metrics(out.path(), "step")
+    wait_for(STARTUP_BOUND, "the step before the fault", || {
+        metrics(out, "step")
             .iter()
             .any(|s| s["global_step"] == global_step)
     });
-    signal("KILL", victim);
-    let killed = Instant::now();
+    signal(fault, victim);
+    let sent = Instant::now();
     run.wait_for_line(STARTUP_BOUND, "ring re-formed");
-    let recovered = killed.elapsed();
+    let recovered = sent.elapsed();
     assert!(
         run.coordinator.wait().unwrap().success(),
-        "the restarted run fails"
+        "the run with SIG{fault} fails"
     );
-    assert_eq!(
-        final_digest(out.path()),
-        expected,
-        "killed after step {global_step}: the run ends elsewhere than the clean one"
-    );
-    assert_eq!(metrics(out.path(), "restart").len(), 1);
-    let mut steps: Vec<(u64, u64)> = metrics(out.path(), "step")
+    recovered
+}
+
+/// No (rank, step) twice in `out`'s metrics.jsonl; every step recorded, and after
+/// `global_step` by both ranks (a lost worker's report of a step it completed may have died
+/// with it: the run goes on after that step).
+fn assert_each_step_recorded(out: &Path, global_step: u64) {
+    let mut steps: Vec<(u64, u64)> = metrics(out, "step")
         .iter()
         .map(|s| {
             (
@@ -263,16 +285,10 @@ fn a_worker_killed_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_kill
     let mut once = steps.clone();
     once.dedup();
     assert_eq!(steps, once, "a (rank, step) recorded twice");
-    // Every step is recorded; after the kill, by both ranks. The killed worker's report of
-    // a step it completed may have died with it: the run goes on after that step.
     let total = 2 * KILL_EPOCHS as u64;
     let by = |s: u64| steps.iter().filter(|(_, g)| *g == s).count();
     assert!((1..=total).all(|s| by(s) >= 1), "{steps:?}");
     assert!((global_step + 1..=total).all(|s| by(s) == 2), "{steps:?}");
-    eprintln!(
-        "worker killed after step {global_step}: ring re-formed {recovered:.1?} later, \
-         the run ended with the clean run's weights"
-    );
 }
 
 /// Runs, kills as `kill` says, checks that no process of the run is left behind, and
