@@ -17,8 +17,7 @@ use model::config::TrainConfig;
 use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
 use model::validation::validation_maps;
 use proto::{
-    BlobId, BlobKind, EpochEndRequest, Phase, Picture, ReadyRequest, RecoverReply, RecoverRequest,
-    RegisterReply, StepReport,
+    BlobId, BlobKind, EpochEndRequest, Phase, Picture, ReadyRequest, RegisterReply, StepReport,
 };
 use sha2::{Digest, Sha256};
 use tokio::runtime::Runtime;
@@ -29,6 +28,10 @@ use crate::pictures::{SHOWN, pictures};
 use crate::ring_join::RingJoin;
 use crate::session::Session;
 use crate::validation::{Validator, figures};
+
+mod recovery;
+
+use recovery::RingFailed;
 
 /// Everything a replica needs besides its backend.
 pub struct Setup<'a> {
@@ -59,15 +62,6 @@ pub fn train<B: AutodiffBackend>(device: B::Device, setup: Setup) -> Result<()> 
             },
         }
     }
-}
-
-/// The ring failed in an all-reduce: a peer died or stalled.
-#[derive(Debug, thiserror::Error)]
-#[error("{what}: {source}")]
-struct RingFailed {
-    what: String,
-    #[source]
-    source: RingError,
 }
 
 /// One replica between its epochs: the networks, the data, the ring and where it stands.
@@ -124,20 +118,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         let rank = reg.rank as usize;
         let dataset = Arc::new(open_dataset(&config)?);
         let mut replica = Replica::<B>::new(&config, &device).context("building the networks")?;
-        for loaded in replica.pretrained() {
-            tracing::info!("{loaded}");
-            let report = &loaded.report;
-            tracing::debug!(
-                "{}: unused keys: {}",
-                loaded.network,
-                report.unused.join(", ")
-            );
-            tracing::debug!(
-                "{}: kept their initialisation: {}",
-                loaded.network,
-                report.kept.join(", ")
-            );
-        }
+        log_pretrained(&replica);
         let ready = block.on(session.ready(ReadyRequest {
             rank: rank as u32,
             num_samples: dataset.len() as u64,
@@ -149,41 +130,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             let id = initial_blob(BlobKind::InitialWeights);
             block.on(session.put_blob(id, replica.state_bytes()))?;
         }
-        // A replacement of a lost rank starts from the re-formed ring's blobs.
-        let kinds = match reg.generation {
-            0 => [
-                BlobKind::InitialWeights,
-                BlobKind::InitialOptimizer,
-                BlobKind::InitialTeacher,
-            ],
-            _ => [
-                BlobKind::RecoveryWeights,
-                BlobKind::RecoveryOptimizer,
-                BlobKind::RecoveryTeacher,
-            ],
-        };
-        let id = |kind| epoch_blob(kind, reg.generation as usize, 0);
-        let initial = block.on(session.get_blob(id(kinds[0])))?;
-        replica
-            .load_state_bytes(&initial)
-            .context("loading the initial weights")?;
-        if reg.resume {
-            let optimizer = block.on(session.get_blob(id(kinds[1])))?;
-            replica
-                .load_optimizer_bytes(&optimizer)
-                .context("loading the optimizer state")?;
-            if config.distillation_weight(reg.start_epoch as usize) > 0.0 {
-                // The teacher of an epoch is the student at the end of the one before: the
-                // checkpoint's weights at an epoch's start, its own file inside one.
-                let teacher = match (reg.start_step, reg.generation) {
-                    (0, 0) => initial,
-                    _ => block.on(session.get_blob(id(kinds[2])))?,
-                };
-                replica
-                    .load_teacher_bytes(&teacher)
-                    .context("loading the teacher")?;
-            }
-        }
+        load_initial_state(&block, &mut session, &reg, &config, &mut replica)?;
         let replica_stats = replica.running_stats_host();
         let validator = Validator::open(&config, rank, reg.world_size as usize)?;
         let ring = join.connect(runtime, &block.abort)?;
@@ -225,70 +172,6 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             }
         }
         bail!("the coordinator did not end the run after the last epoch")
-    }
-
-    /// After `failed`: reports where this rank stands, waits for the ring to re-form,
-    /// donates or loads the state as the coordinator says, and joins the new ring. Returns
-    /// where the run goes on: the step after the last every replica completed.
-    fn recover(&mut self, failed: RingFailed) -> Result<(usize, usize)> {
-        tracing::warn!("rank {}: {failed:#}; re-forming the ring", self.rank);
-        let started = Instant::now();
-        // Out of the broken ring, and ready for the next before anyone may dial it.
-        self.ring = Ring::single();
-        self.replica.set_running_stats_host(&self.agreed_stats)?;
-        self.join.hold(self.block.runtime);
-        let position = *self.position.lock().expect("no panics under the lock");
-        let reply = self.block.on(self.session.recover(RecoverRequest {
-            rank: self.rank as u32,
-            generation: self.generation,
-            epoch: position.epoch,
-            // The steps done: a step in flight, or the checkpoint after them.
-            step: position.step,
-            global_step: self.global_step,
-        }))?;
-        self.take_state(&reply)?;
-        self.agreed_stats = self.replica.running_stats_host();
-        self.join.reform(&reply);
-        self.ring = self.join.connect(self.block.runtime, &self.block.abort)?;
-        self.generation = reply.generation;
-        self.global_step = reply.global_step;
-        tracing::info!(
-            "rank {}: ring generation {} formed in {:.2} s; on from step {} of epoch {}",
-            self.rank,
-            reply.generation,
-            started.elapsed().as_secs_f64(),
-            reply.step + 1,
-            reply.epoch + 1
-        );
-        Ok((reply.epoch as usize, reply.step as usize))
-    }
-
-    /// Uploads this rank's state when it donates; loads the donor's when behind.
-    fn take_state(&mut self, reply: &RecoverReply) -> Result<()> {
-        let id = |kind| epoch_blob(kind, reply.generation as usize, 0);
-        if reply.donate {
-            let session = &mut self.session;
-            let (weights, optimizer) = (self.replica.state_bytes(), self.replica.optimizer_bytes());
-            self.block
-                .on(session.put_blob(id(BlobKind::RecoveryWeights), weights))?;
-            self.block
-                .on(session.put_blob(id(BlobKind::RecoveryOptimizer), optimizer))?;
-        }
-        if reply.load_state {
-            let weights = self
-                .block
-                .on(self.session.get_blob(id(BlobKind::RecoveryWeights)))?;
-            let optimizer = self
-                .block
-                .on(self.session.get_blob(id(BlobKind::RecoveryOptimizer)))?;
-            self.replica
-                .load_state_bytes(&weights)
-                .context("loading the donor's weights")?;
-            self.replica
-                .load_optimizer_bytes(&optimizer)
-                .context("loading the donor's optimizer state")?;
-        }
-        Ok(())
     }
 
     /// This rank's loaders of `epoch` from its step `first_step`, one per micro-batch.
@@ -412,23 +295,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         step: usize,
     ) -> Result<Reduced<B::InnerBackend>> {
         if self.world == 1 {
-            let Some((terms, gradient)) = own else {
-                return Ok(Reduced::nothing());
-            };
-            // Alone there is nothing to average: the gradient stays on the device, sparing
-            // a round trip of every parameter through host memory each step (twice 100 MB
-            // for the ResNet18 pair), and only its sum comes back, finite exactly when
-            // every element is (or when the sum overflows, which is as fatal).
-            let sum = to_host(gradient.clone().sum());
-            let terms = terms.read();
-            if let Err(fault) = finite::check(&terms, &sum) {
-                return Err(refused(fault.without_index(), epoch, step));
-            }
-            return Ok(Reduced {
-                terms: Some(terms),
-                computed: Instant::now(),
-                gradient: Some(gradient),
-            });
+            return alone(own, epoch, step);
         }
         let (terms, mut gradient) = match own {
             Some((terms, gradient)) => (Some(terms.read()), to_host(gradient)),
@@ -441,16 +308,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         if fault.is_some() {
             finite::poison(&mut gradient);
         }
-        // With restarts every rank must hold the whole state after each step: the BatchNorm
-        // statistics travel with the gradient, averaged as at an epoch's end.
-        let stats_len = match self.config.max_restarts {
-            0 => 0,
-            _ => {
-                let stats = self.replica.running_stats_host();
-                gradient.extend_from_slice(&stats);
-                stats.len()
-            }
-        };
+        let stats_len = self.append_stats(&mut gradient);
         let ring = &mut self.ring;
         let reduced = self
             .block
@@ -473,6 +331,18 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             computed,
             gradient: Some(gradient),
         })
+    }
+
+    /// With restarts every rank must hold the whole state after each step: the BatchNorm
+    /// statistics travel behind the gradient, averaged as at an epoch's end. Returns how
+    /// many values were appended.
+    fn append_stats(&self, gradient: &mut Vec<f32>) -> usize {
+        if self.config.max_restarts == 0 {
+            return 0;
+        }
+        let stats = self.replica.running_stats_host();
+        gradient.extend_from_slice(&stats);
+        stats.len()
     }
 
     /// The error that ends a step whose averaged gradient is not finite. The rank where it
@@ -632,6 +502,67 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     }
 }
 
+/// What loading the ImageNet weights used and left.
+fn log_pretrained<B: AutodiffBackend>(replica: &Replica<B>) {
+    for loaded in replica.pretrained() {
+        tracing::info!("{loaded}");
+        let report = &loaded.report;
+        let network = &loaded.network;
+        tracing::debug!("{network}: unused keys: {}", report.unused.join(", "));
+        tracing::debug!(
+            "{network}: kept their initialisation: {}",
+            report.kept.join(", ")
+        );
+    }
+}
+
+/// The run's initial weights into `replica` and, resuming, its optimizer state and teacher:
+/// a checkpoint's, or for a replacement of a lost rank the re-formed ring's.
+fn load_initial_state<B: AutodiffBackend>(
+    block: &Blocker,
+    session: &mut Session,
+    reg: &RegisterReply,
+    config: &TrainConfig,
+    replica: &mut Replica<B>,
+) -> Result<()> {
+    let [weights, optimizer, teacher] = match reg.generation {
+        0 => [
+            BlobKind::InitialWeights,
+            BlobKind::InitialOptimizer,
+            BlobKind::InitialTeacher,
+        ],
+        _ => [
+            BlobKind::RecoveryWeights,
+            BlobKind::RecoveryOptimizer,
+            BlobKind::RecoveryTeacher,
+        ],
+    };
+    let id = |kind| epoch_blob(kind, reg.generation as usize, 0);
+    let initial = block.on(session.get_blob(id(weights)))?;
+    replica
+        .load_state_bytes(&initial)
+        .context("loading the initial weights")?;
+    if !reg.resume {
+        return Ok(());
+    }
+    let moments = block.on(session.get_blob(id(optimizer)))?;
+    replica
+        .load_optimizer_bytes(&moments)
+        .context("loading the optimizer state")?;
+    if config.distillation_weight(reg.start_epoch as usize) > 0.0 {
+        // The teacher of an epoch is the student at the end of the one before: the
+        // checkpoint's weights at an epoch's start, a file of its own inside one.
+        let bytes = match (reg.start_step, reg.generation) {
+            (0, 0) => initial,
+            _ => block.on(session.get_blob(id(teacher)))?,
+        };
+        replica
+            .load_teacher_bytes(&bytes)
+            .context("loading the teacher")?;
+    }
+    Ok(())
+}
+
 /// The split, with what was skipped said once.
 fn open_dataset(config: &TrainConfig) -> Result<TripletDataset> {
     let options = DatasetOptions {
@@ -710,6 +641,30 @@ fn refuse_non_finite(what: &str, blob: &[u8], epoch: usize) -> Result<()> {
             epoch + 1
         ),
     }
+}
+
+/// A lone rank's step: nothing to average, so the gradient stays on the device, sparing a
+/// round trip of every parameter through host memory each step (twice 100 MB for the
+/// ResNet18 pair), and only its sum comes back, finite exactly when every element is (or
+/// when the sum overflows, which is as fatal). `None` when --skip-bad emptied the step.
+fn alone<B: burn::tensor::backend::Backend>(
+    own: Option<OwnStep<B>>,
+    epoch: usize,
+    step: usize,
+) -> Result<Reduced<B>> {
+    let Some((terms, gradient)) = own else {
+        return Ok(Reduced::nothing());
+    };
+    let sum = to_host(gradient.clone().sum());
+    let terms = terms.read();
+    if let Err(fault) = finite::check(&terms, &sum) {
+        return Err(refused(fault.without_index(), epoch, step));
+    }
+    Ok(Reduced {
+        terms: Some(terms),
+        computed: Instant::now(),
+        gradient: Some(gradient),
+    })
 }
 
 /// This rank's loss terms and gradient of a step, still on the device.
