@@ -166,11 +166,24 @@ impl Coordinator for CoordinatorService {
                 req.protocol_version
             )));
         }
-        let (rank, credential) = self.run.update(|state| {
+        let register = |state: &mut crate::state::RunState| {
             let registered = state.register(&req.peer_address, &req.hostname)?;
             state.note_pid(registered.0, req.pid);
             Ok::<_, StateError>(registered)
-        })?;
+        };
+        let (rank, credential) = match self.run.update(register) {
+            // A replacement started before the coordinator counts the rank it replaces as
+            // lost (its silence takes --heartbeat-timeout) waits for that.
+            Err(StateError::Full(_)) if self.run.config.max_restarts > 0 => {
+                let registered = self
+                    .run
+                    .wait(|state| state.has_lost_rank().then(|| register(state)))
+                    .await?;
+                self.run.update(|_| ());
+                registered
+            }
+            registered => registered?,
+        };
         tracing::info!(
             "rank {rank}: {} ({} device {}) at {}, from {}",
             req.hostname,

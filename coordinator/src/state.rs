@@ -416,6 +416,11 @@ impl RunState {
         Ok(())
     }
 
+    /// Whether a lost rank waits for a worker to register in its place.
+    pub fn has_lost_rank(&self) -> bool {
+        self.workers.iter().any(|w| w.lost)
+    }
+
     /// Rank `rank`'s ring of `generation` failed with the rank at `point`.
     pub fn survive(&mut self, rank: usize, generation: u32, point: Point) {
         self.recovery.survive(rank, self.world, generation, point);

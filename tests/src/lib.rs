@@ -8,6 +8,8 @@ use std::sync::{Mutex, MutexGuard, OnceLock};
 
 use data::synth::{SynthConfig, generate};
 
+pub mod remote;
+
 pub struct Binaries {
     pub coordinator: PathBuf,
     pub worker: PathBuf,

@@ -9,6 +9,7 @@ use std::process::{Child, ChildStderr, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use integration::remote::{Running, start_coordinator, start_worker};
 use integration::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -227,10 +228,13 @@ fn a_worker_lost_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_lost()
     drop(run);
     // After its first step of an epoch: the second is in flight, no checkpoint under way.
     let mut rng = StdRng::seed_from_u64(32);
-    for fault in ["KILL", "STOP"] {
+    for fault in ["KILL", "STOP", "KILL remote"] {
         let global_step = [1, 3, 5][rng.random_range(0..3)];
         let out = tempfile::tempdir().unwrap();
-        let recovered = lose_a_worker(out.path(), fault, global_step);
+        let recovered = match fault {
+            "KILL remote" => lose_a_remote_worker(out.path(), global_step),
+            signal => lose_a_worker(out.path(), signal, global_step),
+        };
         assert_eq!(
             final_digest(out.path()),
             expected,
@@ -265,6 +269,32 @@ fn lose_a_worker(out: &Path, fault: &str, global_step: u64) -> Duration {
         run.coordinator.wait().unwrap().success(),
         "the run with SIG{fault} fails"
     );
+    recovered
+}
+
+/// A run whose workers the test starts, as on a cluster, with a restart: the second one
+/// killed once step `global_step` is recorded and a `worker` started at once in its place
+/// (it waits until the coordinator counts the silent rank as lost), to the run's end; how
+/// long after the kill the ring re-formed.
+fn lose_a_remote_worker(out: &Path, global_step: u64) -> Duration {
+    let (epochs, timeout) = (KILL_EPOCHS.to_string(), HEARTBEAT_TIMEOUT.to_string());
+    let flags = ["--epochs", &epochs, "--heartbeat-timeout", &timeout];
+    let (coordinator, lines, address) = start_coordinator(out, &[&flags[..], &RESTARTS].concat());
+    let mut coordinator = Running(coordinator);
+    let _first = Running(start_worker(out, "0", &address, 0));
+    let second = Running(start_worker(out, "1", &address, 0));
+    wait_for(STARTUP_BOUND, "the step before the kill", || {
+        metrics(out, "step")
+            .iter()
+            .any(|s| s["global_step"] == global_step)
+    });
+    signal("KILL", second.0.id());
+    let killed = Instant::now();
+    let _replacement = Running(start_worker(out, "replacement", &address, 0));
+    wait_for_line(&lines, STARTUP_BOUND, "ring re-formed");
+    let recovered = killed.elapsed();
+    let status = coordinator.wait(STARTUP_BOUND);
+    assert!(status.success(), "the remote run with a kill fails");
     recovered
 }
 
@@ -407,15 +437,7 @@ impl LocalRun {
 
     /// The first coordinator log line from now on that contains `text`.
     fn wait_for_line(&self, limit: Duration, text: &str) -> String {
-        let deadline = Instant::now() + limit;
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match self.lines.recv_timeout(left) {
-                Ok(line) if line.contains(text) => return line,
-                Ok(_) => {}
-                Err(_) => panic!("the coordinator logged no `{text}` within {limit:?}"),
-            }
-        }
+        wait_for_line(&self.lines, limit, text)
     }
 
     /// The process ids of the first `count` local workers, as the coordinator logs them.
@@ -447,6 +469,19 @@ impl Drop for LocalRun {
         }
         let _ = self.coordinator.kill();
         let _ = self.coordinator.wait();
+    }
+}
+
+/// The first of the coordinator's `lines` from now on that contains `text`.
+fn wait_for_line(lines: &mpsc::Receiver<String>, limit: Duration, text: &str) -> String {
+    let deadline = Instant::now() + limit;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match lines.recv_timeout(left) {
+            Ok(line) if line.contains(text) => return line,
+            Ok(_) => {}
+            Err(_) => panic!("the coordinator logged no `{text}` within {limit:?}"),
+        }
     }
 }
 

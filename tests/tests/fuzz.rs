@@ -4,15 +4,11 @@
 //! or its connection closed within seconds, no process panics, and the run then trains to its
 //! end with the same processes.
 
-use std::fs::File;
-use std::io::{BufRead, BufReader};
 use std::net::{SocketAddr, TcpListener};
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use bytes::{BufMut, Bytes, BytesMut};
+use integration::remote::{Running, TOKEN, start_coordinator, start_worker, worker_logs};
 use integration::*;
 use prost::Message;
 use proto::{BlobChunk, BlobId, EpochEndRequest, GetBlobRequest, HeartbeatRequest};
@@ -22,7 +18,6 @@ use rand::{Rng, SeedableRng};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
-const TOKEN: &str = "fuzz-token";
 /// How long one probe may take before it counts as a hang.
 const PROBE_LIMIT: Duration = Duration::from_secs(5);
 /// Probes of random bytes and of malformed HTTP/2 frames at each port.
@@ -45,11 +40,11 @@ const COORDINATOR_METHODS: [&str; 8] = [
 fn garbage_at_the_coordinator_and_ring_ports_is_refused_and_the_run_completes() {
     let _one_at_a_time = serial();
     let out = tempfile::tempdir().unwrap();
-    let (coordinator, lines, address) = start_coordinator(out.path());
+    let (coordinator, lines, address) = start_coordinator(out.path(), &["--epochs", "1"]);
     let mut coordinator = Running(coordinator);
     // Rank 0 waits in Register for rank 1 meanwhile, its Peer service up.
     let ring_port = free_port();
-    let mut first = Running(start_worker(out.path(), 0, &address, ring_port));
+    let mut first = Running(start_worker(out.path(), "0", &address, ring_port));
     let ring = SocketAddr::from(([127, 0, 0, 1], ring_port));
     wait_until_listening(ring);
 
@@ -62,7 +57,7 @@ fn garbage_at_the_coordinator_and_ring_ports_is_refused_and_the_run_completes() 
     assert!(hung.is_empty(), "probes without an answer: {hung:#?}");
 
     // The same coordinator and rank 0, and a rank 1 started now, train the run to its end.
-    let mut second = Running(start_worker(out.path(), 1, &address, 0));
+    let mut second = Running(start_worker(out.path(), "1", &address, 0));
     let status = coordinator.wait(RUN_BOUND);
     let log = lines.try_iter().collect::<Vec<_>>().join("\n");
     assert!(status.success(), "the coordinator failed:\n{log}");
@@ -74,7 +69,10 @@ fn garbage_at_the_coordinator_and_ring_ports_is_refused_and_the_run_completes() 
             .join("weights.safetensors")
             .is_file()
     );
-    for text in [log].into_iter().chain(worker_logs(out.path())) {
+    for text in [log]
+        .into_iter()
+        .chain(worker_logs(out.path(), &["0", "1"]))
+    {
         assert!(!text.contains("panicked"), "{text}");
     }
 }
@@ -349,61 +347,6 @@ fn malformed_http2(rng: &mut StdRng) -> Vec<u8> {
     bytes
 }
 
-/// The coordinator of a run of two workers on `out`, listening on a loopback port; its log
-/// lines as they come, and its address.
-fn start_coordinator(out: &Path) -> (Child, mpsc::Receiver<String>, SocketAddr) {
-    let mut child = Command::new(&binaries().coordinator)
-        .arg("--data")
-        .arg(dataset())
-        .args(["--split", "synth", "--height", "64", "--width", "64"])
-        .args(["--workers", "2", "--batch-size", "1", "--steps", "2"])
-        .args(["--epochs", "1", "--listen", "127.0.0.1:0"])
-        .arg("--out")
-        .arg(out)
-        .env("MONODIST_TOKEN", TOKEN)
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("the coordinator starts");
-    let (send, lines) = mpsc::channel();
-    let stderr = BufReader::new(child.stderr.take().expect("piped"));
-    std::thread::spawn(move || {
-        for line in stderr.lines().map_while(Result::ok) {
-            let _ = send.send(line);
-        }
-    });
-    let mut seen = Vec::new();
-    let address = loop {
-        let line = lines
-            .recv_timeout(Duration::from_secs(60))
-            .unwrap_or_else(|_| panic!("no address logged:\n{}", seen.join("\n")));
-        if let Some(rest) = line.split("serving on http://").nth(1) {
-            break rest.split(';').next().unwrap().parse().unwrap();
-        }
-        seen.push(line);
-    };
-    (child, lines, address)
-}
-
-/// A worker of the run at `coordinator`, its Peer service on `port` (0: any), logging to
-/// `out/worker-I.log`.
-fn start_worker(out: &Path, i: usize, coordinator: &SocketAddr, port: u16) -> Child {
-    let log = File::create(out.join(format!("worker-{i}.log"))).unwrap();
-    Command::new(&binaries().worker)
-        .args(["--coordinator", &format!("http://{coordinator}")])
-        .args(["--listen", &format!("127.0.0.1:{port}")])
-        .env("MONODIST_TOKEN", TOKEN)
-        .env("RAYON_NUM_THREADS", "1")
-        .stderr(log)
-        .spawn()
-        .expect("the worker starts")
-}
-
-fn worker_logs(out: &Path) -> Vec<String> {
-    (0..2)
-        .map(|i| std::fs::read_to_string(out.join(format!("worker-{i}.log"))).unwrap())
-        .collect()
-}
-
 /// A loopback port nothing listens on now.
 fn free_port() -> u16 {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
@@ -418,33 +361,5 @@ fn wait_until_listening(address: SocketAddr) {
             "nothing listens on {address}"
         );
         std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-/// A process of the test, killed if the test ends before it does.
-struct Running(Child);
-
-impl Running {
-    /// Its exit status; panics after `limit`.
-    fn wait(&mut self, limit: Duration) -> std::process::ExitStatus {
-        let started = Instant::now();
-        loop {
-            if let Some(status) = self.0.try_wait().unwrap() {
-                return status;
-            }
-            assert!(
-                started.elapsed() < limit,
-                "process {} still runs after {limit:?}",
-                self.0.id()
-            );
-            std::thread::sleep(Duration::from_millis(200));
-        }
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
     }
 }
