@@ -138,22 +138,20 @@ impl Metrics {
                 checkpoint,
                 summary,
                 pictures,
-            } if mark.steps == 0 => {
-                let epoch = (mark.epoch - 1) as u32;
+            } => {
                 let written = Written {
                     global_step,
                     hash,
                     checkpoint: &checkpoint,
                 };
-                self.record_epoch(epoch, &written, &summary, &pictures)
+                match mark.steps {
+                    0 => {
+                        let epoch = (mark.epoch - 1) as u32;
+                        self.record_epoch(epoch, &written, &summary, &pictures)
+                    }
+                    _ => self.record_inside(mark, &written),
+                }
             }
-            Event::Checkpoint {
-                mark,
-                global_step,
-                hash,
-                checkpoint,
-                ..
-            } => self.record_inside(mark, global_step, hash, &checkpoint),
             Event::Restart {
                 generation,
                 restarts,
@@ -281,13 +279,12 @@ struct Written<'a> {
 
 impl Metrics {
     /// The line of a checkpoint inside an epoch (`--save-every-steps`).
-    fn record_inside(
-        &mut self,
-        mark: Mark,
-        global_step: u64,
-        hash: u64,
-        checkpoint: &Path,
-    ) -> std::io::Result<()> {
+    fn record_inside(&mut self, mark: Mark, written: &Written) -> std::io::Result<()> {
+        let Written {
+            global_step,
+            hash,
+            checkpoint,
+        } = *written;
         let line = json!({
             "kind": "checkpoint",
             "epoch": mark.epoch,

@@ -89,15 +89,11 @@ impl CoordinatorService {
 
     /// The ring addresses of `rank`'s successor and predecessor.
     fn neighbours(&self, rank: usize) -> Result<(String, String), Status> {
-        let world = self.run.world();
         let peers = self
             .run
             .read(|state| state.peers())
             .ok_or_else(|| Status::unavailable("not every rank is registered"))?;
-        Ok((
-            peers[(rank + 1) % world].clone(),
-            peers[(rank + world - 1) % world].clone(),
-        ))
+        Ok(neighbours_in(&peers, rank))
     }
 
     /// A survivor's answer once its ring re-formed: its neighbours, where the run goes on,
@@ -202,15 +198,15 @@ impl Coordinator for CoordinatorService {
             return Ok(Response::new(reply));
         }
         let peers = self.run.wait(|state| state.peers().map(Ok)).await?;
-        let world = self.run.world();
+        let (next_peer, prev_peer) = neighbours_in(&peers, rank);
         let start = &self.run.start;
         Ok(Response::new(RegisterReply {
             rank: rank as u32,
-            world_size: world as u32,
+            world_size: self.run.world() as u32,
             config_json: self.run.config_json.clone(),
             run_id: self.run.run_id.clone(),
-            next_peer: peers[(rank + 1) % world].clone(),
-            prev_peer: peers[(rank + world - 1) % world].clone(),
+            next_peer,
+            prev_peer,
             start_epoch: start.epoch as u32,
             start_step: start.step,
             global_step: start.global_step,
@@ -395,6 +391,15 @@ impl Coordinator for CoordinatorService {
         }
         Ok(Response::new(ShutdownReply {}))
     }
+}
+
+/// The addresses of `rank`'s successor and predecessor among `peers`, in rank order.
+fn neighbours_in(peers: &[String], rank: usize) -> (String, String) {
+    let world = peers.len();
+    (
+        peers[(rank + 1) % world].clone(),
+        peers[(rank + world - 1) % world].clone(),
+    )
 }
 
 /// Writes the checkpoint of an agreement off the async threads, then releases the workers

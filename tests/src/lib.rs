@@ -227,3 +227,18 @@ pub fn metrics(out: &Path, kind: &str) -> Vec<serde_json::Value> {
         .filter(|v| v["kind"] == kind)
         .collect()
 }
+
+/// Each step line's (rank, global step) in `out`'s metrics.jsonl, sorted.
+pub fn recorded_steps(out: &Path) -> Vec<(u64, u64)> {
+    let mut steps: Vec<(u64, u64)> = metrics(out, "step")
+        .iter()
+        .map(|s| {
+            (
+                s["rank"].as_u64().unwrap(),
+                s["global_step"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    steps.sort();
+    steps
+}

@@ -471,16 +471,7 @@ fn checkpoints_inside_epochs_resume_as_if_never_stopped() {
             state["weights_hash"], finished["weights_hash"],
             "resumed from {resumed_from}"
         );
-        let mut steps: Vec<(u64, u64)> = metrics(out.path(), "step")
-            .iter()
-            .map(|s| {
-                (
-                    s["rank"].as_u64().unwrap(),
-                    s["global_step"].as_u64().unwrap(),
-                )
-            })
-            .collect();
-        steps.sort();
+        let steps = recorded_steps(out.path());
         let each_once: Vec<(u64, u64)> =
             (0..2).flat_map(|r| (1..=4).map(move |s| (r, s))).collect();
         assert_eq!(steps, each_once, "resumed from {resumed_from}");

@@ -302,16 +302,7 @@ fn lose_a_remote_worker(out: &Path, global_step: u64) -> Duration {
 /// `global_step` by both ranks (a lost worker's report of a step it completed may have died
 /// with it: the run goes on after that step).
 fn assert_each_step_recorded(out: &Path, global_step: u64) {
-    let mut steps: Vec<(u64, u64)> = metrics(out, "step")
-        .iter()
-        .map(|s| {
-            (
-                s["rank"].as_u64().unwrap(),
-                s["global_step"].as_u64().unwrap(),
-            )
-        })
-        .collect();
-    steps.sort();
+    let steps = recorded_steps(out);
     let mut once = steps.clone();
     once.dedup();
     assert_eq!(steps, once, "a (rank, step) recorded twice");

@@ -40,7 +40,6 @@ impl<B: AutodiffBackend> Trainer<'_, B> {
             global_step: self.global_step,
         }))?;
         self.take_state(&reply)?;
-        self.agreed_stats = self.replica.running_stats_host();
         self.join.reform(&reply);
         self.ring = self.join.connect(self.block.runtime, &self.block.abort)?;
         self.generation = reply.generation;
@@ -80,6 +79,7 @@ impl<B: AutodiffBackend> Trainer<'_, B> {
             self.replica
                 .load_optimizer_bytes(&optimizer)
                 .context("loading the donor's optimizer state")?;
+            self.agreed_stats = self.replica.running_stats_host();
         }
         Ok(())
     }
