@@ -15,7 +15,9 @@
 #                 but the lanes disturb each other's timings, so measure with one lane
 #   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (space-separated .tar.gz files, or the
 #                 prefixes of their parts PREFIX.00, PREFIX.01, ...), where they exist, are
-#                 unpacked into it first. At the end the autotune results (small, the minutes
+#                 unpacked into it first [deploy/kernel-cache/autotune-cache.tar.gz: the
+#                 committed autotune results of the last card, without which a first step
+#                 tunes for minutes; KERNEL_CACHE_TAR= starts cold]. At the end the autotune results (small, the minutes
 #                 of a cold start) go to OUT/autotune-cache.tar.gz and the compiled kernels to
 #                 OUT/kernels-cache.tar.gz, each split into parts of 15 MiB when larger (what a
 #                 device call brings back per file); PACK=no skips the packing, for a run that
@@ -36,7 +38,7 @@ left() { echo $((DEADLINE - ($(date +%s) - start))); }
 say() { echo "$@" | tee -a "$log"; }
 
 mkdir -p "$KERNEL_CACHE" "$OUT"
-for tarball in ${KERNEL_CACHE_TAR:-}; do
+for tarball in ${KERNEL_CACHE_TAR-$(dirname "$0")/kernel-cache/autotune-cache.tar.gz}; do
   compgen -G "$tarball*" >/dev/null || continue
   if [ -f "$tarball" ]; then cat "$tarball"; else cat "$tarball".[0-9]*; fi |
     tar -xz -C "$KERNEL_CACHE" && say "kernel cache restored from $tarball"
