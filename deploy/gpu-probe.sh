@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# One device call that measures the bar for the convolutions: PyTorch's reference step and its
+# split by kernel class (torch_profile_step.py: default, strict f32, cudnn.benchmark), every
+# convolution of one step on cuDNN and on burn 0.21's CubeCL (../shared/gpu/convprobe), our
+# step beside them (gpu-bench.sh), and the CUDA golden tests when packed (GOLDEN=yes).
+#
+# Environment: BIN (unpacked dist/, from deploy/unpack-gpu.sh; convprobe/ and the Python
+# scripts beside the binaries, as deploy/pack-gpu.sh copies them), OUT, PROBE_BUDGET (seconds
+# for the convolution probe, default 240), RUNS (gpu-bench.sh's, default both sizes of
+# `baseline`), TOTAL (seconds for the whole script, default 560).
+set -u
+here=$(dirname "$0")
+BIN=${BIN:?set BIN}
+OUT=${OUT:-.}
+TOTAL=${TOTAL:-560}
+start=$(date +%s)
+left() { echo $((TOTAL - ($(date +%s) - start))); }
+mkdir -p "$OUT"
+log=$OUT/probe.txt
+nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$log"
+
+if [ -f "$BIN/torch_profile_step.py" ]; then
+  for size in 640x192:12 1024x320:4; do
+    IFS=: read -r wh batch <<<"$size"
+    echo "== torch_profile_step $wh b$batch ($(left) s left)" | tee -a "$log"
+    (cd "$BIN" && timeout 90 python3 torch_profile_step.py --width "${wh%x*}" --height "${wh#*x}" \
+      --batch "$batch") 2>&1 | tee -a "$log"
+  done
+fi
+
+if [ -f "$BIN/convprobe/run-all.sh" ]; then
+  echo "== convprobe ($(left) s left)" | tee -a "$log"
+  BUDGET=${PROBE_BUDGET:-240} BURN_LIMIT=${BURN_LIMIT:-90} CUDNN_LIMIT=${CUDNN_LIMIT:-50} \
+    OUT="$OUT/convprobe" bash "$BIN/convprobe/run-all.sh" >>"$log" 2>&1
+  tail -n 40 "$OUT"/convprobe/*.txt 2>/dev/null | grep -E '^==>|TOTAL|PARTIAL' | tee -a "$log"
+fi
+
+echo "== gpu-bench.sh ($(left) s left)" | tee -a "$log"
+RUNS=${RUNS:-640x192:12:baseline:3:20 1024x320:4:baseline:3:20} \
+  DEADLINE=$(( $(left) - ${GOLDEN_TIME:-90} )) BIN=$BIN OUT=$OUT bash "$here/gpu-bench.sh"
+
+if [ -x "$BIN/golden-cuda" ] && [ -d "$BIN/golden" ]; then
+  echo "== golden tests on CUDA ($(left) s left)" | tee -a "$log"
+  MONODIST_GOLDEN=$BIN/golden timeout $(( $(left) - 5 )) "$BIN/golden-cuda" --include-ignored \
+    --test-threads 1 2>&1 | tail -n 30 | tee -a "$log"
+fi
+echo "== done in $(( $(date +%s) - start )) s" | tee -a "$log"
+
+# A call brings back at most 8 files: the two logs and the autotune cache stay, the rest goes
+# into one archive (the compiled-kernel cache is rebuilt in seconds and stays behind).
+rm -f "$OUT"/kernels-cache.tar.gz*
+(cd "$OUT" && find . -mindepth 1 -maxdepth 1 ! -name probe.txt ! -name log.txt \
+  ! -name 'autotune-cache.tar.gz*' ! -name rest.tar.gz -print0 | tar -czf rest.tar.gz --null -T - --remove-files)
+ls -la "$OUT"
