@@ -46,9 +46,8 @@ if [ -x "$BIN/golden-cuda" ] && [ -d "$BIN/golden" ]; then
 fi
 echo "== done in $(( $(date +%s) - start )) s" | tee -a "$log"
 
-# A call brings back at most 8 files: the two logs and the autotune cache stay, the rest goes
-# into one archive (the compiled-kernel cache is rebuilt in seconds and stays behind).
-rm -f "$OUT"/kernels-cache.tar.gz*
+# A call brings back at most 8 files: the two logs and the two caches stay (without the
+# compiled kernels, a first step compiles for minutes), the rest goes into one archive.
 (cd "$OUT" && find . -mindepth 1 -maxdepth 1 ! -name probe.txt ! -name log.txt \
-  ! -name 'autotune-cache.tar.gz*' ! -name rest.tar.gz -print0 | tar -czf rest.tar.gz --null -T - --remove-files)
+  ! -name '*-cache.tar.gz*' ! -name rest.tar.gz -print0 | tar -czf rest.tar.gz --null -T - --remove-files)
 ls -la "$OUT"
