@@ -20,6 +20,8 @@
 # synthetic run trains from scratch without it), and any extra coordinator flags as arguments.
 # A run folder with checkpoints resumes.
 set -euo pipefail
+. "$(dirname "$0")/cudnn-path.sh"
+echo "$CUDNN_FOUND"
 bin="${BIN:-target/release}"
 out="${OUT:-four-gpu-out}"
 gpus=(${GPUS:-0 1 2 3})

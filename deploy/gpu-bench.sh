@@ -38,6 +38,8 @@ left() { echo $((DEADLINE - ($(date +%s) - start))); }
 say() { echo "$@" | tee -a "$log"; }
 
 mkdir -p "$KERNEL_CACHE" "$OUT"
+. "$(dirname "$0")/cudnn-path.sh"
+say "$CUDNN_FOUND"
 for tarball in ${KERNEL_CACHE_TAR-$(dirname "$0")/kernel-cache/autotune-cache.tar.gz}; do
   compgen -G "$tarball*" >/dev/null || continue
   if [ -f "$tarball" ]; then cat "$tarball"; else cat "$tarball".[0-9]*; fi |
