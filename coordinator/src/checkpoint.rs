@@ -35,19 +35,13 @@ use std::io::Write;
 use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 
-use model::config::TrainConfig;
+use config::TrainConfig;
+use config::checkpoint_files::{CONFIG, MANIFEST, METRICS, OPTIMIZER, STATE, TEACHER, WEIGHTS};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::mark::Mark;
 
-const WEIGHTS: &str = "weights.safetensors";
-const OPTIMIZER: &str = "optimizer.safetensors";
-const CONFIG: &str = "config.json";
-const STATE: &str = "state.json";
-const METRICS: &str = "metrics.json";
-const MANIFEST: &str = "MANIFEST";
-const TEACHER: &str = "teacher.safetensors";
 /// What a manifest lists, besides [`TEACHER`] where there is one.
 const FILES: [&str; 5] = [WEIGHTS, OPTIMIZER, CONFIG, STATE, METRICS];
 

@@ -8,12 +8,12 @@ use std::str::FromStr;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{ArgGroup, Parser, ValueEnum};
-use model::backend::BackendKind;
-use model::config::{LossConfig, LossConfigError, MaskKind, MvcSources, TrainConfig};
-use model::nets::{ArchitectureError, Decoder, Encoder};
-use model::precision::Precision;
-use model::pretrained::{TORCHVISION_RESNET18_URL, official_url};
-use model::weights_folder::{FolderKind, WeightsFolder};
+use config::pretrained_urls::{TORCHVISION_RESNET18_URL, official_url};
+use config::weights_folder::{FolderKind, WeightsFolder};
+use config::{
+    ArchitectureError, BackendKind, Decoder, Encoder, LossConfig, LossConfigError, MaskKind,
+    MvcSources, Precision, TrainConfig,
+};
 
 use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
 
@@ -878,7 +878,7 @@ mod tests {
         let config = parse(&["--split", split])
             .train_config(dir.path(), false)
             .unwrap();
-        assert_eq!(config.loss, model::config::LossConfig::new());
+        assert_eq!(config.loss, LossConfig::default());
         let config = parse(&[
             "--split",
             split,

@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use model::config::TrainConfig;
+use config::TrainConfig;
 
 /// Why a configuration file cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -143,7 +143,7 @@ mod tests {
     fn printed_and_recorded_configurations_read_back_equal() {
         let dir = tempfile::tempdir().unwrap();
         let mut config = TrainConfig::paper("/kitti".into(), "s.txt".into());
-        config.optimizer.schedule = model::config::LrSchedule::Step {
+        config.optimizer.schedule = config::LrSchedule::Step {
             epoch: 15,
             factor: 0.1,
         };

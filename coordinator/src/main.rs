@@ -24,8 +24,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use bytes::Bytes;
 use clap::Parser;
-use model::config::TrainConfig;
-use model::weights_folder::WeightsFolder;
+use config::TrainConfig;
+use config::weights_folder::WeightsFolder;
 use proto::auth::Token;
 use proto::coordinator_server::CoordinatorServer;
 use proto::tls::TlsFiles;
@@ -265,7 +265,7 @@ fn log_plan(config: &TrainConfig, start: &Start) {
             "--pretrained builds the depth encoder only: the pose network's ResNet{} starts from \
              random weights (--pose-pretrained takes torchvision's file, {})",
             config.model.pose_layers,
-            model::pretrained::TORCHVISION_RESNET18_URL
+            config::pretrained_urls::TORCHVISION_RESNET18_URL
         );
     }
 }

@@ -1,7 +1,7 @@
 //! Named starting points for a run's configuration; explicit flags override them.
 
 use clap::ValueEnum;
-use model::config::{LrSchedule, OptimizerConfig, TrainConfig};
+use config::{LrSchedule, OptimizerConfig, TrainConfig};
 
 /// Run sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -40,7 +40,7 @@ impl Optimizer {
     pub fn apply(self, config: &mut OptimizerConfig) {
         config.weight_decay = match self {
             Optimizer::Adam => 0.0,
-            Optimizer::Adamw => OptimizerConfig::new().weight_decay,
+            Optimizer::Adamw => OptimizerConfig::default().weight_decay,
         };
     }
 }
@@ -145,7 +145,7 @@ mod tests {
         assert!(config.method.distillation && config.model.offset_refinement);
         let baseline = Method::Baseline.config("d".into(), "s".into());
         assert!(!baseline.method.distillation && !baseline.model.offset_refinement);
-        use model::nets::Decoder;
+        use config::Decoder;
         assert_eq!(config.model.decoder, Decoder::Hr);
         assert_eq!(baseline.model.decoder, Decoder::Monodepth2);
     }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use model::config::TrainConfig;
+use config::TrainConfig;
 use tokio::sync::{mpsc, watch};
 
 use crate::mark::Mark;

@@ -8,7 +8,7 @@ use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
-use model::config::TrainConfig;
+use config::TrainConfig;
 use proto::blob::describe;
 use proto::credential::Credential;
 use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, StepReport};

@@ -1,10 +1,10 @@
 //! The backends this build was compiled with, and the runtime choice among them.
 //!
 //! Code is generic over `burn::tensor::backend::Backend`; binaries turn a `--backend` value
-//! into one of the concrete types below with [`BackendKind`] and [`run_on`].
+//! into one of the concrete types below with [`parse_compiled`] (to a [`BackendKind`]) and
+//! [`run_on`].
 
-use std::fmt;
-use std::str::FromStr;
+use config::{BackendError, BackendKind};
 
 /// burn's portable CPU backend.
 #[cfg(feature = "cpu")]
@@ -16,94 +16,32 @@ pub type Cuda = burn::backend::Cuda;
 #[cfg(feature = "wgpu")]
 pub type Wgpu = burn::backend::Wgpu;
 
-/// A backend named on the command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum BackendKind {
-    /// burn's portable CPU backend: `cpu` (or `flex`).
-    Cpu,
-    /// NVIDIA GPUs through CUDA: `cuda`.
-    Cuda,
-    /// GPUs through wgpu (Vulkan, Metal, DX12): `wgpu` (or `vulkan`).
-    Wgpu,
+/// The backends compiled into this binary.
+fn enabled() -> Vec<BackendKind> {
+    let mut kinds = Vec::new();
+    if cfg!(feature = "cuda") {
+        kinds.push(BackendKind::Cuda);
+    }
+    if cfg!(feature = "wgpu") {
+        kinds.push(BackendKind::Wgpu);
+    }
+    if cfg!(feature = "cpu") {
+        kinds.push(BackendKind::Cpu);
+    }
+    kinds
 }
 
-impl BackendKind {
-    /// Every backend, compiled in or not.
-    pub const ALL: [BackendKind; 3] = [BackendKind::Cpu, BackendKind::Cuda, BackendKind::Wgpu];
-
-    /// The backends compiled into this binary, in order of preference for a default.
-    pub fn enabled() -> Vec<BackendKind> {
-        let mut kinds = Vec::new();
-        if cfg!(feature = "cuda") {
-            kinds.push(BackendKind::Cuda);
-        }
-        if cfg!(feature = "wgpu") {
-            kinds.push(BackendKind::Wgpu);
-        }
-        if cfg!(feature = "cpu") {
-            kinds.push(BackendKind::Cpu);
-        }
-        kinds
+/// The backend `name` names, refused unless it is compiled into this binary: what a
+/// `--backend` flag parses with, so that a missing backend is a usage error.
+pub fn parse_compiled(name: &str) -> Result<BackendKind, BackendError> {
+    let kind: BackendKind = name.parse()?;
+    if !enabled().contains(&kind) {
+        return Err(BackendError::NotCompiled {
+            requested: kind.name().to_string(),
+            enabled: enabled_names(),
+        });
     }
-
-    /// The name `--backend` takes for it.
-    pub fn name(self) -> &'static str {
-        match self {
-            BackendKind::Cpu => "cpu",
-            BackendKind::Cuda => "cuda",
-            BackendKind::Wgpu => "wgpu",
-        }
-    }
-}
-
-impl fmt::Display for BackendKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// Why a backend or device cannot be used.
-#[derive(Debug, thiserror::Error)]
-pub enum BackendError {
-    /// The name is none of the known backends; holds the name.
-    #[error(
-        "unknown backend `{0}`: expected one of {names}",
-        names = BackendKind::ALL.map(BackendKind::name).join(", ")
-    )]
-    Unknown(String),
-    /// The backend is known but not compiled into this binary.
-    #[error(
-        "backend `{requested}` is not compiled into this binary (enabled: {enabled}); \
-         rebuild with `--features {requested}`"
-    )]
-    NotCompiled {
-        /// The backend asked for.
-        requested: String,
-        /// The backends this binary has, comma-separated.
-        enabled: String,
-    },
-    /// The cpu backend was asked for a device other than 0; holds the index.
-    #[error("the cpu backend has one device, 0 (got device {0})")]
-    NoSuchDevice(usize),
-    /// `libcuda.so` cannot be loaded.
-    #[error(
-        "no CUDA driver: libcuda.so was not found (is the NVIDIA driver installed, and its \
-         library on LD_LIBRARY_PATH or mounted into the container?)"
-    )]
-    NoCudaDriver,
-    /// The CUDA driver failed to count its devices; holds its message.
-    #[error("the CUDA driver did not start: {0}")]
-    CudaDriver(String),
-    /// The CUDA device index is not below the number of devices the driver sees.
-    #[error(
-        "CUDA device {index} does not exist: the driver sees {count} (CUDA_VISIBLE_DEVICES may hide some)"
-    )]
-    NoSuchGpu {
-        /// The device asked for.
-        index: usize,
-        /// Devices the driver sees.
-        count: usize,
-    },
+    Ok(kind)
 }
 
 /// Whether device `index` of backend `kind` can be used, asked before any work is queued on
@@ -178,28 +116,8 @@ pub fn wgpu_device(index: usize) -> cubecl::wgpu::WgpuDevice {
 }
 
 fn enabled_names() -> String {
-    let names: Vec<_> = BackendKind::enabled().iter().map(|k| k.name()).collect();
+    let names: Vec<_> = enabled().iter().map(|k| k.name()).collect();
     names.join(", ")
-}
-
-impl FromStr for BackendKind {
-    type Err = BackendError;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let kind = match s.to_ascii_lowercase().as_str() {
-            "cpu" | "flex" => BackendKind::Cpu,
-            "cuda" => BackendKind::Cuda,
-            "wgpu" | "vulkan" => BackendKind::Wgpu,
-            _ => return Err(BackendError::Unknown(s.to_string())),
-        };
-        if !BackendKind::enabled().contains(&kind) {
-            return Err(BackendError::NotCompiled {
-                requested: kind.name().to_string(),
-                enabled: enabled_names(),
-            });
-        }
-        Ok(kind)
-    }
 }
 
 /// How the GPU runtime is set up for this process. Must be applied before the first GPU
@@ -305,21 +223,15 @@ mod tests {
     use super::*;
 
     #[test]
-    fn all_lists_every_backend_once_and_the_error_names_them() {
-        for kind in BackendKind::ALL {
-            // A new variant fails this match, and then this test until `ALL` lists it.
-            let position = match kind {
-                BackendKind::Cpu => 0,
-                BackendKind::Cuda => 1,
-                BackendKind::Wgpu => 2,
-            };
-            assert_eq!(BackendKind::ALL[position], kind);
+    fn a_backend_not_compiled_in_is_refused_naming_those_that_are() {
+        assert_eq!(parse_compiled("flex").unwrap(), BackendKind::Cpu);
+        if !enabled().contains(&BackendKind::Cuda) {
+            let refused = parse_compiled("cuda").unwrap_err().to_string();
+            assert!(
+                refused.starts_with("backend `cuda` is not compiled"),
+                "{refused}"
+            );
         }
-        let err = "tpu".parse::<BackendKind>().unwrap_err();
-        assert_eq!(
-            err.to_string(),
-            "unknown backend `tpu`: expected one of cpu, cuda, wgpu"
-        );
     }
 
     struct DeviceName;

@@ -3,9 +3,9 @@
 use std::time::{Duration, Instant};
 
 use burn::tensor::backend::AutodiffBackend;
+use config::TrainConfig;
 use rand::{Rng, SeedableRng};
 
-use crate::config::TrainConfig;
 use crate::train::{BatchTensors, LossTerms, Replica, TrainError, train_step};
 use data::calib::NormalizedIntrinsics;
 use data::loader::{Batch, fill_standard_normal};

@@ -7,11 +7,6 @@ use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMod
 
 use crate::nets::layers::tensor_from;
 
-/// Depth of sigmoid disparity 1 (Monodepth2's `min_depth`), in the network's up-to-scale units.
-pub const MIN_DEPTH: f64 = 0.1;
-/// Depth of sigmoid disparity 0 (Monodepth2's `max_depth`).
-pub const MAX_DEPTH: f64 = 100.0;
-
 /// `a [B, M, K] x b [B, K, N]` for small `K` (3 or 4), as a broadcast product summed over `K`.
 ///
 /// The camera maths goes through here rather than `matmul`: CubeCL runs f32 matmuls on TF32

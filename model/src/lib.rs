@@ -6,8 +6,8 @@
 
 pub mod backend;
 pub mod bench;
-pub mod config;
 pub mod distill;
+pub mod folder_weights;
 pub mod geometry;
 pub mod loss;
 pub mod mvc;
@@ -23,4 +23,3 @@ pub mod ssim;
 pub mod train;
 pub mod validation;
 pub mod weights;
-pub mod weights_folder;

@@ -3,8 +3,8 @@
 
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
+use config::LossConfig;
 
-use crate::config::LossConfig;
 use crate::geometry::{backproject, disp_to_depth, project, warp};
 use crate::resize::resize_bilinear;
 use crate::ssim::ssim_loss;

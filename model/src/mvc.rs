@@ -8,8 +8,8 @@
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 use burn::tensor::{Bool, Tensor};
+use config::MaskKind;
 
-use crate::config::MaskKind;
 use crate::geometry::{backproject, pixel_grid, sampling_grid, small_matmul};
 
 /// Round-trip errors of a batch of (target, source) pairs, each `[B, 1, H, W]`, zero where

@@ -3,8 +3,7 @@
 
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
-
-use crate::config::OptimizerConfig;
+use config::OptimizerConfig;
 
 /// AdamW's state over the flattened parameters.
 #[derive(Clone, Debug)]
@@ -66,7 +65,7 @@ mod tests {
     /// Three steps against `torch.optim.AdamW`'s rule written out in f64 for each value.
     #[test]
     fn matches_torchs_update_rule() {
-        let config = OptimizerConfig::new();
+        let config = OptimizerConfig::default();
         let lr = 0.1;
         let device = Default::default();
         let tensor = |v: &[f64]| {

@@ -7,26 +7,20 @@
 
 use burn::tensor::backend::Backend;
 use burn::tensor::{DType, Tensor};
-use serde::{Deserialize, Serialize};
+use config::{MethodConfig, Precision};
 
-/// A number format for the teacher's forward passes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
-pub enum Precision {
-    /// Single precision, as the student.
-    F32,
-    /// IEEE half precision: half the bytes of f32, values up to 65504.
-    F16,
+/// The burn dtype of `precision`.
+pub fn dtype(precision: Precision) -> DType {
+    match precision {
+        Precision::F32 => DType::F32,
+        Precision::F16 => DType::F16,
+    }
 }
 
-impl Precision {
-    /// The burn dtype of this format.
-    pub fn dtype(self) -> DType {
-        match self {
-            Precision::F32 => DType::F32,
-            Precision::F16 => DType::F16,
-        }
-    }
+/// The dtype of the teacher's forward passes: the method's `teacher_precision`, f32 when
+/// absent.
+pub fn teacher_dtype(method: &MethodConfig) -> DType {
+    dtype(method.teacher_precision.unwrap_or(Precision::F32))
 }
 
 /// `tensor` in `dtype`; as it is when it has it already, so that the f32 path (the student

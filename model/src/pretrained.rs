@@ -5,7 +5,7 @@
 //!   torchvision's ResNet18 or ResNet50 (`resnet18-f37072fd.pth`, `resnet50-0676ba61.pth`),
 //!   MPViT's `mpvit_tiny.pth` or `mpvit_small.pth`, Swin's
 //!   `swin_tiny_patch4_window7_224_22k.pth` (the last three `{'model': state dict}`), under
-//!   their official key names. Where they come from: [`official_url`].
+//!   their official key names. Where they come from: [`config::pretrained_urls`].
 //! - **The pose encoder** is Monodepth2's ResNet on two stacked frames, built from
 //!   torchvision's ImageNet ResNet with the first convolution repeated over the frames and
 //!   halved ([`TrainConfig::pose_pretrained_file`]: the depth encoder's file when that is the
@@ -21,38 +21,15 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 use burn::tensor::backend::Backend;
+use config::TrainConfig;
 
-use crate::config::TrainConfig;
 use crate::nets::authors_keys::{AuthorsWeightsError, KeyReport};
 use crate::nets::resnet::{self, ResnetEncoder, ResnetEncoderConfig};
-use crate::nets::{DepthNet, Encoder, Monodepth, MonodepthConfig, mpvit, swin};
+use crate::nets::{DepthNet, Monodepth, mpvit, swin};
 use crate::weights::{
     NamedTensors, WeightsError, abbreviate, apply_named, named_tensors, read_weights,
     repeat_input_channels,
 };
-
-/// Torchvision's ImageNet ResNet18, the pose encoder's weights (and Monodepth2's encoder's).
-pub const TORCHVISION_RESNET18_URL: &str =
-    "https://download.pytorch.org/models/resnet18-f37072fd.pth";
-
-/// Where the official ImageNet weights of `model`'s depth encoder are downloaded from: the
-/// file itself where its authors link one, else the page listing it.
-pub fn official_url(model: &MonodepthConfig) -> &'static str {
-    match model.encoder {
-        // The links of MPViT's README (github.com/youngwanLEE/MPViT, "ImageNet-1K").
-        Some(Encoder::MpvitTiny) => "https://dl.dropbox.com/s/1cmquqyjmaeeg1n/mpvit_tiny.pth",
-        Some(Encoder::MpvitSmall) => "https://dl.dropbox.com/s/y3dnmmy8h4npz7a/mpvit_small.pth",
-        // The link of Swin's README (github.com/microsoft/Swin-Transformer, ImageNet-22K).
-        Some(Encoder::SwinTiny) => {
-            "https://github.com/SwinTransformer/storage/releases/download/v1.0.8/swin_tiny_patch4_window7_224_22k.pth"
-        }
-        Some(Encoder::Resnet18 | Encoder::Resnet50) | None => match model.depth_resnet_layers() {
-            Some(18) => TORCHVISION_RESNET18_URL,
-            Some(50) => "https://download.pytorch.org/models/resnet50-0676ba61.pth",
-            _ => "https://pytorch.org/vision/stable/models.html",
-        },
-    }
-}
 
 /// Which network a file was for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -227,6 +204,7 @@ mod tests {
     use super::*;
     use crate::backend::Cpu;
     use burn::tensor::TensorData;
+    use config::{Encoder, MonodepthConfig};
 
     /// A torchvision ResNet18 state dict (random weights under torchvision's names, with its
     /// classifier), as `resnet18-f37072fd.pth` holds one.
@@ -282,7 +260,7 @@ mod tests {
         let (path, _dir) = written(&file, "both");
         let mut config = TrainConfig::baseline("d".into(), "s".into());
         config.pretrained = Some(path.clone());
-        let mut model = config.model.init::<Cpu>(&Default::default());
+        let mut model = Monodepth::<Cpu>::init(&config.model, &Default::default());
         let loaded = load_configured(&mut model, &config).unwrap();
 
         let networks: Vec<_> = loaded.iter().map(|l| l.network).collect();
@@ -312,9 +290,8 @@ mod tests {
     /// naming it (and both shapes), and nothing of the file is applied.
     #[test]
     fn a_file_that_does_not_fit_is_named_and_loads_nothing() {
-        let mut net = MonodepthConfig::new()
-            .init::<Cpu>(&Default::default())
-            .depth;
+        let model = Monodepth::<Cpu>::init(&MonodepthConfig::default(), &Default::default());
+        let mut net = model.depth;
         let before = named_tensors(&net);
         let mut missing = torchvision_resnet18();
         missing.remove("layer3.1.conv2.weight");
@@ -340,7 +317,7 @@ mod tests {
         let mut config = TrainConfig::baseline("d".into(), "s".into());
         config.model.encoder = Some(Encoder::MpvitTiny);
         config.pretrained = Some(path.clone());
-        let mut model = config.model.init::<Cpu>(&Default::default());
+        let mut model = Monodepth::<Cpu>::init(&config.model, &Default::default());
         let err = load_configured(&mut model, &config).unwrap_err();
         let message = err.to_string();
         let start = format!(

@@ -11,22 +11,22 @@ use std::hash::Hasher;
 use burn::module::AutodiffModule;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Tensor, TensorData};
+use config::{MvcSources, TrainConfig};
+use data::loader::Batch;
 
-use crate::config::{MvcSources, TrainConfig};
 use crate::distill::distillation_loss;
+use crate::folder_weights;
 use crate::geometry::transformation_from_parameters;
 use crate::loss::{LossInputs, full_resolution_depth, photometric_loss, tile};
 use crate::mvc::{check_views, distillation_mask};
 use crate::nets::{Monodepth, PoseNet};
 use crate::optim::AdamW;
 use crate::params::{Select, flat_gradients, flatten, layout, require_grad, unflatten};
-use crate::precision::{in_dtype, in_f32};
+use crate::precision::{in_dtype, in_f32, teacher_dtype};
 use crate::pretrained::{Loaded, PretrainedError, load_configured};
 use crate::weights::{
     NamedTensors, WeightsError, apply_named, decode_named, encode_safetensors, named_tensors,
 };
-use crate::weights_folder::{WeightsFolder, WeightsFolderError};
-use data::loader::Batch;
 
 /// The loss and its parts for one (micro-)batch, as plain numbers.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -217,7 +217,7 @@ pub(crate) fn teacher_targets<B: Backend>(
     let frames = batch
         .frames
         .clone()
-        .map(|f| in_dtype(f, method.teacher_dtype()));
+        .map(|f| in_dtype(f, teacher_dtype(method)));
     // The frozen teacher (BatchNorm in eval mode) sees the target and the sources as one
     // batch: one forward instead of three, the same numbers.
     let order = std::iter::once(1).chain(sources.iter().copied());
@@ -338,10 +338,10 @@ pub fn train_step<B: AutodiffBackend>(
 pub enum TrainError {
     /// The networks cannot take the configured images.
     #[error(transparent)]
-    Architecture(#[from] crate::nets::ArchitectureError),
+    Architecture(#[from] config::ArchitectureError),
     /// The loss options make no loss.
     #[error(transparent)]
-    Loss(#[from] crate::config::LossConfigError),
+    Loss(#[from] config::LossConfigError),
     /// A weights or optimizer file cannot be read or does not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
@@ -350,7 +350,7 @@ pub enum TrainError {
     Pretrained(#[from] PretrainedError),
     /// The configured `load_weights` folder cannot be read or does not hold these networks.
     #[error(transparent)]
-    WeightsFolder(#[from] WeightsFolderError),
+    WeightsFolder(#[from] folder_weights::LoadError),
     /// A flat vector (gradient, statistics, moment) has the wrong length for this network.
     #[error("{what} has {actual} values; this network needs {expected}")]
     Size {
@@ -396,10 +396,10 @@ impl<B: AutodiffBackend> Replica<B> {
         config.model.check(config.height, config.width)?;
         config.loss.check()?;
         B::seed(device, config.seed);
-        let mut student = config.model.init::<B>(device);
+        let mut student = Monodepth::<B>::init(&config.model, device);
         let pretrained = load_configured(&mut student, config)?;
         if let Some(dir) = &config.load_weights {
-            WeightsFolder::open(dir)?.load_into(&mut student, &config.model)?;
+            folder_weights::load(dir, &mut student, &config.model)?;
         }
         let num_params = layout(&student, Select::Params)
             .iter()
@@ -570,8 +570,8 @@ impl<B: AutodiffBackend> Replica<B> {
 
     /// Make the teacher an exact copy of the given state (the epoch-end snapshot), frozen.
     pub fn load_teacher_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
-        let mut teacher = self.config.model.init::<B::InnerBackend>(&self.device);
-        let dtype = self.config.method.teacher_dtype();
+        let mut teacher = Monodepth::<B::InnerBackend>::init(&self.config.model, &self.device);
+        let dtype = teacher_dtype(&self.config.method);
         let tensors = decode_named(bytes)?
             .into_iter()
             .map(|(name, data)| {

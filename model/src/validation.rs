@@ -4,8 +4,8 @@
 
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
+use config::TrainConfig;
 
-use crate::config::TrainConfig;
 use crate::loss::photometric_loss;
 use crate::nets::Monodepth;
 use crate::train::{BatchTensors, poses, teacher_targets, to_host};

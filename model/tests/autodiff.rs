@@ -8,8 +8,8 @@
 
 use burn::backend::Autodiff;
 use burn::tensor::{ElementConversion, Tensor, TensorData};
+use config::LossConfig;
 use model::backend::Cpu;
-use model::config::LossConfig;
 use model::geometry::{inverse_intrinsics, transformation_from_parameters, warp};
 use model::loss::{LossInputs, photometric_loss};
 use model::nets::layers::{BatchNorm2d, elu};
@@ -231,7 +231,7 @@ fn an_images_gradients_ignore_the_other_images() {
             inv_k: per_image(inverse_intrinsics(&k)),
             identity_noise: None,
         };
-        let grads = photometric_loss(&all, &inputs, &LossConfig::new())
+        let grads = photometric_loss(&all, &inputs, &LossConfig::default())
             .total
             .backward();
         (

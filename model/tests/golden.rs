@@ -9,13 +9,13 @@ mod common;
 use burn::tensor::backend::Backend;
 use burn::tensor::{ElementConversion, Tensor, TensorData};
 use common::{golden_dir, mpvit_golden_config, swin_golden_config};
-use model::config::LossConfig;
+use config::train_config::{MAX_DEPTH, MIN_DEPTH};
+use config::{LossConfig, MonodepthConfig};
 use model::geometry::{
-    MAX_DEPTH, MIN_DEPTH, backproject, disp_to_depth, inverse_intrinsics, project,
-    transformation_from_parameters, warp,
+    backproject, disp_to_depth, inverse_intrinsics, project, transformation_from_parameters, warp,
 };
 use model::loss::{LossInputs, mean_normalised, photometric_loss, reprojection_loss, smooth_loss};
-use model::nets::MonodepthConfig;
+use model::nets::Monodepth;
 use model::ssim::ssim_loss;
 use model::weights::{NamedTensors, load_monodepth2, read_safetensors};
 
@@ -224,13 +224,13 @@ fn losses<B: Backend>(g: &Golden<B>) {
     };
     g.check(
         "loss.total",
-        photometric_loss(&disps, &inputs, &LossConfig::new()).total,
+        photometric_loss(&disps, &inputs, &LossConfig::default()).total,
         LAYER_TOLERANCE,
     );
 }
 
 fn networks<B: Backend>(g: &Golden<B>, weights: &NamedTensors) {
-    let mut net = MonodepthConfig::new().init::<B>(&g.device);
+    let mut net = Monodepth::<B>::init(&MonodepthConfig::default(), &g.device);
     load_monodepth2(&mut net, weights.clone()).expect("golden weights load");
 
     let features = net
@@ -274,7 +274,7 @@ fn networks_match_reference() {
 }
 
 fn multiview_check<B: Backend>(g: &Golden<B>) {
-    use model::config::MaskKind;
+    use config::MaskKind;
     use model::mvc::{check_views, distillation_mask};
     // Both views in one batch (view, image), as training checks them.
     let sides = ["-1", "1"];
@@ -396,8 +396,8 @@ fn cuda_intermediates_against_cpu() {
         );
         compare(
             &format!("depth {key}"),
-            full_resolution_depth(cpu.get::<4>(&key), [h, w], &LossConfig::new()).into_data(),
-            full_resolution_depth(gpu.get::<4>(&key), [h, w], &LossConfig::new()).into_data(),
+            full_resolution_depth(cpu.get::<4>(&key), [h, w], &LossConfig::default()).into_data(),
+            full_resolution_depth(gpu.get::<4>(&key), [h, w], &LossConfig::default()).into_data(),
         );
     }
     let m_cpu = per_pixel_error(

@@ -232,10 +232,12 @@ fn the_other_encoders_pth_is_refused_naming_a_key() {
 #[test]
 #[ignore = "needs MONODIST_GOLDEN"]
 fn a_pth_of_other_sizes_is_refused_naming_the_key_and_both_shapes() {
-    let config = model::nets::MonodepthConfig::new()
-        .with_encoder(Some(model::nets::Encoder::MpvitTiny))
-        .with_decoder(model::nets::Decoder::Hr);
-    let mut net = config.init::<Cpu>(&Default::default()).depth;
+    let config = config::MonodepthConfig {
+        encoder: Some(config::Encoder::MpvitTiny),
+        decoder: config::Decoder::Hr,
+        ..config::MonodepthConfig::default()
+    };
+    let mut net = model::nets::Monodepth::<Cpu>::init(&config, &Default::default()).depth;
     let err = load_pretrained(&mut net, "mpvit_golden.pth").unwrap_err();
     let AuthorsWeightsError::Shape {
         key,

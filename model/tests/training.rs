@@ -2,14 +2,12 @@
 //! state round-trips through its blobs.
 
 use burn::backend::Autodiff;
+use config::weights_folder::WeightsFolder;
+use config::{Decoder, Precision, TrainConfig};
 use data::loader::Batch;
 use model::backend::Cpu;
-use model::config::TrainConfig;
-use model::nets::Decoder;
-use model::precision::Precision;
 use model::train::{Replica, to_host};
 use model::weights::{NamedTensors, decode_named, encode_safetensors, monodepth2_key};
-use model::weights_folder::WeightsFolder;
 use std::collections::BTreeMap;
 
 type B = Autodiff<Cpu>;

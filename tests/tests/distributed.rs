@@ -5,8 +5,8 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
 use burn::backend::Autodiff;
+use config::TrainConfig;
 use integration::*;
-use model::config::TrainConfig;
 use model::train::Replica;
 
 type Backend = Autodiff<model::backend::Cpu>;

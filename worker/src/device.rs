@@ -2,7 +2,8 @@
 
 use anyhow::Result;
 use burn::tensor::backend::AutodiffBackend;
-use model::backend::{BackendKind, BackendTask, run_on};
+use config::BackendKind;
+use model::backend::{BackendTask, run_on};
 
 use crate::trainer::{Setup, train};
 

@@ -19,8 +19,7 @@ use std::time::Duration;
 use allreduce::{Inbox, PeerService, Place};
 use anyhow::{Context, Result};
 use clap::Parser;
-use model::backend::BackendKind;
-use model::config::TrainConfig;
+use config::{BackendKind, TrainConfig};
 use proto::auth::Token;
 use proto::tls::TlsFiles;
 use proto::{PROTOCOL_VERSION, Phase, RegisterRequest};
@@ -44,7 +43,7 @@ struct Args {
     #[arg(long, env = "MONODIST_COORDINATOR")]
     coordinator: String,
     /// Tensor backend.
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", value_parser = model::backend::parse_compiled)]
     backend: BackendKind,
     /// Device index on that backend.
     #[arg(long, default_value_t = 0)]

@@ -12,8 +12,8 @@ use anyhow::{Context, Result, anyhow, bail};
 use burn::module::AutodiffModule;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
+use config::TrainConfig;
 use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
-use model::config::TrainConfig;
 use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
 use model::validation::validation_maps;
 use proto::{

@@ -7,13 +7,13 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, ensure};
 use burn::tensor::backend::Backend;
+use config::TrainConfig;
 use data::gt::{DepthMap, GroundTruthFile};
 use data::kitti::read_split;
 use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, SampleOrder, TripletDataset};
 use data::npy::Array;
 use eval::metrics::DepthErrors;
 use eval::{KittiProtocol, Scaling, disp_to_depth, evaluate_kitti};
-use model::config::TrainConfig;
 use model::nets::Monodepth;
 use model::validation::validate;
 

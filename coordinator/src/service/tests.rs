@@ -7,7 +7,7 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
-use model::config::TrainConfig;
+use config::TrainConfig;
 use proto::auth::{AttachToken, Token};
 use proto::coordinator_client::CoordinatorClient;
 use proto::coordinator_server::CoordinatorServer;

@@ -222,15 +222,15 @@ fn mirror_rows(data: &[f32], width: usize) -> Vec<f32> {
 #[test]
 fn predict_runs_the_network_and_feeds_evaluate() {
     use burn::tensor::{Tensor, TensorData};
+    use config::{MonodepthConfig, TrainConfig};
     use model::backend::Cpu;
-    use model::config::TrainConfig;
-    use model::nets::{Monodepth, MonodepthConfig};
+    use model::nets::Monodepth;
 
     let dir = scratch("predict");
     // The encoder's 1/32 scale needs at least 2 x 2 for its reflection padding.
     let (h, w) = (64, 192);
     let device = Default::default();
-    let net: Monodepth<Cpu> = MonodepthConfig::new().init(&device);
+    let net = Monodepth::<Cpu>::init(&MonodepthConfig::default(), &device);
     // A checkpoint folder as the coordinator writes it.
     let checkpoint = dir.join("epoch-0001");
     std::fs::create_dir_all(&checkpoint).unwrap();
@@ -328,12 +328,12 @@ fn predict_runs_the_network_and_feeds_evaluate() {
 /// checkpoint's range are refused.
 #[test]
 fn a_checkpoint_predicts_over_the_depth_range_it_was_trained_with() {
+    use config::{MonodepthConfig, TrainConfig};
     use model::backend::Cpu;
-    use model::config::TrainConfig;
-    use model::nets::{Monodepth, MonodepthConfig};
+    use model::nets::Monodepth;
 
     let dir = scratch("depth-range");
-    let net: Monodepth<Cpu> = MonodepthConfig::new().init(&Default::default());
+    let net = Monodepth::<Cpu>::init(&MonodepthConfig::default(), &Default::default());
     let checkpoint = dir.join("epoch-0001");
     std::fs::create_dir_all(&checkpoint).unwrap();
     let weights = checkpoint.join("weights.safetensors");

@@ -9,14 +9,14 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Tensor, TensorData};
 use common::scratch;
+use config::{Decoder, Encoder, MonodepthConfig, TrainConfig};
 use data::image_io::{ImageFormat, read_rgb, write_rgb};
 use data::npy::read_npy;
 use eval::disp_to_depth;
 use eval::predict::{MAX_DEPTH, MIN_DEPTH, load_image};
 use image::RgbImage;
 use model::backend::Cpu;
-use model::config::TrainConfig;
-use model::nets::{Monodepth, MonodepthConfig};
+use model::nets::Monodepth;
 use model::resize::resize_bilinear;
 use run::{monodist, s};
 
@@ -25,8 +25,8 @@ const NET: (usize, usize) = (64, 192);
 
 /// A random-init network and a checkpoint folder holding it, as the coordinator writes one.
 fn checkpoint(dir: &Path) -> (Monodepth<Cpu>, PathBuf) {
-    let net: Monodepth<Cpu> = MonodepthConfig::new().init(&Default::default());
-    let folder = save_checkpoint(dir, &net, MonodepthConfig::new());
+    let net = Monodepth::<Cpu>::init(&MonodepthConfig::default(), &Default::default());
+    let folder = save_checkpoint(dir, &net, MonodepthConfig::default());
     (net, folder)
 }
 
@@ -237,10 +237,12 @@ fn refuses_an_empty_folder_and_mixed_modes() {
 #[test]
 fn a_bare_weights_file_of_another_architecture_names_it_with_flags() {
     let dir = scratch("picture-bare-mpvit");
-    let config = MonodepthConfig::new()
-        .with_encoder(Some(model::nets::Encoder::MpvitTiny))
-        .with_decoder(model::nets::Decoder::Hr);
-    let net: Monodepth<Cpu> = config.init(&Default::default());
+    let config = MonodepthConfig {
+        encoder: Some(Encoder::MpvitTiny),
+        decoder: Decoder::Hr,
+        ..MonodepthConfig::default()
+    };
+    let net = Monodepth::<Cpu>::init(&config, &Default::default());
     let weights = dir.join("mpvit_hr.safetensors");
     model::weights::save_module(&net, &weights).unwrap();
     let image = dir.join("photo.png");
@@ -266,8 +268,11 @@ fn a_bare_weights_file_of_another_architecture_names_it_with_flags() {
 /// Monodepth2's decoder with offset refinement, its zero-initialised offset convolutions given
 /// weights so that the offsets vary (about a pixel) as a trained network's do.
 fn refining_net() -> (Monodepth<Cpu>, MonodepthConfig) {
-    let config = MonodepthConfig::new().with_offset_refinement(true);
-    let mut net: Monodepth<Cpu> = config.init(&Default::default());
+    let config = MonodepthConfig {
+        offset_refinement: true,
+        ..MonodepthConfig::default()
+    };
+    let mut net = Monodepth::<Cpu>::init(&config, &Default::default());
     let mut tensors = model::weights::named_tensors(&net);
     for (name, data) in tensors.iter_mut() {
         if name.contains(".offset_heads.") && name.ends_with(".offset.conv.weight") {

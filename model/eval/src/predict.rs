@@ -13,22 +13,23 @@ use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::{disp_to_depth, post_process_disparity};
+use config::weights_folder::{FolderKind, WeightsFolder, WeightsFolderError};
+use config::{LossConfig, MonodepthConfig};
 use data::DataError;
 use data::image_io::{read_rgb, resize_rgb, write_planar};
 use data::kitti::{KittiRaw, SplitEntry};
 use data::npy::Array;
-use model::config::LossConfig;
-use model::nets::{DepthNet, Monodepth, MonodepthConfig};
+use model::folder_weights;
+use model::nets::{DepthNet, Monodepth};
 use model::train::to_host;
 use model::weights::{NamedTensors, WeightsError, apply_named, load_monodepth2, read_weights};
-use model::weights_folder::{FolderKind, WeightsFolder, WeightsFolderError};
 
 /// Lower end of Monodepth2's depth range for turning the sigmoid output into disparity, in
 /// metres: the range of a bare weights file unless told otherwise.
-pub const MIN_DEPTH: f32 = 0.1;
+pub const MIN_DEPTH: f32 = config::train_config::MIN_DEPTH as f32;
 /// Upper end of Monodepth2's depth range for turning the sigmoid output into disparity, in
 /// metres.
-pub const MAX_DEPTH: f32 = 100.0;
+pub const MAX_DEPTH: f32 = config::train_config::MAX_DEPTH as f32;
 
 /// The depths of sigmoid disparities 1 and 0 (Monodepth2's `--min_depth`, `--max_depth`):
 /// prediction must use the range the network was trained with.
@@ -168,14 +169,14 @@ impl Checkpoint {
         };
         Ok(Checkpoint {
             trained,
-            weights: folder.tensors()?,
+            weights: folder_weights::tensors(&folder)?,
         })
     }
 
     /// The depth network with these weights, for inference (BatchNorm uses its statistics on a
     /// backend without autodiff).
     pub fn depth_net<B: Backend>(self, device: &B::Device) -> Result<DepthNet<B>, PredictError> {
-        let mut model: Monodepth<B> = self.trained.model.init(device);
+        let mut model = Monodepth::<B>::init(&self.trained.model, device);
         if has_project_names(&self.weights) {
             apply_named(&mut model, self.weights)?;
         } else {

@@ -5,14 +5,13 @@ use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::backend::Backend;
+use config::architecture::NUM_SCALES;
 
 use super::layers::{Conv3x3, ConvBlock, upsample_nearest2};
 use super::offset::{OffsetHead, offset_heads, warp_by_offset};
 
 /// Decoder channels at scales 0..4 (full resolution of the decoder's output down to 1/16).
 pub const NUM_CH_DEC: [usize; 5] = [16, 32, 64, 128, 256];
-/// Disparity is predicted at 1, 1/2, 1/4 and 1/8 of the input.
-pub const NUM_SCALES: usize = 4;
 
 /// The decoder's shape: the encoder's channels and whether offset refinement is on.
 #[derive(Config, Debug, PartialEq)]

@@ -17,9 +17,10 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::backend::Backend;
+use config::architecture::NUM_SCALES;
 
 use super::authors_keys::{self, AuthorsWeightsError, Layout};
-use super::depth_decoder::{NUM_CH_DEC, NUM_SCALES};
+use super::depth_decoder::NUM_CH_DEC;
 use super::hr_layers::{AttentionModule, FseModule};
 use super::layers::{Conv3x3, ConvBlock, conv2d, upsample_nearest2};
 use super::offset::{OffsetHead, offset_heads, warp_by_offset};

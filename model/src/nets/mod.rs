@@ -1,7 +1,6 @@
 //! The networks: a depth network (an encoder of [`Encoder`]'s choice + a disparity decoder of
 //! [`Decoder`]'s) and a pose network (ResNet on two stacked frames + pose decoder).
 
-pub mod architecture;
 pub mod authors_keys;
 pub mod depth_decoder;
 pub mod hr_decoder;
@@ -15,151 +14,16 @@ pub mod resnet;
 pub mod swin;
 pub mod swin_layers;
 
-use burn::config::Config;
 use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
-
-pub use architecture::{ArchitectureError, Decoder, Encoder, MIN_SIZE, SIZE_MULTIPLE};
+use config::{Decoder, Encoder, MonodepthConfig};
 use depth_decoder::{DepthDecoder, DepthDecoderConfig, DepthOutput};
 use hr_decoder::{HrDepthDecoder, HrDepthDecoderConfig};
 use mpvit::{Mpvit, MpvitConfig};
 use pose_decoder::PoseDecoder;
 use resnet::{ResnetEncoder, ResnetEncoderConfig};
 use swin::{Swin, SwinConfig};
-
-/// The architecture: everything needed to build networks whose weights then load by name.
-#[derive(Config, Debug, PartialEq)]
-pub struct MonodepthConfig {
-    /// ResNet depth for the depth encoder when `encoder` is unset (configurations recorded
-    /// before the encoder was a choice): 18, 34, 50, 101 or 152.
-    #[config(default = 18)]
-    pub depth_layers: usize,
-    /// ResNet depth for the pose encoder (Monodepth2 uses 18).
-    #[config(default = 18)]
-    pub pose_layers: usize,
-    /// The paper's disparity offset refinement in Monodepth2's decoder (the HR decoder always
-    /// refines).
-    #[config(default = false)]
-    pub offset_refinement: bool,
-    /// The depth encoder; unset, the ResNet of `depth_layers`.
-    #[config(default = "None")]
-    pub encoder: Option<Encoder>,
-    /// The depth decoder.
-    #[config(default = "Decoder::Monodepth2")]
-    pub decoder: Decoder,
-}
-
-impl MonodepthConfig {
-    /// The depth encoder's ResNet depth, `None` for a transformer encoder.
-    pub fn depth_resnet_layers(&self) -> Option<usize> {
-        match self.encoder {
-            None => Some(self.depth_layers),
-            Some(encoder) => encoder.resnet_layers(),
-        }
-    }
-
-    /// Whether the depth decoder refines disparities by predicted offsets (the paper's Fig. 4):
-    /// HR-Depth's always does, Monodepth2's with `offset_refinement`.
-    pub fn refines_offsets(&self) -> bool {
-        self.decoder == Decoder::Hr || self.offset_refinement
-    }
-
-    /// The architecture in words (`resnet18 encoder, monodepth2 decoder with offset
-    /// refinement, ResNet18 pose network`): two configurations build the same networks
-    /// exactly when their descriptions are equal, however they were recorded.
-    pub fn describe(&self) -> String {
-        let name = |choice: serde_json::Value| choice.as_str().unwrap_or_default().to_string();
-        let encoder = match self.encoder {
-            Some(encoder) => name(serde_json::json!(encoder)),
-            None => format!("resnet{}", self.depth_layers),
-        };
-        let decoder = name(serde_json::json!(self.decoder));
-        let refinement = match self.refines_offsets() {
-            true => " with offset refinement",
-            false => "",
-        };
-        format!(
-            "{encoder} encoder, {decoder} decoder{refinement}, ResNet{} pose network",
-            self.pose_layers
-        )
-    }
-
-    /// Whether networks of this architecture take `height` x `width` images: the error to
-    /// report at start rather than a shape mismatch deep in the first step.
-    pub fn check(&self, height: usize, width: usize) -> Result<(), ArchitectureError> {
-        for layers in [self.depth_resnet_layers(), Some(self.pose_layers)]
-            .into_iter()
-            .flatten()
-        {
-            if ![18, 34, 50, 101, 152].contains(&layers) {
-                return Err(ArchitectureError::ResnetLayers(layers));
-            }
-        }
-        let fits = |side: usize| side >= MIN_SIZE && side.is_multiple_of(SIZE_MULTIPLE);
-        if !(fits(height) && fits(width)) {
-            return Err(ArchitectureError::Size { height, width });
-        }
-        Ok(())
-    }
-
-    /// Both networks, freshly initialised (random weights; ImageNet ones load afterwards).
-    pub fn init<B: Backend>(&self, device: &B::Device) -> Monodepth<B> {
-        let pose_encoder = ResnetEncoderConfig::new()
-            .with_layers(self.pose_layers)
-            .with_num_input_images(2);
-        Monodepth {
-            depth: self.init_depth(device),
-            pose: PoseNet {
-                encoder: pose_encoder.init(device),
-                decoder: PoseDecoder::new(pose_encoder.num_ch_enc()[4], device),
-            },
-        }
-    }
-
-    /// The depth network: exactly one encoder field and one decoder field are set.
-    fn init_depth<B: Backend>(&self, device: &B::Device) -> DepthNet<B> {
-        let mut net = DepthNet {
-            encoder: None,
-            mpvit: None,
-            swin: None,
-            decoder: None,
-            hr_decoder: None,
-        };
-        let num_ch_enc = match self.encoder {
-            Some(Encoder::SwinTiny) => {
-                let config = SwinConfig::swin_tiny();
-                net.swin = Some(config.init(device));
-                five(config.out_channels())
-            }
-            Some(mpvit @ (Encoder::MpvitTiny | Encoder::MpvitSmall)) => {
-                let config = match mpvit {
-                    Encoder::MpvitTiny => MpvitConfig::tiny(),
-                    _ => MpvitConfig::small(),
-                };
-                net.mpvit = Some(config.init(device));
-                five(config.out_channels())
-            }
-            None | Some(Encoder::Resnet18 | Encoder::Resnet50) => {
-                let layers = self.depth_resnet_layers().expect("a ResNet encoder");
-                let config = ResnetEncoderConfig::new().with_layers(layers);
-                net.encoder = Some(config.init(device));
-                config.num_ch_enc()
-            }
-        };
-        match self.decoder {
-            Decoder::Monodepth2 => {
-                let config = DepthDecoderConfig::new(num_ch_enc)
-                    .with_offset_refinement(self.offset_refinement);
-                net.decoder = Some(config.init(device));
-            }
-            Decoder::Hr => {
-                net.hr_decoder = Some(HrDepthDecoderConfig::new(num_ch_enc).init(device))
-            }
-        }
-        net
-    }
-}
 
 /// The five channel counts of a four-stage transformer encoder.
 fn five(channels: Vec<usize>) -> [usize; 5] {
@@ -186,6 +50,49 @@ pub struct DepthNet<B: Backend> {
 }
 
 impl<B: Backend> DepthNet<B> {
+    /// The depth network of `config`: exactly one encoder field and one decoder field are set.
+    fn init(config: &MonodepthConfig, device: &B::Device) -> Self {
+        let mut net = DepthNet {
+            encoder: None,
+            mpvit: None,
+            swin: None,
+            decoder: None,
+            hr_decoder: None,
+        };
+        let num_ch_enc = match config.encoder {
+            Some(Encoder::SwinTiny) => {
+                let swin = SwinConfig::swin_tiny();
+                net.swin = Some(swin.init(device));
+                five(swin.out_channels())
+            }
+            Some(kind @ (Encoder::MpvitTiny | Encoder::MpvitSmall)) => {
+                let mpvit = match kind {
+                    Encoder::MpvitTiny => MpvitConfig::tiny(),
+                    _ => MpvitConfig::small(),
+                };
+                net.mpvit = Some(mpvit.init(device));
+                five(mpvit.out_channels())
+            }
+            None | Some(Encoder::Resnet18 | Encoder::Resnet50) => {
+                let layers = config.depth_resnet_layers().expect("a ResNet encoder");
+                let resnet = ResnetEncoderConfig::new().with_layers(layers);
+                net.encoder = Some(resnet.init(device));
+                resnet.num_ch_enc()
+            }
+        };
+        match config.decoder {
+            Decoder::Monodepth2 => {
+                let decoder = DepthDecoderConfig::new(num_ch_enc)
+                    .with_offset_refinement(config.offset_refinement);
+                net.decoder = Some(decoder.init(device));
+            }
+            Decoder::Hr => {
+                net.hr_decoder = Some(HrDepthDecoderConfig::new(num_ch_enc).init(device))
+            }
+        }
+        net
+    }
+
     /// Disparities in (0, 1) at scales 0..3 (and the refinement's offsets) for images
     /// `[B, 3, H, W]` in [0, 1].
     pub fn forward(&self, images: Tensor<B, 4>) -> DepthOutput<B> {
@@ -243,6 +150,23 @@ pub struct Monodepth<B: Backend> {
     pub pose: PoseNet<B>,
 }
 
+impl<B: Backend> Monodepth<B> {
+    /// Both networks of `config`, freshly initialised (random weights; ImageNet ones load
+    /// afterwards).
+    pub fn init(config: &MonodepthConfig, device: &B::Device) -> Self {
+        let pose_encoder = ResnetEncoderConfig::new()
+            .with_layers(config.pose_layers)
+            .with_num_input_images(2);
+        Monodepth {
+            depth: DepthNet::init(config, device),
+            pose: PoseNet {
+                encoder: pose_encoder.init(device),
+                decoder: PoseDecoder::new(pose_encoder.num_ch_enc()[4], device),
+            },
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -258,7 +182,7 @@ mod tests {
     /// converted weights: `depth.encoder.*`, `depth.decoder.*`, `pose.*`.
     #[test]
     fn default_keeps_monodepth2_names() {
-        let net = MonodepthConfig::new().init::<Cpu>(&Default::default());
+        let net = Monodepth::<Cpu>::init(&MonodepthConfig::default(), &Default::default());
         let names = named_tensors(&net);
         assert!(names.contains_key("depth.encoder.conv1.weight"));
         assert!(names.contains_key("depth.decoder.dispconvs.0.conv.weight"));
@@ -275,28 +199,17 @@ mod tests {
     #[test]
     fn hr_decoder_outputs_like_monodepth2s() {
         let device = Default::default();
-        let net = MonodepthConfig::new()
-            .with_decoder(Decoder::Hr)
-            .init::<Cpu>(&device);
+        let config = MonodepthConfig {
+            decoder: Decoder::Hr,
+            ..MonodepthConfig::default()
+        };
+        let net = Monodepth::<Cpu>::init(&config, &device);
         let images = Tensor::random([1, 3, 64, 96], Distribution::Uniform(0.0, 1.0), &device);
         let out = net.depth.forward(images);
         let dims = |ts: &[Tensor<Cpu, 4>]| ts.iter().map(|t| t.dims()).collect::<Vec<_>>();
         let expected = |c| (0..4).map(|s| [1, c, 64 >> s, 96 >> s]).collect::<Vec<_>>();
         assert_eq!(dims(&out.disps), expected(1));
         assert_eq!(dims(&out.offsets), expected(2)[..3]);
-    }
-
-    #[test]
-    fn check_names_sizes_and_depths_the_networks_cannot_take() {
-        let config = MonodepthConfig::new().with_encoder(Some(Encoder::MpvitTiny));
-        assert_eq!(config.check(192, 640), Ok(()));
-        assert_eq!(config.check(64, 96), Ok(()));
-        for (height, width) in [(200, 640), (32, 64), (64, 100)] {
-            let err = config.check(height, width).unwrap_err();
-            assert_eq!(err, ArchitectureError::Size { height, width });
-        }
-        let odd = MonodepthConfig::new().with_depth_layers(20);
-        assert_eq!(odd.check(64, 64), Err(ArchitectureError::ResnetLayers(20)));
     }
 
     /// Two batches of pairs in one training pass give what two passes give: the same poses,

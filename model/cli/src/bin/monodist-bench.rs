@@ -8,19 +8,18 @@
 
 use anyhow::Result;
 use clap::Parser;
+use config::{BackendKind, Decoder, Encoder, Precision, TrainConfig};
 use model::backend::{
-    BackendKind, BackendTask, GpuRuntimeOptions, check_device, device_report, run_on,
+    BackendTask, GpuRuntimeOptions, check_device, device_report, parse_compiled, run_on,
 };
 use model::bench::{StepTiming, profile_phases, time_steps};
-use model::config::TrainConfig;
-use model::nets::{Decoder, Encoder};
-use model::precision::Precision;
+use model::nets::Monodepth;
 
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
     /// cpu, cuda or wgpu (those compiled into this binary).
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", value_parser = parse_compiled)]
     backend: BackendKind,
     /// Device index for GPU backends.
     #[arg(long, default_value_t = 0)]
@@ -79,7 +78,8 @@ impl BackendTask for Bench<'_> {
     type Output = Result<(StepTiming, usize)>;
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> Self::Output {
         let (config, args) = (self.config, self.args);
-        let params = burn::module::Module::num_params(&config.model.init::<B>(&device));
+        let params =
+            burn::module::Module::num_params(&Monodepth::<B>::init(&config.model, &device));
         // Each step's time as it ends, so that a run cut short still tells how far it got.
         let timing = time_steps::<B>(config, &device, args.warmup, args.steps, |step, time| {
             eprintln!("    step {step}: {:.1} ms", time.as_secs_f64() * 1e3)

@@ -13,6 +13,7 @@ use anyhow::{Context, Result, bail};
 use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use config::{BackendKind, Decoder, Encoder, MonodepthConfig};
 use data::calib::IntrinsicsSource;
 use data::gt::{GroundTruthSource, VelodyneDepth, export_ground_truth, write_ground_truth};
 use data::image_io::ImageFormat;
@@ -23,8 +24,7 @@ use data::npy::{Array, read_npy, write_npy};
 use data::synth::{SynthConfig, generate};
 use eval::predict::{Checkpoint, DepthRange, MAX_DEPTH, MIN_DEPTH, Trained, predict_disparities};
 use eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
-use model::backend::{BackendKind, BackendTask, run_on};
-use model::nets::{Decoder, Encoder, MonodepthConfig};
+use model::backend::{BackendTask, parse_compiled, run_on};
 
 #[derive(Parser)]
 #[command(
@@ -142,7 +142,7 @@ struct InferenceArgs {
     #[arg(long)]
     post_process: bool,
     /// cpu, cuda or wgpu (those compiled into this binary).
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", value_parser = parse_compiled)]
     backend: BackendKind,
     /// Device index for GPU backends.
     #[arg(long, default_value_t = 0)]
@@ -558,11 +558,13 @@ fn load_checkpoint(weights: &Path, args: &InferenceArgs) -> Result<Checkpoint> {
     )
     .context("--min-depth and --max-depth")?;
     let bare = Trained {
-        model: MonodepthConfig::new()
-            .with_depth_layers(args.depth_layers)
-            .with_encoder(args.encoder)
-            .with_decoder(args.decoder)
-            .with_offset_refinement(args.offset_refinement),
+        model: MonodepthConfig {
+            depth_layers: args.depth_layers,
+            encoder: args.encoder,
+            decoder: args.decoder,
+            offset_refinement: args.offset_refinement,
+            ..MonodepthConfig::default()
+        },
         height: args.height,
         width: args.width,
         depth_range,

@@ -1,35 +1,28 @@
 //! The folder a run's weights start from ([`TrainConfig::load_weights`], Monodepth2's
 //! `--load_weights_folder`), and the folders prediction reads: a checkpoint of this project
-//! (`checkpoints/epoch-NNNN/`) or a model as Monodepth2's `save_model` writes it.
+//! (`checkpoints/epoch-NNNN/`) or a model as Monodepth2's `save_model` writes it. What a
+//! folder holds is found here; the `model` crate reads its tensors into networks.
 //!
 //! Every network's weights come from the folder; an optimizer state beside them
-//! (`optimizer.safetensors`, Monodepth2's `adam.pth`) is not read: fine-tuning starts AdamW
-//! afresh, as Monodepth2 does when the folder has no `adam.pth`.
+//! ([`OPTIMIZER`], Monodepth2's `adam.pth`) is not read: fine-tuning starts AdamW afresh, as
+//! Monodepth2 does when the folder has no `adam.pth`.
 //!
-//! [`TrainConfig::load_weights`]: crate::config::TrainConfig::load_weights
+//! [`TrainConfig::load_weights`]: crate::TrainConfig::load_weights
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::backend::Backend;
+use crate::architecture::{Decoder, MonodepthConfig};
+use crate::checkpoint_files::{CONFIG, OPTIMIZER, WEIGHTS};
+use crate::train_config::TrainConfig;
 
-use crate::config::TrainConfig;
-use crate::nets::{Decoder, Monodepth, MonodepthConfig};
-use crate::weights::{
-    NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors, read_weights,
-};
-
-/// A checkpoint's weights, in this project's parameter names.
-pub const CHECKPOINT_WEIGHTS: &str = "weights.safetensors";
-/// A checkpoint's training configuration, which records the architecture.
-pub const CHECKPOINT_CONFIG: &str = "config.json";
 /// Monodepth2's four networks, each saved by `save_model` as `NAME.pth`; their keys are read
-/// as `NAME.` + the state dict's key, the names [`load_monodepth2`] maps.
+/// as `NAME.` + the state dict's key, the names the `model` crate's `load_monodepth2` maps.
 pub const MONODEPTH2_PARTS: [&str; 4] = ["encoder", "depth", "pose_encoder", "pose"];
 /// The extensions a Monodepth2 part is looked for under, in order: the `.pth` Monodepth2
 /// writes, then safetensors under the same keys (a converted model).
 const MONODEPTH2_EXTENSIONS: [&str; 2] = ["pth", "safetensors"];
 /// Optimizer states a folder may hold, which fine-tuning does not use.
-const OPTIMIZER_FILES: [&str; 2] = ["optimizer.safetensors", "adam.pth"];
+const OPTIMIZER_FILES: [&str; 2] = [OPTIMIZER, "adam.pth"];
 
 /// What a weights folder holds.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,7 +50,7 @@ pub enum WeightsFolderError {
     NotAFolder(PathBuf),
     /// The folder holds neither kind of weights.
     #[error(
-        "{} holds neither a checkpoint ({CHECKPOINT_WEIGHTS} and {CHECKPOINT_CONFIG}) nor \
+        "{} holds neither a checkpoint ({WEIGHTS} and {CONFIG}) nor \
          Monodepth2's weights (encoder.pth, depth.pth, pose_encoder.pth and pose.pth){}",
         dir.display(),
         missing_list(missing)
@@ -86,9 +79,6 @@ pub enum WeightsFolderError {
         /// The run's.
         wanted: String,
     },
-    /// A weights file cannot be read or does not fit the networks.
-    #[error(transparent)]
-    Weights(#[from] WeightsError),
 }
 
 fn missing_list(missing: &[String]) -> String {
@@ -99,15 +89,15 @@ fn missing_list(missing: &[String]) -> String {
 }
 
 impl WeightsFolder {
-    /// Finds what `dir` holds: a checkpoint when it has [`CHECKPOINT_WEIGHTS`] and
-    /// [`CHECKPOINT_CONFIG`] (whose configuration is read), else Monodepth2's model when every
+    /// Finds what `dir` holds: a checkpoint when it has [`WEIGHTS`] and
+    /// [`CONFIG`] (whose configuration is read), else Monodepth2's model when every
     /// one of [`MONODEPTH2_PARTS`] is there.
     pub fn open(dir: &Path) -> Result<Self, WeightsFolderError> {
         if !dir.is_dir() {
             return Err(WeightsFolderError::NotAFolder(dir.into()));
         }
-        let config_path = dir.join(CHECKPOINT_CONFIG);
-        let kind = if dir.join(CHECKPOINT_WEIGHTS).is_file() && config_path.is_file() {
+        let config_path = dir.join(CONFIG);
+        let kind = if dir.join(WEIGHTS).is_file() && config_path.is_file() {
             FolderKind::Checkpoint(Box::new(read_config(&config_path)?))
         } else {
             FolderKind::Monodepth2(monodepth2_parts(dir)?)
@@ -142,38 +132,6 @@ impl WeightsFolder {
             found,
             wanted: wanted.describe(),
         })
-    }
-
-    /// Every tensor of the folder: a checkpoint's in this project's names, a Monodepth2
-    /// model's as [`load_monodepth2`] takes them (each file's keys prefixed by its part).
-    pub fn tensors(&self) -> Result<NamedTensors, WeightsError> {
-        match &self.kind {
-            FolderKind::Checkpoint(_) => read_safetensors(&self.dir.join(CHECKPOINT_WEIGHTS)),
-            FolderKind::Monodepth2(files) => {
-                let mut merged = NamedTensors::new();
-                for (part, file) in MONODEPTH2_PARTS.iter().zip(files) {
-                    let tensors = read_weights(file)?;
-                    merged.extend(tensors.into_iter().map(|(k, v)| (format!("{part}.{k}"), v)));
-                }
-                Ok(merged)
-            }
-        }
-    }
-
-    /// Loads every network of `model` from the folder, after checking that its architecture
-    /// is `wanted`'s (the one `model` was built from).
-    pub fn load_into<B: Backend>(
-        &self,
-        model: &mut Monodepth<B>,
-        wanted: &MonodepthConfig,
-    ) -> Result<(), WeightsFolderError> {
-        self.check_fits(wanted)?;
-        let tensors = self.tensors()?;
-        match self.kind {
-            FolderKind::Checkpoint(_) => apply_named(model, tensors)?,
-            FolderKind::Monodepth2(_) => load_monodepth2(model, tensors)?,
-        }
-        Ok(())
     }
 
     /// The optimizer state the folder holds, if any: not used, which whoever starts the run

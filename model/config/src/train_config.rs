@@ -3,13 +3,14 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::config::Config;
-use burn::tensor::DType;
 use serde::{Deserialize, Serialize};
 
-use crate::nets::depth_decoder::NUM_SCALES;
-use crate::nets::{Decoder, Encoder, MonodepthConfig};
-use crate::precision::Precision;
+use crate::architecture::{Decoder, Encoder, MonodepthConfig, NUM_SCALES};
+
+/// Depth of sigmoid disparity 1 (Monodepth2's `min_depth`), in the network's up-to-scale units.
+pub const MIN_DEPTH: f64 = 0.1;
+/// Depth of sigmoid disparity 0 (Monodepth2's `max_depth`).
+pub const MAX_DEPTH: f64 = 100.0;
 
 /// How the learning rate decays over epochs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -67,55 +68,82 @@ pub enum MvcSources {
     Next,
 }
 
+/// A number format for the teacher's forward passes (the `model` crate maps it to burn's
+/// dtype).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum Precision {
+    /// Single precision, as the student.
+    F32,
+    /// IEEE half precision: half the bytes of f32, values up to 65504.
+    F16,
+}
+
 /// AdamW with PyTorch's conventions (burn's own defaults differ: eps 1e-5, weight decay 1e-4).
-#[derive(Config, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct OptimizerConfig {
     /// Learning rate at epoch 0.
-    #[config(default = 1e-4)]
     pub lr: f64,
     /// Decay rate of the first moment estimate.
-    #[config(default = 0.9)]
     pub beta1: f64,
     /// Decay rate of the second moment estimate.
-    #[config(default = 0.999)]
     pub beta2: f64,
     /// Added to the root of the second moment, for numerical stability.
-    #[config(default = 1e-8)]
     pub epsilon: f64,
     /// Decoupled weight decay, per unit learning rate (PyTorch's `weight_decay`).
-    #[config(default = 1e-2)]
     pub weight_decay: f64,
     /// How the learning rate decays over epochs.
-    #[config(default = "LrSchedule::Exponential { gamma: 0.9 }")]
     pub schedule: LrSchedule,
+}
+
+impl Default for OptimizerConfig {
+    /// The paper's: lr 1e-4 decaying by 0.9 an epoch, PyTorch's AdamW moments and weight decay.
+    fn default() -> Self {
+        OptimizerConfig {
+            lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-8,
+            weight_decay: 1e-2,
+            schedule: LrSchedule::Exponential { gamma: 0.9 },
+        }
+    }
 }
 
 /// Monodepth2's loss options (its `--disable_automasking`, `--no_ssim`, `--avg_reprojection`,
 /// `--disparity_smoothness`, `--scales`, `--min_depth`, `--max_depth`), with its defaults.
-#[derive(Config, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LossConfig {
     /// The per-pixel minimum also runs over the unwarped sources, so that pixels that do not
     /// move (a static camera, objects moving with it) drop out of the loss.
-    #[config(default = true)]
     pub automasking: bool,
     /// The photometric error is 0.85 SSIM + 0.15 L1; without, L1 alone.
-    #[config(default = true)]
     pub ssim: bool,
     /// The sources' errors are averaged per pixel instead of taking their minimum.
-    #[config(default = false)]
     pub avg_reprojection: bool,
     /// Weight of the edge-aware smoothness at scale 0; scale s uses it divided by 2^s.
-    #[config(default = 1e-3)]
     pub disparity_smoothness: f64,
     /// The decoder's scales the loss uses, ascending, each below 4 (0 is full resolution).
-    #[config(default = "vec![0, 1, 2, 3]")]
     pub scales: Vec<usize>,
     /// Depth of sigmoid disparity 1, in the network's up-to-scale units.
-    #[config(default = "crate::geometry::MIN_DEPTH")]
     pub min_depth: f64,
     /// Depth of sigmoid disparity 0.
-    #[config(default = "crate::geometry::MAX_DEPTH")]
     pub max_depth: f64,
+}
+
+impl Default for LossConfig {
+    /// Monodepth2's defaults.
+    fn default() -> Self {
+        LossConfig {
+            automasking: true,
+            ssim: true,
+            avg_reprojection: false,
+            disparity_smoothness: 1e-3,
+            scales: vec![0, 1, 2, 3],
+            min_depth: MIN_DEPTH,
+            max_depth: MAX_DEPTH,
+        }
+    }
 }
 
 impl LossConfig {
@@ -161,143 +189,164 @@ pub enum LossConfigError {
 }
 
 /// The paper's additions to Monodepth2, each switchable for the ablations.
-#[derive(Config, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MethodConfig {
     /// Self-reference distillation from the previous epoch's snapshot (from epoch 2 on).
-    #[config(default = false)]
     pub distillation: bool,
     /// Weight of the distillation loss.
-    #[config(default = 0.1)]
     pub gamma: f64,
     /// Which teacher depths the multiview check trusts.
-    #[config(default = "MaskKind::Hard")]
     pub mask: MaskKind,
     /// Hard mask: a pixel's reprojection error must be below `alpha` times its image's mean.
-    #[config(default = 4.0)]
     pub alpha: f64,
     /// Hard mask: a pixel's geometric error must be below `beta` times its image's mean.
-    #[config(default = 4.0)]
     pub beta: f64,
     /// Which source frames the multiview check uses.
-    #[config(default = "MvcSources::Both")]
     pub sources: MvcSources,
     /// Use the teacher's pose for the multiview check (the paper); else the student's.
-    #[config(default = true)]
     pub teacher_pose: bool,
     /// The number format of the frozen teacher's forward passes (its depths and poses come
     /// back in f32 for the multiview check and the loss); f32 when absent.
-    #[config(default = "None")]
     pub teacher_precision: Option<Precision>,
 }
 
-impl MethodConfig {
-    /// The dtype of the teacher's forward passes: [`teacher_precision`](Self::teacher_precision),
-    /// f32 when absent.
-    pub fn teacher_dtype(&self) -> DType {
-        self.teacher_precision.unwrap_or(Precision::F32).dtype()
+impl Default for MethodConfig {
+    /// Monodepth2 alone (distillation off), the paper's settings for the rest.
+    fn default() -> Self {
+        MethodConfig {
+            distillation: false,
+            gamma: 0.1,
+            mask: MaskKind::Hard,
+            alpha: 4.0,
+            beta: 4.0,
+            sources: MvcSources::Both,
+            teacher_pose: true,
+            teacher_precision: None,
+        }
     }
 }
 
 /// Everything a training run is: data, input size, batching, networks, optimiser and method.
-#[derive(Config, Debug, PartialEq)]
+///
+/// The fields [`new`](Self::new) takes come first: that is the order checkpoints' `config.json`
+/// has recorded them in since burn's `Config` derive wrote it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
     /// KITTI raw root (or a dataset made by `monodist synth`).
     pub data: PathBuf,
     /// Training split file in Monodepth2's format.
     pub split: PathBuf,
-    /// Held-out split the workers validate on after every epoch (Monodepth2's
-    /// `val_files.txt`): the photometric loss, and with `val_gt` the depth metrics.
-    #[config(default = "None")]
-    pub val_split: Option<PathBuf>,
-    /// Ground truth of `val_split`'s lines, in order, as `monodist export-gt` writes it.
-    #[config(default = "None")]
-    pub val_gt: Option<PathBuf>,
-    /// Network input height, in pixels.
-    #[config(default = 192)]
-    pub height: usize,
-    /// Network input width, in pixels.
-    #[config(default = 640)]
-    pub width: usize,
-    /// Samples per worker per micro-batch.
-    #[config(default = 12)]
-    pub batch_size: usize,
-    /// Micro-batches accumulated per optimiser step on each worker.
-    #[config(default = 1)]
-    pub grad_accum: usize,
-    /// Number of workers (data-parallel replicas).
-    #[config(default = 1)]
-    pub workers: usize,
-    /// Number of epochs to train.
-    #[config(default = 20)]
-    pub epochs: usize,
-    /// Cap on optimiser steps per epoch (the whole shard when absent).
-    #[config(default = "None")]
-    pub steps_per_epoch: Option<usize>,
-    /// Seed of the initial weights, the epoch order and the augmentation.
-    #[config(default = 0)]
-    pub seed: u64,
-    /// Also checkpoint inside epochs, after every optimiser step of the run whose number is a
-    /// multiple of this (an epoch's last step has the epoch's checkpoint). The ranks then
-    /// average their BatchNorm running statistics there as at an epoch's end: each rank's
-    /// statistics are an exponential moving average, linear in its batches, so that changes
-    /// only their rounding, and a resume from such a checkpoint is exact.
-    #[config(default = "None")]
-    pub save_every_steps: Option<u64>,
-    /// Lost workers the run replaces before it gives up (elastic recovery): the survivors
-    /// keep the last step every replica completed, and the ring re-forms with a replacement
-    /// that starts from a survivor's state. Above 0 the ranks also average their BatchNorm
-    /// running statistics every step (with the gradient, in the same all-reduce), so that
-    /// any survivor holds the whole state.
-    #[config(default = 0)]
-    pub max_restarts: u32,
     /// The networks' architecture.
     pub model: MonodepthConfig,
     /// AdamW's settings and the learning-rate schedule.
     pub optimizer: OptimizerConfig,
     /// The paper's additions (distillation, multiview mask) and their settings.
     pub method: MethodConfig,
+    /// Held-out split the workers validate on after every epoch (Monodepth2's
+    /// `val_files.txt`): the photometric loss, and with `val_gt` the depth metrics.
+    pub val_split: Option<PathBuf>,
+    /// Ground truth of `val_split`'s lines, in order, as `monodist export-gt` writes it.
+    pub val_gt: Option<PathBuf>,
+    /// Network input height, in pixels.
+    pub height: usize,
+    /// Network input width, in pixels.
+    pub width: usize,
+    /// Samples per worker per micro-batch.
+    pub batch_size: usize,
+    /// Micro-batches accumulated per optimiser step on each worker.
+    pub grad_accum: usize,
+    /// Number of workers (data-parallel replicas).
+    pub workers: usize,
+    /// Number of epochs to train.
+    pub epochs: usize,
+    /// Cap on optimiser steps per epoch (the whole shard when absent).
+    pub steps_per_epoch: Option<usize>,
+    /// Seed of the initial weights, the epoch order and the augmentation.
+    pub seed: u64,
+    /// Also checkpoint inside epochs, after every optimiser step of the run whose number is a
+    /// multiple of this (an epoch's last step has the epoch's checkpoint). The ranks then
+    /// average their BatchNorm running statistics there as at an epoch's end: each rank's
+    /// statistics are an exponential moving average, linear in its batches, so that changes
+    /// only their rounding, and a resume from such a checkpoint is exact.
+    pub save_every_steps: Option<u64>,
+    /// Lost workers the run replaces before it gives up (elastic recovery): the survivors
+    /// keep the last step every replica completed, and the ring re-forms with a replacement
+    /// that starts from a survivor's state. Above 0 the ranks also average their BatchNorm
+    /// running statistics every step (with the gradient, in the same all-reduce), so that
+    /// any survivor holds the whole state.
+    pub max_restarts: u32,
     /// Monodepth2's loss options.
-    #[config(default = "LossConfig::new()")]
     pub loss: LossConfig,
     /// ImageNet weights of the depth encoder, in the official file of `model`'s encoder
     /// (torchvision's ResNet `.pth`, MPViT's or Swin's `{'model': ...}` checkpoint; see
-    /// [`crate::pretrained`]); also the pose encoder's when that is the same ResNet, as
+    /// [`crate::pretrained_urls`]); also the pose encoder's when that is the same ResNet, as
     /// Monodepth2's `--weights_init pretrained`. Random initialisation when absent.
-    #[config(default = "None")]
     pub pretrained: Option<PathBuf>,
     /// Torchvision's ImageNet ResNet of the pose encoder, when it is not `pretrained` (a depth
     /// encoder other than the pose network's ResNet); see [`Self::pose_pretrained_file`].
-    #[config(default = "None")]
     pub pose_pretrained: Option<PathBuf>,
     /// The folder every network's weights start from, to fine-tune: a checkpoint of this
     /// project or a Monodepth2 model (see [`crate::weights_folder`]). Loaded after `pretrained`,
     /// so it wins (the coordinator refuses both). The optimizer starts afresh.
-    #[config(default = "None")]
     pub load_weights: Option<PathBuf>,
     /// Flip and colour-jitter augmentation.
-    #[config(default = true)]
     pub augment: bool,
     /// Monodepth2's 1e-5 noise on the auto-mask's identity terms, drawn by the loader with
     /// each sample.
-    #[config(default = true)]
     pub tie_break_noise: bool,
     /// Skip split lines whose frames are missing instead of failing.
-    #[config(default = false)]
     pub skip_missing: bool,
     /// Drop samples whose images cannot be decoded instead of failing.
-    #[config(default = false)]
     pub skip_bad: bool,
 }
 
 impl TrainConfig {
+    /// A run of these networks, optimizer and method on `data`'s `split`; every other field
+    /// takes its default.
+    pub fn new(
+        data: PathBuf,
+        split: PathBuf,
+        model: MonodepthConfig,
+        optimizer: OptimizerConfig,
+        method: MethodConfig,
+    ) -> Self {
+        TrainConfig {
+            data,
+            split,
+            model,
+            optimizer,
+            method,
+            val_split: None,
+            val_gt: None,
+            height: 192,
+            width: 640,
+            batch_size: 12,
+            grad_accum: 1,
+            workers: 1,
+            epochs: 20,
+            steps_per_epoch: None,
+            seed: 0,
+            save_every_steps: None,
+            max_restarts: 0,
+            loss: LossConfig::default(),
+            pretrained: None,
+            pose_pretrained: None,
+            load_weights: None,
+            augment: true,
+            tie_break_noise: true,
+            skip_missing: false,
+            skip_bad: false,
+        }
+    }
+
     /// A run of Monodepth2 (no distillation, no offset refinement).
     pub fn baseline(data: PathBuf, split: PathBuf) -> Self {
         TrainConfig::new(
             data,
             split,
-            MonodepthConfig::new(),
-            OptimizerConfig::new(),
-            MethodConfig::new(),
+            MonodepthConfig::default(),
+            OptimizerConfig::default(),
+            MethodConfig::default(),
         )
     }
 
@@ -341,8 +390,9 @@ impl TrainConfig {
 
     /// Reads a recorded configuration (a checkpoint's `config.json`, the coordinator's message)
     /// that may predate fields of this version: each field it lacks takes its default, as
-    /// `TrainConfig::new` gives it. burn's `Config` derive gives serde no field defaults, so
-    /// without this every added field would make earlier checkpoints unreadable.
+    /// `TrainConfig::new` gives it. The derived `Deserialize` knows no field defaults (a missing
+    /// field is an error, or `None` for an option), so without this every added field would
+    /// make earlier checkpoints unreadable.
     pub fn from_recorded_json(json: &str) -> serde_json::Result<Self> {
         let recorded: serde_json::Value = serde_json::from_str(json)?;
         serde_json::from_value(Self::completed(recorded)?)

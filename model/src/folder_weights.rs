@@ -1,0 +1,58 @@
+//! The tensors of a weights folder ([`config::weights_folder`] finds what it holds: a
+//! checkpoint of this project or Monodepth2's model), read and loaded into networks.
+
+use std::path::Path;
+
+use burn::tensor::backend::Backend;
+use config::MonodepthConfig;
+use config::checkpoint_files::WEIGHTS;
+use config::weights_folder::{FolderKind, MONODEPTH2_PARTS, WeightsFolder, WeightsFolderError};
+
+use crate::nets::Monodepth;
+use crate::weights::{
+    NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors, read_weights,
+};
+
+/// Why a folder's weights cannot be loaded into networks.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The folder holds no weights, or not these networks'.
+    #[error(transparent)]
+    Folder(#[from] WeightsFolderError),
+    /// A weights file cannot be read or does not fit the networks.
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
+}
+
+/// Every tensor of the folder: a checkpoint's in this project's names, a Monodepth2 model's
+/// as [`load_monodepth2`] takes them (each file's keys prefixed by its part).
+pub fn tensors(folder: &WeightsFolder) -> Result<NamedTensors, WeightsError> {
+    match &folder.kind {
+        FolderKind::Checkpoint(_) => read_safetensors(&folder.dir.join(WEIGHTS)),
+        FolderKind::Monodepth2(files) => {
+            let mut merged = NamedTensors::new();
+            for (part, file) in MONODEPTH2_PARTS.iter().zip(files) {
+                let tensors = read_weights(file)?;
+                merged.extend(tensors.into_iter().map(|(k, v)| (format!("{part}.{k}"), v)));
+            }
+            Ok(merged)
+        }
+    }
+}
+
+/// Loads every network of `model` from the folder `dir`, after checking that its
+/// architecture is `wanted`'s (the one `model` was built from).
+pub fn load<B: Backend>(
+    dir: &Path,
+    model: &mut Monodepth<B>,
+    wanted: &MonodepthConfig,
+) -> Result<(), LoadError> {
+    let folder = WeightsFolder::open(dir)?;
+    folder.check_fits(wanted)?;
+    let tensors = tensors(&folder)?;
+    match folder.kind {
+        FolderKind::Checkpoint(_) => apply_named(model, tensors)?,
+        FolderKind::Monodepth2(_) => load_monodepth2(model, tensors)?,
+    }
+    Ok(())
+}
