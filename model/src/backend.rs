@@ -9,9 +9,10 @@ use std::str::FromStr;
 /// burn's portable CPU backend.
 #[cfg(feature = "cpu")]
 pub type Cpu = burn::backend::Flex;
-/// NVIDIA GPUs through CubeCL's CUDA runtime.
+/// NVIDIA GPUs through CubeCL's CUDA runtime, the convolutions through cuDNN where it loads
+/// (see [`ConvEngine`]).
 #[cfg(feature = "cuda")]
-pub type Cuda = burn::backend::Cuda;
+pub type Cuda = cudnn_backend::Cuda;
 /// Vulkan / Metal / DX12 through CubeCL's wgpu runtime.
 #[cfg(feature = "wgpu")]
 pub type Wgpu = burn::backend::Wgpu;
@@ -94,6 +95,9 @@ pub enum BackendError {
     /// The CUDA driver failed to count its devices; holds its message.
     #[error("the CUDA driver did not start: {0}")]
     CudaDriver(String),
+    /// The convolution settings cannot be applied (`--conv cudnn` without cuDNN); holds why.
+    #[error("{0}")]
+    Convolutions(String),
     /// The CUDA device index is not below the number of devices the driver sees.
     #[error(
         "CUDA device {index} does not exist: the driver sees {count} (CUDA_VISIBLE_DEVICES may hide some)"
@@ -202,32 +206,78 @@ impl FromStr for BackendKind {
     }
 }
 
+/// What runs the 2-D convolutions of the CUDA backend.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum ConvEngine {
+    /// cuDNN when the library loads (said at start), else CubeCL's kernels.
+    #[default]
+    Auto,
+    /// cuDNN, or refuse to start.
+    Cudnn,
+    /// CubeCL's own kernels.
+    Cubecl,
+}
+
 /// How the GPU runtime is set up for this process. Must be applied before the first GPU
-/// operation: CubeCL reads its configuration once.
-#[derive(Clone, Debug, Default)]
+/// operation: CubeCL and the convolution engine read their configuration once.
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
 pub struct GpuRuntimeOptions {
-    /// Keep compiled kernels and autotune results here, so that later runs (and other machines
-    /// sharing the folder) skip compilation and tuning. Without it CubeCL caches under
-    /// `target/`.
+    /// Folder for compiled kernels, autotune results and cuDNN's algorithm choices: later
+    /// runs (and every worker sharing the folder) skip compilation, tuning and searches.
+    /// Without it CubeCL caches under `target/`.
+    #[cfg_attr(feature = "clap", arg(long, env = "MONODIST_KERNEL_CACHE"))]
     pub kernel_cache: Option<std::path::PathBuf>,
-    /// Time every kernel and write a table of the time per kernel name to this file at each
-    /// device sync (CubeCL's profiling log). Slows the run: for finding where time goes.
+    /// Time every GPU kernel and write the time per kernel name to this file at each device
+    /// sync (the last table is the last step). Slows the run: for finding where time goes.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub kernel_profile: Option<std::path::PathBuf>,
-    /// Log every autotuned key (its candidates' times and the winner) to this file: where a
-    /// cold start spends its minutes.
+    /// Log every autotuned kernel key (its candidates' times and the winner) to this file:
+    /// where a cold start spends its minutes.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub autotune_log: Option<std::path::PathBuf>,
+    /// What runs the CUDA backend's convolutions: `auto` takes cuDNN 9 when it loads (from
+    /// the loader's path: LD_LIBRARY_PATH), `cudnn` refuses to start without it, `cubecl`
+    /// keeps CubeCL's kernels.
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value = "auto"))]
+    pub conv: ConvEngine,
+    /// Let cuDNN use TF32 tensor cores for f32 convolutions (`on`, PyTorch's default), or
+    /// compute them in strict f32 (`off`).
+    #[cfg_attr(
+        feature = "clap",
+        arg(long, default_value = "on", action = clap::ArgAction::Set,
+            value_parser = clap::builder::BoolishValueParser::new())
+    )]
+    pub tf32: bool,
+}
+
+impl Default for GpuRuntimeOptions {
+    fn default() -> Self {
+        GpuRuntimeOptions {
+            kernel_cache: None,
+            kernel_profile: None,
+            autotune_log: None,
+            conv: ConvEngine::Auto,
+            tf32: true,
+        }
+    }
 }
 
 impl GpuRuntimeOptions {
-    /// Whether any option is set (so that a build without a GPU backend should say it ignores
-    /// them).
+    /// Whether any option differs from its default (so that a build without a GPU backend
+    /// should say it ignores them).
     pub fn any(&self) -> bool {
-        self.kernel_cache.is_some() || self.kernel_profile.is_some() || self.autotune_log.is_some()
+        self.kernel_cache.is_some()
+            || self.kernel_profile.is_some()
+            || self.autotune_log.is_some()
+            || self.conv != ConvEngine::Auto
+            || !self.tf32
     }
 
-    /// Apply the options; returns false (and does nothing) in a build without a GPU backend.
+    /// Apply the options; `Ok(false)` (doing nothing) in a build without a GPU backend.
     /// Environment variables such as `CUBECL_AUTOTUNE_LEVEL` still override.
-    pub fn apply(&self) -> bool {
+    pub fn apply(&self) -> Result<bool, BackendError> {
         #[cfg(any(feature = "cuda", feature = "wgpu"))]
         {
             use cubecl::config::cache::CacheConfig;
@@ -248,13 +298,55 @@ impl GpuRuntimeOptions {
                 config.autotune.logger.append = false;
             }
             CubeClRuntimeConfig::set(config.override_from_env());
-            true
+            #[cfg(feature = "cuda")]
+            self.apply_convolutions()?;
+            Ok(true)
         }
         #[cfg(not(any(feature = "cuda", feature = "wgpu")))]
         {
-            false
+            Ok(false)
         }
     }
+
+    #[cfg(feature = "cuda")]
+    fn apply_convolutions(&self) -> Result<(), BackendError> {
+        let engine = match self.conv {
+            ConvEngine::Auto => cudnn_backend::ConvEngine::Auto,
+            ConvEngine::Cudnn => cudnn_backend::ConvEngine::Cudnn,
+            ConvEngine::Cubecl => cudnn_backend::ConvEngine::Cubecl,
+        };
+        cudnn_backend::configure(cudnn_backend::Settings {
+            engine,
+            tf32: self.tf32,
+            cache_dir: self.kernel_cache.clone(),
+        })
+        .map_err(|e| BackendError::Convolutions(e.to_string()))
+    }
+
+    /// One line on what runs the convolutions (CUDA builds), for a run's start.
+    pub fn describe_convolutions(&self) -> Option<String> {
+        #[cfg(feature = "cuda")]
+        return Some(cudnn_backend::describe());
+        #[cfg(not(feature = "cuda"))]
+        None
+    }
+}
+
+/// How many convolution passes (forward, data gradient, weight gradient) ran on cuDNN and on
+/// CubeCL in this process (CUDA builds): what shows that they reach cuDNN.
+pub fn convolution_counts() -> Option<String> {
+    #[cfg(feature = "cuda")]
+    {
+        let counts = cudnn_backend::counts();
+        let list = |c: [u64; 3]| format!("{} forward, {} data gradient, {} weight gradient", c[0], c[1], c[2]);
+        Some(format!(
+            "convolution passes: cuDNN {}; CubeCL {}",
+            list(counts.cudnn),
+            list(counts.cubecl)
+        ))
+    }
+    #[cfg(not(feature = "cuda"))]
+    None
 }
 
 /// What a device is, for benchmark tables.

@@ -49,10 +49,8 @@ struct Args {
     /// Device index on that backend.
     #[arg(long, default_value_t = 0)]
     device: usize,
-    /// Folder for compiled GPU kernels and autotune results: later runs (and every worker
-    /// sharing the folder) skip compilation and tuning.
-    #[arg(long, env = "MONODIST_KERNEL_CACHE")]
-    kernel_cache: Option<PathBuf>,
+    #[command(flatten)]
+    gpu: model::backend::GpuRuntimeOptions,
     /// Where to serve the ring's Peer service.
     #[arg(long, default_value = "0.0.0.0:50052")]
     listen: SocketAddr,
@@ -104,12 +102,11 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
-    let gpu_runtime = model::backend::GpuRuntimeOptions {
-        kernel_cache: args.kernel_cache.clone(),
-        ..Default::default()
-    };
-    if gpu_runtime.any() && !gpu_runtime.apply() {
-        tracing::warn!("--kernel-cache ignored: no GPU backend in this build");
+    if !args.gpu.apply()? && args.gpu.any() {
+        tracing::warn!("the GPU runtime options are ignored: no GPU backend in this build");
+    }
+    if let (BackendKind::Cuda, Some(line)) = (args.backend, args.gpu.describe_convolutions()) {
+        tracing::info!("{line}");
     }
     // A worker that cannot train must not take a rank: the others would wait for it.
     model::backend::check_device(args.backend, args.device)

@@ -45,17 +45,8 @@ struct Args {
     warmup: usize,
     #[arg(long, default_value_t = 20)]
     steps: usize,
-    /// Folder for compiled kernels and autotune results (GPU backends): a second run with the
-    /// same folder starts warm. Share it across a cluster to compile once.
-    #[arg(long, env = "MONODIST_KERNEL_CACHE")]
-    kernel_cache: Option<std::path::PathBuf>,
-    /// Time every GPU kernel and write the time per kernel name to this file at each device
-    /// sync (the last table is the last step). Slows the steps down.
-    #[arg(long)]
-    kernel_profile: Option<std::path::PathBuf>,
-    /// Log every autotuned kernel key (candidates' times, the winner) to this file.
-    #[arg(long)]
-    autotune_log: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    gpu: GpuRuntimeOptions,
     /// Also print where a step's time goes, phase by phase (the teacher's phases with `paper`).
     #[arg(long)]
     profile: bool,
@@ -102,15 +93,13 @@ fn choice_name(choice: impl clap::ValueEnum) -> String {
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    let gpu_runtime = GpuRuntimeOptions {
-        kernel_cache: args.kernel_cache.clone(),
-        kernel_profile: args.kernel_profile.clone(),
-        autotune_log: args.autotune_log.clone(),
-    };
-    if gpu_runtime.any() && !gpu_runtime.apply() {
+    if !args.gpu.apply()? && args.gpu.any() {
         eprintln!("note: the GPU runtime options are ignored: no GPU backend in this build");
     }
     check_device(args.backend, args.device)?;
+    if let (BackendKind::Cuda, Some(line)) = (args.backend, args.gpu.describe_convolutions()) {
+        eprintln!("{line}");
+    }
     // The pool keeps most of what earlier rows allocated, so the memory column of a later row
     // includes theirs: run one size and method per invocation for memory figures.
     println!(
@@ -174,6 +163,9 @@ fn main() -> Result<()> {
                 timing.first_step.as_secs_f64()
             );
         }
+    }
+    if let (BackendKind::Cuda, Some(line)) = (args.backend, model::backend::convolution_counts()) {
+        eprintln!("{line}");
     }
     Ok(())
 }

@@ -1,0 +1,373 @@
+//! cuDNN's C API for one convolution: descriptors that free themselves, the three passes, and
+//! their timed algorithm searches. Raw device pointers come from CubeCL's buffers.
+
+use std::ffi::c_void;
+
+use cudarc::cudnn::sys as dnn;
+use cudarc::cudnn::sys::cudnnStatus_t::CUDNN_STATUS_SUCCESS;
+use cudarc::driver::result as cu;
+use cudarc::driver::sys::{CUdeviceptr, CUstream};
+
+use crate::problem::{Layout, Pass, Problem};
+
+/// A failed cuDNN or driver call.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{call}: {status}")]
+pub(crate) struct CallError {
+    call: &'static str,
+    status: String,
+}
+
+pub(crate) fn check(call: &'static str, status: dnn::cudnnStatus_t) -> Result<(), CallError> {
+    if status == CUDNN_STATUS_SUCCESS {
+        return Ok(());
+    }
+    // SAFETY: cuDNN returns a static string for every status.
+    let text = unsafe { std::ffi::CStr::from_ptr(dnn::cudnnGetErrorString(status)) };
+    Err(CallError {
+        call,
+        status: format!("{status:?} ({})", text.to_string_lossy()),
+    })
+}
+
+pub(crate) fn driver<T>(
+    call: &'static str,
+    result: Result<T, cudarc::driver::DriverError>,
+) -> Result<T, CallError> {
+    result.map_err(|e| CallError {
+        call,
+        status: format!("{e:?}"),
+    })
+}
+
+fn int(v: usize) -> i32 {
+    // Problem::new refused every size beyond i32.
+    v as i32
+}
+
+/// The four descriptors of a problem, destroyed on drop.
+pub(crate) struct Descriptors {
+    x: dnn::cudnnTensorDescriptor_t,
+    y: dnn::cudnnTensorDescriptor_t,
+    w: dnn::cudnnFilterDescriptor_t,
+    conv: dnn::cudnnConvolutionDescriptor_t,
+}
+
+impl Drop for Descriptors {
+    fn drop(&mut self) {
+        // SAFETY: each was created by `Descriptors::new` (null ones are ignored by cuDNN).
+        unsafe {
+            dnn::cudnnDestroyTensorDescriptor(self.x);
+            dnn::cudnnDestroyTensorDescriptor(self.y);
+            dnn::cudnnDestroyFilterDescriptor(self.w);
+            dnn::cudnnDestroyConvolutionDescriptor(self.conv);
+        }
+    }
+}
+
+fn tensor(desc: dnn::cudnnTensorDescriptor_t, layout: &Layout) -> Result<(), CallError> {
+    let [n, c, h, w] = layout.dims.map(int);
+    let [sn, sc, sh, sw] = layout.strides.map(int);
+    let f32 = dnn::cudnnDataType_t::CUDNN_DATA_FLOAT;
+    // SAFETY: `desc` is a live tensor descriptor.
+    let status =
+        unsafe { dnn::cudnnSetTensor4dDescriptorEx(desc, f32, n, c, h, w, sn, sc, sh, sw) };
+    check("cudnnSetTensor4dDescriptorEx", status)
+}
+
+impl Descriptors {
+    pub(crate) fn new(problem: &Problem, math: dnn::cudnnMathType_t) -> Result<Self, CallError> {
+        use dnn::cudnnConvolutionMode_t::CUDNN_CROSS_CORRELATION;
+        use dnn::cudnnDataType_t::CUDNN_DATA_FLOAT;
+        use dnn::cudnnTensorFormat_t::CUDNN_TENSOR_NCHW;
+        let mut d = Descriptors {
+            x: std::ptr::null_mut(),
+            y: std::ptr::null_mut(),
+            w: std::ptr::null_mut(),
+            conv: std::ptr::null_mut(),
+        };
+        let [k, c, r, s] = problem.w.map(int);
+        let [ph, pw] = problem.padding.map(int);
+        let [sh, sw] = problem.stride.map(int);
+        let [dh, dw] = problem.dilation.map(int);
+        // SAFETY: creation writes each handle; the setters take the live handles.
+        unsafe {
+            check(
+                "cudnnCreateTensorDescriptor",
+                dnn::cudnnCreateTensorDescriptor(&mut d.x),
+            )?;
+            check(
+                "cudnnCreateTensorDescriptor",
+                dnn::cudnnCreateTensorDescriptor(&mut d.y),
+            )?;
+            check(
+                "cudnnCreateFilterDescriptor",
+                dnn::cudnnCreateFilterDescriptor(&mut d.w),
+            )?;
+            let conv = dnn::cudnnCreateConvolutionDescriptor(&mut d.conv);
+            check("cudnnCreateConvolutionDescriptor", conv)?;
+            tensor(d.x, &problem.x)?;
+            tensor(d.y, &problem.y)?;
+            let filter = dnn::cudnnSetFilter4dDescriptor(
+                d.w,
+                CUDNN_DATA_FLOAT,
+                CUDNN_TENSOR_NCHW,
+                k,
+                c,
+                r,
+                s,
+            );
+            check("cudnnSetFilter4dDescriptor", filter)?;
+            let conv = dnn::cudnnSetConvolution2dDescriptor(
+                d.conv,
+                ph,
+                pw,
+                sh,
+                sw,
+                dh,
+                dw,
+                CUDNN_CROSS_CORRELATION,
+                CUDNN_DATA_FLOAT,
+            );
+            check("cudnnSetConvolution2dDescriptor", conv)?;
+            let groups = dnn::cudnnSetConvolutionGroupCount(d.conv, int(problem.groups));
+            check("cudnnSetConvolutionGroupCount", groups)?;
+            check(
+                "cudnnSetConvolutionMathType",
+                dnn::cudnnSetConvolutionMathType(d.conv, math),
+            )?;
+        }
+        Ok(d)
+    }
+}
+
+/// One measured algorithm of a search, whatever the pass.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Measured {
+    pub algo: u32,
+    pub ok: bool,
+    pub deterministic: bool,
+    pub math: u32,
+    pub workspace: usize,
+    pub ms: f32,
+}
+
+/// The device buffers of one pass: the two inputs and the output, by pass
+/// (forward: x, w -> y; data: w, dy -> dx; filter: x, dy -> dw).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Buffers {
+    pub inputs: [CUdeviceptr; 2],
+    pub output: CUdeviceptr,
+}
+
+/// A per-device cuDNN handle on a stream of its own, with the workspace its algorithms use.
+pub(crate) struct Context {
+    handle: dnn::cudnnHandle_t,
+    pub stream: CUstream,
+    workspace: CUdeviceptr,
+    workspace_bytes: usize,
+}
+
+impl Context {
+    /// A handle on a new non-blocking stream of the current CUDA context.
+    pub(crate) fn new() -> Result<Self, CallError> {
+        let stream = driver(
+            "cuStreamCreate",
+            cu::stream::create(cu::stream::StreamKind::NonBlocking),
+        )?;
+        let mut handle = std::ptr::null_mut();
+        // SAFETY: `handle` is written by cudnnCreate, then bound to the live stream.
+        unsafe {
+            check("cudnnCreate", dnn::cudnnCreate(&mut handle))?;
+            check(
+                "cudnnSetStream",
+                dnn::cudnnSetStream(handle, stream as dnn::cudaStream_t),
+            )?;
+        }
+        Ok(Context {
+            handle,
+            stream,
+            workspace: 0,
+            workspace_bytes: 0,
+        })
+    }
+
+    /// A workspace of at least `bytes`, reallocated when smaller (the stream is idle between
+    /// convolutions, so the old one is unused).
+    pub(crate) fn reserve(&mut self, bytes: usize) -> Result<(), CallError> {
+        if bytes <= self.workspace_bytes {
+            return Ok(());
+        }
+        self.release();
+        // SAFETY: a plain device allocation, freed by `release`.
+        self.workspace = driver("cuMemAlloc", unsafe { cu::malloc_sync(bytes) })?;
+        self.workspace_bytes = bytes;
+        Ok(())
+    }
+
+    /// Frees the workspace: after a search, whose workspace was the largest offered.
+    pub(crate) fn release(&mut self) {
+        if self.workspace_bytes > 0 {
+            // SAFETY: allocated by `reserve`, unused once the stream is idle.
+            unsafe {
+                let _ = cu::free_sync(self.workspace);
+            }
+        }
+        (self.workspace, self.workspace_bytes) = (0, 0);
+    }
+
+    pub(crate) fn synchronize(&self) -> Result<(), CallError> {
+        // SAFETY: the stream lives as long as the context.
+        driver("cuStreamSynchronize", unsafe {
+            cu::stream::synchronize(self.stream)
+        })
+    }
+
+    /// Runs `pass` with `algo` on `buffers` (on this context's stream, not waited for).
+    pub(crate) fn run(
+        &self,
+        pass: Pass,
+        d: &Descriptors,
+        algo: u32,
+        buffers: Buffers,
+    ) -> Result<(), CallError> {
+        let (one, zero) = (1.0f32, 0.0f32);
+        let (a, b) = (
+            &one as *const f32 as *const c_void,
+            &zero as *const f32 as *const c_void,
+        );
+        let [i0, i1] = buffers.inputs.map(|p| p as *const c_void);
+        let out = buffers.output as *mut c_void;
+        let (ws, wsn) = (self.workspace as *mut c_void, self.workspace_bytes);
+        let h = self.handle;
+        // SAFETY: the algorithm numbers come from cuDNN's own search for these descriptors, and
+        // the buffers hold the descriptors' sizes (CubeCL's live allocations).
+        unsafe {
+            match pass {
+                Pass::Forward => {
+                    let algo = std::mem::transmute::<u32, dnn::cudnnConvolutionFwdAlgo_t>(algo);
+                    let s = dnn::cudnnConvolutionForward(
+                        h, a, d.x, i0, d.w, i1, d.conv, algo, ws, wsn, b, d.y, out,
+                    );
+                    check("cudnnConvolutionForward", s)
+                }
+                Pass::Data => {
+                    let algo = std::mem::transmute::<u32, dnn::cudnnConvolutionBwdDataAlgo_t>(algo);
+                    let s = dnn::cudnnConvolutionBackwardData(
+                        h, a, d.w, i0, d.y, i1, d.conv, algo, ws, wsn, b, d.x, out,
+                    );
+                    check("cudnnConvolutionBackwardData", s)
+                }
+                Pass::Filter => {
+                    let algo =
+                        std::mem::transmute::<u32, dnn::cudnnConvolutionBwdFilterAlgo_t>(algo);
+                    let s = dnn::cudnnConvolutionBackwardFilter(
+                        h, a, d.x, i0, d.y, i1, d.conv, algo, ws, wsn, b, d.w, out,
+                    );
+                    check("cudnnConvolutionBackwardFilter", s)
+                }
+            }
+        }
+    }
+
+    /// cuDNN's timed search (`cudnnFind*AlgorithmEx`: every algorithm run on `buffers`, whose
+    /// output it overwrites), fastest first, with the workspace reserved now.
+    pub(crate) fn search(
+        &self,
+        pass: Pass,
+        d: &Descriptors,
+        buffers: Buffers,
+    ) -> Result<Vec<Measured>, CallError> {
+        const MAX: usize = 16;
+        let [i0, i1] = buffers.inputs.map(|p| p as *const c_void);
+        let out = buffers.output as *mut c_void;
+        let (ws, wsn) = (self.workspace as *mut c_void, self.workspace_bytes);
+        let h = self.handle;
+        let mut n = 0i32;
+        macro_rules! find {
+            ($perf:ty, $call:ident($($arg:expr),*)) => {{
+                // SAFETY: zeroed perf structs are plain data that cuDNN overwrites.
+                let mut perf: [$perf; MAX] = unsafe { std::mem::zeroed() };
+                // SAFETY: as `run`; `perf` holds MAX results.
+                let status = unsafe { dnn::$call(h, $($arg,)* MAX as i32, &mut n, perf.as_mut_ptr(), ws, wsn) };
+                check(stringify!($call), status)?;
+                perf[..n as usize]
+                    .iter()
+                    .map(|p| Measured {
+                        algo: p.algo as u32,
+                        ok: p.status == CUDNN_STATUS_SUCCESS,
+                        deterministic: p.determinism == dnn::cudnnDeterminism_t::CUDNN_DETERMINISTIC,
+                        math: p.mathType as u32,
+                        workspace: p.memory,
+                        ms: p.time,
+                    })
+                    .collect()
+            }};
+        }
+        Ok(match pass {
+            Pass::Forward => find!(
+                dnn::cudnnConvolutionFwdAlgoPerf_t,
+                cudnnFindConvolutionForwardAlgorithmEx(d.x, i0, d.w, i1, d.conv, d.y, out)
+            ),
+            Pass::Data => find!(
+                dnn::cudnnConvolutionBwdDataAlgoPerf_t,
+                cudnnFindConvolutionBackwardDataAlgorithmEx(d.w, i0, d.y, i1, d.conv, d.x, out)
+            ),
+            Pass::Filter => find!(
+                dnn::cudnnConvolutionBwdFilterAlgoPerf_t,
+                cudnnFindConvolutionBackwardFilterAlgorithmEx(d.x, i0, d.y, i1, d.conv, d.w, out)
+            ),
+        })
+    }
+}
+
+impl Drop for Context {
+    fn drop(&mut self) {
+        self.release();
+        // SAFETY: created by `Context::new`; nothing runs on them any more.
+        unsafe {
+            dnn::cudnnDestroy(self.handle);
+            let _ = cu::stream::destroy(self.stream);
+        }
+    }
+}
+
+/// The math type a convolution is searched and run with: TF32 tensor cores allowed (cuDNN's
+/// default for f32, PyTorch's too) or strict f32.
+pub(crate) fn math(tf32: bool) -> dnn::cudnnMathType_t {
+    match tf32 {
+        true => dnn::cudnnMathType_t::CUDNN_DEFAULT_MATH,
+        false => dnn::cudnnMathType_t::CUDNN_FMA_MATH,
+    }
+}
+
+/// The math type a search reported for an algorithm (as `Measured::math`).
+pub(crate) fn math_from(value: u32) -> dnn::cudnnMathType_t {
+    // SAFETY: the value came from cuDNN's own enum (or `math`), of the same representation.
+    unsafe { std::mem::transmute::<u32, dnn::cudnnMathType_t>(value) }
+}
+
+/// Whether libcudnn can be opened, and its version (`cudnnGetVersion`, e.g. 91002).
+pub(crate) fn library_version() -> Option<usize> {
+    // SAFETY: this dlopens the library by cudarc's candidate names, as its first call would.
+    unsafe { dnn::is_culib_present().then(|| dnn::cudnnGetVersion()) }
+}
+
+/// The names libcudnn is looked for under, on the loader's path.
+pub(crate) fn library_names() -> Vec<String> {
+    cudarc::get_lib_name_candidates("cudnn")
+}
+
+/// The file the library was opened from, as the loader mapped it.
+pub(crate) fn library_file() -> Option<String> {
+    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+    maps.lines()
+        .filter_map(|line| line.split_whitespace().nth(5))
+        .find(|path| {
+            std::path::Path::new(path)
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("libcudnn.so"))
+        })
+        .map(str::to_string)
+}
