@@ -12,7 +12,7 @@ cargo build --release -p monodist -p worker -p coordinator \
   --features monodist/cuda,worker/cuda --bins
 rm -rf dist && mkdir -p dist
 for bin in monodist-bench monodist worker coordinator; do
-  gzip -c "target/release/$bin" >"dist/$bin.gz"
+  gzip -c "${CARGO_TARGET_DIR:-target}/release/$bin" >"dist/$bin.gz"
 done
 for script in torch_reference_step.py torch_profile_step.py; do
   [ -f "$shared/bench/$script" ] && cp "$shared/bench/$script" dist/

@@ -84,6 +84,9 @@ pub enum BackendError {
     /// The CUDA driver failed to count its devices; holds its message.
     #[error("the CUDA driver did not start: {0}")]
     CudaDriver(String),
+    /// The convolution settings cannot be applied (`--conv cudnn` without cuDNN); holds why.
+    #[error("{0}")]
+    Convolutions(String),
     /// The CUDA device index is not below the number of devices the driver sees.
     #[error(
         "CUDA device {index} does not exist: the driver sees {count} (CUDA_VISIBLE_DEVICES may hide some)"
@@ -94,6 +97,19 @@ pub enum BackendError {
         /// Devices the driver sees.
         count: usize,
     },
+}
+
+/// What runs the 2-D convolutions of the CUDA backend.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum ConvEngine {
+    /// cuDNN when the library loads (said at start), else CubeCL's kernels.
+    #[default]
+    Auto,
+    /// cuDNN, or refuse to start.
+    Cudnn,
+    /// CubeCL's own kernels.
+    Cubecl,
 }
 
 #[cfg(test)]

@@ -17,7 +17,7 @@ pub mod train_config;
 pub mod weights_folder;
 
 pub use architecture::{ArchitectureError, Decoder, Encoder, MonodepthConfig};
-pub use backend_kind::{BackendError, BackendKind};
+pub use backend_kind::{BackendError, BackendKind, ConvEngine};
 pub use train_config::{
     LossConfig, LossConfigError, LrSchedule, MaskKind, MethodConfig, MvcSources, OptimizerConfig,
     Precision, TrainConfig,

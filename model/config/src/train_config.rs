@@ -557,6 +557,31 @@ mod tests {
         );
     }
 
+    /// Checkpoints' `config.json` has recorded `new`'s fields first since burn's `Config`
+    /// derive wrote it, the rest in declaration order: what the declaration order keeps.
+    #[test]
+    fn a_config_is_recorded_with_the_fields_new_takes_first() {
+        let json = serde_json::to_string(&TrainConfig::baseline("d".into(), "s".into())).unwrap();
+        let expected = concat!(
+            r#"{"data":"d","split":"s","#,
+            r#""model":{"depth_layers":18,"pose_layers":18,"offset_refinement":false,"#,
+            r#""encoder":null,"decoder":"monodepth2"},"#,
+            r#""optimizer":{"lr":0.0001,"beta1":0.9,"beta2":0.999,"epsilon":1e-8,"#,
+            r#""weight_decay":0.01,"schedule":{"Exponential":{"gamma":0.9}}},"#,
+            r#""method":{"distillation":false,"gamma":0.1,"mask":"Hard","alpha":4.0,"beta":4.0,"#,
+            r#""sources":"Both","teacher_pose":true,"teacher_precision":null},"#,
+            r#""val_split":null,"val_gt":null,"height":192,"width":640,"batch_size":12,"#,
+            r#""grad_accum":1,"workers":1,"epochs":20,"steps_per_epoch":null,"seed":0,"#,
+            r#""save_every_steps":null,"max_restarts":0,"#,
+            r#""loss":{"automasking":true,"ssim":true,"avg_reprojection":false,"#,
+            r#""disparity_smoothness":0.001,"scales":[0,1,2,3],"min_depth":0.1,"#,
+            r#""max_depth":100.0},"#,
+            r#""pretrained":null,"pose_pretrained":null,"load_weights":null,"augment":true,"#,
+            r#""tie_break_noise":true,"skip_missing":false,"skip_bad":false}"#,
+        );
+        assert_eq!(json, expected);
+    }
+
     #[test]
     fn a_recorded_config_without_its_dataset_or_with_a_wrong_type_is_refused() {
         let json = recorded(&TrainConfig::baseline("d".into(), "s".into()));
