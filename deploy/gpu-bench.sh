@@ -40,7 +40,7 @@ say() { echo "$@" | tee -a "$log"; }
 mkdir -p "$KERNEL_CACHE" "$OUT"
 . "$(dirname "$0")/cudnn-path.sh"
 say "$CUDNN_FOUND"
-for tarball in ${KERNEL_CACHE_TAR-$(dirname "$0")/kernel-cache/autotune-cache.tar.gz}; do
+for tarball in ${KERNEL_CACHE_TAR-$(dirname "$0")/kernel-cache/autotune-cache.tar.gz $(dirname "$0")/kernel-cache/kernels-cache.tar.gz}; do
   compgen -G "$tarball*" >/dev/null || continue
   if [ -f "$tarball" ]; then cat "$tarball"; else cat "$tarball".[0-9]*; fi |
     tar -xz -C "$KERNEL_CACHE" && say "kernel cache restored from $tarball"
