@@ -2,6 +2,7 @@
 //! shapes a training step has (7x7 stride 2, 3x3 on reflection-padded inputs, 1x1 stride 2,
 //! a depthwise 3x3), batch 1 and 12, inputs NCHW and NHWC in memory. Strict f32: TF32's
 //! rounding is the golden tests' tolerance, not this test's.
+#![cfg(feature = "device-tests")]
 
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::backend::Backend;
