@@ -230,7 +230,8 @@ impl GpuRuntimeOptions {
 }
 
 /// How many convolution passes (forward, data gradient, weight gradient) ran on cuDNN and on
-/// CubeCL in this process (CUDA builds): what shows that they reach cuDNN.
+/// CubeCL in this process (CUDA builds), then each reason for CubeCL with its count: what
+/// shows that they reach cuDNN.
 pub fn convolution_counts() -> Option<String> {
     #[cfg(feature = "cuda")]
     {
@@ -241,11 +242,15 @@ pub fn convolution_counts() -> Option<String> {
                 c[0], c[1], c[2]
             )
         };
-        Some(format!(
+        let mut line = format!(
             "convolution passes: cuDNN {}; CubeCL {}",
             list(counts.cudnn),
             list(counts.cubecl)
-        ))
+        );
+        for (why, times) in &counts.reasons {
+            line.push_str(&format!("\n  {times} x {why}"));
+        }
+        Some(line)
     }
     #[cfg(not(feature = "cuda"))]
     None

@@ -96,8 +96,10 @@ pub fn time_steps<B: AutodiffBackend>(
     let (mut replica, epoch) = bench_replica::<B>(config, device)?;
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
     let mut step = |replica: &mut Replica<B>, index: usize| {
+        // A loader hands each step a batch of its own; the copy is not the step's.
+        let own = batch.clone();
         let began = Instant::now();
-        let (terms, grads) = replica.gradients(std::slice::from_ref(&batch), epoch);
+        let (terms, grads) = replica.gradients(vec![own], epoch);
         replica.apply(grads, epoch);
         // Reading a weight back waits for the device queue: the step is complete.
         B::sync(device).expect("device sync");
@@ -138,6 +140,7 @@ pub fn profile_phases<B: AutodiffBackend>(
     // Phases in the order a step first reaches them.
     let mut totals: Vec<(&'static str, Duration)> = Vec::new();
     for step in 0..steps + 1 {
+        let own = batch.clone();
         let mut last = Instant::now();
         let mut phase_done = |phase: &'static str| {
             B::sync(device).expect("device sync");
@@ -149,7 +152,7 @@ pub fn profile_phases<B: AutodiffBackend>(
                 None => totals.push((phase, time)),
             }
         };
-        let tensors = BatchTensors::<B>::from_batch(&batch, device);
+        let tensors = BatchTensors::<B>::upload(own, device);
         phase_done("upload");
         let teacher = replica.teacher.as_ref();
         let (_, gradient) = train_step(

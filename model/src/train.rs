@@ -96,39 +96,43 @@ pub struct BatchTensors<B: Backend> {
 }
 
 impl<B: Backend> BatchTensors<B> {
-    /// Uploads `batch` to `device`, splitting its frames.
-    pub fn from_batch(batch: &Batch, device: &B::Device) -> Self {
+    /// Uploads `batch` to `device`, splitting its frames. The buffers move (no host copy),
+    /// staged first where the backend has a faster path for staged data (page-locked memory
+    /// on CUDA).
+    pub fn upload(batch: Batch, device: &B::Device) -> Self {
         let [n, _, _, h, w] = batch.images_shape();
-        let split = |values: &[f32], h: usize, w: usize| {
-            let all = Tensor::<B, 5>::from_data(
-                TensorData::new(values.to_vec(), [n, 3, 3, h, w]),
-                device,
-            );
+        let scale_sizes: Vec<[usize; 5]> = (1..=batch.scaled.len())
+            .map(|s| [n, 3, 3, h >> s, w >> s])
+            .collect();
+        let mut frames = vec![
+            TensorData::new(batch.images, [n, 3, 3, h, w]),
+            TensorData::new(batch.images_aug, [n, 3, 3, h, w]),
+        ];
+        frames.extend(
+            batch
+                .scaled
+                .into_iter()
+                .zip(scale_sizes)
+                .map(|(values, shape)| TensorData::new(values, shape)),
+        );
+        let mut noise = (!batch.identity_noise.is_empty())
+            .then(|| TensorData::new(batch.identity_noise, [n, 2, h, w]));
+        B::staging(frames.iter_mut().chain(noise.as_mut()), device);
+        let split = |data: TensorData| {
+            let [n, _, _, h, w] = data.shape.as_slice().try_into().expect("5-D frames");
+            let all = Tensor::<B, 5>::from_data(data, device);
             [0, 1, 2].map(|f| all.clone().narrow(1, f, 1).reshape([n, 3, h, w]))
         };
-        let target_scaled = batch
-            .scaled
-            .iter()
-            .enumerate()
-            .map(|(i, values)| {
-                let [_, target, _] = split(values, h >> (i + 1), w >> (i + 1));
-                target
-            })
-            .collect();
+        let mut frames = frames.into_iter().map(split);
         let matrices =
-            |values: &[f32]| Tensor::from_data(TensorData::new(values.to_vec(), [n, 4, 4]), device);
+            |values: Vec<f32>| Tensor::from_data(TensorData::new(values, [n, 4, 4]), device);
         Self {
-            frames: split(&batch.images, h, w),
-            frames_aug: split(&batch.images_aug, h, w),
-            target_scaled,
-            k: matrices(&batch.k),
-            inv_k: matrices(&batch.k_inv),
-            identity_noise: (!batch.identity_noise.is_empty()).then(|| {
-                Tensor::from_data(
-                    TensorData::new(batch.identity_noise.clone(), [n, 2, h, w]),
-                    device,
-                )
-            }),
+            frames: frames.next().expect("the frames"),
+            frames_aug: frames.next().expect("the jittered frames"),
+            target_scaled: frames.map(|[_, target, _]| target).collect(),
+            k: matrices(batch.k),
+            inv_k: matrices(batch.k_inv),
+            identity_noise: noise.map(|data| Tensor::from_data(data, device)),
         }
     }
 
@@ -445,7 +449,7 @@ impl<B: AutodiffBackend> Replica<B> {
     /// gives: so k micro-batches on one worker equal k workers with one each.
     pub fn gradients(
         &mut self,
-        micro_batches: &[Batch],
+        micro_batches: Vec<Batch>,
         epoch: usize,
     ) -> (
         PendingLossTerms<B::InnerBackend>,
@@ -456,12 +460,13 @@ impl<B: AutodiffBackend> Replica<B> {
         let start = (micro_batches.len() > 1).then(|| self.running_stats());
         let mut stats_sum: Option<Tensor<B::InnerBackend, 1>> = None;
         let mut grad_sum: Option<Tensor<B::InnerBackend, 1>> = None;
+        let k = micro_batches.len() as f64;
         let mut terms = Vec::with_capacity(micro_batches.len());
         for batch in micro_batches {
             if let Some(start) = &start {
                 self.set_running_stats_tensor(start.clone());
             }
-            let tensors = BatchTensors::<B>::from_batch(batch, &self.device);
+            let tensors = BatchTensors::<B>::upload(batch, &self.device);
             let (t, g) = train_step(
                 &self.student,
                 self.teacher.as_ref(),
@@ -477,7 +482,6 @@ impl<B: AutodiffBackend> Replica<B> {
             }
             grad_sum = Some(grad_sum.map_or(g.clone(), |s| s + g));
         }
-        let k = micro_batches.len() as f64;
         if let Some(sum) = stats_sum {
             self.set_running_stats_tensor(sum / k);
         }

@@ -29,7 +29,7 @@ pub fn validate<B: Backend>(
     config: &TrainConfig,
     device: &B::Device,
 ) -> Validation {
-    let tensors = BatchTensors::<B>::from_batch(batch, device);
+    let tensors = BatchTensors::<B>::upload(batch.clone(), device);
     let disps = networks.depth.forward(tensors.frames[1].clone()).disps;
     let poses = poses(&networks.pose, &tensors.frames);
     let loss = photometric_loss(&disps, &tensors.loss_inputs(&poses), &config.loss);
@@ -66,7 +66,7 @@ pub fn validation_maps<B: Backend>(
     config: &TrainConfig,
     device: &B::Device,
 ) -> ValidationMaps {
-    let tensors = BatchTensors::<B>::from_batch(batch, device);
+    let tensors = BatchTensors::<B>::upload(batch.clone(), device);
     let target = tensors.frames[1].clone();
     let n = n.min(batch.len());
     let host = |t: Tensor<B, 4>| to_host(t.narrow(0, 0, n).flatten(0, 3));

@@ -35,7 +35,7 @@ fn twenty_adamw_steps_overfit_one_triplet() {
     let batch = random_batch(1, 2);
     let mut losses = Vec::new();
     for _ in 0..20 {
-        let (terms, grads) = replica.gradients(std::slice::from_ref(&batch), 0);
+        let (terms, grads) = replica.gradients(vec![batch.clone()], 0);
         let terms = terms.read();
         replica.apply(grads, 0);
         losses.push(terms.total);
@@ -53,7 +53,7 @@ fn accumulating_two_micro_batches_equals_two_replicas() {
 
     let mut single = Replica::<B>::new(&config, &device).unwrap();
     let state = single.state_bytes();
-    let (accumulated_terms, accumulated) = single.gradients(&[a.clone(), b.clone()], 0);
+    let (accumulated_terms, accumulated) = single.gradients(vec![a.clone(), b.clone()], 0);
     let accumulated_terms = accumulated_terms.read();
 
     let mut pair: Vec<_> = (0..2)
@@ -64,7 +64,7 @@ fn accumulating_two_micro_batches_equals_two_replicas() {
     let mut totals = Vec::new();
     for (replica, batch) in pair.iter_mut().zip([a, b]) {
         replica.load_state_bytes(&state).unwrap();
-        let (terms, grad) = replica.gradients(&[batch], 0);
+        let (terms, grad) = replica.gradients(vec![batch], 0);
         grads.push(to_host(grad));
         totals.push(terms.read().total);
         stats.push(replica.running_stats_host());
@@ -98,12 +98,12 @@ fn state_and_optimizer_round_trip_through_bytes() {
     let config = tiny_config();
     let device = Default::default();
     let mut trained = Replica::<B>::new(&config, &device).unwrap();
-    let (_, grads) = trained.gradients(&[random_batch(4, 2)], 0);
+    let (_, grads) = trained.gradients(vec![random_batch(4, 2)], 0);
     trained.apply(grads, 0);
 
     let mut copy = Replica::<B>::new(&config, &device).unwrap();
     // A step of its own first: loading must replace everything that step left behind.
-    let (_, grads) = copy.gradients(&[random_batch(6, 2)], 0);
+    let (_, grads) = copy.gradients(vec![random_batch(6, 2)], 0);
     copy.apply(grads, 0);
     assert_ne!(copy.weights_hash(), trained.weights_hash());
     copy.load_state_bytes(&trained.state_bytes()).unwrap();
@@ -114,7 +114,7 @@ fn state_and_optimizer_round_trip_through_bytes() {
     // The same next step on both gives the same weights: nothing was lost.
     let batch = random_batch(5, 2);
     for replica in [&mut trained, &mut copy] {
-        let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
+        let (_, g) = replica.gradients(vec![batch.clone()], 0);
         replica.apply(g, 0);
     }
     assert_eq!(copy.weights_hash(), trained.weights_hash());
@@ -135,18 +135,18 @@ fn tie_break_noise_comes_with_the_batch() {
         next.copy_from_slice(target);
     }
     let state = replica.state_bytes();
-    let (noisy, grads) = replica.gradients(std::slice::from_ref(&batch), 0);
+    let (noisy, grads) = replica.gradients(vec![batch.clone()], 0);
     let noisy = noisy.read();
-    replica.gradients(&[random_batch(8, 2)], 0);
+    replica.gradients(vec![random_batch(8, 2)], 0);
     replica.load_state_bytes(&state).unwrap();
-    let (again, regrads) = replica.gradients(std::slice::from_ref(&batch), 0);
+    let (again, regrads) = replica.gradients(vec![batch.clone()], 0);
     let again = again.read();
     assert_eq!(noisy.total.to_bits(), again.total.to_bits());
     assert_eq!(to_host(grads), to_host(regrads));
 
     batch.identity_noise.clear();
     replica.load_state_bytes(&state).unwrap();
-    let quiet = replica.gradients(&[batch], 0).0.read();
+    let quiet = replica.gradients(vec![batch], 0).0.read();
     println!("with noise {noisy:?}, without {quiet:?}");
     assert!(
         noisy.photometric < quiet.photometric,
@@ -160,14 +160,14 @@ fn distillation_uses_the_teacher_from_the_second_epoch() {
     let device = Default::default();
     let mut replica = Replica::<B>::new(&config, &device).unwrap();
     let batch = random_batch(6, 2);
-    let epoch0 = replica.gradients(std::slice::from_ref(&batch), 0).0.read();
+    let epoch0 = replica.gradients(vec![batch.clone()], 0).0.read();
     assert_eq!(epoch0.distillation, 0.0);
     // A teacher that differs from the student: a step later.
     let snapshot = replica.state_bytes();
-    let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
+    let (_, g) = replica.gradients(vec![batch.clone()], 0);
     replica.apply(g, 0);
     replica.load_teacher_bytes(&snapshot).unwrap();
-    let epoch1 = replica.gradients(std::slice::from_ref(&batch), 1).0.read();
+    let epoch1 = replica.gradients(vec![batch.clone()], 1).0.read();
     println!("{epoch1:?}");
     assert!(epoch1.distillation > 0.0, "{epoch1:?}");
     assert!(
@@ -183,7 +183,7 @@ fn a_half_precision_teacher_gives_the_same_targets_within_f16_rounding() {
     let batch = random_batch(6, 2);
     let mut replica = Replica::<B>::new(&tiny_config(), &Default::default()).unwrap();
     let teacher = replica.state_bytes();
-    let (_, g) = replica.gradients(std::slice::from_ref(&batch), 0);
+    let (_, g) = replica.gradients(vec![batch.clone()], 0);
     replica.apply(g, 0);
     let student = replica.state_bytes();
     // Both replicas load the same student and teacher: initialisation draws from a generator
@@ -194,7 +194,7 @@ fn a_half_precision_teacher_gives_the_same_targets_within_f16_rounding() {
         let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
         replica.load_state_bytes(&student).unwrap();
         replica.load_teacher_bytes(&teacher).unwrap();
-        replica.gradients(std::slice::from_ref(&batch), 1).0.read()
+        replica.gradients(vec![batch.clone()], 1).0.read()
     };
     let (single, half) = (terms(Precision::F32), terms(Precision::F16));
     println!("f32 {single:?}\nf16 {half:?}");
@@ -276,7 +276,7 @@ fn monodepth2_loss_options_change_the_terms_as_monodepth2s() {
         edit(&mut config);
         let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
         replica.load_state_bytes(&weights).unwrap();
-        replica.gradients(std::slice::from_ref(&batch), 0).0.read()
+        replica.gradients(vec![batch.clone()], 0).0.read()
     };
     let default = terms(&|_| {});
     assert!(default.smoothness > 0.0, "{default:?}");
@@ -357,7 +357,7 @@ fn a_replica_told_to_load_a_checkpoint_starts_from_its_weights() {
     let device = Default::default();
     let folder = tempfile::tempdir().unwrap();
     let mut trained = Replica::<B>::new(&tiny_config(), &device).unwrap();
-    let (_, grads) = trained.gradients(&[random_batch(7, 2)], 0);
+    let (_, grads) = trained.gradients(vec![random_batch(7, 2)], 0);
     trained.apply(grads, 0);
     write_checkpoint(folder.path(), &trained);
     // The optimizer state beside it is named, not read.

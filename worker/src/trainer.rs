@@ -242,7 +242,10 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         // A micro-batch --skip-bad emptied is not trained on: a batch of nothing has no loss.
         let (trained, emptied): (Vec<Batch>, Vec<Batch>) =
             batches.into_iter().partition(|b| !b.is_empty());
-        let own = (!trained.is_empty()).then(|| self.replica.gradients(&trained, epoch));
+        let images = trained.iter().map(Batch::len).sum::<usize>() as u32;
+        let skipped = emptied.len() as u32;
+        // The trained batches' buffers move to the device; the emptied ones go back.
+        let own = (!trained.is_empty()).then(|| self.replica.gradients(trained, epoch));
         let Reduced {
             terms,
             computed,
@@ -269,16 +272,10 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             );
         }
         self.global_step += 1;
-        let images = trained.iter().map(Batch::len).sum::<usize>() as u32;
-        let skipped = emptied.len() as u32;
         let report = self.report(epoch, step, terms.as_ref(), (images, skipped), &clock);
         // Hand the buffers back to be refilled: no page faults on fresh allocations. Any
         // loader takes any batch, as they all load batches of one size.
-        for (loader, batch) in loaders
-            .iter()
-            .cycle()
-            .zip(trained.into_iter().chain(emptied))
-        {
+        for (loader, batch) in loaders.iter().cycle().zip(emptied) {
             loader.recycle(batch);
         }
         Ok(report)

@@ -1,7 +1,7 @@
 //! The three passes of a 2-D convolution: on cuDNN when it runs and takes the problem, else on
 //! CubeCL's kernels, counted by pass and said once per reason.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -254,7 +254,8 @@ fn run(
 
 static CUDNN: [AtomicU64; 3] = [const { AtomicU64::new(0) }; 3];
 static CUBECL: [AtomicU64; 3] = [const { AtomicU64::new(0) }; 3];
-static SAID: Mutex<Option<HashSet<String>>> = Mutex::new(None);
+/// Each reason a pass fell back, with how often (the first time is also logged).
+static REASONS: Mutex<Option<HashMap<String, u64>>> = Mutex::new(None);
 
 fn count(counter: &[AtomicU64; 3], pass: Pass) {
     counter[pass as usize].fetch_add(1, Ordering::Relaxed);
@@ -264,28 +265,40 @@ fn fell_back(pass: Pass, why: Fallback) {
     count(&CUBECL, pass);
     if let Fallback::Refused(why) = why {
         let line = format!("a convolution's {} runs on CubeCL: {why}", pass.name());
-        let mut said = SAID.lock().unwrap_or_else(|e| e.into_inner());
-        if said.get_or_insert_with(HashSet::new).insert(line.clone()) {
+        let mut reasons = REASONS.lock().unwrap_or_else(|e| e.into_inner());
+        let seen = reasons.get_or_insert_with(HashMap::new);
+        let times = seen.entry(line.clone()).or_insert(0);
+        if *times == 0 {
             tracing::warn!("{line} (said once)");
         }
+        *times += 1;
     }
 }
 
 /// How many passes ran on each engine in this process, by pass (forward, data gradient,
 /// weight gradient): what shows that the convolutions reach cuDNN.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct ConvCounts {
     /// Passes cuDNN ran.
     pub cudnn: [u64; 3],
     /// Passes CubeCL ran.
     pub cubecl: [u64; 3],
+    /// Why passes that cuDNN was asked for ran on CubeCL, with how many did, most first.
+    pub reasons: Vec<(String, u64)>,
 }
 
 /// The counts so far.
 pub fn counts() -> ConvCounts {
     let read = |c: &[AtomicU64; 3]| Pass::ALL.map(|p| c[p as usize].load(Ordering::Relaxed));
+    let mut reasons: Vec<(String, u64)> = (REASONS.lock().unwrap_or_else(|e| e.into_inner()))
+        .iter()
+        .flatten()
+        .map(|(why, n)| (why.clone(), *n))
+        .collect();
+    reasons.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
     ConvCounts {
         cudnn: read(&CUDNN),
         cubecl: read(&CUBECL),
+        reasons,
     }
 }

@@ -9,6 +9,9 @@
 //!
 //! cuDNN is opened at run time: a build needs no CUDA, and where the library does not load (or
 //! refuses a problem) the convolution runs on CubeCL's kernels, counted and said once.
+//!
+//! Uploads staged with burn's `Backend::staging` go from page-locked memory straight to the
+//! device (`upload.rs`), without the two host copies CubeCL's own path makes.
 //! [`configure`] picks the engine and the math mode before the first convolution.
 
 mod algorithms;
@@ -20,6 +23,7 @@ mod launch;
 mod problem;
 mod rebrand;
 mod settings;
+mod upload;
 
 use burn_backend::{Backend, BackendTypes, DTypeUsageSet, ExecutionError, TensorData};
 use burn_cubecl::CubeBackend;
@@ -90,7 +94,7 @@ impl Backend for CudnnBackend {
     where
         Iter: Iterator<Item = &'a mut TensorData>,
     {
-        Inner::staging(data, device)
+        upload::stage(data, device)
     }
 
     fn supports_dtype(device: &Self::Device, dtype: burn_backend::DType) -> bool {
