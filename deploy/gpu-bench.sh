@@ -15,11 +15,12 @@
 #                 but the lanes disturb each other's timings, so measure with one lane
 #   KERNEL_CACHE  kernel cache folder; KERNEL_CACHE_TAR (space-separated .tar.gz files, or the
 #                 prefixes of their parts PREFIX.00, PREFIX.01, ...), where they exist, are
-#                 unpacked into it first [deploy/kernel-cache/autotune-cache.tar.gz: the
-#                 committed autotune results of the last card, without which a first step
-#                 tunes for minutes; KERNEL_CACHE_TAR= starts cold]. At the end the autotune results (small, the minutes
-#                 of a cold start) go to OUT/autotune-cache.tar.gz and the compiled kernels to
-#                 OUT/kernels-cache.tar.gz, each split into parts of 15 MiB when larger (what a
+#                 unpacked into it first [deploy/kernel-cache/{autotune,kernels,cudnn}-cache.tar.gz:
+#                 the committed caches of the last card, without which a first step tunes,
+#                 compiles and searches for minutes; KERNEL_CACHE_TAR= starts cold]. At the end
+#                 the autotune results go to OUT/autotune-cache.tar.gz, the compiled kernels to
+#                 OUT/kernels-cache.tar.gz and cuDNN's algorithm choices to
+#                 OUT/cudnn-cache.tar.gz, each split into parts of 15 MiB when larger (what a
 #                 device call brings back per file); PACK=no skips the packing, for a run that
 #                 another one follows
 #   OUT           where log.txt, the kernel profiles and the cache go                       [.]
@@ -40,14 +41,15 @@ say() { echo "$@" | tee -a "$log"; }
 mkdir -p "$KERNEL_CACHE" "$OUT"
 . "$(dirname "$0")/cudnn-path.sh"
 say "$CUDNN_FOUND"
-for tarball in ${KERNEL_CACHE_TAR-$(dirname "$0")/kernel-cache/autotune-cache.tar.gz $(dirname "$0")/kernel-cache/kernels-cache.tar.gz}; do
+cache_parts="autotune kernels cudnn"
+for tarball in ${KERNEL_CACHE_TAR-$(for part in $cache_parts; do echo "$(dirname "$0")/kernel-cache/$part-cache.tar.gz"; done)}; do
   compgen -G "$tarball*" >/dev/null || continue
   if [ -f "$tarball" ]; then cat "$tarball"; else cat "$tarball".[0-9]*; fi |
     tar -xz -C "$KERNEL_CACHE" && say "kernel cache restored from $tarball"
 done
 pack_cache() {
   local part tarball
-  for part in autotune kernels; do
+  for part in $cache_parts; do
     [ -d "$KERNEL_CACHE/$part" ] || continue
     tarball=$OUT/$part-cache.tar.gz
     tar -czf "$tarball" -C "$KERNEL_CACHE" "$part"

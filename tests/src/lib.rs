@@ -21,14 +21,15 @@ pub fn binaries() -> &'static Binaries {
     static BINARIES: OnceLock<Binaries> = OnceLock::new();
     BINARIES.get_or_init(|| {
         let build = |name: &str| {
-            // `--workspace` resolves features as `cargo test --workspace` did, so the
-            // dependencies it built are reused; `-p NAME` resolves them for NAME alone and
-            // rebuilds every crate whose features differ (the model crate among them).
+            // The workspace's manifest selects its default members and resolves features as
+            // the README's `cargo test --release` at the root did, so the dependencies it built
+            // are reused; `-p NAME` resolves them for NAME alone and rebuilds every crate whose
+            // features differ (the model crate among them).
             package_env()
                 .fold(escargot::CargoBuild::new(), |build, key| {
                     build.env_remove(key)
                 })
-                .arg("--workspace")
+                .manifest_path(concat!(env!("CARGO_MANIFEST_DIR"), "/../Cargo.toml"))
                 .bin(name)
                 .current_release()
                 .run()

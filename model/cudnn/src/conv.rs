@@ -12,10 +12,10 @@ use burn_cubecl::tensor::CubeTensor;
 use cubecl::cuda::{CudaDevice, CudaRuntime};
 
 use crate::Inner;
-use crate::algorithms::{Algorithms, Known};
 use crate::launch::{self, Job};
-use crate::problem::{Layout, Pass, Problem};
 use crate::settings::active;
+use cudnn_plan::{Algorithms, Known};
+use cudnn_plan::{Layout, Pass, Problem};
 
 type Tensor = CubeTensor<CudaRuntime>;
 

@@ -8,7 +8,7 @@ use cudarc::cudnn::sys::cudnnStatus_t::CUDNN_STATUS_SUCCESS;
 use cudarc::driver::result as cu;
 use cudarc::driver::sys::{CUdeviceptr, CUstream};
 
-use crate::problem::{Layout, Pass, Problem};
+use cudnn_plan::{Layout, Measured, Pass, Problem};
 
 /// A failed cuDNN or driver call.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -139,17 +139,6 @@ impl Descriptors {
         }
         Ok(d)
     }
-}
-
-/// One measured algorithm of a search, whatever the pass.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(crate) struct Measured {
-    pub algo: u32,
-    pub ok: bool,
-    pub deterministic: bool,
-    pub math: u32,
-    pub workspace: usize,
-    pub ms: f32,
 }
 
 /// The device buffers of one pass: the two inputs and the output, by pass

@@ -17,9 +17,9 @@ use cubecl::future::block_on;
 use cubecl::server::{Binding, ComputeServer};
 use cubecl::stream_id::StreamId;
 
-use crate::algorithms::{Choice, pick};
 use crate::ffi::{self, Buffers, CallError, Context, Descriptors};
-use crate::problem::{Pass, Problem};
+use cudnn_plan::{Choice, pick};
+use cudnn_plan::{Pass, Problem};
 
 type Server = <CudaRuntime as Runtime>::Server;
 

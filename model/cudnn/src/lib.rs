@@ -14,13 +14,11 @@
 //! device (`upload.rs`), without the two host copies CubeCL's own path makes.
 //! [`configure`] picks the engine and the math mode before the first convolution.
 
-mod algorithms;
 mod conv;
 mod delegate;
 mod ffi;
 mod ir;
 mod launch;
-mod problem;
 mod rebrand;
 mod settings;
 mod upload;

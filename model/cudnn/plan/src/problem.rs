@@ -8,7 +8,7 @@ use burn_backend::ops::ConvOptions;
 
 /// The three passes of a convolution, each with its own cuDNN algorithms.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub(crate) enum Pass {
+pub enum Pass {
     /// `y = conv(x, w)`.
     Forward,
     /// `dx` from `dy` and `w` (cuDNN's backward data).
@@ -18,9 +18,9 @@ pub(crate) enum Pass {
 }
 
 impl Pass {
-    pub(crate) const ALL: [Pass; 3] = [Pass::Forward, Pass::Data, Pass::Filter];
+    pub const ALL: [Pass; 3] = [Pass::Forward, Pass::Data, Pass::Filter];
 
-    pub(crate) fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Pass::Forward => "forward",
             Pass::Data => "data gradient",
@@ -31,14 +31,14 @@ impl Pass {
 
 /// A 4-D tensor's sizes and element strides as cuDNN's descriptors take them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub(crate) struct Layout {
+pub struct Layout {
     pub dims: [usize; 4],
     pub strides: [usize; 4],
 }
 
 impl Layout {
     /// NCHW, packed.
-    pub(crate) fn packed(dims: [usize; 4]) -> Self {
+    pub fn packed(dims: [usize; 4]) -> Self {
         let [_, c, h, w] = dims;
         Layout {
             dims,
@@ -49,7 +49,7 @@ impl Layout {
     /// The layout of a burn tensor, when cuDNN can read it in place: every stride non-zero and
     /// no two elements at one address (NCHW, NHWC or any other order of packed axes, with
     /// gaps allowed). `None` asks for a contiguous copy first.
-    pub(crate) fn of(shape: &[usize], strides: &[usize]) -> Option<Self> {
+    pub fn of(shape: &[usize], strides: &[usize]) -> Option<Self> {
         let dims: [usize; 4] = shape.try_into().ok()?;
         let strides: [usize; 4] = strides.try_into().ok()?;
         let mut axes: Vec<usize> = (0..4).filter(|&a| dims[a] > 1).collect();
@@ -66,14 +66,14 @@ impl Layout {
         Some(Layout { dims, strides })
     }
 
-    pub(crate) fn elements(&self) -> usize {
+    pub fn elements(&self) -> usize {
         self.dims.iter().product()
     }
 }
 
 /// A 2-D convolution: input `x`, filter `w` (K x C/groups x R x S, packed NCHW), output `y`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub(crate) struct Problem {
+pub struct Problem {
     pub x: Layout,
     pub w: [usize; 4],
     pub y: Layout,
@@ -85,7 +85,7 @@ pub(crate) struct Problem {
 
 /// Why a convolution is left to CubeCL.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub(crate) enum Unsupported {
+pub enum Unsupported {
     /// cuDNN is asked for f32 only (the training's number format).
     DType(DType),
     /// A shape is not 4-D, or input and filter disagree.
@@ -110,7 +110,7 @@ impl fmt::Display for Unsupported {
 impl Problem {
     /// The convolution of `x` (N x C x H x W) by `w` (K x C/groups x R x S) under `options`,
     /// with `y` packed NCHW; `x` is described by `x_layout` when it is read in place.
-    pub(crate) fn new(
+    pub fn new(
         dtypes: [DType; 2],
         x: Layout,
         w_shape: &[usize],
@@ -162,14 +162,14 @@ impl Problem {
     }
 
     /// The problem of a pass whose gradient `dy` has layout `dy` (the output's shape).
-    pub(crate) fn with_output_layout(mut self, dy: Layout) -> Self {
+    pub fn with_output_layout(mut self, dy: Layout) -> Self {
         debug_assert_eq!(dy.dims, self.y.dims);
         self.y = dy;
         self
     }
 
     /// What names a cached algorithm: the pass, every size and stride, and the math mode.
-    pub(crate) fn key(&self, pass: Pass, tf32: bool) -> String {
+    pub fn key(&self, pass: Pass, tf32: bool) -> String {
         let list = |v: &[usize]| {
             v.iter()
                 .map(|x| x.to_string())

@@ -8,11 +8,26 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::ffi::Measured;
+/// One measured algorithm of a search, whatever the pass.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Measured {
+    /// cuDNN's algorithm number for the pass.
+    pub algo: u32,
+    /// Whether it ran (a search also lists the algorithms that cannot run the problem).
+    pub ok: bool,
+    /// Whether its results are the same bits every run.
+    pub deterministic: bool,
+    /// The math type it ran with (cuDNN's `cudnnMathType_t`).
+    pub math: u32,
+    /// The workspace it needs, in bytes.
+    pub workspace: usize,
+    /// Its measured time.
+    pub ms: f32,
+}
 
 /// The algorithm a key runs with.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub(crate) struct Choice {
+pub struct Choice {
     /// cuDNN's algorithm number for the pass.
     pub algo: u32,
     /// The math type it was measured with (TF32 allowed or not).
@@ -25,7 +40,7 @@ pub(crate) struct Choice {
 
 /// The fastest algorithm that succeeded, is deterministic and fits `workspace_limit` bytes:
 /// `measured` is fastest first, as cuDNN returns it.
-pub(crate) fn pick(measured: &[Measured], workspace_limit: usize) -> Option<Choice> {
+pub fn pick(measured: &[Measured], workspace_limit: usize) -> Option<Choice> {
     measured
         .iter()
         .filter(|m| m.ok && m.deterministic && m.workspace <= workspace_limit)
@@ -40,7 +55,7 @@ pub(crate) fn pick(measured: &[Measured], workspace_limit: usize) -> Option<Choi
 
 /// What is known of a key in this process.
 #[derive(Clone, Debug, PartialEq)]
-pub(crate) enum Known {
+pub enum Known {
     /// Read from the cache file, not yet run in this process: its first run is waited for, so
     /// that a failure falls back instead of leaving a wrong result.
     Recorded(Choice),
@@ -52,7 +67,7 @@ pub(crate) enum Known {
 
 /// The choices of one card and library version, and the file they are kept in.
 #[derive(Debug, Default)]
-pub(crate) struct Algorithms {
+pub struct Algorithms {
     known: HashMap<String, Known>,
     file: Option<PathBuf>,
 }
@@ -60,7 +75,7 @@ pub(crate) struct Algorithms {
 impl Algorithms {
     /// The choices recorded in `dir` for `card` and cuDNN `version` (none when `dir` is
     /// `None`, or the file is absent or unreadable: the searches then run again).
-    pub(crate) fn load(dir: Option<&Path>, card: &str, version: usize) -> Self {
+    pub fn load(dir: Option<&Path>, card: &str, version: usize) -> Self {
         let file = dir.map(|dir| dir.join("cudnn").join(file_name(card, version)));
         let recorded: HashMap<String, Choice> = file
             .as_ref()
@@ -74,13 +89,13 @@ impl Algorithms {
         Algorithms { known, file }
     }
 
-    pub(crate) fn get(&self, key: &str) -> Option<&Known> {
+    pub fn get(&self, key: &str) -> Option<&Known> {
         self.known.get(key)
     }
 
     /// Records what became of `key`; a new choice is written to the file at once (searches
     /// are rare, the file small), so that a run stopped early keeps what it measured.
-    pub(crate) fn set(&mut self, key: String, known: Known) -> std::io::Result<()> {
+    pub fn set(&mut self, key: String, known: Known) -> std::io::Result<()> {
         let new_choice = matches!(known, Known::Proven(_))
             && !matches!(
                 self.known.get(&key),

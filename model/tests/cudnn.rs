@@ -2,9 +2,11 @@
 //! shapes a training step has (7x7 stride 2, 3x3 on reflection-padded inputs, 1x1 stride 2,
 //! a depthwise 3x3), batch 1 and 12, inputs NCHW and NHWC in memory. Strict f32: TF32's
 //! rounding is the golden tests' tolerance, not this test's.
-#![cfg(feature = "device-tests")]
+//!
+//! `cargo test --release -p model --features cuda --test cudnn -- --ignored` on a card.
+#![cfg(feature = "cuda")]
 
-use burn::backend::{Autodiff, Flex};
+use burn::backend::Autodiff;
 use burn::tensor::backend::Backend;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
@@ -202,7 +204,7 @@ fn cudnn_passes_match_cubecl_and_the_cpu() {
     })
     .unwrap();
     println!("{}", cudnn_backend::describe());
-    let gpu = burn::backend::cuda::CudaDevice::new(0);
+    let gpu = cubecl::cuda::CudaDevice::new(0);
     for (i, case) in cases().into_iter().enumerate() {
         let Case {
             n,
@@ -220,9 +222,9 @@ fn cudnn_passes_match_cubecl_and_the_cpu() {
             random(case.output_len(), seed + 3),
         ];
         let before = cudnn_backend::counts();
-        let cpu = run::<Flex>(case, &inputs, &Default::default());
-        let cubecl = run::<burn::backend::Cuda>(case, &inputs, &gpu);
-        let cudnn = run::<cudnn_backend::Cuda>(case, &inputs, &gpu);
+        let cpu = run::<model::backend::Cpu>(case, &inputs, &Default::default());
+        let cubecl = run::<cudnn_backend::Inner>(case, &inputs, &gpu);
+        let cudnn = run::<model::backend::Cuda>(case, &inputs, &gpu);
         let after = cudnn_backend::counts();
         for (p, name) in ["y", "dx", "dw", "db"].iter().enumerate() {
             let (ours, theirs) = (
