@@ -95,6 +95,7 @@ pub fn time_steps<B: AutodiffBackend>(
     let start = Instant::now();
     let (mut replica, epoch) = bench_replica::<B>(config, device)?;
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
+    // Each step's time, from its batch in hand to its update done.
     let mut step = |replica: &mut Replica<B>, index: usize| {
         // A loader hands each step a batch of its own; the copy is not the step's.
         let own = batch.clone();
@@ -103,21 +104,21 @@ pub fn time_steps<B: AutodiffBackend>(
         replica.apply(grads, epoch);
         // Reading a weight back waits for the device queue: the step is complete.
         B::sync(device).expect("device sync");
-        on_step(index, began.elapsed());
-        terms
+        let took = began.elapsed();
+        on_step(index, took);
+        (terms, took)
     };
     // The first step is always run, and counts as warm-up.
     let warmup = warmup.max(1);
-    let first_terms = step(&mut replica, 0);
+    let (first_terms, _) = step(&mut replica, 0);
     let first_step = start.elapsed();
     for index in 1..warmup {
         step(&mut replica, index);
     }
-    let warm = Instant::now();
-    for index in warmup..warmup + steps {
-        step(&mut replica, index);
-    }
-    let per_step = warm.elapsed() / steps.max(1) as u32;
+    let timed: Duration = (warmup..warmup + steps)
+        .map(|index| step(&mut replica, index).1)
+        .sum();
+    let per_step = timed / steps.max(1) as u32;
     Ok(StepTiming {
         first_step,
         per_step,

@@ -126,8 +126,8 @@ fn filter_gradient(
     options: &ConvOptions<2>,
 ) -> Result<Tensor, Fallback> {
     let tf32 = engaged()?;
-    let (x, x_layout) = readable(x);
-    let (dy, dy_layout) = readable(dy);
+    let (x, x_layout) = packed(x);
+    let (dy, dy_layout) = packed(dy);
     let w_dims: [usize; 4] = w.shape().as_slice().try_into().map_err(|_| not_4d())?;
     let problem = Problem::new([x.dtype, dy.dtype], x_layout, &w_dims, options)
         .map_err(|why| Fallback::Refused(why.to_string()))?;
@@ -169,6 +169,20 @@ fn readable(t: &Tensor) -> (Tensor, Layout) {
     let t = into_contiguous(t.clone());
     let dims: [usize; 4] = t.shape().as_slice().try_into().unwrap_or([0; 4]);
     (t, Layout::packed(dims))
+}
+
+/// `t` as cuDNN 9's deterministic weight-gradient algorithms read it: packed NCHW, copied
+/// when it is not. They refused inputs with gaps and NHWC inputs beside an NCHW output
+/// gradient (H200, cuDNN 9.14), where the other two passes take both.
+fn packed(t: &Tensor) -> (Tensor, Layout) {
+    match readable(t) {
+        (t, layout) if layout == Layout::packed(layout.dims) => (t, layout),
+        (t, _) => {
+            let t = into_contiguous(t);
+            let dims: [usize; 4] = t.shape().as_slice().try_into().unwrap_or([0; 4]);
+            (t, Layout::packed(dims))
+        }
+    }
 }
 
 /// A new packed NCHW f32 tensor on `like`'s device.

@@ -18,7 +18,7 @@ use cubecl::server::{Binding, ComputeServer};
 use cubecl::stream_id::StreamId;
 
 use crate::ffi::{self, Buffers, CallError, Context, Descriptors};
-use cudnn_plan::{Choice, pick};
+use cudnn_plan::{Choice, Measured, pick};
 use cudnn_plan::{Pass, Problem};
 
 type Server = <CudaRuntime as Runtime>::Server;
@@ -46,8 +46,10 @@ pub(crate) enum LaunchError {
     Call(#[from] CallError),
     #[error("CubeCL: {0}")]
     Server(String),
-    #[error("no deterministic algorithm fits {0} bytes of workspace")]
-    NoAlgorithm(usize),
+    #[error(
+        "no deterministic algorithm fits {limit} bytes of workspace (the search found: {found})"
+    )]
+    NoAlgorithm { limit: usize, found: String },
 }
 
 thread_local! {
@@ -138,5 +140,22 @@ fn search(
     let measured = context.search(pass, &descriptors, buffers);
     context.synchronize()?;
     context.release();
-    pick(&measured?, limit).ok_or(LaunchError::NoAlgorithm(limit))
+    let measured = measured?;
+    pick(&measured, limit).ok_or_else(|| LaunchError::NoAlgorithm {
+        limit,
+        found: found(&measured),
+    })
+}
+
+/// What a search returned, for the reason a pass falls back.
+fn found(measured: &[Measured]) -> String {
+    let each = measured.iter().map(|m| {
+        let status = match (m.ok, m.deterministic) {
+            (false, _) => "failed",
+            (true, true) => "deterministic",
+            (true, false) => "non-deterministic",
+        };
+        format!("algo {} {status}, {} B", m.algo, m.workspace)
+    });
+    each.collect::<Vec<_>>().join("; ")
 }
