@@ -22,7 +22,8 @@ TESTS=${TESTS:-}
 # dependencies.
 packages=(-p monodist -p worker -p coordinator -p model)
 features=monodist/cuda,worker/cuda,model/cuda
-cargo build --release "${packages[@]}" --features "$features" --bins
+# shellcheck disable=SC2046 # one --bin per name
+cargo build --release "${packages[@]}" --features "$features" $(printf -- '--bin %s ' $BINS)
 rm -rf dist && mkdir -p dist
 for bin in $BINS; do
   gzip -c "$target/release/$bin" >"dist/$bin.gz"
