@@ -7,7 +7,8 @@ use std::str::FromStr;
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
-use clap::{ArgGroup, Parser, ValueEnum};
+use clap::parser::ValueSource;
+use clap::{ArgMatches, CommandFactory, FromArgMatches, Parser, ValueEnum};
 use config::pretrained_urls::{TORCHVISION_RESNET18_URL, official_url};
 use config::weights_folder::{FolderKind, WeightsFolder};
 use config::{
@@ -29,8 +30,6 @@ use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
 ///     coordinator --spawn-local
 #[derive(Debug, Parser)]
 #[command(version, max_term_width = 100)]
-// What a checkpoint records and --resume continues: giving any of it with --resume is an error.
-#[command(group(ArgGroup::new("configuration").multiple(true)))]
 pub struct Args {
     /// Number of workers to wait for (default: the preset's; 1 without one, 2 in the demo).
     #[arg(long, help_heading = "Run")]
@@ -42,10 +41,9 @@ pub struct Args {
     #[arg(long, default_value = "monodist-out", help_heading = "Run")]
     pub out: PathBuf,
     /// Continue from the newest checkpoint in --out whose files match their digests (newer
-    /// ones that do not are skipped, with the reason); the configuration comes from it (only
-    /// --epochs, --steps, --workers, --save-every-steps, --max-restarts, the validation and
-    /// --teacher-precision may change; inside an epoch not --workers or --steps).
-    #[arg(long, conflicts_with = "configuration", help_heading = "Run")]
+    /// ones that do not are skipped, with the reason); the configuration comes from it.
+    // What may still change, `Args::command` adds from RESUME_MAY_CHANGE.
+    #[arg(long, help_heading = "Run")]
     pub resume: bool,
     /// The run's configuration from a file: TOML as --print-config writes it, or a
     /// checkpoint's config.json to repeat its run; flags given beside it override it.
@@ -164,47 +162,46 @@ pub struct Args {
     pub worker_bin: Option<PathBuf>,
 
     /// Starting point for the sizes below; with --spawn-local and no --data: demo.
-    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    #[arg(long, value_enum, help_heading = "Training")]
     pub preset: Option<Preset>,
     /// Baseline Monodepth2, or the paper's method.
     #[arg(long, value_enum, default_value = "paper", help_heading = "Training")]
     pub method: Method,
     /// KITTI raw root, or a dataset made by `monodist synth` (with --spawn-local and no
     /// --data: a synthetic dataset made once in the cache folder).
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub data: Option<PathBuf>,
     /// Training split: a file, or NAME for DATA/splits/NAME/train_files.txt.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub split: Option<String>,
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub height: Option<usize>,
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub width: Option<usize>,
     /// The depth network's encoder; the pose network stays Monodepth2's ResNet18 [default:
     /// resnet18].
-    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    #[arg(long, value_enum, help_heading = "Training")]
     pub encoder: Option<Encoder>,
     /// The depth network's decoder: `hr` (HR-Depth's, with offset refinement, as the SRD
     /// authors train) or `monodepth2` [default: --method paper's hr, baseline's monodepth2].
-    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    #[arg(long, value_enum, help_heading = "Training")]
     pub decoder: Option<Decoder>,
     /// Samples per worker per micro-batch.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub batch_size: Option<usize>,
     /// Micro-batches each worker accumulates per optimiser step.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub grad_accum: Option<usize>,
     #[arg(long, help_heading = "Training")]
     pub epochs: Option<usize>,
     /// Cap on optimiser steps per epoch.
     #[arg(long, help_heading = "Training")]
     pub steps: Option<usize>,
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub seed: Option<u64>,
     /// Base learning rate of the optimizer, above 0 [default: 1e-4].
     #[arg(
         long,
-        group = "configuration",
         value_parser = positive_finite,
         allow_negative_numbers = true,
         help_heading = "Training"
@@ -212,18 +209,13 @@ pub struct Args {
     pub lr: Option<f64>,
     /// `adam` (Monodepth2: no weight decay) or `adamw` (the paper: weight decay 1e-2)
     /// [default: adamw].
-    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    #[arg(long, value_enum, help_heading = "Training")]
     pub optimizer: Option<Optimizer>,
     /// How the learning rate decays [default: exponential].
-    #[arg(long, group = "configuration", value_enum, help_heading = "Training")]
+    #[arg(long, value_enum, help_heading = "Training")]
     pub scheduler: Option<Scheduler>,
     /// Epochs at the full rate before `--scheduler step` lowers it tenfold [default: 15].
-    #[arg(
-        long,
-        group = "configuration",
-        requires = "scheduler",
-        help_heading = "Training"
-    )]
+    #[arg(long, requires = "scheduler", help_heading = "Training")]
     pub scheduler_step_size: Option<usize>,
     /// ImageNet weights of the --encoder: its official file, read as it is downloaded
     /// (torchvision's resnet18-f37072fd.pth or resnet50-0676ba61.pth from
@@ -232,17 +224,12 @@ pub struct Args {
     /// github.com/microsoft/Swin-Transformer), or safetensors under the same names. A ResNet18
     /// file builds the pose network's ResNet18 too, as Monodepth2 does. Every worker reads it
     /// from this path. The paper presets need it, or --from-scratch [default: random weights].
-    #[arg(
-        long,
-        alias = "imagenet-weights",
-        group = "configuration",
-        help_heading = "Training"
-    )]
+    #[arg(long, alias = "imagenet-weights", help_heading = "Training")]
     pub pretrained: Option<PathBuf>,
     /// Torchvision's ImageNet ResNet18 (resnet18-f37072fd.pth) for the pose network, where
     /// --pretrained is not a ResNet18 [default: --pretrained's file with a ResNet18 --encoder,
     /// else random weights].
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub pose_pretrained: Option<PathBuf>,
     /// Fine-tune: every network's weights from FOLDER, a checkpoint of this project
     /// (OUT/checkpoints/epoch-NNNN, whose architecture must be this run's) or a Monodepth2
@@ -254,7 +241,6 @@ pub struct Args {
     #[arg(
         long,
         value_name = "FOLDER",
-        group = "configuration",
         conflicts_with_all = ["pretrained", "pose_pretrained"],
         help_heading = "Training"
     )]
@@ -262,23 +248,22 @@ pub struct Args {
     /// Let a paper --preset train from random weights instead of ImageNet ones.
     #[arg(
         long,
-        group = "configuration",
         requires = "preset",
         conflicts_with_all = ["pretrained", "pose_pretrained", "load_weights"],
         help_heading = "Training"
     )]
     pub from_scratch: bool,
     /// No flips or colour jitter.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub no_augment: bool,
     /// No 1e-5 noise on the auto-mask's identity terms.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub no_tie_break_noise: bool,
     /// Skip split lines whose frames are missing.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub skip_missing: bool,
     /// Skip samples whose images cannot be decoded.
-    #[arg(long, group = "configuration", help_heading = "Training")]
+    #[arg(long, help_heading = "Training")]
     pub skip_bad: bool,
 
     /// Number format of the frozen teacher's forward passes: f16 moves half the bytes of the
@@ -288,49 +273,23 @@ pub struct Args {
     pub teacher_precision: Option<Precision>,
 
     /// Self-reference distillation from the previous epoch's snapshot (default: --method's).
-    #[arg(
-        long,
-        group = "configuration",
-        value_enum,
-        help_heading = "Method (ablations)"
-    )]
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub distillation: Option<Switch>,
     /// Disparity offset refinement in the depth decoder (default: --method's).
-    #[arg(
-        long,
-        group = "configuration",
-        value_enum,
-        help_heading = "Method (ablations)"
-    )]
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub offset_refinement: Option<Switch>,
     /// Which teacher pixels the distillation trusts [default: hard].
-    #[arg(
-        long,
-        group = "configuration",
-        value_enum,
-        help_heading = "Method (ablations)"
-    )]
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub mask: Option<MaskKind>,
     /// Source frames of the multiview check [default: both].
-    #[arg(
-        long,
-        group = "configuration",
-        value_enum,
-        help_heading = "Method (ablations)"
-    )]
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub mvc_sources: Option<MvcSources>,
     /// Pose of the multiview check [default: teacher].
-    #[arg(
-        long,
-        group = "configuration",
-        value_enum,
-        help_heading = "Method (ablations)"
-    )]
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub mvc_pose: Option<MvcPose>,
     /// Hard mask: keep pixels whose reprojection error is below alpha x its image mean [default: 4].
     #[arg(
         long,
-        group = "configuration",
         value_parser = non_negative_finite,
         allow_negative_numbers = true,
         help_heading = "Method (ablations)"
@@ -339,7 +298,6 @@ pub struct Args {
     /// Hard mask: keep pixels whose geometric error is below beta x its image mean [default: 4].
     #[arg(
         long,
-        group = "configuration",
         value_parser = non_negative_finite,
         allow_negative_numbers = true,
         help_heading = "Method (ablations)"
@@ -348,7 +306,6 @@ pub struct Args {
     /// Weight of the distillation loss from the second epoch on [default: 0.1].
     #[arg(
         long,
-        group = "configuration",
         value_parser = non_negative_finite,
         allow_negative_numbers = true,
         help_heading = "Method (ablations)"
@@ -365,19 +322,18 @@ pub struct Args {
 pub struct LossFlags {
     /// Minimum over the warped sources alone, without the auto-mask that drops pixels which
     /// do not move between frames.
-    #[arg(long, group = "configuration")]
+    #[arg(long)]
     pub disable_automasking: bool,
     /// The L1 error alone as the photometric error, without SSIM.
-    #[arg(long, group = "configuration")]
+    #[arg(long)]
     pub no_ssim: bool,
     /// Average the sources' errors per pixel instead of taking their minimum.
-    #[arg(long, group = "configuration")]
+    #[arg(long)]
     pub avg_reprojection: bool,
     /// Weight of the edge-aware disparity smoothness at scale 0; scale s uses it / 2^s
     /// [default: 1e-3].
     #[arg(
         long,
-        group = "configuration",
         value_parser = non_negative_finite,
         allow_negative_numbers = true
     )]
@@ -386,7 +342,6 @@ pub struct LossFlags {
     /// (also `--scales 0 1 2 3`, as Monodepth2) [default: 0,1,2,3].
     #[arg(
         long,
-        group = "configuration",
         value_delimiter = ',',
         num_args = 1..
     )]
@@ -394,7 +349,6 @@ pub struct LossFlags {
     /// Depth of the network's largest disparity, in its up-to-scale units [default: 0.1].
     #[arg(
         long,
-        group = "configuration",
         value_parser = positive_finite,
         allow_negative_numbers = true
     )]
@@ -402,7 +356,6 @@ pub struct LossFlags {
     /// Depth of the network's smallest disparity [default: 100].
     #[arg(
         long,
-        group = "configuration",
         value_parser = positive_finite,
         allow_negative_numbers = true
     )]
@@ -424,7 +377,63 @@ impl LossFlags {
     }
 }
 
+/// The flags of what a checkpoint records that --resume may still change: the run's length
+/// and width, how often it checkpoints and may restart, what it validates on, the teacher's
+/// number format, and what becomes of missing or bad input. Every other flag under
+/// CONFIGURATION_HEADINGS is refused with --resume, since the checkpoint's configuration
+/// holds it; `--help` lists these under --resume.
+pub const RESUME_MAY_CHANGE: [&str; 11] = [
+    "epochs",
+    "steps",
+    "workers",
+    "save-every-steps",
+    "max-restarts",
+    "val-split",
+    "val-gt",
+    "no-validation",
+    "teacher-precision",
+    "skip-missing",
+    "skip-bad",
+];
+
+/// The help headings of the flags that make the run's configuration (what a checkpoint
+/// records); the others say how this process serves the run.
+const CONFIGURATION_HEADINGS: [&str; 3] = [
+    "Training",
+    "Method (ablations)",
+    "Loss (Monodepth2's options)",
+];
+
 impl Args {
+    /// The command line as clap defines it, the help of --resume naming what may change.
+    pub fn command() -> clap::Command {
+        let may_change = RESUME_MAY_CHANGE.map(|flag| format!("--{flag}")).join(", ");
+        <Self as CommandFactory>::command().mut_arg("resume", |arg| {
+            let help = arg.get_help().map(ToString::to_string).unwrap_or_default();
+            arg.help(format!(
+                "{help}. Only {may_change} may change (inside an epoch not --workers or --steps)."
+            ))
+        })
+    }
+
+    /// This process's arguments, parsed and checked against --resume (exits with clap's
+    /// message on an error, as `Parser::parse` does).
+    pub fn parse_checked() -> Self {
+        Self::try_parse_checked_from(std::env::args_os()).unwrap_or_else(|e| e.exit())
+    }
+
+    /// `args` parsed, each flag given beside --resume checked against RESUME_MAY_CHANGE.
+    pub fn try_parse_checked_from<I, T>(args: I) -> Result<Self, clap::Error>
+    where
+        I: IntoIterator<Item = T>,
+        T: Into<std::ffi::OsString> + Clone,
+    {
+        let mut command = Self::command();
+        let matches = command.try_get_matches_from_mut(args)?;
+        refuse_recorded_flags_on_resume(&mut command, &matches)?;
+        Self::from_arg_matches(&matches).map_err(|e| e.format(&mut command))
+    }
+
     /// The configuration of a fresh run: method, then preset, then explicit flags.
     /// `data` is --data or the demo dataset.
     pub fn train_config(&self, data: &Path, demo: bool) -> Result<TrainConfig> {
@@ -485,8 +494,6 @@ impl Args {
         // Switches only turn their setting one way, so a file's setting stands without them.
         config.augment &= !self.no_augment;
         config.tie_break_noise &= !self.no_tie_break_noise;
-        config.skip_missing |= self.skip_missing;
-        config.skip_bad |= self.skip_bad;
         self.apply_method_switches(&mut config);
         self.loss.apply(&mut config.loss);
         self.apply_run_shape(&mut config)?;
@@ -562,8 +569,8 @@ impl Args {
         set(&mut method.gamma, self.gamma);
     }
 
-    /// What may differ between a run and its resumption: how long, how wide, how fast, and
-    /// what it is validated on.
+    /// What may differ between a run and its resumption (RESUME_MAY_CHANGE): how long, how
+    /// wide, how fast, what it is validated on, and what becomes of bad input.
     fn apply_run_shape(&self, config: &mut TrainConfig) -> Result<()> {
         if self.no_validation {
             (config.val_split, config.val_gt) = (None, None);
@@ -587,8 +594,42 @@ impl Args {
         if self.steps.is_some() {
             config.steps_per_epoch = self.steps;
         }
+        // Switches only turn their setting one way, so a recorded setting stands without them.
+        config.skip_missing |= self.skip_missing;
+        config.skip_bad |= self.skip_bad;
         Ok(())
     }
+}
+
+/// With --resume, the first flag given that the checkpoint's configuration holds and
+/// RESUME_MAY_CHANGE does not name, as an error that says what may change.
+fn refuse_recorded_flags_on_resume(
+    command: &mut clap::Command,
+    matches: &ArgMatches,
+) -> Result<(), clap::Error> {
+    if !matches.get_flag("resume") {
+        return Ok(());
+    }
+    let recorded = command.get_arguments().find(|arg| {
+        let long = arg.get_long().unwrap_or_default();
+        arg.get_help_heading()
+            .is_some_and(|heading| CONFIGURATION_HEADINGS.contains(&heading))
+            && !RESUME_MAY_CHANGE.contains(&long)
+            && matches.value_source(arg.get_id().as_str()) == Some(ValueSource::CommandLine)
+    });
+    let Some(flag) = recorded.and_then(|arg| arg.get_long()).map(str::to_owned) else {
+        return Ok(());
+    };
+    let may_change = RESUME_MAY_CHANGE.map(|flag| format!("--{flag}")).join(", ");
+    Err(command.error(
+        clap::error::ErrorKind::ArgumentConflict,
+        format!(
+            "--{flag} cannot change on --resume: the run's configuration comes from its \
+             checkpoint. --resume may change {may_change}; to train otherwise, start a new run \
+             from the checkpoint's weights (--load-weights) with its configuration file \
+             (--config CHECKPOINT/config.json) and the flags to change."
+        ),
+    ))
 }
 
 fn set<T>(field: &mut T, value: Option<T>) {
@@ -787,7 +828,8 @@ mod tests {
     use super::*;
 
     fn parse(args: &[&str]) -> Args {
-        Args::try_parse_from(std::iter::once("coordinator").chain(args.iter().copied())).unwrap()
+        Args::try_parse_checked_from(std::iter::once("coordinator").chain(args.iter().copied()))
+            .unwrap()
     }
 
     /// Why a fresh run's configuration from `args` on `data` is refused.
@@ -968,29 +1010,81 @@ mod tests {
         assert!(err.contains("multiples of 32"), "{err}");
     }
 
-    #[test]
-    fn resume_refuses_configuration_changes() {
-        let config = TrainConfig::paper("d".into(), "s".into());
-        let flags = [
-            ["--height", "64"],
-            ["--mask", "soft"],
-            ["--no-augment", ""],
-            ["--encoder", "swin-tiny"],
-            ["--decoder", "hr"],
-            ["--pretrained", "resnet18-f37072fd.pth"],
-            ["--load-weights", "runs/a/checkpoints/epoch-0001"],
-        ];
-        for flag in flags {
-            let args = ["coordinator", "--resume", flag[0], flag[1]];
-            let err = Args::try_parse_from(args.iter().filter(|a| !a.is_empty())).unwrap_err();
-            assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
-            assert!(err.to_string().contains(flag[0]), "{err}");
+    /// A value each flag takes, for parsing it alone.
+    fn some_value(arg: &clap::Arg) -> Option<String> {
+        if !arg.get_action().takes_values() {
+            return None;
         }
-        let resumed = parse(&["--resume", "--epochs", "5", "--teacher-precision", "f16"])
-            .resume_config(config)
-            .unwrap();
+        let named = arg
+            .get_possible_values()
+            .first()
+            .map(|v| v.get_name().to_owned());
+        Some(named.unwrap_or_else(|| "1".into()))
+    }
+
+    #[test]
+    fn resume_refuses_every_recorded_flag_but_the_ones_it_may_change() {
+        let command = Args::command();
+        for flag in RESUME_MAY_CHANGE {
+            assert!(
+                command.get_arguments().any(|a| a.get_long() == Some(flag)),
+                "RESUME_MAY_CHANGE names --{flag}, which is no flag"
+            );
+        }
+        let help = command.clone().render_long_help().to_string();
+        assert!(help.contains("--epochs, --steps, --workers"), "{help}");
+        let mut refused = 0;
+        for arg in command.get_arguments() {
+            let heading = arg.get_help_heading().unwrap_or_default();
+            let long = arg.get_long().unwrap_or_default();
+            if !CONFIGURATION_HEADINGS.contains(&heading) {
+                continue;
+            }
+            let flag = format!("--{long}");
+            let argv: Vec<String> = ["coordinator", "--resume", flag.as_str()]
+                .map(String::from)
+                .into_iter()
+                .chain(some_value(arg))
+                .collect();
+            let parsed = Args::try_parse_checked_from(&argv);
+            if RESUME_MAY_CHANGE.contains(&long) {
+                assert!(parsed.is_ok(), "{argv:?}: {:?}", parsed.err());
+                continue;
+            }
+            let err = parsed.expect_err(&flag);
+            // A flag that needs another (--scheduler-step-size) is refused by clap first.
+            if err.kind() == clap::error::ErrorKind::MissingRequiredArgument {
+                continue;
+            }
+            assert_eq!(
+                err.kind(),
+                clap::error::ErrorKind::ArgumentConflict,
+                "{err}"
+            );
+            let err = err.to_string();
+            assert!(
+                err.contains(&format!("{flag} cannot change on --resume")),
+                "{err}"
+            );
+            assert!(err.contains("--resume may change --epochs"), "{err}");
+            refused += 1;
+        }
+        // The method, the data, the sizes, the optimiser, the losses...
+        assert!(refused > 30, "{refused} flags refused");
+        let config = TrainConfig::paper("d".into(), "s".into());
+        let resumed = parse(&[
+            "--resume",
+            "--epochs",
+            "5",
+            "--teacher-precision",
+            "f16",
+            "--skip-bad",
+        ])
+        .resume_config(config)
+        .unwrap();
         assert_eq!(resumed.epochs, 5);
         assert_eq!(resumed.method.teacher_precision, Some(Precision::F16));
+        assert!(resumed.skip_bad);
     }
 
     #[test]
@@ -1017,7 +1111,7 @@ mod tests {
             err.contains("--gpus lists 2 devices for 3 workers"),
             "{err}"
         );
-        let err = Args::try_parse_from(["coordinator", "--gpus", "0"]).unwrap_err();
+        let err = Args::try_parse_checked_from(["coordinator", "--gpus", "0"]).unwrap_err();
         assert_eq!(err.kind(), clap::error::ErrorKind::MissingRequiredArgument);
     }
 
@@ -1081,7 +1175,7 @@ mod tests {
             (["--log-frequency", "0"], "must be at least 1"),
         ];
         for ([flag, value], why) in refused {
-            let err = Args::try_parse_from(["coordinator", flag, value]).unwrap_err();
+            let err = Args::try_parse_checked_from(["coordinator", flag, value]).unwrap_err();
             use clap::error::ErrorKind::{InvalidValue, ValueValidation};
             assert!(
                 matches!(err.kind(), ValueValidation | InvalidValue),
@@ -1202,9 +1296,9 @@ mod tests {
             "--pretrained",
             "w",
         ];
-        let err = Args::try_parse_from(conflict).unwrap_err();
+        let err = Args::try_parse_checked_from(conflict).unwrap_err();
         assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
-        let err = Args::try_parse_from(["coordinator", "--from-scratch"]).unwrap_err();
+        let err = Args::try_parse_checked_from(["coordinator", "--from-scratch"]).unwrap_err();
         assert_eq!(err.kind(), clap::error::ErrorKind::MissingRequiredArgument);
     }
 
@@ -1279,7 +1373,7 @@ mod tests {
         assert!(err.contains("weights.safetensors does not match"), "{err}");
 
         let both = ["coordinator", "--load-weights", "a", "--pretrained", "b"];
-        let err = Args::try_parse_from(both).unwrap_err();
+        let err = Args::try_parse_checked_from(both).unwrap_err();
         assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
         let mut recorded = config;
         recorded.pretrained = Some(dir.path().join("train.txt"));
@@ -1317,8 +1411,9 @@ mod tests {
             .file_config(file.as_ref())
             .unwrap();
         assert_eq!((config.batch_size, config.augment), (3, false));
-        let err = Args::try_parse_from(["coordinator", "--config", file, "--method", "baseline"])
-            .unwrap_err();
+        let err =
+            Args::try_parse_checked_from(["coordinator", "--config", file, "--method", "baseline"])
+                .unwrap_err();
         assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
     }
 }

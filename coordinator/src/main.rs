@@ -23,7 +23,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use bytes::Bytes;
-use clap::Parser;
 use config::TrainConfig;
 use config::weights_folder::WeightsFolder;
 use proto::auth::Token;
@@ -45,7 +44,7 @@ use state::Initial;
 #[tokio::main]
 async fn main() -> ExitCode {
     proto::daemon::init_logging();
-    proto::daemon::exit_code(run(Args::parse()).await)
+    proto::daemon::exit_code(run(Args::parse_checked()).await)
 }
 
 /// Where a run begins: its configuration, its first epoch and, when resuming, the
