@@ -342,15 +342,25 @@ fn logged(global_step: u64, n: NonZeroU64) -> bool {
 }
 
 /// The validation figures of an epoch's line: its loss and, with ground truth, abs_rel and
-/// a1; nothing when the run does not validate.
+/// a1, the share of frames skipped as bad; that it failed, when it did on a rank; nothing
+/// when the run does not validate.
 fn validation_line(validation: &serde_json::Value) -> String {
     let figure = |name: &str| validation[name].as_f64();
+    if let Some(failed) = figure("failed_ranks") {
+        return format!(
+            ", validation failed on {:.0}% of the ranks (their logs say why)",
+            failed * 100.0
+        );
+    }
     let mut line = String::new();
     if let Some(loss) = figure("loss") {
         line += &format!(", validation loss {loss:.4}");
     }
     if let (Some(abs_rel), Some(a1)) = (figure("abs_rel"), figure("a1")) {
         line += &format!(" (abs_rel {abs_rel:.3}, a1 {a1:.3})");
+    }
+    if let Some(skipped) = figure("skipped_bad").filter(|&s| s > 0.0) {
+        line += &format!(", {:.1}% of its frames skipped as bad", skipped * 100.0);
     }
     line
 }

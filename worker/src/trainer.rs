@@ -467,9 +467,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         };
         let started = Instant::now();
         let networks = self.replica.student().valid();
-        let (mut sums, first) = validator
-            .local_sums(&networks, &self.config, &self.device)
-            .with_context(|| format!("validating epoch {}", epoch + 1))?;
+        let (mut sums, first) = validator.local_sums(&networks, &self.config, &self.device);
         let shown = first.filter(|_| self.rank == 0).map(|batch| {
             let teacher = self.replica.teacher.as_ref();
             let n = SHOWN.min(batch.len());

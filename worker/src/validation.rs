@@ -31,7 +31,9 @@ struct GroundTruth {
     index_of_line: HashMap<usize, usize>,
 }
 
-/// Sums over samples, then figures, in this order: what the ring adds up.
+/// Sums over samples, then figures, in this order: what the ring adds up. After the losses
+/// come the samples validated, the frames skipped as bad (`--skip-bad`), the ranks whose
+/// validation failed, then with ground truth the metrics' sums and the samples evaluated.
 const LOSS_SUMS: [&str; 2] = ["photometric", "smoothness"];
 
 impl Validator {
@@ -66,6 +68,8 @@ impl Validator {
             prefetch: 2,
             tie_break_noise: false,
             order: SampleOrder::InOrder,
+            // The training's policy for bad input holds for validation too.
+            skip_bad: config.skip_bad,
             ..LoaderConfig::default()
         };
         Ok(Some(Validator {
@@ -76,50 +80,110 @@ impl Validator {
     }
 
     /// This rank's sums, laid out as [`figures`] reads them once the ring has averaged them,
-    /// and its first batch (the frames shown in TensorBoard, on rank 0).
+    /// and its first batch (the frames shown in TensorBoard, on rank 0). A failure (a bad
+    /// frame without --skip-bad) is logged and counted in the sums rather than returned: every
+    /// rank still joins the ring, and the epoch's checkpoint is written without the figures.
     pub fn local_sums<B: Backend>(
         &mut self,
         networks: &Monodepth<B>,
         config: &TrainConfig,
         device: &B::Device,
-    ) -> Result<(Vec<f32>, Option<Batch>)> {
-        let loader = EpochLoader::new(Arc::clone(&self.dataset), self.loader.clone(), 0)?;
-        let mut losses = [0.0f64; LOSS_SUMS.len()];
-        let mut samples = 0usize;
-        let mut metrics = [0.0f64; DepthErrors::NAMES.len()];
-        let mut evaluated = 0usize;
+    ) -> (Vec<f32>, Option<Batch>) {
+        let mut sums = Sums::new(self.ground_truth.is_some());
         let mut first = None;
-        for batch in loader {
-            let batch = batch.context("loading a validation batch")?;
+        if let Err(error) = self.accumulate(networks, config, device, &mut sums, &mut first) {
+            tracing::error!(
+                "rank {}: validation failed, its figures are left out of this checkpoint: \
+                 {error:#}",
+                self.loader.rank
+            );
+            sums = Sums::new(self.ground_truth.is_some());
+            sums.failed = 1;
+        }
+        (sums.into_vec(), first)
+    }
+
+    fn accumulate<B: Backend>(
+        &mut self,
+        networks: &Monodepth<B>,
+        config: &TrainConfig,
+        device: &B::Device,
+        sums: &mut Sums,
+        first: &mut Option<Batch>,
+    ) -> Result<()> {
+        let mut loader = EpochLoader::new(Arc::clone(&self.dataset), self.loader.clone(), 0)?;
+        for batch in loader.by_ref() {
+            let batch = batch.context(
+                "loading a validation batch (--skip-bad skips frames that cannot be read)",
+            )?;
+            if batch.is_empty() {
+                continue;
+            }
             let out = validate(networks, &batch, config, device);
             let n = batch.len();
-            losses[0] += f64::from(out.photometric) * n as f64;
-            losses[1] += f64::from(out.smoothness) * n as f64;
-            samples += n;
+            sums.losses[0] += f64::from(out.photometric) * n as f64;
+            sums.losses[1] += f64::from(out.smoothness) * n as f64;
+            sums.samples += n;
             if let Some(gt) = &mut self.ground_truth {
                 let scaled = scaled_disparities(&out.disparities, config);
-                for (sum, mean) in
-                    metrics
-                        .iter_mut()
-                        .zip(gt.errors(&batch, scaled, &self.dataset)?)
-                {
+                let errors = gt.errors(&batch, scaled, &self.dataset)?;
+                for (sum, mean) in sums.metrics.iter_mut().flatten().zip(errors) {
                     *sum += mean * n as f64;
                 }
-                evaluated += n;
+                sums.evaluated += n;
             }
             first.get_or_insert(batch);
         }
-        let mut sums: Vec<f32> = losses.iter().map(|&v| v as f32).collect();
-        sums.push(samples as f32);
-        if self.ground_truth.is_some() {
-            sums.extend(metrics.iter().map(|&v| v as f32));
-            sums.push(evaluated as f32);
+        sums.skipped = loader.skipped_bad();
+        if sums.skipped > 0 {
+            tracing::warn!(
+                "rank {}: validation skipped {} bad frame(s) (--skip-bad)",
+                self.loader.rank,
+                sums.skipped
+            );
         }
-        Ok((sums, first))
+        Ok(())
     }
 }
 
-/// The split's figures from the ranks' sums (summed, or all scaled alike by averaging).
+/// One rank's validation sums, before the ring adds them up.
+struct Sums {
+    losses: [f64; LOSS_SUMS.len()],
+    samples: usize,
+    skipped: usize,
+    failed: usize,
+    /// With ground truth: the metrics' sums and how many samples they are of.
+    metrics: Option<[f64; DepthErrors::NAMES.len()]>,
+    evaluated: usize,
+}
+
+impl Sums {
+    fn new(with_ground_truth: bool) -> Self {
+        Sums {
+            losses: [0.0; LOSS_SUMS.len()],
+            samples: 0,
+            skipped: 0,
+            failed: 0,
+            metrics: with_ground_truth.then_some([0.0; DepthErrors::NAMES.len()]),
+            evaluated: 0,
+        }
+    }
+
+    /// The layout LOSS_SUMS describes.
+    fn into_vec(self) -> Vec<f32> {
+        let mut sums: Vec<f32> = self.losses.iter().map(|&v| v as f32).collect();
+        sums.extend([self.samples, self.skipped, self.failed].map(|n| n as f32));
+        if let Some(metrics) = self.metrics {
+            sums.extend(metrics.iter().map(|&v| v as f32));
+            sums.push(self.evaluated as f32);
+        }
+        sums
+    }
+}
+
+/// The split's figures from the ranks' sums (summed, or all scaled alike by averaging): the
+/// losses and metrics as means over the samples, `skipped_bad` as the share of frames skipped,
+/// and only `failed_ranks` (the share of ranks whose validation failed) when one did.
 pub fn figures(sums: &[f32]) -> HashMap<String, f64> {
     let mean_of = |values: &[f32], count: f32| -> Vec<f64> {
         values
@@ -128,6 +192,11 @@ pub fn figures(sums: &[f32]) -> HashMap<String, f64> {
             .collect()
     };
     let (losses, rest) = sums.split_at(LOSS_SUMS.len());
+    let [samples, skipped, failed] = [rest[0], rest[1], rest[2]].map(f64::from);
+    // Each rank adds 0 or 1, and the ring's mean divides by the ranks.
+    if failed > 0.0 {
+        return HashMap::from([("failed_ranks".into(), failed)]);
+    }
     let mut figures: HashMap<String, f64> = LOSS_SUMS
         .iter()
         .map(|name| name.to_string())
@@ -137,7 +206,11 @@ pub fn figures(sums: &[f32]) -> HashMap<String, f64> {
         "loss".into(),
         figures["photometric"] + figures["smoothness"],
     );
-    if let Some((&count, metrics)) = rest[1..].split_last() {
+    figures.insert(
+        "skipped_bad".into(),
+        skipped / (samples + skipped).max(1e-30),
+    );
+    if let Some((&count, metrics)) = rest[3..].split_last() {
         let names = DepthErrors::NAMES.iter().map(|name| name.to_string());
         figures.extend(names.zip(mean_of(metrics, count)));
     }
@@ -213,8 +286,8 @@ mod tests {
 
     #[test]
     fn figures_are_the_means_of_the_summed_figures() {
-        // Two samples, one of them evaluated against ground truth.
-        let mut sums = vec![0.4, 0.02, 2.0];
+        // Two samples, one of them evaluated against ground truth; two frames skipped.
+        let mut sums = vec![0.4, 0.02, 2.0, 2.0, 0.0];
         sums.extend((1..=7).map(|v| v as f32 * 0.5));
         sums.push(1.0);
         let got = figures(&sums);
@@ -222,9 +295,32 @@ mod tests {
         assert!((got["loss"] - 0.21).abs() < 1e-7);
         assert_eq!(got["abs_rel"], 0.5);
         assert_eq!(got["a3"], 3.5);
+        assert_eq!(got["skipped_bad"], 0.5);
         // Scaling every sum alike (the ring's mean over ranks) changes nothing.
         let halved: Vec<f32> = sums.iter().map(|v| v / 2.0).collect();
         assert_eq!(figures(&halved)["abs_rel"], 0.5);
-        assert!(!figures(&[0.4, 0.02, 2.0]).contains_key("abs_rel"));
+        assert_eq!(figures(&halved)["skipped_bad"], 0.5);
+        assert!(!figures(&[0.4, 0.02, 2.0, 0.0, 0.0]).contains_key("abs_rel"));
+    }
+
+    #[test]
+    fn a_failed_rank_leaves_only_the_share_that_failed() {
+        // One rank of two failed: its sums are zeros and 1 failure; the ring's mean halves.
+        let one_ok = Sums {
+            samples: 4,
+            ..Sums::new(false)
+        };
+        let failed = Sums {
+            failed: 1,
+            ..Sums::new(false)
+        };
+        let mean: Vec<f32> = one_ok
+            .into_vec()
+            .iter()
+            .zip(failed.into_vec())
+            .map(|(a, b)| (a + b) / 2.0)
+            .collect();
+        let got = figures(&mean);
+        assert_eq!(got, HashMap::from([("failed_ranks".to_string(), 0.5)]));
     }
 }
