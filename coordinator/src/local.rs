@@ -129,15 +129,20 @@ impl LocalWorkers {
             .iter_mut()
             .enumerate()
             .find_map(|(index, worker)| match worker.child.try_wait() {
-                Ok(Some(status)) if !status.success() => Some(WorkerFailure {
-                    index,
-                    pid: worker.child.id(),
-                    message: format!(
-                        "local worker {index} (pid {}) exited with {status}; see {}",
-                        worker.child.id(),
-                        log_path(logs, index, worker.restarts).display()
-                    ),
-                }),
+                Ok(Some(status)) if !status.success() => {
+                    let log = log_path(logs, index, worker.restarts);
+                    let reason = last_error(&log).map(|e| format!(" ({e})"));
+                    Some(WorkerFailure {
+                        index,
+                        pid: worker.child.id(),
+                        message: format!(
+                            "local worker {index} (pid {}) exited with {status}{}; see {}",
+                            worker.child.id(),
+                            reason.unwrap_or_default(),
+                            log.display()
+                        ),
+                    })
+                }
                 _ => None,
             })
     }
@@ -153,6 +158,18 @@ impl LocalWorkers {
         self.workers.clear();
         Ok(())
     }
+}
+
+/// The last error line in `log` (`error: ...`, as the daemons and clap end), so that a
+/// failure says why without opening the log.
+fn last_error(log: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(log).ok()?;
+    let line = text
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| l.starts_with("error:"))?;
+    Some(line.to_owned())
 }
 
 /// The log of worker `index` after `restarts` restarts.
@@ -205,7 +222,8 @@ mod tests {
     /// A stand-in for the worker binary: worker 1 (`--device 1`) fails with status 3, the
     /// other waits to be killed; both say how they were started.
     const FAKE_WORKER: &str = "#!/bin/sh\necho \"started with $*\"\n\
-        case \"$*\" in *\"--device 1\"*) exit 3 ;; esac\nexec sleep 60\n";
+        case \"$*\" in *\"--device 1\"*) echo \"error: device 1 is broken\" >&2; exit 3 ;; esac\n\
+        exec sleep 60\n";
 
     /// The first failure, waiting for it for at most a few seconds.
     fn next_failure(workers: &mut LocalWorkers) -> WorkerFailure {
@@ -242,7 +260,9 @@ mod tests {
         assert_eq!(failure.index, 1);
         assert!(
             failure.message.starts_with("local worker 1 (pid ")
-                && failure.message.contains("exited with exit status: 3; see ")
+                && failure
+                    .message
+                    .contains("exited with exit status: 3 (error: device 1 is broken); see ")
                 && failure.message.ends_with("worker-1.log"),
             "{}",
             failure.message
