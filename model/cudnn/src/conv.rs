@@ -103,7 +103,6 @@ fn data_gradient(
     options: &ConvOptions<2>,
 ) -> Result<Tensor, Fallback> {
     let tf32 = engaged()?;
-    let (dy, dy_layout) = readable(dy);
     let w = into_contiguous(w.clone());
     let dims: [usize; 4] = x.shape().as_slice().try_into().map_err(|_| not_4d())?;
     let problem = Problem::new(
@@ -113,10 +112,18 @@ fn data_gradient(
         options,
     )
     .map_err(|why| Fallback::Refused(why.to_string()))?;
-    let problem = matching(problem, dy_layout)?;
-    let dx = empty_like(&dy, dims);
-    run(&dy.device, Pass::Data, problem, [&w, &dy], &dx, tf32)?;
-    Ok(dx)
+    let attempt = |(dy, dy_layout): (Tensor, Layout)| {
+        let problem = matching(problem, dy_layout)?;
+        let dx = empty_like(&dy, dims);
+        run(&dy.device, Pass::Data, problem, [&w, &dy], &dx, tf32).map(|()| dx)
+    };
+    // In place when cuDNN takes dy's layout; every algorithm refused some of the HR
+    // decoder's 1x1 convolutions' gradients in place (H200, cuDNN 9.14): then packed.
+    let (in_place, layout) = readable(dy);
+    match attempt((in_place, layout)) {
+        Err(Fallback::Refused(_)) if layout != Layout::packed(layout.dims) => attempt(packed(dy)),
+        result => result,
+    }
 }
 
 fn filter_gradient(
@@ -171,9 +178,9 @@ fn readable(t: &Tensor) -> (Tensor, Layout) {
     (t, Layout::packed(dims))
 }
 
-/// `t` as cuDNN 9's deterministic weight-gradient algorithms read it: packed NCHW, copied
-/// when it is not. They refused inputs with gaps and NHWC inputs beside an NCHW output
-/// gradient (H200, cuDNN 9.14), where the other two passes take both.
+/// `t` packed NCHW, copied when it is not: how cuDNN 9's deterministic weight-gradient
+/// algorithms read their inputs (they refused inputs with gaps and NHWC inputs beside an
+/// NCHW output gradient, H200, cuDNN 9.14, where the other two passes mostly take both).
 fn packed(t: &Tensor) -> (Tensor, Layout) {
     match readable(t) {
         (t, layout) if layout == Layout::packed(layout.dims) => (t, layout),
