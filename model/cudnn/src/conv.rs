@@ -14,8 +14,7 @@ use cubecl::cuda::{CudaDevice, CudaRuntime};
 use crate::Inner;
 use crate::launch::{self, Job};
 use crate::settings::active;
-use cudnn_plan::{Algorithms, Known};
-use cudnn_plan::{Layout, Pass, Problem};
+use cudnn_plan::{Algorithms, Known, Layout, Pass, Problem};
 
 type Tensor = CubeTensor<CudaRuntime>;
 
@@ -173,7 +172,12 @@ fn readable(t: &Tensor) -> (Tensor, Layout) {
     if let Some(layout) = Layout::of(t.shape().as_slice(), t.meta.strides()) {
         return (t.clone(), layout);
     }
-    let t = into_contiguous(t.clone());
+    contiguous(t.clone())
+}
+
+/// A packed NCHW copy of `t`.
+fn contiguous(t: Tensor) -> (Tensor, Layout) {
+    let t = into_contiguous(t);
     let dims: [usize; 4] = t.shape().as_slice().try_into().unwrap_or([0; 4]);
     (t, Layout::packed(dims))
 }
@@ -184,11 +188,7 @@ fn readable(t: &Tensor) -> (Tensor, Layout) {
 fn packed(t: &Tensor) -> (Tensor, Layout) {
     match readable(t) {
         (t, layout) if layout == Layout::packed(layout.dims) => (t, layout),
-        (t, _) => {
-            let t = into_contiguous(t);
-            let dims: [usize; 4] = t.shape().as_slice().try_into().unwrap_or([0; 4]);
-            (t, Layout::packed(dims))
-        }
+        (t, _) => contiguous(t),
     }
 }
 
