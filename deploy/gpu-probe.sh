@@ -53,9 +53,13 @@ if [ -x "$BIN/cudnn-cuda" ]; then
 fi
 if [ -x "$BIN/golden-cuda" ] && [ -d "$BIN/golden" ]; then
   echo "== golden tests on CUDA ($(left) s left)" | tee -a "$log"
-  # Without the network weights (GOLDEN=small) the network test has nothing to read.
+  # Without the network weights (GOLDEN=small) the network test has nothing to read, nor
+  # the SRD networks' tests without their file.
   skip=()
   compgen -G "$BIN/golden/md2_resnet18_weights.*" >/dev/null || skip=(--skip networks_match)
+  [ -f "$BIN/golden/srd_nets_golden.safetensors" ] ||
+    skip+=(--skip hr_decoder --skip mpvit --skip swin)
+  [ -f "$BIN/golden/srd_step_golden.safetensors" ] || skip+=(--skip authors_step)
   MONODIST_GOLDEN=$BIN/golden timeout "${TEST_TIME:-90}" "$BIN/golden-cuda" --include-ignored \
     --test-threads 1 --nocapture "${skip[@]}" 2>&1 | tail -n 60 | tee -a "$log"
 fi

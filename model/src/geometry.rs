@@ -159,11 +159,17 @@ pub fn sampling_grid<B: Backend>(xy: Tensor<B, 3>, [h, w]: [usize; 2]) -> Tensor
     Tensor::cat(vec![coordinate(0), coordinate(1)], 3)
 }
 
-/// Sample `image` at `grid` (bilinear, border padding, align_corners=false), as the loss does.
-pub fn warp<B: Backend>(image: Tensor<B, 4>, grid: Tensor<B, 4>) -> Tensor<B, 4> {
+/// Sample `image` at `grid` (bilinear, border padding), as the loss does: with pixel centres at
+/// half-pixel offsets from the corners as Monodepth2 under PyTorch >= 1.3, or with
+/// `align_corners` at the corners as the SRD authors' trainer.
+pub fn warp<B: Backend>(
+    image: Tensor<B, 4>,
+    grid: Tensor<B, 4>,
+    align_corners: bool,
+) -> Tensor<B, 4> {
     let options = GridSampleOptions::new(InterpolateMode::Bilinear)
         .with_padding_mode(GridSamplePaddingMode::Border)
-        .with_align_corners(false);
+        .with_align_corners(align_corners);
     image.grid_sample_2d(grid, options)
 }
 

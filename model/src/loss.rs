@@ -93,8 +93,12 @@ pub struct LossInputs<B: Backend> {
     pub k: Tensor<B, 3>,
     /// Their inverses `[B, 4, 4]`.
     pub inv_k: Tensor<B, 3>,
-    /// Tie-break draws `[B, sources, H, W]`, standard normal; `None` for no noise.
+    /// Tie-break draws, standard normal: `[B, sources, H, W]` for one draw that serves every
+    /// scale, or `[scales * B, sources, H, W]` (scale after scale) for one draw per scale;
+    /// `None` for no noise.
     pub identity_noise: Option<Tensor<B, 4>>,
+    /// The warp's `grid_sample` convention ([`warp`]'s `align_corners`).
+    pub warp_align_corners: bool,
 }
 
 /// Monodepth2's loss and its two parts.
@@ -134,7 +138,7 @@ pub fn photometric_loss<B: Backend>(
     options: &LossConfig,
 ) -> PhotometricLoss<B> {
     let target = inputs.target[0].clone();
-    let [_, _, h, w] = target.dims();
+    let [batch, _, h, w] = target.dims();
     let (scales, n) = (options.scales.len(), inputs.sources.len());
     let pe = |pred, target| reprojection_loss(pred, target, options.ssim);
     // Per-pixel losses of a batch ordered source first, `[n * rest, 1, H, W]`, as
@@ -171,15 +175,22 @@ pub fn photometric_loss<B: Backend>(
         Tensor::cat(poses.collect(), 0),
         [h, w],
     );
-    let warped = warp(Tensor::cat(sources.collect(), 0), grid);
+    let warped = warp(
+        Tensor::cat(sources.collect(), 0),
+        grid,
+        inputs.warp_align_corners,
+    );
     let warped = by_source(pe(warped, tile(target, n * scales)));
-    // One draw serves every scale (Monodepth2 draws anew at each): every scale's identity
-    // terms compare the same full-resolution frames, and a draw per scale would multiply the
+    // One draw may serve every scale (Monodepth2 draws anew at each): every scale's identity
+    // terms compare the same full-resolution frames, and a draw per scale multiplies the
     // loader's cost of the noise.
-    let noise = inputs
-        .identity_noise
-        .clone()
-        .map(|noise| tile(noise, scales));
+    let noise = inputs.identity_noise.clone().map(|noise| {
+        if noise.dims()[0] == batch {
+            tile(noise, scales)
+        } else {
+            noise
+        }
+    });
     // All scales have the same number of pixels: the mean over them all is the mean of the
     // per-scale means.
     let reprojection = per_pixel_error(warped, identity, noise, options.avg_reprojection).mean();

@@ -8,10 +8,10 @@
 use std::collections::HashMap;
 use std::hash::Hasher;
 
-use burn::module::AutodiffModule;
+use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Tensor, TensorData};
-use config::{MvcSources, TrainConfig};
+use config::{MvcSources, TeacherFrames, TeacherNorm, TrainConfig};
 use data::loader::Batch;
 
 use crate::distill::distillation_loss;
@@ -115,8 +115,9 @@ impl<B: Backend> BatchTensors<B> {
                 .zip(scale_sizes)
                 .map(|(values, shape)| TensorData::new(values, shape)),
         );
-        let mut noise = (!batch.identity_noise.is_empty())
-            .then(|| TensorData::new(batch.identity_noise, [n, 2, h, w]));
+        let draws = batch.identity_noise.len() / (n * 2 * h * w);
+        let mut noise =
+            (draws > 0).then(|| TensorData::new(batch.identity_noise, [n, draws, 2, h, w]));
         B::staging(frames.iter_mut().chain(noise.as_mut()), device);
         let split = |data: TensorData| {
             let [n, _, _, h, w] = data.shape.as_slice().try_into().expect("5-D frames");
@@ -132,13 +133,20 @@ impl<B: Backend> BatchTensors<B> {
             target_scaled: frames.map(|[_, target, _]| target).collect(),
             k: matrices(batch.k),
             inv_k: matrices(batch.k_inv),
-            identity_noise: noise.map(|data| Tensor::from_data(data, device)),
+            // Scale after scale, as the loss stacks its scales.
+            identity_noise: noise.map(|data| {
+                let noise = Tensor::<B, 5>::from_data(data, device);
+                match draws {
+                    1 => noise.reshape([n, 2, h, w]),
+                    _ => noise.swap_dims(0, 1).reshape([draws * n, 2, h, w]),
+                }
+            }),
         }
     }
 
     /// What the photometric loss compares: the un-jittered target at every scale, the
     /// un-jittered sources and the poses that map the target to them.
-    pub fn loss_inputs(&self, poses: &[Tensor<B, 3>; 2]) -> LossInputs<B> {
+    pub fn loss_inputs(&self, poses: &[Tensor<B, 3>; 2], config: &TrainConfig) -> LossInputs<B> {
         let mut target = vec![self.frames[1].clone()];
         target.extend(self.target_scaled.iter().cloned());
         LossInputs {
@@ -148,6 +156,7 @@ impl<B: Backend> BatchTensors<B> {
             k: self.k.clone(),
             inv_k: self.inv_k.clone(),
             identity_noise: self.identity_noise.clone(),
+            warp_align_corners: config.method.rules().warp_align_corners,
         }
     }
 
@@ -198,13 +207,58 @@ pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [
     ]
 }
 
-/// What the teacher contributes to a step: its depths (pseudo-labels) and the mask.
-pub(crate) struct TeacherTargets<B: Backend> {
-    pub(crate) depths: Vec<Tensor<B, 4>>,
-    pub(crate) mask: Tensor<B, 4>,
+/// What the teacher contributes to a step: its depths (pseudo-labels) at the loss scales, and
+/// the masks of the multiview check (one for every scale, or one per loss scale).
+pub struct TeacherTargets<B: Backend> {
+    /// Full-resolution teacher depths `[B, 1, H, W]`, one per loss scale.
+    pub depths: Vec<Tensor<B, 4>>,
+    /// Distillation masks `[B, 1, H, W]` (1 kept): one, or one per loss scale.
+    pub masks: Vec<Tensor<B, 4>>,
 }
 
-pub(crate) fn teacher_targets<B: Backend>(
+impl<B: Backend> TeacherTargets<B> {
+    /// The targets on the autodiff backend above `B`, requiring no gradient.
+    fn lifted<A: AutodiffBackend<InnerBackend = B>>(self) -> TeacherTargets<A> {
+        let lift = |tensors: Vec<_>| tensors.into_iter().map(Tensor::from_inner).collect();
+        TeacherTargets {
+            depths: lift(self.depths),
+            masks: lift(self.masks),
+        }
+    }
+}
+
+/// The teacher's disparities at every scale, `[(1 + sources) * B, 1, h_s, w_s]`, for the
+/// target then each source frame (frame indices into `frames`).
+fn teacher_disparities<B: Backend>(
+    teacher: &Monodepth<B>,
+    frames: &[Tensor<B, 4>; 3],
+    order: &[usize],
+    norm: TeacherNorm,
+) -> Vec<Tensor<B, 4>> {
+    let disps = match norm {
+        // In eval mode the frames are independent: one forward of them all, the same numbers.
+        TeacherNorm::Running => {
+            let stacked = Tensor::cat(order.iter().map(|&f| frames[f].clone()).collect(), 0);
+            teacher.depth.forward(stacked).disps
+        }
+        // Batch statistics are each forward pass's own: one pass per frame.
+        TeacherNorm::Batch => {
+            let passes: Vec<Vec<_>> = order
+                .iter()
+                .map(|&f| teacher.depth.forward(frames[f].clone()).disps)
+                .collect();
+            (0..passes[0].len())
+                .map(|s| Tensor::cat(passes.iter().map(|p| p[s].clone()).collect(), 0))
+                .collect()
+        }
+    };
+    disps.into_iter().map(in_f32).collect()
+}
+
+/// The teacher's depths and the multiview check's masks for `batch`, with the student's poses
+/// where the check uses them; the variant's rules decide the teacher's inputs and mode and the
+/// check's scales, sampling and test.
+pub fn teacher_targets<B: Backend>(
     teacher: &Monodepth<B>,
     batch: &BatchTensors<B>,
     student_poses: [Tensor<B, 3>; 2],
@@ -212,40 +266,33 @@ pub(crate) fn teacher_targets<B: Backend>(
     phase_done: &mut impl FnMut(&'static str),
 ) -> TeacherTargets<B> {
     let [b, _, h, w] = batch.frames[1].dims();
-    let size = [h, w];
     let method = &config.method;
+    let rules = method.rules();
     let sources: &[usize] = match method.sources {
         MvcSources::Both => &[0, 2],
         MvcSources::Next => &[2],
     };
-    let frames = batch
-        .frames
-        .clone()
-        .map(|f| in_dtype(f, teacher_dtype(method)));
-    // The frozen teacher (BatchNorm in eval mode) sees the target and the sources as one
-    // batch: one forward instead of three, the same numbers.
-    let order = std::iter::once(1).chain(sources.iter().copied());
-    let stacked = Tensor::cat(order.map(|f| frames[f].clone()).collect(), 0);
-    let disps: Vec<_> = teacher
-        .depth
-        .forward(stacked)
-        .disps
-        .into_iter()
-        .map(in_f32)
-        .collect();
-    let target_depth_at =
-        |s: usize| full_resolution_depth(disps[s].clone().narrow(0, 0, b), size, &config.loss);
-    // Distilled at the scales the loss uses; the multiview check sees scale 0, which the loss
-    // uses too unless told otherwise.
+    let frames = match rules.teacher_frames {
+        TeacherFrames::Plain => &batch.frames,
+        TeacherFrames::Jittered => &batch.frames_aug,
+    };
+    let frames = frames.clone().map(|f| in_dtype(f, teacher_dtype(method)));
+    let order: Vec<usize> = std::iter::once(1).chain(sources.iter().copied()).collect();
+    let disps = teacher_disparities(teacher, &frames, &order, rules.teacher_norm);
+    // Full-resolution depths of `count` frames from the `first` of `order`, at scale `s`.
+    let depth_at = |s: usize, first: usize, count: usize| {
+        let disp = disps[s].clone().narrow(0, first * b, count * b);
+        full_resolution_depth(disp, [h, w], &config.loss)
+    };
     let depths: Vec<_> = config
         .loss
         .scales
         .iter()
-        .map(|&s| target_depth_at(s))
+        .map(|&s| depth_at(s, 0, 1))
         .collect();
-    let target_depth = match config.loss.scales[0] {
-        0 => depths[0].clone(),
-        _ => target_depth_at(0),
+    let target_depth = |s: usize| match config.loss.scales.iter().position(|&l| l == s) {
+        Some(i) => depths[i].clone(),
+        None => depth_at(s, 0, 1),
     };
     phase_done("teacher depth");
     let poses = if method.teacher_pose {
@@ -255,18 +302,32 @@ pub(crate) fn teacher_targets<B: Backend>(
     } else {
         student_poses
     };
-    // The source views are checked as one batch (view, image).
-    let views = sources.len();
+    // Every check runs in one pass, stacked along the batch (view, scale, image).
+    let check_scales = match rules.mask_per_scale {
+        true => config.loss.scales.clone(),
+        false => vec![0],
+    };
+    let (views, n) = (sources.len(), check_scales.len());
+    let targets = Tensor::cat(check_scales.iter().map(|&s| target_depth(s)).collect(), 0);
+    let per_view = |view: usize| check_scales.iter().map(move |&s| depth_at(s, 1 + view, 1));
     let checks = check_views(
-        tile(target_depth, views),
-        full_resolution_depth(disps[0].clone().narrow(0, b, views * b), size, &config.loss),
-        Tensor::cat(sources.iter().map(|&f| poses[f / 2].clone()).collect(), 0),
-        tile(batch.k.clone(), views),
-        tile(batch.inv_k.clone(), views),
+        tile(targets, views),
+        Tensor::cat((0..views).flat_map(per_view).collect(), 0),
+        Tensor::cat(
+            sources
+                .iter()
+                .map(|&f| tile(poses[f / 2].clone(), n))
+                .collect(),
+            0,
+        ),
+        tile(batch.k.clone(), views * n),
+        tile(batch.inv_k.clone(), views * n),
+        rules.depth_sampling,
     );
-    let mask = distillation_mask(&checks, views, method.mask, method.alpha, method.beta);
+    let mask = distillation_mask(&checks, views, method);
+    let masks = (0..n).map(|i| mask.clone().narrow(0, i * b, b)).collect();
     phase_done("multiview check");
-    TeacherTargets { depths, mask }
+    TeacherTargets { depths, masks }
 }
 
 /// One step's loss and the gradient of every trainable parameter, flattened in parameter
@@ -289,7 +350,7 @@ pub fn train_step<B: AutodiffBackend>(
     phase_done("depth forward");
     let student_poses = poses(&student.pose, &batch.frames_aug);
     phase_done("pose forward");
-    let inputs = batch.loss_inputs(&student_poses);
+    let inputs = batch.loss_inputs(&student_poses, config);
     let photometric = photometric_loss(&disps, &inputs, &config.loss);
     phase_done("loss forward");
 
@@ -297,18 +358,26 @@ pub fn train_step<B: AutodiffBackend>(
     let device = photometric.total.device();
     let (total, distillation, mask_kept) = match teacher.filter(|_| gamma > 0.0) {
         Some(teacher) => {
-            let detached = student_poses.map(|p| p.detach().inner());
-            let targets = teacher_targets(teacher, &batch.inner(), detached, config, phase_done);
-            let mask_kept = targets.mask.clone().mean();
-            let depths = targets
-                .depths
-                .into_iter()
-                .map(Tensor::from_inner)
-                .collect::<Vec<_>>();
+            let rules = config.method.rules();
+            let detached = student_poses.map(|p| p.detach());
+            let targets = match rules.teacher_norm {
+                TeacherNorm::Running => {
+                    let poses = detached.map(|p| p.inner());
+                    teacher_targets(teacher, &batch.inner(), poses, config, phase_done).lifted()
+                }
+                // Batch statistics follow the autodiff backend (`BatchNorm2d::forward`), so
+                // the teacher runs there, with nothing requiring a gradient.
+                TeacherNorm::Batch => {
+                    let teacher = Monodepth::<B>::from_inner(teacher.clone()).no_grad();
+                    teacher_targets(&teacher, batch, detached, config, phase_done)
+                }
+            };
+            let mask_kept = Tensor::cat(targets.masks.clone(), 0).mean().inner();
             let loss = distillation_loss(
-                &depths,
+                &targets.depths,
                 &photometric.depths,
-                Tensor::from_inner(targets.mask),
+                &targets.masks,
+                rules.distill_mean,
             );
             phase_done("distillation loss");
             (

@@ -32,7 +32,7 @@ pub fn validate<B: Backend>(
     let tensors = BatchTensors::<B>::upload(batch.clone(), device);
     let disps = networks.depth.forward(tensors.frames[1].clone()).disps;
     let poses = poses(&networks.pose, &tensors.frames);
-    let loss = photometric_loss(&disps, &tensors.loss_inputs(&poses), &config.loss);
+    let loss = photometric_loss(&disps, &tensors.loss_inputs(&poses, config), &config.loss);
     let terms = to_host(Tensor::cat(vec![loss.reprojection, loss.smoothness], 0));
     let disparities = disps[0].clone().into_data().convert::<f32>();
     Validation {
@@ -75,7 +75,8 @@ pub fn validation_maps<B: Backend>(
         .filter(|_| config.method.distillation)
         .map(|teacher| {
             let student_poses = poses(&networks.pose, &tensors.frames);
-            host(teacher_targets(teacher, &tensors, student_poses, config, &mut |_| {}).mask)
+            let targets = teacher_targets(teacher, &tensors, student_poses, config, &mut |_| {});
+            host(targets.masks[0].clone())
         });
     let offsets = out.offsets.first().cloned().map(host);
     ValidationMaps {

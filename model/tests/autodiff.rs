@@ -84,21 +84,23 @@ fn bilinear_resize_gradient() {
 fn border_warp_gradient_wrt_image_and_grid() {
     let grid = uniform(3, [2, 6, 8, 2], -1.2, 1.2);
     let image = uniform(4, [2, 3, 6, 8], 0.0, 1.0);
-    check_gradient(
-        "warp wrt image",
-        image.clone(),
-        |x| warp(x, grid.clone()),
-        1e-2,
-        1e-3,
-    );
-    // Piecewise bilinear in the grid: a small step stays within one cell for most pixels.
-    check_gradient(
-        "warp wrt grid",
-        grid,
-        |g| warp(image.clone(), g),
-        1e-4,
-        2e-2,
-    );
+    for corners in [false, true] {
+        check_gradient(
+            "warp wrt image",
+            image.clone(),
+            |x| warp(x, grid.clone(), corners),
+            1e-2,
+            1e-3,
+        );
+        // Piecewise bilinear in the grid: a small step stays within one cell for most pixels.
+        check_gradient(
+            "warp wrt grid",
+            grid.clone(),
+            |g| warp(image.clone(), g, corners),
+            1e-4,
+            2e-2,
+        );
+    }
 }
 
 #[test]
@@ -230,6 +232,7 @@ fn an_images_gradients_ignore_the_other_images() {
             k: per_image(k),
             inv_k: per_image(inverse_intrinsics(&k)),
             identity_noise: None,
+            warp_align_corners: false,
         };
         let grads = photometric_loss(&all, &inputs, &LossConfig::default())
             .total

@@ -192,7 +192,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
                     world_size: self.world * k,
                     prefetch: 2,
                     skip_bad: config.skip_bad,
-                    tie_break_noise: config.tie_break_noise,
+                    tie_break_draws: config.tie_break_draws(),
                     first_batch: first_step,
                     ..LoaderConfig::default()
                 };

@@ -66,7 +66,7 @@ impl Validator {
             rank,
             world_size: world,
             prefetch: 2,
-            tie_break_noise: false,
+            tie_break_draws: 0,
             order: SampleOrder::InOrder,
             // The training's policy for bad input holds for validation too.
             skip_bad: config.skip_bad,

@@ -14,6 +14,7 @@ pub mod backend_kind;
 pub mod checkpoint_files;
 pub mod pretrained_urls;
 pub mod train_config;
+pub mod variant;
 pub mod weights_folder;
 
 pub use architecture::{ArchitectureError, Decoder, Encoder, MonodepthConfig};
@@ -21,4 +22,7 @@ pub use backend_kind::{BackendError, BackendKind, ConvEngine};
 pub use train_config::{
     LossConfig, LossConfigError, LrSchedule, MaskKind, MethodConfig, MvcSources, OptimizerConfig,
     Precision, TrainConfig,
+};
+pub use variant::{
+    CheckTest, DepthSampling, DistillMean, StepRules, TeacherFrames, TeacherNorm, Variant,
 };

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::architecture::{Decoder, Encoder, MonodepthConfig, NUM_SCALES};
+use crate::variant::{StepRules, Variant};
 
 /// Depth of sigmoid disparity 1 (Monodepth2's `min_depth`), in the network's up-to-scale units.
 pub const MIN_DEPTH: f64 = 0.1;
@@ -208,6 +209,8 @@ pub struct MethodConfig {
     /// The number format of the frozen teacher's forward passes (its depths and poses come
     /// back in f32 for the multiview check and the loss); f32 when absent.
     pub teacher_precision: Option<Precision>,
+    /// The paper's rule or the authors' code, where they differ ([`Variant::rules`]).
+    pub variant: Variant,
 }
 
 impl Default for MethodConfig {
@@ -222,7 +225,30 @@ impl Default for MethodConfig {
             sources: MvcSources::Both,
             teacher_pose: true,
             teacher_precision: None,
+            variant: Variant::Paper,
         }
+    }
+}
+
+impl MethodConfig {
+    /// Switches to `variant`, setting the knobs whose value it decides: the authors' check
+    /// uses source +1 alone (`trainer_single_gpu.py:611-635`), the student's pose (line 626),
+    /// and keeps geometric errors below 1x their mean (`utils.py:202-205`).
+    pub fn set_variant(&mut self, variant: Variant) {
+        self.variant = variant;
+        let (sources, teacher_pose, beta) = match variant {
+            Variant::Paper => {
+                let paper = MethodConfig::default();
+                (paper.sources, paper.teacher_pose, paper.beta)
+            }
+            Variant::Authors => (MvcSources::Next, false, 1.0),
+        };
+        (self.sources, self.teacher_pose, self.beta) = (sources, teacher_pose, beta);
+    }
+
+    /// What the step does where the variants differ.
+    pub fn rules(&self) -> StepRules {
+        self.variant.rules()
     }
 }
 
@@ -416,6 +442,16 @@ impl TrainConfig {
         Ok(merged)
     }
 
+    /// Draws of tie-break noise each sample carries: none, one for every scale, or one per
+    /// loss scale where the variant draws anew at each.
+    pub fn tie_break_draws(&self) -> usize {
+        match (self.tie_break_noise, self.method.rules().noise_per_scale) {
+            (false, _) => 0,
+            (true, false) => 1,
+            (true, true) => self.loss.scales.len(),
+        }
+    }
+
     /// Distillation weight in a 0-based epoch: off in the first epoch (no teacher yet).
     pub fn distillation_weight(&self, epoch: usize) -> f64 {
         if self.method.distillation && epoch > 0 {
@@ -569,7 +605,7 @@ mod tests {
             r#""optimizer":{"lr":0.0001,"beta1":0.9,"beta2":0.999,"epsilon":1e-8,"#,
             r#""weight_decay":0.01,"schedule":{"Exponential":{"gamma":0.9}}},"#,
             r#""method":{"distillation":false,"gamma":0.1,"mask":"Hard","alpha":4.0,"beta":4.0,"#,
-            r#""sources":"Both","teacher_pose":true,"teacher_precision":null},"#,
+            r#""sources":"Both","teacher_pose":true,"teacher_precision":null,"variant":"Paper"},"#,
             r#""val_split":null,"val_gt":null,"height":192,"width":640,"batch_size":12,"#,
             r#""grad_accum":1,"workers":1,"epochs":20,"steps_per_epoch":null,"seed":0,"#,
             r#""save_every_steps":null,"max_restarts":0,"#,
@@ -580,6 +616,25 @@ mod tests {
             r#""tie_break_noise":true,"skip_missing":false,"skip_bad":false}"#,
         );
         assert_eq!(json, expected);
+    }
+
+    /// The variant decides the knobs the authors' check has no choice of, and going back to
+    /// the paper's rule restores the paper's values.
+    #[test]
+    fn a_variant_sets_the_knobs_it_decides() {
+        let paper = MethodConfig {
+            distillation: true,
+            ..MethodConfig::default()
+        };
+        let mut method = paper.clone();
+        method.set_variant(Variant::Authors);
+        assert_eq!(method.variant, Variant::Authors);
+        assert_eq!(method.sources, MvcSources::Next);
+        assert!(!method.teacher_pose);
+        assert_eq!(method.beta, 1.0);
+        assert_ne!(method.rules(), paper.rules());
+        method.set_variant(Variant::Paper);
+        assert_eq!(method, paper);
     }
 
     #[test]

@@ -251,8 +251,9 @@ pub struct LoaderConfig {
     pub prefetch: usize,
     /// Drop (and count) samples with unreadable or inconsistent images instead of failing.
     pub skip_bad: bool,
-    /// Draw the auto-mask's tie-break noise with each sample (training).
-    pub tie_break_noise: bool,
+    /// Draws of the auto-mask's tie-break noise with each sample (training): 0 for none, one
+    /// that serves every scale, or one per scale.
+    pub tie_break_draws: usize,
     /// Which samples this rank visits, in what order.
     pub order: SampleOrder,
     /// Batches of the epoch already trained on, which loading skips (a run resumed from a
@@ -286,7 +287,7 @@ impl Default for LoaderConfig {
             world_size: 1,
             prefetch: 4,
             skip_bad: false,
-            tie_break_noise: true,
+            tie_break_draws: 1,
             order: SampleOrder::Shuffled,
             first_batch: 0,
         }
@@ -432,11 +433,7 @@ impl Batch {
         }
         self.k.resize(n * 16, 0.0);
         self.k_inv.resize(n * 16, 0.0);
-        let noise_len = if config.tie_break_noise {
-            n * 2 * config.height * config.width
-        } else {
-            0
-        };
+        let noise_len = n * config.tie_break_draws * 2 * config.height * config.width;
         self.identity_noise.resize(noise_len, 0.0);
     }
 

@@ -23,21 +23,25 @@ fn srd_nets_metadata(key: &str) -> serde_json::Value {
     serde_json::from_str(&metadata[key]).unwrap()
 }
 
+/// An MPViT configuration as the golden generators record it (`num_stages`, `num_path`, ...).
+pub fn mpvit_config(json: &serde_json::Value) -> MpvitConfig {
+    MpvitConfig::new(
+        json["num_stages"].as_u64().unwrap() as usize,
+        list(json, "num_path"),
+        list(json, "num_layers"),
+        list(json, "embed_dims"),
+        list(json, "mlp_ratios"),
+        list(json, "num_heads"),
+    )
+}
+
 fn list(json: &serde_json::Value, key: &str) -> Vec<usize> {
     serde_json::from_value(json[key].clone()).unwrap()
 }
 
 /// The reduced MPViT configuration the golden set was made with, from its metadata.
 pub fn mpvit_golden_config() -> MpvitConfig {
-    let json = srd_nets_metadata("mpvit.config");
-    MpvitConfig::new(
-        json["num_stages"].as_u64().unwrap() as usize,
-        list(&json, "num_path"),
-        list(&json, "num_layers"),
-        list(&json, "embed_dims"),
-        list(&json, "mlp_ratios"),
-        list(&json, "num_heads"),
-    )
+    mpvit_config(&srd_nets_metadata("mpvit.config"))
 }
 
 /// The reduced Swin configuration the golden set was made with, from its metadata.

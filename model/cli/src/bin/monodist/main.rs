@@ -674,7 +674,7 @@ fn bench_loader(args: BenchLoaderArgs) -> Result<()> {
         width: args.width,
         batch_size: args.batch_size,
         augment: !args.no_augment,
-        tie_break_noise: !args.no_tie_break_noise,
+        tie_break_draws: usize::from(!args.no_tie_break_noise),
         seed: args.seed,
         prefetch: args.prefetch,
         skip_bad: args.skip_bad,

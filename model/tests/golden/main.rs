@@ -4,6 +4,8 @@
 //! workspace). Every shape is read from the files, so any golden set with the same names passes.
 //! Each check runs on every backend compiled in (CPU always; CUDA/wgpu with their features).
 
+mod authors_step;
+#[path = "../common/mod.rs"]
 mod common;
 
 use burn::tensor::backend::Backend;
@@ -185,7 +187,7 @@ fn geometry<B: Backend>(g: &Golden<B>) {
     g.check("project.pix", pix, LAYER_TOLERANCE);
     g.check(
         "warp.border",
-        warp(g.get::<4>("img.-1"), g.get::<4>("project.pix")),
+        warp(g.get::<4>("img.-1"), g.get::<4>("project.pix"), false),
         LAYER_TOLERANCE,
     );
 }
@@ -221,6 +223,7 @@ fn losses<B: Backend>(g: &Golden<B>) {
         k: g.get("K"),
         inv_k: inv_k(g, "K"),
         identity_noise: None,
+        warp_align_corners: false,
     };
     g.check(
         "loss.total",
@@ -274,7 +277,7 @@ fn networks_match_reference() {
 }
 
 fn multiview_check<B: Backend>(g: &Golden<B>) {
-    use config::MaskKind;
+    use config::{DepthSampling, MethodConfig};
     use model::mvc::{check_views, distillation_mask};
     // Both views in one batch (view, image), as training checks them.
     let sides = ["-1", "1"];
@@ -301,6 +304,7 @@ fn multiview_check<B: Backend>(g: &Golden<B>) {
         ),
         both_views(g.get("mvc.K")),
         both_views(inv_k(g, "mvc.K")),
+        DepthSampling::Bilinear,
     );
     let b = target.dims()[0];
     for (i, s) in sides.iter().enumerate() {
@@ -333,7 +337,8 @@ fn multiview_check<B: Backend>(g: &Golden<B>) {
             assert!(err < LAYER_TOLERANCE, "[{}] {key}: {err:.3e}", g.backend);
         }
     }
-    let mask = distillation_mask(&checks, sides.len(), MaskKind::Hard, 4.0, 4.0);
+    // The paper's hard mask at its thresholds, 4x the means.
+    let mask = distillation_mask(&checks, sides.len(), &MethodConfig::default());
     let differing = mismatch_fraction(mask, g.get("mvc.mask"));
     println!(
         "[{}] mvc.mask: {:.4}% of pixels differ",
@@ -444,6 +449,7 @@ fn cuda_intermediates_against_cpu() {
             g.get("mvc.T.1"),
             g.get("mvc.K"),
             inv_k(g, "mvc.K"),
+            config::DepthSampling::Bilinear,
         )
     };
     let view_g = model::mvc::check_views(
@@ -452,6 +458,7 @@ fn cuda_intermediates_against_cpu() {
         mg.get("mvc.T.1"),
         mg.get("mvc.K"),
         inv_k(&mg, "mvc.K"),
+        config::DepthSampling::Bilinear,
     );
     let view_c = view(&mc);
     compare(
