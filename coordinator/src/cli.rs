@@ -12,8 +12,8 @@ use clap::{ArgMatches, CommandFactory, FromArgMatches, Parser, ValueEnum};
 use config::pretrained_urls::{TORCHVISION_RESNET18_URL, official_url};
 use config::weights_folder::{FolderKind, WeightsFolder};
 use config::{
-    ArchitectureError, BackendKind, Decoder, Encoder, LossConfig, LossConfigError, MaskKind,
-    MvcSources, Precision, TrainConfig,
+    ArchitectureError, BackendKind, CheckTest, Decoder, Encoder, LossConfig, LossConfigError,
+    MaskKind, MvcSources, Precision, TrainConfig, Variant,
 };
 
 use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
@@ -182,6 +182,16 @@ pub struct Args {
     /// resnet18].
     #[arg(long, value_enum, help_heading = "Training")]
     pub encoder: Option<Encoder>,
+    /// Stochastic depth in training of a transformer encoder's blocks: the last block's
+    /// drop-path rate, earlier blocks' rising linearly from 0 (timm's) [default: 0.2 with an
+    /// MPViT or Swin --encoder, as the SRD authors train; a ResNet has no blocks to drop].
+    #[arg(
+        long,
+        value_name = "RATE",
+        value_parser = non_negative_finite,
+        help_heading = "Training"
+    )]
+    pub drop_path: Option<f64>,
     /// The depth network's decoder: `hr` (HR-Depth's, with offset refinement, as the SRD
     /// authors train) or `monodepth2` [default: --method paper's hr, baseline's monodepth2].
     #[arg(long, value_enum, help_heading = "Training")]
@@ -272,6 +282,14 @@ pub struct Args {
     #[arg(long, value_enum, help_heading = "Training")]
     pub teacher_precision: Option<Precision>,
 
+    /// Where the paper's text and the SRD authors' code differ, which step to run: `paper`,
+    /// the rule as written, or `authors`, their trainer_single_gpu.py, which the published
+    /// numbers came from (teacher in train mode on jittered frames, a check of source +1 per
+    /// scale at 1x the mean geometric error, distillation over every pixel, ...; README's
+    /// table lists each difference). `authors` sets --mvc-sources next, --mvc-pose student and
+    /// --beta 1, which given flags override [default: paper].
+    #[arg(long, value_enum, help_heading = "Method (ablations)")]
+    pub variant: Option<Variant>,
     /// Self-reference distillation from the previous epoch's snapshot (default: --method's).
     #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub distillation: Option<Switch>,
@@ -476,6 +494,9 @@ impl Args {
         set(&mut config.height, self.height);
         set(&mut config.width, self.width);
         set(&mut config.model.encoder, self.encoder.map(Some));
+        // A chosen encoder brings its drop-path rate; a configuration file's stands otherwise.
+        let encoder_rate = self.encoder.map(Encoder::default_drop_path);
+        set(&mut config.model.drop_path, self.drop_path.or(encoder_rate));
         set(&mut config.model.decoder, self.decoder);
         set(&mut config.batch_size, self.batch_size);
         set(&mut config.grad_accum, self.grad_accum);
@@ -495,6 +516,12 @@ impl Args {
         config.augment &= !self.no_augment;
         config.tie_break_noise &= !self.no_tie_break_noise;
         self.apply_method_switches(&mut config);
+        if self.alpha.is_some() && config.method.rules().check_test == CheckTest::GeometricOverAll {
+            bail!(
+                "--alpha is the paper's reprojection threshold; --variant authors' multiview \
+                 check has no reprojection test (its geometric one is --beta)"
+            );
+        }
         self.loss.apply(&mut config.loss);
         self.apply_run_shape(&mut config)?;
         validate(&config)?;
@@ -553,6 +580,9 @@ impl Args {
 
     fn apply_method_switches(&self, config: &mut TrainConfig) {
         let method = &mut config.method;
+        if let Some(variant) = self.variant {
+            method.set_variant(variant);
+        }
         set(&mut method.distillation, self.distillation.map(Switch::on));
         set(
             &mut config.model.offset_refinement,
@@ -1223,6 +1253,48 @@ mod tests {
             (chosen.encoder, chosen.decoder),
             (Some(Encoder::MpvitSmall), Decoder::Hr)
         );
+    }
+
+    /// A transformer --encoder brings the authors' drop-path rate unless --drop-path says; a
+    /// ResNet refuses one.
+    #[test]
+    fn drop_path_follows_the_encoder_unless_given() {
+        let (dir, split) = split_file();
+        let config = |args: &[&str]| {
+            let mut args = args.to_vec();
+            args.extend(["--split", split.as_str()]);
+            parse(&args).train_config(dir.path(), false)
+        };
+        let rate = |args: &[&str]| config(args).unwrap().model.drop_path;
+        assert_eq!(rate(&[]), 0.0);
+        assert_eq!(rate(&["--encoder", "mpvit-small"]), 0.2);
+        assert_eq!(rate(&["--encoder", "swin-tiny", "--drop-path", "0.1"]), 0.1);
+        let err = config(&["--drop-path", "0.1"]).unwrap_err().to_string();
+        assert!(err.contains("a ResNet encoder has none"), "{err}");
+    }
+
+    /// --variant authors sets the knobs its check decides, flags given beside it win, and the
+    /// paper's reprojection threshold is refused there.
+    #[test]
+    fn the_authors_variant_sets_its_knobs_and_refuses_alpha() {
+        let (dir, split) = split_file();
+        let config = |args: &[&str]| {
+            let mut args = args.to_vec();
+            args.extend(["--split", split.as_str()]);
+            parse(&args).train_config(dir.path(), false)
+        };
+        let method = config(&["--variant", "authors"]).unwrap().method;
+        assert_eq!(method.variant, Variant::Authors);
+        assert_eq!(
+            (method.sources, method.teacher_pose, method.beta),
+            (MvcSources::Next, false, 1.0)
+        );
+        let both = config(&["--variant", "authors", "--mvc-sources", "both"]).unwrap();
+        assert_eq!(both.method.sources, MvcSources::Both);
+        let err = config(&["--variant", "authors", "--alpha", "2"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("no reprojection test"), "{err}");
     }
 
     /// The paper presets train from ImageNet weights: without the files they refuse to start,

@@ -32,6 +32,15 @@ impl Encoder {
             _ => None,
         }
     }
+
+    /// The drop-path rate the SRD authors train this encoder with: timm's 0.2 for the
+    /// transformers (`networks/mpvit.py:615`), none for a ResNet, which has no blocks to drop.
+    pub fn default_drop_path(self) -> f64 {
+        match self.resnet_layers() {
+            Some(_) => 0.0,
+            None => 0.2,
+        }
+    }
 }
 
 /// The depth network's decoder.
@@ -54,7 +63,7 @@ pub const SIZE_MULTIPLE: usize = 32;
 pub const MIN_SIZE: usize = 64;
 
 /// A configuration the networks cannot be built or run with.
-#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ArchitectureError {
     /// The images' sides are not multiples of [`SIZE_MULTIPLE`] of at least [`MIN_SIZE`].
     #[error(
@@ -70,6 +79,12 @@ pub enum ArchitectureError {
     /// A ResNet depth torchvision does not define.
     #[error("ResNet{0} does not exist: choose 18, 34, 50, 101 or 152")]
     ResnetLayers(usize),
+    /// A drop-path rate outside [0, 1).
+    #[error("a drop-path rate is a probability below 1 (got {0})")]
+    DropPathRate(f64),
+    /// Drop path asked of an encoder without transformer blocks.
+    #[error("drop path drops transformer blocks; a ResNet encoder has none (got rate {0})")]
+    DropPathResnet(f64),
 }
 
 /// The architecture: everything needed to build networks whose weights then load by name.
@@ -87,6 +102,9 @@ pub struct MonodepthConfig {
     pub encoder: Option<Encoder>,
     /// The depth decoder.
     pub decoder: Decoder,
+    /// Stochastic depth of a transformer encoder's blocks in training (timm's drop path, the
+    /// rate of its last block; earlier blocks' rise linearly from 0). 0 for a ResNet.
+    pub drop_path: f64,
 }
 
 impl Default for MonodepthConfig {
@@ -98,6 +116,7 @@ impl Default for MonodepthConfig {
             offset_refinement: false,
             encoder: None,
             decoder: Decoder::Monodepth2,
+            drop_path: 0.0,
         }
     }
 }
@@ -148,6 +167,13 @@ impl MonodepthConfig {
                 return Err(ArchitectureError::ResnetLayers(layers));
             }
         }
+        let rate = self.drop_path;
+        if !(0.0..1.0).contains(&rate) {
+            return Err(ArchitectureError::DropPathRate(rate));
+        }
+        if rate > 0.0 && self.depth_resnet_layers().is_some() {
+            return Err(ArchitectureError::DropPathResnet(rate));
+        }
         let fits = |side: usize| side >= MIN_SIZE && side.is_multiple_of(SIZE_MULTIPLE);
         if !(fits(height) && fits(width)) {
             return Err(ArchitectureError::Size { height, width });
@@ -177,5 +203,19 @@ mod tests {
             ..MonodepthConfig::default()
         };
         assert_eq!(odd.check(64, 64), Err(ArchitectureError::ResnetLayers(20)));
+        let dropping = |encoder, drop_path| MonodepthConfig {
+            encoder,
+            drop_path,
+            ..MonodepthConfig::default()
+        };
+        assert_eq!(dropping(Some(Encoder::SwinTiny), 0.2).check(64, 64), Ok(()));
+        assert_eq!(
+            dropping(Some(Encoder::MpvitSmall), 1.0).check(64, 64),
+            Err(ArchitectureError::DropPathRate(1.0))
+        );
+        assert_eq!(
+            dropping(None, 0.1).check(64, 64),
+            Err(ArchitectureError::DropPathResnet(0.1))
+        );
     }
 }

@@ -601,7 +601,7 @@ mod tests {
         let expected = concat!(
             r#"{"data":"d","split":"s","#,
             r#""model":{"depth_layers":18,"pose_layers":18,"offset_refinement":false,"#,
-            r#""encoder":null,"decoder":"monodepth2"},"#,
+            r#""encoder":null,"decoder":"monodepth2","drop_path":0.0},"#,
             r#""optimizer":{"lr":0.0001,"beta1":0.9,"beta2":0.999,"epsilon":1e-8,"#,
             r#""weight_decay":0.01,"schedule":{"Exponential":{"gamma":0.9}}},"#,
             r#""method":{"distillation":false,"gamma":0.1,"mask":"Hard","alpha":4.0,"beta":4.0,"#,

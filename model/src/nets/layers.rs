@@ -4,9 +4,33 @@ use burn::module::{Module, Param, RunningState};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Distribution, Tensor, TensorData};
 
 use crate::pad::reflection_pad;
+
+/// The drop-path rate of each of `blocks` blocks under stochastic depth `rate`, rising
+/// linearly from 0 to `rate` at the last block, as timm's models space them
+/// (`torch.linspace(0, rate, blocks)`).
+pub fn drop_path_rates(rate: f64, blocks: usize) -> Vec<f64> {
+    let steps = blocks.saturating_sub(1).max(1) as f64;
+    (0..blocks).map(|i| rate * i as f64 / steps).collect()
+}
+
+/// Stochastic depth (timm's `DropPath`) of a residual branch `x [B, ...]` in training: each
+/// sample's branch is zeroed with probability `rate`, the kept ones scaled by `1 / (1 - rate)`
+/// so that its expectation is unchanged. Outside training (no autodiff, as BatchNorm decides)
+/// the identity. The draws come from the backend's generator, which the replica seeds per
+/// batch so that a batch drops the same blocks wherever it runs.
+pub fn drop_path<B: Backend, const D: usize>(x: Tensor<B, D>, rate: f64) -> Tensor<B, D> {
+    if rate == 0.0 || !B::ad_enabled(&x.device()) {
+        return x;
+    }
+    let keep = 1.0 - rate;
+    let mut shape = [1; D];
+    shape[0] = x.dims()[0];
+    let kept = Tensor::<B, D>::random(shape, Distribution::Bernoulli(keep), &x.device());
+    x * (kept / keep)
+}
 
 /// A 2-D convolution with symmetric zero padding.
 pub fn conv2d<B: Backend>(
@@ -202,6 +226,35 @@ mod tests {
     use crate::train::to_host;
     use burn::backend::Autodiff;
     use burn::module::AutodiffModule;
+
+    /// In training each sample's branch is dropped or scaled by 1/(1 - rate), about `rate`
+    /// of them dropped, the same ones again after the same seed; outside training nothing
+    /// changes. The rates rise linearly to the last block's.
+    #[test]
+    fn drop_path_drops_whole_samples_in_training_only() {
+        type A = Autodiff<Cpu>;
+        let device = Default::default();
+        let x = Tensor::<A, 3>::ones([4000, 2, 3], &device);
+        let dropped = |seed| {
+            A::seed(&device, seed);
+            to_host(drop_path(x.clone(), 0.25).inner().reshape([-1]))
+        };
+        let values = dropped(7);
+        assert!(values.chunks(6).all(|sample| {
+            sample.iter().all(|&v| v == 0.0) || sample.iter().all(|&v| v == 1.0 / 0.75)
+        }));
+        let kept = values.iter().filter(|&&v| v > 0.0).count() as f64 / values.len() as f64;
+        assert!((kept - 0.75).abs() < 0.03, "kept {kept}");
+        assert_eq!(values, dropped(7));
+        assert_ne!(values, dropped(8));
+        let eval = drop_path(x.inner(), 0.25);
+        assert_eq!(to_host(eval.reshape([-1])), vec![1.0; 4000 * 6]);
+        assert_eq!(
+            drop_path_rates(0.2, 5),
+            [0.0, 0.05, 0.1, 0.15000000000000002, 0.2]
+        );
+        assert_eq!(drop_path_rates(0.2, 1), [0.0]);
+    }
 
     /// Training mode normalises each group of the batch by its per-channel mean and biased
     /// variance and moves the running variance towards the unbiased one (PyTorch's

@@ -61,7 +61,7 @@ impl<B: Backend> DepthNet<B> {
         };
         let num_ch_enc = match config.encoder {
             Some(Encoder::SwinTiny) => {
-                let swin = SwinConfig::swin_tiny();
+                let swin = SwinConfig::swin_tiny().with_drop_path_rate(config.drop_path);
                 net.swin = Some(swin.init(device));
                 five(swin.out_channels())
             }
@@ -69,7 +69,8 @@ impl<B: Backend> DepthNet<B> {
                 let mpvit = match kind {
                     Encoder::MpvitTiny => MpvitConfig::tiny(),
                     _ => MpvitConfig::small(),
-                };
+                }
+                .with_drop_path_rate(config.drop_path);
                 net.mpvit = Some(mpvit.init(device));
                 five(mpvit.out_channels())
             }

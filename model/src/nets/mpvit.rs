@@ -14,6 +14,7 @@ use burn::tensor::backend::Backend;
 
 use super::authors_keys::{self, AuthorsWeightsError, KeyReport, Layout};
 
+use super::layers::drop_path_rates;
 use super::mpvit_layers::{ConvBn, DwConvBn, MhcaEncoder, ResBlock};
 use crate::weights::NamedTensors;
 
@@ -32,6 +33,10 @@ pub struct MpvitConfig {
     pub mlp_ratios: Vec<usize>,
     /// Attention heads per stage (8: the position encoding splits exactly 8).
     pub num_heads: Vec<usize>,
+    /// Stochastic depth of the last transformer layer in training; earlier layers' rise
+    /// linearly from 0 (the authors train with 0.2).
+    #[config(default = 0.0)]
+    pub drop_path_rate: f64,
 }
 
 impl MpvitConfig {
@@ -130,11 +135,15 @@ impl<B: Backend> MhcaStage<B> {
     /// Stage `i` of `config`, emitting `out` channels.
     pub fn new(config: &MpvitConfig, i: usize, out: usize, device: &B::Device) -> Self {
         let (dim, paths) = (config.embed_dims[i], config.num_path[i]);
+        // The rates run over the layers of every stage; each path of a stage has its layers'.
+        let all = drop_path_rates(config.drop_path_rate, config.num_layers.iter().sum());
+        let first = config.num_layers[..i].iter().sum::<usize>();
+        let rates = &all[first..first + config.num_layers[i]];
         Self {
             mhca_blks: (0..paths)
                 .map(|_| {
-                    let (layers, heads) = (config.num_layers[i], config.num_heads[i]);
-                    MhcaEncoder::new(dim, layers, heads, config.mlp_ratios[i], device)
+                    let heads = config.num_heads[i];
+                    MhcaEncoder::new(dim, rates, heads, config.mlp_ratios[i], device)
                 })
                 .collect(),
             inv_res: ResBlock::new(dim, device),

@@ -13,7 +13,7 @@ use burn::tensor::Tensor;
 use burn::tensor::activation::{gelu, hard_swish, softmax};
 use burn::tensor::backend::Backend;
 
-use super::layers::{BatchNorm2d, conv2d};
+use super::layers::{BatchNorm2d, conv2d, drop_path};
 
 /// The attention blocks' LayerNorms use eps 1e-6 (the authors' `partial(nn.LayerNorm,
 /// eps=1e-6)`), not PyTorch's default; the spec warns that 1e-5 moves the outputs by only
@@ -262,11 +262,19 @@ pub struct MhcaBlock<B: Backend> {
     pub norm1: LayerNorm<B>,
     /// LayerNorm before the MLP.
     pub norm2: LayerNorm<B>,
+    /// Stochastic depth of both residual branches in training.
+    pub drop_path: f64,
 }
 
 impl<B: Backend> MhcaBlock<B> {
-    /// A layer over `dim` features.
-    pub fn new(dim: usize, num_heads: usize, mlp_ratio: usize, device: &B::Device) -> Self {
+    /// A layer over `dim` features whose branches drop at `drop_path` in training.
+    pub fn new(
+        dim: usize,
+        num_heads: usize,
+        mlp_ratio: usize,
+        drop_path: f64,
+        device: &B::Device,
+    ) -> Self {
         let norm = || {
             LayerNormConfig::new(dim)
                 .with_epsilon(LAYER_NORM_EPSILON)
@@ -277,6 +285,7 @@ impl<B: Backend> MhcaBlock<B> {
             mlp: Mlp::new(dim, dim * mlp_ratio, device),
             norm1: norm(),
             norm2: norm(),
+            drop_path,
         }
     }
 
@@ -290,8 +299,8 @@ impl<B: Backend> MhcaBlock<B> {
         let attended = self
             .factoratt_crpe
             .forward(self.norm1.forward(x.clone()), crpe, size);
-        let x = x + attended;
-        x.clone() + self.mlp.forward(self.norm2.forward(x))
+        let x = x + drop_path(attended, self.drop_path);
+        x.clone() + drop_path(self.mlp.forward(self.norm2.forward(x)), self.drop_path)
     }
 }
 
@@ -308,10 +317,10 @@ pub struct MhcaEncoder<B: Backend> {
 }
 
 impl<B: Backend> MhcaEncoder<B> {
-    /// `num_layers` layers over `dim` features in `num_heads` heads.
+    /// One layer per drop-path rate of `drop_paths`, over `dim` features in `num_heads` heads.
     pub fn new(
         dim: usize,
-        num_layers: usize,
+        drop_paths: &[f64],
         num_heads: usize,
         mlp_ratio: usize,
         device: &B::Device,
@@ -328,8 +337,9 @@ impl<B: Backend> MhcaEncoder<B> {
         Self {
             cpe: depthwise(dim, 3, 1, true, device),
             crpe: ConvRelPosEnc::new(dim / num_heads, device),
-            mhca_layers: (0..num_layers)
-                .map(|_| MhcaBlock::new(dim, num_heads, mlp_ratio, device))
+            mhca_layers: drop_paths
+                .iter()
+                .map(|&rate| MhcaBlock::new(dim, num_heads, mlp_ratio, rate, device))
                 .collect(),
         }
     }

@@ -16,6 +16,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::ops::PadMode;
 use burn::tensor::{Distribution, Int, Tensor, TensorData};
 
+use super::layers::drop_path;
 use super::mpvit_layers::Mlp;
 
 /// Every Swin LayerNorm uses PyTorch's default eps (the authors' `nn.LayerNorm`), unlike
@@ -247,6 +248,8 @@ pub struct SwinBlock<B: Backend> {
     pub mlp: Mlp<B>,
     /// The cyclic shift (0, or half the window).
     pub shift: usize,
+    /// Stochastic depth of both residual branches in training.
+    pub drop_path: f64,
 }
 
 impl<B: Backend> SwinBlock<B> {
@@ -256,6 +259,7 @@ impl<B: Backend> SwinBlock<B> {
         num_heads: usize,
         [window, shift]: [usize; 2],
         hidden: usize,
+        drop_path: f64,
         device: &B::Device,
     ) -> Self {
         assert!(
@@ -268,6 +272,7 @@ impl<B: Backend> SwinBlock<B> {
             norm2: layer_norm(dim, device),
             mlp: Mlp::new(dim, hidden, device),
             shift,
+            drop_path,
         }
     }
 
@@ -285,12 +290,10 @@ impl<B: Backend> SwinBlock<B> {
         let attended = self.attn.forward(window_partition(y, window), mask);
         let y = window_reverse(attended, window, [b, padded[0], padded[1], c]);
         let y = if s > 0 { y.roll(&[-s, -s], &[1, 2]) } else { y };
-        let x = x + y.narrow(1, 0, h).narrow(2, 0, w);
+        let x = x + drop_path(y.narrow(1, 0, h).narrow(2, 0, w), self.drop_path);
         let tokens = x.clone().reshape([b, h * w, c]);
-        x + self
-            .mlp
-            .forward(self.norm2.forward(tokens))
-            .reshape([b, h, w, c])
+        let mlp = self.mlp.forward(self.norm2.forward(tokens));
+        x + drop_path(mlp.reshape([b, h, w, c]), self.drop_path)
     }
 }
 
