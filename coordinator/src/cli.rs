@@ -13,10 +13,10 @@ use config::pretrained_urls::{TORCHVISION_RESNET18_URL, official_url};
 use config::weights_folder::{FolderKind, WeightsFolder};
 use config::{
     ArchitectureError, BackendKind, CheckTest, Decoder, Encoder, LossConfig, LossConfigError,
-    MaskKind, MvcSources, Precision, TrainConfig, Variant,
+    MaskKind, Method, MvcSources, Precision, TrainConfig, Variant,
 };
 
-use crate::presets::{Method, MvcPose, Optimizer, Preset, Scheduler, Switch};
+use crate::presets::{MvcPose, Optimizer, Preset, Scheduler, Switch};
 
 /// Coordinates a data-parallel monodist training run.
 ///

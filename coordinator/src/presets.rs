@@ -16,16 +16,6 @@ pub enum Preset {
     Demo,
 }
 
-/// What the networks and losses do.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Method {
-    /// Monodepth2: no distillation, no offset refinement (`TrainConfig::baseline`).
-    Baseline,
-    /// The paper: self-reference distillation with the multiview mask, and the HR decoder with
-    /// disparity offset refinement (`TrainConfig::paper`).
-    Paper,
-}
-
 /// The optimiser. The flag's own choice rather than a library enum: the library has one
 /// optimiser, AdamW, which is Adam when its weight decay is 0.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -93,15 +83,6 @@ pub enum MvcPose {
     Student,
 }
 
-impl Method {
-    pub fn config(self, data: std::path::PathBuf, split: std::path::PathBuf) -> TrainConfig {
-        match self {
-            Method::Baseline => TrainConfig::baseline(data, split),
-            Method::Paper => TrainConfig::paper(data, split),
-        }
-    }
-}
-
 impl Preset {
     /// The paper's setups start from ImageNet weights, as the paper trains; the demo from
     /// random ones, so that it needs no download.
@@ -132,6 +113,7 @@ impl Preset {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use config::Method;
 
     #[test]
     fn presets_set_the_paper_sizes() {

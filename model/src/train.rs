@@ -19,6 +19,7 @@ use crate::folder_weights;
 use crate::geometry::transformation_from_parameters;
 use crate::loss::{LossInputs, full_resolution_depth, photometric_loss, tile};
 use crate::mvc::{check_views, distillation_mask};
+use crate::nets::layers::seed_drop_path;
 use crate::nets::{Monodepth, PoseNet};
 use crate::optim::AdamW;
 use crate::params::{Select, flat_gradients, flatten, layout, require_grad, unflatten};
@@ -549,7 +550,7 @@ impl<B: AutodiffBackend> Replica<B> {
                 self.set_running_stats_tensor(start.clone());
             }
             if self.config.model.drop_path > 0.0 {
-                B::seed(&self.device, draws_seed(self.config.seed, epoch, &batch));
+                seed_drop_path(draws_seed(self.config.seed, epoch, &batch));
             }
             let tensors = BatchTensors::<B>::upload(batch, &self.device);
             let (t, g) = train_step(

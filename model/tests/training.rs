@@ -45,26 +45,35 @@ fn twenty_adamw_steps_overfit_one_triplet() {
     assert!(last < 0.5 * first, "loss went from {first} to {last}");
 }
 
-#[test]
-fn accumulating_two_micro_batches_equals_two_replicas() {
-    let config = tiny_config();
+/// Two micro-batches accumulated on one replica give the mean loss, gradient and BatchNorm
+/// statistics of two replicas with one each, from the same state (and teacher, from epoch 1).
+fn accumulation_equals_two_replicas(config: &TrainConfig, epoch: usize) {
     let device = Default::default();
-    let (a, b) = (random_batch(2, 2), random_batch(3, 2));
+    let a = random_batch(2, 2);
+    // Its own samples: a batch's drop-path draws follow its first sample.
+    let b = Batch {
+        indices: vec![2, 3],
+        ..random_batch(3, 2)
+    };
 
-    let mut single = Replica::<B>::new(&config, &device).unwrap();
+    let mut single = Replica::<B>::new(config, &device).unwrap();
     let state = single.state_bytes();
-    let (accumulated_terms, accumulated) = single.gradients(vec![a.clone(), b.clone()], 0);
+    if epoch > 0 {
+        single.load_teacher_bytes(&state).unwrap();
+    }
+    let (accumulated_terms, accumulated) = single.gradients(vec![a.clone(), b.clone()], epoch);
     let accumulated_terms = accumulated_terms.read();
 
-    let mut pair: Vec<_> = (0..2)
-        .map(|_| Replica::<B>::new(&config, &device).unwrap())
-        .collect();
     let mut grads = Vec::new();
     let mut stats = Vec::new();
     let mut totals = Vec::new();
-    for (replica, batch) in pair.iter_mut().zip([a, b]) {
+    for batch in [a, b] {
+        let mut replica = Replica::<B>::new(config, &device).unwrap();
         replica.load_state_bytes(&state).unwrap();
-        let (terms, grad) = replica.gradients(vec![batch], 0);
+        if epoch > 0 {
+            replica.load_teacher_bytes(&state).unwrap();
+        }
+        let (terms, grad) = replica.gradients(vec![batch], epoch);
         grads.push(to_host(grad));
         totals.push(terms.read().total);
         stats.push(replica.running_stats_host());
@@ -75,10 +84,12 @@ fn accumulating_two_micro_batches_equals_two_replicas() {
         "accumulated loss {} against the micro-batches' mean {mean_total}",
         accumulated_terms.total
     );
-    assert_eq!(
-        accumulated_terms.mask_kept, 1.0,
-        "no teacher: every pixel kept"
-    );
+    if epoch == 0 {
+        assert_eq!(
+            accumulated_terms.mask_kept, 1.0,
+            "no teacher: every pixel kept"
+        );
+    }
     let mean = |x: &[Vec<f32>]| -> Vec<f32> {
         x[0].iter().zip(&x[1]).map(|(p, q)| (p + q) / 2.0).collect()
     };
@@ -90,7 +101,41 @@ fn accumulating_two_micro_batches_equals_two_replicas() {
         "a replica got no gradient"
     );
     assert!(grad_error < 1e-6);
-    assert!(relative_error(&single.running_stats_host(), &mean(&stats)) < 1e-6);
+    assert!(stats_error < 1e-6);
+}
+
+#[test]
+fn accumulating_two_micro_batches_equals_two_replicas() {
+    accumulation_equals_two_replicas(&tiny_config(), 0);
+}
+
+/// The authors' step with a teacher and drop path on an MPViT: each batch drops the same
+/// blocks, in the student and in their train-mode teacher, wherever it runs; and drop path
+/// does change the step.
+#[test]
+fn accumulation_equals_two_replicas_in_the_authors_step_with_drop_path() {
+    let mut config = tiny_config();
+    config.model.encoder = Some(config::Encoder::MpvitTiny);
+    config.model.drop_path = 0.2;
+    config.method.set_variant(config::Variant::Authors);
+    accumulation_equals_two_replicas(&config, 1);
+
+    let gradient = |config: &TrainConfig, state: &[u8]| {
+        let mut replica = Replica::<B>::new(config, &Default::default()).unwrap();
+        replica.load_state_bytes(state).unwrap();
+        to_host(replica.gradients(vec![random_batch(4, 2)], 0).1)
+    };
+    let state = Replica::<B>::new(&config, &Default::default())
+        .unwrap()
+        .state_bytes();
+    let dropping = gradient(&config, &state);
+    assert_eq!(
+        dropping,
+        gradient(&config, &state),
+        "the same batch drops the same blocks"
+    );
+    config.model.drop_path = 0.0;
+    assert!(relative_error(&dropping, &gradient(&config, &state)) > 1e-3);
 }
 
 #[test]

@@ -13,6 +13,27 @@ pub const MIN_DEPTH: f64 = 0.1;
 /// Depth of sigmoid disparity 0 (Monodepth2's `max_depth`).
 pub const MAX_DEPTH: f64 = 100.0;
 
+/// What the networks and losses do: the two starting points of a run's configuration.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum Method {
+    /// Monodepth2: no distillation, no offset refinement ([`TrainConfig::baseline`]).
+    Baseline,
+    /// The paper: self-reference distillation with the multiview mask, and the HR decoder with
+    /// disparity offset refinement ([`TrainConfig::paper`]).
+    Paper,
+}
+
+impl Method {
+    /// This method's run of `data`'s `split`, every other field at its default.
+    pub fn config(self, data: PathBuf, split: PathBuf) -> TrainConfig {
+        match self {
+            Method::Baseline => TrainConfig::baseline(data, split),
+            Method::Paper => TrainConfig::paper(data, split),
+        }
+    }
+}
+
 /// How the learning rate decays over epochs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum LrSchedule {
@@ -47,25 +68,35 @@ impl LrSchedule {
 }
 
 /// Which teacher depths the multiview check trusts.
+///
+/// Recorded as the flag spells it (`"hard"`); configurations of earlier versions, which
+/// recorded `"Hard"`, still read. The same holds for every choice a flag offers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
 pub enum MaskKind {
     /// The paper: keep pixels whose reprojection and geometric errors are below alpha/beta
     /// times their image means, for every source.
+    #[serde(alias = "Hard")]
     Hard,
     /// `M = clamp(1 - e_geo, 0, 1)`.
+    #[serde(alias = "Soft")]
     Soft,
     /// `M = 1`: distil every pixel.
+    #[serde(alias = "None")]
     None,
 }
 
 /// Which source frames the multiview check uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
 pub enum MvcSources {
     /// Frames -1 and +1 (the paper).
+    #[serde(alias = "Both")]
     Both,
     /// Frame +1 only (the authors' public code).
+    #[serde(alias = "Next")]
     Next,
 }
 
@@ -73,10 +104,13 @@ pub enum MvcSources {
 /// dtype).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
 pub enum Precision {
     /// Single precision, as the student.
+    #[serde(alias = "F32")]
     F32,
     /// IEEE half precision: half the bytes of f32, values up to 65504.
+    #[serde(alias = "F16")]
     F16,
 }
 
@@ -604,8 +638,8 @@ mod tests {
             r#""encoder":null,"decoder":"monodepth2","drop_path":0.0},"#,
             r#""optimizer":{"lr":0.0001,"beta1":0.9,"beta2":0.999,"epsilon":1e-8,"#,
             r#""weight_decay":0.01,"schedule":{"Exponential":{"gamma":0.9}}},"#,
-            r#""method":{"distillation":false,"gamma":0.1,"mask":"Hard","alpha":4.0,"beta":4.0,"#,
-            r#""sources":"Both","teacher_pose":true,"teacher_precision":null,"variant":"Paper"},"#,
+            r#""method":{"distillation":false,"gamma":0.1,"mask":"hard","alpha":4.0,"beta":4.0,"#,
+            r#""sources":"both","teacher_pose":true,"teacher_precision":null,"variant":"paper"},"#,
             r#""val_split":null,"val_gt":null,"height":192,"width":640,"batch_size":12,"#,
             r#""grad_accum":1,"workers":1,"epochs":20,"steps_per_epoch":null,"seed":0,"#,
             r#""save_every_steps":null,"max_restarts":0,"#,
@@ -616,6 +650,22 @@ mod tests {
             r#""tie_break_noise":true,"skip_missing":false,"skip_bad":false}"#,
         );
         assert_eq!(json, expected);
+    }
+
+    /// Choices are recorded as their flags spell them, and the capitalised names earlier
+    /// versions recorded still read.
+    #[test]
+    fn choices_read_in_the_flags_spelling_and_the_old_one() {
+        let mut json = recorded(&TrainConfig::paper("d".into(), "s".into()));
+        assert_eq!(json["method"]["mask"], "hard");
+        assert_eq!(json["method"]["sources"], "both");
+        json["method"]["mask"] = "Soft".into();
+        json["method"]["sources"] = "Next".into();
+        json["method"]["teacher_precision"] = "F16".into();
+        let read = TrainConfig::from_recorded_json(&json.to_string()).unwrap();
+        assert_eq!(read.method.mask, MaskKind::Soft);
+        assert_eq!(read.method.sources, MvcSources::Next);
+        assert_eq!(read.method.teacher_precision, Some(Precision::F16));
     }
 
     /// The variant decides the knobs the authors' check has no choice of, and going back to

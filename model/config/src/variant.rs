@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 /// The training step a method configuration runs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
 pub enum Variant {
     /// The rule the paper's text writes.
     #[default]

@@ -4,7 +4,10 @@ use burn::module::{Module, Param, RunningState};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::backend::Backend;
-use burn::tensor::{Distribution, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::cell::RefCell;
 
 use crate::pad::reflection_pad;
 
@@ -16,20 +19,46 @@ pub fn drop_path_rates(rate: f64, blocks: usize) -> Vec<f64> {
     (0..blocks).map(|i| rate * i as f64 / steps).collect()
 }
 
+thread_local! {
+    /// The generator of drop path's draws on this thread: the replica seeds it per batch
+    /// ([`seed_drop_path`]). The host draws them, not the backend, so that they are the same on
+    /// every backend and no other user of a backend's global generator (a network being
+    /// initialised on another thread) can move them.
+    static DROP_PATH_DRAWS: RefCell<ChaCha8Rng> = RefCell::new(ChaCha8Rng::seed_from_u64(0));
+}
+
+/// Restarts this thread's drop-path draws from `seed`.
+pub fn seed_drop_path(seed: u64) {
+    DROP_PATH_DRAWS.with(|draws| *draws.borrow_mut() = ChaCha8Rng::seed_from_u64(seed));
+}
+
 /// Stochastic depth (timm's `DropPath`) of a residual branch `x [B, ...]` in training: each
 /// sample's branch is zeroed with probability `rate`, the kept ones scaled by `1 / (1 - rate)`
 /// so that its expectation is unchanged. Outside training (no autodiff, as BatchNorm decides)
-/// the identity. The draws come from the backend's generator, which the replica seeds per
-/// batch so that a batch drops the same blocks wherever it runs.
+/// the identity.
 pub fn drop_path<B: Backend, const D: usize>(x: Tensor<B, D>, rate: f64) -> Tensor<B, D> {
     if rate == 0.0 || !B::ad_enabled(&x.device()) {
         return x;
     }
     let keep = 1.0 - rate;
+    let samples = x.dims()[0];
+    let scales: Vec<f32> = DROP_PATH_DRAWS.with(|draws| {
+        let mut draws = draws.borrow_mut();
+        (0..samples)
+            .map(|_| {
+                if draws.random_bool(keep) {
+                    (1.0 / keep) as f32
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    });
     let mut shape = [1; D];
-    shape[0] = x.dims()[0];
-    let kept = Tensor::<B, D>::random(shape, Distribution::Bernoulli(keep), &x.device());
-    x * (kept / keep)
+    shape[0] = samples;
+    let scales =
+        Tensor::<B, D>::from_data(TensorData::new(scales, shape), (&x.device(), x.dtype()));
+    x * scales
 }
 
 /// A 2-D convolution with symmetric zero padding.
@@ -236,7 +265,7 @@ mod tests {
         let device = Default::default();
         let x = Tensor::<A, 3>::ones([4000, 2, 3], &device);
         let dropped = |seed| {
-            A::seed(&device, seed);
+            seed_drop_path(seed);
             to_host(drop_path(x.clone(), 0.25).inner().reshape([-1]))
         };
         let values = dropped(7);

@@ -11,9 +11,9 @@ use std::collections::HashMap;
 
 use burn::backend::Autodiff;
 use burn::module::{AutodiffModule, Module};
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::backend::Backend;
+use burn::tensor::{ElementConversion, Int, Tensor, TensorData};
 use config::{DistillMean, LossConfig, TrainConfig, Variant};
-use model::backend::Cpu;
 use model::distill::distillation_loss;
 use model::geometry::{backproject, project, warp};
 use model::loss::{LossInputs, photometric_loss, reprojection_loss};
@@ -31,16 +31,45 @@ use model::weights::{
 use super::{Golden, relative_l2};
 use crate::common::{golden_dir, mpvit_config};
 
-type A = Autodiff<Cpu>;
+/// The autodiff backend over a backend under test.
+type A<B> = Autodiff<B>;
 
-/// SRD_STEP.md's tolerances for a correct f32 implementation.
-const VALUES: f64 = 1e-5;
-/// The per-pixel SSIM + L1 maps: SSIM's variances `E[x^2] - E[x]^2` cancel f32 digits (their
-/// means, the losses, are within `VALUES`).
-const PIXEL_LOSSES: f64 = 1e-4;
-const PIXELS: usize = 8;
-const GRADIENTS: f64 = 2e-2;
-const GRADIENT_NORMS: f64 = 5e-2;
+/// How close each kind of result must be.
+#[derive(Clone, Copy)]
+struct Tolerances {
+    /// Losses, network outputs, warped colours (relative L2).
+    values: f64,
+    /// The per-pixel SSIM + L1 maps: SSIM's variances `E[x^2] - E[x]^2` cancel f32 digits
+    /// (their means, the losses, are within `values`).
+    pixel_losses: f64,
+    /// Pixels of a mask or of the minimum's choices that may differ, per scale.
+    pixels: usize,
+    /// Each network's gradient, its tensors concatenated (relative L2).
+    gradients: f64,
+    /// The norm of each gradient the record dropped.
+    gradient_norms: f64,
+}
+
+impl Tolerances {
+    /// SRD_STEP.md's for a correct f32 implementation, on the CPU.
+    const CPU: Self = Tolerances {
+        values: 1e-5,
+        pixels: 8,
+        pixel_losses: 1e-4,
+        gradients: 2e-2,
+        gradient_norms: 5e-2,
+    };
+    /// The GPU backends: the networks' tolerance of the other golden tests for values, and
+    /// more near-ties flipped by their other summation orders.
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    const GPU: Self = Tolerances {
+        values: 1e-3,
+        pixels: 64,
+        pixel_losses: 1e-3,
+        gradients: 5e-2,
+        gradient_norms: 1e-1,
+    };
+}
 
 /// Both halves of the record, merged, and the main half's metadata.
 struct Record {
@@ -77,12 +106,19 @@ impl Record {
 }
 
 /// Every comparison of the test, printed as it is made; failures collected for the end.
-#[derive(Default)]
 struct Checks {
+    tolerances: Tolerances,
     failures: Vec<String>,
 }
 
 impl Checks {
+    fn new(tolerances: Tolerances) -> Self {
+        Checks {
+            tolerances,
+            failures: Vec::new(),
+        }
+    }
+
     fn record(&mut self, ok: bool, line: String) {
         println!("{} {line}", if ok { "ok  " } else { "FAIL" });
         if !ok {
@@ -101,7 +137,7 @@ impl Checks {
     fn scalar(&mut self, name: &str, actual: f64, expected: f64) {
         let err = (actual - expected).abs() / expected.abs().max(1e-12);
         self.record(
-            err <= VALUES,
+            err <= self.tolerances.values,
             format!("{name}: {actual:.9} against {expected:.9}, relative {err:.2e}"),
         );
     }
@@ -119,10 +155,11 @@ impl Checks {
             .filter(|(a, e)| (*a - *e).abs() > 0.5)
             .count();
         self.record(
-            differing <= PIXELS,
+            differing <= self.tolerances.pixels,
             format!(
-                "{name}: {differing} of {} pixels differ (at most {PIXELS})",
-                e.len()
+                "{name}: {differing} of {} pixels differ (at most {})",
+                e.len(),
+                self.tolerances.pixels
             ),
         );
     }
@@ -138,7 +175,7 @@ impl Checks {
 }
 
 /// The reduced MPViT + HR decoder of `net` ("student" or "teacher") with its recorded weights.
-fn depth_net<B: burn::tensor::backend::Backend>(record: &Record, net: &str) -> DepthNet<B> {
+fn depth_net<B: Backend>(record: &Record, net: &str) -> DepthNet<B> {
     let device = Default::default();
     let config = mpvit_config(&record.json("encoder.config"));
     let mut encoder = config.init::<B>(&device);
@@ -170,7 +207,7 @@ fn pose_path(key: &str) -> Option<String> {
 }
 
 /// Their ResNet18 pose encoder on frame pairs and pose decoder, with the recorded weights.
-fn pose_net<B: burn::tensor::backend::Backend>(record: &Record) -> PoseNet<B> {
+fn pose_net<B: Backend>(record: &Record) -> PoseNet<B> {
     let device = Default::default();
     let encoder = ResnetEncoderConfig::new()
         .with_layers(18)
@@ -189,7 +226,7 @@ fn pose_net<B: burn::tensor::backend::Backend>(record: &Record) -> PoseNet<B> {
 }
 
 /// The student, trainable.
-fn student(record: &Record) -> Monodepth<A> {
+fn student<B: Backend>(record: &Record) -> Monodepth<A<B>> {
     require_grad(Monodepth {
         depth: depth_net(record, "student"),
         pose: pose_net(record),
@@ -197,7 +234,7 @@ fn student(record: &Record) -> Monodepth<A> {
 }
 
 /// The teacher as their trainer holds it (its pose network is never used).
-fn teacher(record: &Record) -> Monodepth<Cpu> {
+fn teacher<B: Backend>(record: &Record) -> Monodepth<B> {
     Monodepth {
         depth: depth_net(record, "teacher"),
         pose: pose_net(record),
@@ -205,7 +242,7 @@ fn teacher(record: &Record) -> Monodepth<Cpu> {
 }
 
 /// The recorded inputs, with one tie-break draw per scale.
-fn batch(g: &Golden<A>) -> BatchTensors<A> {
+fn batch<B: Backend>(g: &Golden<A<B>>) -> BatchTensors<A<B>> {
     let frames = |kind: &str| [-1, 0, 1].map(|f| g.get(&format!("in.{kind}.{f}.0")));
     BatchTensors {
         frames: frames("color"),
@@ -232,14 +269,19 @@ fn authors_config(record: &Record) -> TrainConfig {
     config
 }
 
-fn data<const D: usize>(t: Tensor<A, D>) -> TensorData {
+fn data<const D: usize, B: Backend>(t: Tensor<A<B>, D>) -> TensorData {
     t.inner().into_data()
 }
 
 /// The student's and teacher's outputs, the poses, the warped colours, the per-pixel minimum's
 /// choices, the masks and each scale's loss terms, from the recorded inputs.
-fn outputs(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainConfig) {
-    let student = student(record);
+fn outputs<B: Backend>(
+    checks: &mut Checks,
+    g: &Golden<A<B>>,
+    record: &Record,
+    config: &TrainConfig,
+) {
+    let student = student::<B>(record);
     let batch = batch(g);
     let out = student.depth.forward(batch.frames_aug[1].clone());
     for (s, disp) in out.disps.iter().enumerate() {
@@ -247,7 +289,7 @@ fn outputs(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainCo
             &format!("out.disp.{s}"),
             data(disp.clone()),
             &g.tensors[&format!("out.disp.{s}")],
-            VALUES,
+            checks.tolerances.values,
         );
     }
     for (s, delta) in out.offsets.iter().enumerate() {
@@ -255,7 +297,7 @@ fn outputs(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainCo
             &format!("out.delta.{s}"),
             data(delta.clone()),
             &g.tensors[&format!("out.delta.{s}")],
-            VALUES,
+            checks.tolerances.values,
         );
     }
     // Both predicted poses of each pair, before only the first is used.
@@ -281,17 +323,22 @@ fn outputs(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainCo
                 &key,
                 data(t.clone().narrow(0, i * b, b)),
                 &g.tensors[&key],
-                VALUES,
+                checks.tolerances.values,
             );
         }
     }
     let poses = poses(&student.pose, &batch.frames_aug);
     for (pose, f) in poses.iter().zip(["-1", "1"]) {
         let key = format!("out.cam_T_cam.{f}");
-        checks.close(&key, data(pose.clone()), &g.tensors[&key], VALUES);
+        checks.close(
+            &key,
+            data(pose.clone()),
+            &g.tensors[&key],
+            checks.tolerances.values,
+        );
     }
     photometric(checks, g, config, &batch, &out.disps, &poses);
-    let teacher = Monodepth::<A>::from_inner(teacher(record)).no_grad();
+    let teacher = Monodepth::<A<B>>::from_inner(teacher::<B>(record)).no_grad();
     teacher_outputs(checks, g, &teacher, &batch);
     let detached = poses.clone().map(|p| p.detach());
     let targets = teacher_targets(&teacher, &batch, detached, config, &mut |_| {});
@@ -301,7 +348,7 @@ fn outputs(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainCo
             &format!("out.teacher.depth.{s}"),
             data(depth.clone()),
             &g.tensors[&format!("out.teacher.depth.{s}")],
-            VALUES,
+            checks.tolerances.values,
         );
         checks.pixels(
             &format!("out.cross_mask.{s}"),
@@ -322,37 +369,42 @@ fn outputs(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainCo
 }
 
 /// The teacher, in train mode, on the jittered target and on the jittered source +1.
-fn teacher_outputs(
+fn teacher_outputs<B: Backend>(
     checks: &mut Checks,
-    g: &Golden<A>,
-    teacher: &Monodepth<A>,
-    batch: &BatchTensors<A>,
+    g: &Golden<A<B>>,
+    teacher: &Monodepth<A<B>>,
+    batch: &BatchTensors<A<B>>,
 ) {
     let target = teacher.depth.forward(batch.frames_aug[1].clone());
     for (s, disp) in target.disps.into_iter().enumerate() {
         let key = format!("out.teacher.disp.{s}");
-        checks.close(&key, data(disp), &g.tensors[&key], VALUES);
+        checks.close(&key, data(disp), &g.tensors[&key], checks.tolerances.values);
     }
     for (s, delta) in target.offsets.into_iter().enumerate() {
         let key = format!("out.teacher.delta.{s}");
-        checks.close(&key, data(delta), &g.tensors[&key], VALUES);
+        checks.close(
+            &key,
+            data(delta),
+            &g.tensors[&key],
+            checks.tolerances.values,
+        );
     }
     let source = teacher.depth.forward(batch.frames_aug[2].clone());
     for (s, disp) in source.disps.into_iter().enumerate() {
         let key = format!("out.teacher.src_disp.{s}");
-        checks.close(&key, data(disp), &g.tensors[&key], VALUES);
+        checks.close(&key, data(disp), &g.tensors[&key], checks.tolerances.values);
     }
 }
 
 /// The warped sources, the reprojection maps and the per-pixel minimum's choice among
 /// `[identity -1, identity +1, warped -1, warped +1]` at every scale.
-fn photometric(
+fn photometric<B: Backend>(
     checks: &mut Checks,
-    g: &Golden<A>,
+    g: &Golden<A<B>>,
     config: &TrainConfig,
-    batch: &BatchTensors<A>,
-    disps: &[Tensor<A, 4>],
-    poses: &[Tensor<A, 3>; 2],
+    batch: &BatchTensors<A<B>>,
+    disps: &[Tensor<A<B>, 4>],
+    poses: &[Tensor<A<B>, 3>; 2],
 ) {
     let target = batch.frames[1].clone();
     let [_, _, h, w] = target.dims();
@@ -365,7 +417,12 @@ fn photometric(
         .map(|(f, source, _)| {
             let map = reprojection_loss((*source).clone(), target.clone(), true);
             let key = format!("out.identity_reprojection.{f}");
-            checks.close(&key, data(map.clone()), &g.tensors[&key], PIXEL_LOSSES);
+            checks.close(
+                &key,
+                data(map.clone()),
+                &g.tensors[&key],
+                checks.tolerances.pixel_losses,
+            );
             map
         })
         .collect();
@@ -377,10 +434,20 @@ fn photometric(
             let grid = project(points.clone(), batch.k.clone(), (*pose).clone(), [h, w]);
             let warped = warp((*source).clone(), grid, true);
             let key = format!("out.color.{f}.{s}");
-            checks.close(&key, data(warped.clone()), &g.tensors[&key], VALUES);
+            checks.close(
+                &key,
+                data(warped.clone()),
+                &g.tensors[&key],
+                checks.tolerances.values,
+            );
             let map = reprojection_loss(warped, target.clone(), true);
             let key = format!("out.reprojection.{f}.{s}");
-            checks.close(&key, data(map.clone()), &g.tensors[&key], PIXEL_LOSSES);
+            checks.close(
+                &key,
+                data(map.clone()),
+                &g.tensors[&key],
+                checks.tolerances.pixel_losses,
+            );
             warped_maps.push(map);
         }
         let noise = g.get::<4>(&format!("noise.identity.{s}")) * 1e-5;
@@ -391,7 +458,7 @@ fn photometric(
             ],
             1,
         );
-        let choice: Tensor<A, 4, Int> = combined.argmin(1);
+        let choice: Tensor<A<B>, 4, Int> = combined.argmin(1);
         checks.pixels(
             &format!("out.min_index.{s}"),
             choice.float().inner().into_data(),
@@ -405,17 +472,17 @@ fn photometric(
 /// distillation takes the recorded mask: a pixel whose test is a near-tie may flip (checked
 /// above), and one flipped pixel moves a scale's term by ~1e-4; the total takes ours.
 #[allow(clippy::too_many_arguments)]
-fn scale_losses(
+fn scale_losses<B: Backend>(
     checks: &mut Checks,
-    g: &Golden<A>,
+    g: &Golden<A<B>>,
     record: &Record,
     config: &TrainConfig,
-    batch: &BatchTensors<A>,
-    disps: &[Tensor<A, 4>],
-    poses: &[Tensor<A, 3>; 2],
-    teacher_depths: &[Tensor<A, 4>],
+    batch: &BatchTensors<A<B>>,
+    disps: &[Tensor<A<B>, 4>],
+    poses: &[Tensor<A<B>, 3>; 2],
+    teacher_depths: &[Tensor<A<B>, 4>],
 ) {
-    let scalar = |t: Tensor<A, 1>| t.inner().into_scalar() as f64;
+    let scalar = |t: Tensor<A<B>, 1>| t.inner().into_scalar().elem::<f64>();
     for s in 0..4 {
         let options = LossConfig {
             scales: vec![s],
@@ -465,7 +532,7 @@ fn scale_losses(
 }
 
 /// The tensors of each network of `networks` under the authors' keys.
-fn authors_tensors(networks: &Monodepth<Cpu>) -> [(&'static str, NamedTensors); 4] {
+fn authors_tensors<B: Backend>(networks: &Monodepth<B>) -> [(&'static str, NamedTensors); 4] {
     let depth = &networks.depth;
     let pose: NamedTensors = named_tensors(&networks.pose);
     let pose_part = |part: &str| -> NamedTensors {
@@ -501,7 +568,7 @@ fn by_authors_key<'a>(ours: &'a NamedTensors, net: &str, key: &str) -> &'a Tenso
 
 /// Every recorded gradient `{grads}{net}.*`, concatenated per network, and the norm of every
 /// dropped one (`gradnorm.{grads}{net}.*`).
-fn gradients(checks: &mut Checks, record: &Record, grads: &str, ours: &Monodepth<Cpu>) {
+fn gradients<B: Backend>(checks: &mut Checks, record: &Record, grads: &str, ours: &Monodepth<B>) {
     for (net, tensors) in authors_tensors(ours) {
         // The base step's pose gradients are the distillation step's, stored once: the mask
         // never reaches the pose network (SRD_STEP.md).
@@ -536,7 +603,7 @@ fn gradients(checks: &mut Checks, record: &Record, grads: &str, ours: &Monodepth
             &format!("{prefix}* ({} tensors)", keys.len()),
             actual,
             &expected,
-            GRADIENTS,
+            checks.tolerances.gradients,
         );
         let dropped = format!("gradnorm.{prefix}");
         for (key, norms) in record
@@ -555,7 +622,7 @@ fn gradients(checks: &mut Checks, record: &Record, grads: &str, ours: &Monodepth
             let expected = norms.to_vec::<f32>().unwrap()[0] as f64;
             let err = (l2 - expected).abs() / expected;
             checks.record(
-                err <= GRADIENT_NORMS,
+                err <= checks.tolerances.gradient_norms,
                 format!("{key}: L2 {l2:.4e} against {expected:.4e}, relative {err:.2e}"),
             );
         }
@@ -564,8 +631,14 @@ fn gradients(checks: &mut Checks, record: &Record, grads: &str, ours: &Monodepth
 
 /// One step as `Trainer.process_batch` and `backward()` ran it: epoch 1 with the teacher
 /// (`grads` = "") or epoch 0 without (`grads` = "base.").
-fn step(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainConfig, epoch: usize) {
-    let (student, teacher) = (student(record), teacher(record));
+fn step<B: Backend>(
+    checks: &mut Checks,
+    g: &Golden<A<B>>,
+    record: &Record,
+    config: &TrainConfig,
+    epoch: usize,
+) {
+    let (student, teacher) = (student::<B>(record), teacher::<B>(record));
     let batch = batch(g);
     let with_teacher = (epoch > 0).then_some(&teacher);
     let (terms, gradient) = train_step(&student, with_teacher, &batch, config, epoch, &mut |_| {});
@@ -592,7 +665,7 @@ fn step(checks: &mut Checks, g: &Golden<A>, record: &Record, config: &TrainConfi
 }
 
 /// The student's and the pose encoder's BatchNorm statistics after the step.
-fn running_statistics(checks: &mut Checks, record: &Record, student: &Monodepth<Cpu>) {
+fn running_statistics<B: Backend>(checks: &mut Checks, record: &Record, student: &Monodepth<B>) {
     for (net, tensors) in authors_tensors(student) {
         let prefix = format!("bn_after.{net}.");
         for (key, expected) in record
@@ -601,20 +674,32 @@ fn running_statistics(checks: &mut Checks, record: &Record, student: &Monodepth<
             .filter(|(k, _)| k.starts_with(&prefix))
         {
             let ours = by_authors_key(&tensors, net, &key[prefix.len()..]).clone();
-            checks.close(key, ours, expected, VALUES);
+            checks.close(key, ours, expected, checks.tolerances.values);
         }
     }
+}
+
+/// The whole record on backend `B` (`name` for the log), within `tolerances`.
+fn authors_step<B: Backend>(name: &str, tolerances: Tolerances) {
+    let record = Record::read();
+    let g = Golden::<A<B>>::on(&record.tensors, name);
+    let config = authors_config(&record);
+    let mut checks = Checks::new(tolerances);
+    outputs(&mut checks, &g, &record, &config);
+    step(&mut checks, &g, &record, &config, 1);
+    step(&mut checks, &g, &record, &config, 0);
+    checks.assert_none();
 }
 
 #[test]
 #[ignore = "needs MONODIST_GOLDEN"]
 fn authors_step_matches_reference() {
-    let record = Record::read();
-    let g = Golden::<A>::on(&record.tensors, "cpu");
-    let config = authors_config(&record);
-    let mut checks = Checks::default();
-    outputs(&mut checks, &g, &record, &config);
-    step(&mut checks, &g, &record, &config, 1);
-    step(&mut checks, &g, &record, &config, 0);
-    checks.assert_none();
+    authors_step::<model::backend::Cpu>("cpu", Tolerances::CPU);
+}
+
+#[cfg(feature = "cuda")]
+#[test]
+#[ignore = "needs MONODIST_GOLDEN and a CUDA device"]
+fn authors_step_matches_reference_on_cuda() {
+    authors_step::<model::backend::Cuda>("cuda", Tolerances::GPU);
 }

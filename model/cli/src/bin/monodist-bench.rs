@@ -8,7 +8,7 @@
 
 use anyhow::Result;
 use clap::Parser;
-use config::{BackendKind, Decoder, Encoder, Precision, TrainConfig};
+use config::{BackendKind, Decoder, Encoder, Method, Precision, TrainConfig, Variant};
 use model::backend::{
     BackendTask, GpuRuntimeOptions, check_device, device_report, parse_compiled, run_on,
 };
@@ -31,9 +31,16 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_value = "12")]
     batch: Vec<usize>,
     /// `baseline` (Monodepth2), `paper` (distillation + multiview check + offset refinement),
-    /// `paper-f16` (`paper` with the frozen teacher in half precision), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "baseline")]
-    method: Vec<String>,
+    /// comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "baseline")]
+    method: Vec<Method>,
+    /// Each method's step under these variants, comma-separated: `paper` (the rule as the
+    /// paper writes it), `authors` (the SRD authors' code).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "paper")]
+    variant: Vec<Variant>,
+    /// The number format of the teacher's forward passes (`paper`) [default: f32].
+    #[arg(long, value_enum)]
+    teacher_precision: Option<Precision>,
     /// The depth encoder (default: the method's, ResNet18).
     #[arg(long, value_enum)]
     encoder: Option<Encoder>,
@@ -113,24 +120,24 @@ fn main() -> Result<()> {
             .get(i)
             .or(args.batch.last())
             .expect("a batch size");
-        for method in &args.method {
-            let mut config = match method.as_str() {
-                "baseline" => TrainConfig::baseline("-".into(), "-".into()),
-                "paper" => TrainConfig::paper("-".into(), "-".into()),
-                "paper-f16" => {
-                    let mut config = TrainConfig::paper("-".into(), "-".into());
-                    config.method.teacher_precision = Some(Precision::F16);
-                    config
-                }
-                other => {
-                    anyhow::bail!("method `{other}`: expected baseline, paper or paper-f16")
-                }
+        let runs = args
+            .method
+            .iter()
+            .flat_map(|&m| args.variant.iter().map(move |&v| (m, v)));
+        for (method, variant) in runs {
+            let mut config = method.config("-".into(), "-".into());
+            config.method.set_variant(variant);
+            config.method.teacher_precision = args.teacher_precision;
+            let method = match variant {
+                Variant::Paper => choice_name(method),
+                Variant::Authors => format!("{} (authors)", choice_name(method)),
             };
             config.width = width;
             config.height = height;
             config.batch_size = batch;
             if let Some(encoder) = args.encoder {
                 config.model.encoder = Some(encoder);
+                config.model.drop_path = encoder.default_drop_path();
             }
             if let Some(decoder) = args.decoder {
                 config.model.decoder = decoder;
