@@ -414,6 +414,9 @@ pub const RESUME_MAY_CHANGE: [&str; 11] = [
     "skip-bad",
 ];
 
+/// The dataset `--print-config` names when none is given.
+pub const PLACEHOLDER_DATA: &str = "KITTI";
+
 /// The help headings of the flags that make the run's configuration (what a checkpoint
 /// records); the others say how this process serves the run.
 const CONFIGURATION_HEADINGS: [&str; 3] = [
@@ -475,6 +478,18 @@ impl Args {
             require_pretrained(preset, &config)?;
         }
         Ok(config)
+    }
+
+    /// What --print-config shows without --data or --config: the method's and preset's
+    /// configuration with the flags over it, on [`PLACEHOLDER_DATA`] and its split, which a
+    /// run must replace.
+    pub fn placeholder_config(&self) -> Result<TrainConfig> {
+        let split = Path::new(PLACEHOLDER_DATA).join("splits/eigen_zhou/train_files.txt");
+        let mut config = self.method.config(PLACEHOLDER_DATA.into(), split);
+        if let Some(preset) = self.preset {
+            preset.apply(&mut config);
+        }
+        self.with_flags(config)
     }
 
     /// A fresh run's configuration from --config FILE, with the flags given beside it.
@@ -1253,6 +1268,17 @@ mod tests {
             (chosen.encoder, chosen.decoder),
             (Some(Encoder::MpvitSmall), Decoder::Hr)
         );
+    }
+
+    /// --print-config needs no dataset: the defaults print on placeholder paths.
+    #[test]
+    fn the_configuration_prints_without_a_dataset() {
+        let config = parse(&["--method", "baseline", "--variant", "authors"])
+            .placeholder_config()
+            .unwrap();
+        assert_eq!(config.data, Path::new(PLACEHOLDER_DATA));
+        assert_eq!(config.method.variant, Variant::Authors);
+        assert!(!config.method.distillation);
     }
 
     /// A transformer --encoder brings the authors' drop-path rate unless --drop-path says; a

@@ -57,7 +57,18 @@ struct Beginning {
 
 async fn run(args: Args) -> Result<()> {
     if args.print_config {
-        print!("{}", config_file::to_toml(&fresh_config(&args)?));
+        let placeholders = args.config.is_none() && args.data.is_none() && !args.spawn_local;
+        if placeholders {
+            println!(
+                "# `data` and `split` are placeholders: set them here, or give --data and \
+                 --split beside --config."
+            );
+        }
+        let config = match placeholders {
+            true => args.placeholder_config()?,
+            false => fresh_config(&args)?,
+        };
+        print!("{}", config_file::to_toml(&config));
         return Ok(());
     }
     std::fs::create_dir_all(&args.out)
