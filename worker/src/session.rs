@@ -57,11 +57,28 @@ impl Session {
     ) -> Result<Self> {
         let endpoint = proto::transport::endpoint(url, tls)?;
         let started = Instant::now();
+        let patience = CONNECT_PATIENCE.as_secs();
+        tracing::info!("connecting to the coordinator at {url}");
+        let mut attempts = 0;
         let channel = loop {
+            attempts += 1;
             match endpoint.connect().await {
-                Ok(channel) => break channel,
+                Ok(channel) => {
+                    if attempts > 1 {
+                        let waited = started.elapsed().as_secs_f64();
+                        tracing::info!("reached the coordinator at {url} after {waited:.1} s");
+                    }
+                    break channel;
+                }
                 Err(e) if started.elapsed() < CONNECT_PATIENCE => {
-                    tracing::debug!("coordinator {url} not reachable yet: {e}");
+                    // Said once, at once: a wrong address must not look like a silent hang.
+                    if attempts == 1 {
+                        tracing::warn!(
+                            "the coordinator at {url} is not reachable yet ({}); retrying \
+                             every 0.5 s for up to {patience} s",
+                            format!("{:#}", anyhow!(e))
+                        );
+                    }
                     tokio::time::sleep(Duration::from_millis(500)).await;
                 }
                 Err(e) => {
@@ -89,7 +106,18 @@ impl Session {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
         let request = self.request(request, limit);
         let call = async move { unary(client.register(request).await) };
-        let reply = self.within("Register", Kind::Wait, limit, call).await?;
+        let reply = self
+            .within("Register", Kind::Wait, limit, call)
+            .await
+            .map_err(|e| match format!("{e:#}").contains("h2 protocol error") {
+                // Something answered that is not a gRPC server.
+                true => e.context(format!(
+                    "{} answered, but not as a monodist coordinator speaks (gRPC over HTTP/2): \
+                     is --coordinator the coordinator's --listen address?",
+                    self.url
+                )),
+                false => e,
+            })?;
         self.credential = Some(Credential::parse(&reply.credential)?);
         Ok(reply)
     }
