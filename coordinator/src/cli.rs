@@ -539,6 +539,7 @@ impl Args {
         }
         self.loss.apply(&mut config.loss);
         self.apply_run_shape(&mut config)?;
+        refuse_unoffered_resnet(&config)?;
         validate(&config)?;
         self.check_gpus(&config)?;
         Ok(config)
@@ -789,6 +790,23 @@ fn backends() -> PossibleValuesParser {
 
 /// The configuration as a whole: flags are checked as clap reads them, but presets and, on
 /// --resume, a checkpoint's config.json reach here without clap.
+/// A fresh configuration without `encoder` (as recorded before it was a choice) trains the
+/// ResNet of `depth_layers`: only those an --encoder offers. (A run recorded with another
+/// still resumes.)
+fn refuse_unoffered_resnet(config: &TrainConfig) -> Result<()> {
+    let offered = [Encoder::Resnet18, Encoder::Resnet50]
+        .iter()
+        .any(|e| e.resnet_layers() == Some(config.model.depth_layers));
+    if config.model.encoder.is_none() && !offered {
+        bail!(
+            "model.depth_layers = {} is not an encoder this version trains: set model.encoder \
+             (--encoder resnet18|resnet50|mpvit-tiny|mpvit-small|swin-tiny) instead",
+            config.model.depth_layers
+        );
+    }
+    Ok(())
+}
+
 fn validate(config: &TrainConfig) -> Result<()> {
     let positive = [
         ("--workers", config.workers),
@@ -1268,6 +1286,20 @@ mod tests {
             (chosen.encoder, chosen.decoder),
             (Some(Encoder::MpvitSmall), Decoder::Hr)
         );
+    }
+
+    /// A ResNet depth no --encoder offers is refused by its key, naming --encoder.
+    #[test]
+    fn a_resnet_no_encoder_offers_is_refused() {
+        let mut config = TrainConfig::baseline("d".into(), "s".into());
+        config.model.depth_layers = 34;
+        let err = refuse_unoffered_resnet(&config).unwrap_err().to_string();
+        assert!(
+            err.contains("depth_layers = 34") && err.contains("--encoder"),
+            "{err}"
+        );
+        config.model.depth_layers = 50;
+        refuse_unoffered_resnet(&config).unwrap();
     }
 
     /// --print-config needs no dataset: the defaults print on placeholder paths.
