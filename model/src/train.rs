@@ -229,12 +229,14 @@ impl<B: Backend> TeacherTargets<B> {
 }
 
 /// The teacher's disparities at every scale, `[(1 + sources) * B, 1, h_s, w_s]`, for the
-/// target then each source frame (frame indices into `frames`).
+/// target then each source frame (frame indices into `frames`); with `source_per_scale`, each
+/// scale's source disparities from a forward pass of their own.
 fn teacher_disparities<B: Backend>(
     teacher: &Monodepth<B>,
     frames: &[Tensor<B, 4>; 3],
     order: &[usize],
     norm: TeacherNorm,
+    source_per_scale: bool,
 ) -> Vec<Tensor<B, 4>> {
     let disps = match norm {
         // In eval mode the frames are independent: one forward of them all, the same numbers.
@@ -244,10 +246,15 @@ fn teacher_disparities<B: Backend>(
         }
         // Batch statistics are each forward pass's own: one pass per frame.
         TeacherNorm::Batch => {
-            let passes: Vec<Vec<_>> = order
-                .iter()
-                .map(|&f| teacher.depth.forward(frames[f].clone()).disps)
-                .collect();
+            let forward = |f: usize| teacher.depth.forward(frames[f].clone()).disps;
+            let mut passes: Vec<Vec<_>> = order.iter().map(|&f| forward(f)).collect();
+            if source_per_scale {
+                for s in 1..passes[0].len() {
+                    for (pass, &f) in passes.iter_mut().zip(order).skip(1) {
+                        pass[s] = forward(f).swap_remove(s);
+                    }
+                }
+            }
             (0..passes[0].len())
                 .map(|s| Tensor::cat(passes.iter().map(|p| p[s].clone()).collect(), 0))
                 .collect()
@@ -279,7 +286,15 @@ pub fn teacher_targets<B: Backend>(
     };
     let frames = frames.clone().map(|f| in_dtype(f, teacher_dtype(method)));
     let order: Vec<usize> = std::iter::once(1).chain(sources.iter().copied()).collect();
-    let disps = teacher_disparities(teacher, &frames, &order, rules.teacher_norm);
+    // Without drop path the repeated forwards give the same numbers: they are skipped.
+    let source_per_scale = rules.source_forward_per_scale && config.model.drop_path > 0.0;
+    let disps = teacher_disparities(
+        teacher,
+        &frames,
+        &order,
+        rules.teacher_norm,
+        source_per_scale,
+    );
     // Full-resolution depths of `count` frames from the `first` of `order`, at scale `s`.
     let depth_at = |s: usize, first: usize, count: usize| {
         let disp = disps[s].clone().narrow(0, first * b, count * b);
@@ -741,5 +756,63 @@ fn check_vector(what: &'static str, values: &[f32], expected: usize) -> Result<(
     match values.iter().position(|v| !v.is_finite()) {
         Some(index) => Err(TrainError::NonFinite { what, index }),
         None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+    use crate::nets::layers::seed_drop_path;
+    use burn::backend::Autodiff;
+    use burn::tensor::Distribution;
+    use config::{Encoder, MonodepthConfig};
+
+    /// With drop path in a train-mode teacher, a source forward of its own per scale gives
+    /// each scale's source disparities draws of their own; the target's and scale 0's stay.
+    #[test]
+    fn each_scale_can_take_its_own_source_forward() {
+        type A = Autodiff<Cpu>;
+        let device = Default::default();
+        let config = MonodepthConfig {
+            encoder: Some(Encoder::MpvitTiny),
+            drop_path: 0.5,
+            ..MonodepthConfig::default()
+        };
+        let teacher = Monodepth::<A>::init(&config, &device).no_grad();
+        let frames = [0, 1, 2].map(|_| {
+            Tensor::<A, 4>::random([2, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &device)
+        });
+        let disparities = |per_scale| {
+            seed_drop_path(3);
+            let disps =
+                teacher_disparities(&teacher, &frames, &[1, 2], TeacherNorm::Batch, per_scale);
+            disps
+                .into_iter()
+                .map(|d| to_host(d.inner().reshape([-1])))
+                .collect::<Vec<_>>()
+        };
+        let (once, per_scale) = (disparities(false), disparities(true));
+        let half = |v: &Vec<f32>, source: bool| {
+            let n = v.len() / 2;
+            if source {
+                v[n..].to_vec()
+            } else {
+                v[..n].to_vec()
+            }
+        };
+        assert_eq!(once[0], per_scale[0]);
+        for s in 1..4 {
+            assert_eq!(
+                half(&once[s], false),
+                half(&per_scale[s], false),
+                "target, scale {s}"
+            );
+            assert_ne!(
+                half(&once[s], true),
+                half(&per_scale[s], true),
+                "source, scale {s}"
+            );
+        }
     }
 }

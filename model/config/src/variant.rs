@@ -90,6 +90,10 @@ pub struct StepRules {
     /// The photometric warp's `grid_sample` takes pixel centres at the corners
     /// (`align_corners=True`); else at half-pixel offsets, as Monodepth2 under PyTorch >= 1.3.
     pub warp_align_corners: bool,
+    /// The check's source depth at each scale comes from a teacher forward of its own, as
+    /// their scale loop repeats it (`trainer_single_gpu.py:611-619`): the same numbers without
+    /// drop path, so the step repeats it only with drop path on.
+    pub source_forward_per_scale: bool,
     /// Tie-break noise drawn anew for every scale (Monodepth2 and the authors); else one draw
     /// serves every scale, a quarter of the loader's cost.
     pub noise_per_scale: bool,
@@ -107,9 +111,10 @@ impl Variant {
                 depth_sampling: DepthSampling::Bilinear,
                 distill_mean: DistillMean::Kept,
                 warp_align_corners: false,
+                source_forward_per_scale: false,
                 noise_per_scale: false,
             },
-            // SRD_STEP.md's items 1, 4, 12, 14, 16, 18, 9 and 11, in that order.
+            // SRD_STEP.md's items 1, 4, 12, 14, 16, 18, 9, 4 and 11, in that order.
             Variant::Authors => StepRules {
                 teacher_norm: TeacherNorm::Batch,
                 teacher_frames: TeacherFrames::Jittered,
@@ -118,6 +123,7 @@ impl Variant {
                 depth_sampling: DepthSampling::Remap32,
                 distill_mean: DistillMean::All,
                 warp_align_corners: true,
+                source_forward_per_scale: true,
                 noise_per_scale: true,
             },
         }
