@@ -508,10 +508,11 @@ impl Args {
     fn with_flags(&self, mut config: TrainConfig) -> Result<TrainConfig> {
         set(&mut config.height, self.height);
         set(&mut config.width, self.width);
-        set(&mut config.model.encoder, self.encoder.map(Some));
         // A chosen encoder brings its drop-path rate; a configuration file's stands otherwise.
-        let encoder_rate = self.encoder.map(Encoder::default_drop_path);
-        set(&mut config.model.drop_path, self.drop_path.or(encoder_rate));
+        if let Some(encoder) = self.encoder {
+            config.model.set_encoder(encoder);
+        }
+        set(&mut config.model.drop_path, self.drop_path);
         set(&mut config.model.decoder, self.decoder);
         set(&mut config.batch_size, self.batch_size);
         set(&mut config.grad_accum, self.grad_accum);

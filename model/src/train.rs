@@ -12,6 +12,7 @@ use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{Tensor, TensorData};
 use config::{MvcSources, TeacherFrames, TeacherNorm, TrainConfig};
+use data::batch_draws_seed;
 use data::loader::Batch;
 
 use crate::distill::distillation_loss;
@@ -422,19 +423,6 @@ pub fn train_step<B: AutodiffBackend>(
     (terms, gradient)
 }
 
-/// The seed of a batch's random draws on the device (drop path), from the run's seed, the
-/// epoch and the batch's first sample: a batch drops the same blocks on whichever rank or
-/// micro-batch it lands, so that two workers equal one accumulating, and after a resume.
-fn draws_seed(seed: u64, epoch: usize, batch: &Batch) -> u64 {
-    use rand::{RngCore, SeedableRng};
-    let first = batch.indices.first().copied().unwrap_or_default() as u64;
-    let mut key = [0u8; 32];
-    for (chunk, word) in key.chunks_exact_mut(8).zip([seed, epoch as u64, first]) {
-        chunk.copy_from_slice(&word.to_le_bytes());
-    }
-    rand_chacha::ChaCha8Rng::from_seed(key).next_u64()
-}
-
 /// Why a replica could not be built, or refused a vector or a state it was handed.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -565,7 +553,8 @@ impl<B: AutodiffBackend> Replica<B> {
                 self.set_running_stats_tensor(start.clone());
             }
             if self.config.model.drop_path > 0.0 {
-                seed_drop_path(draws_seed(self.config.seed, epoch, &batch));
+                let first = batch.indices.first().copied().unwrap_or_default() as u64;
+                seed_drop_path(batch_draws_seed(self.config.seed, epoch as u64, first));
             }
             let tensors = BatchTensors::<B>::upload(batch, &self.device);
             let (t, g) = train_step(

@@ -122,6 +122,13 @@ impl Default for MonodepthConfig {
 }
 
 impl MonodepthConfig {
+    /// Sets the depth encoder, with the drop-path rate it is trained with
+    /// ([`Encoder::default_drop_path`]).
+    pub fn set_encoder(&mut self, encoder: Encoder) {
+        self.encoder = Some(encoder);
+        self.drop_path = encoder.default_drop_path();
+    }
+
     /// The depth encoder's ResNet depth, `None` for a transformer encoder.
     pub fn depth_resnet_layers(&self) -> Option<usize> {
         match self.encoder {

@@ -167,6 +167,15 @@ pub(crate) enum RngStream {
     SynthDrive = 2,
     SynthSplit = 3,
     TieBreakNoise = 4,
+    BatchDraws = 5,
+}
+
+/// The seed of the random draws a training step makes for a batch (drop path), from the run's
+/// seed, the epoch and the batch's first sample: a batch draws the same on whichever rank or
+/// micro-batch it lands, and after a resume, as its samples' augmentation does.
+pub fn batch_draws_seed(seed: u64, epoch: u64, first_sample: u64) -> u64 {
+    use rand::RngCore;
+    stream_rng(RngStream::BatchDraws, seed, epoch, first_sample).next_u64()
 }
 
 /// A deterministic generator for one stream and three counters (e.g. seed, epoch, sample):

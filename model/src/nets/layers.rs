@@ -11,12 +11,20 @@ use std::cell::RefCell;
 
 use crate::pad::reflection_pad;
 
-/// The drop-path rate of each of `blocks` blocks under stochastic depth `rate`, rising
-/// linearly from 0 to `rate` at the last block, as timm's models space them
-/// (`torch.linspace(0, rate, blocks)`).
-pub fn drop_path_rates(rate: f64, blocks: usize) -> Vec<f64> {
-    let steps = blocks.saturating_sub(1).max(1) as f64;
-    (0..blocks).map(|i| rate * i as f64 / steps).collect()
+/// The drop-path rates of stage `stage`'s blocks, of `blocks_per_stage`, under stochastic
+/// depth `rate`: over the blocks of every stage in turn, they rise linearly from 0 to `rate`
+/// at the last block, as timm's models space them (`torch.linspace(0, rate, blocks)`, split
+/// by stage).
+pub fn stage_drop_path_rates(rate: f64, blocks_per_stage: &[usize], stage: usize) -> Vec<f64> {
+    let steps = blocks_per_stage
+        .iter()
+        .sum::<usize>()
+        .saturating_sub(1)
+        .max(1) as f64;
+    let first = blocks_per_stage[..stage].iter().sum::<usize>();
+    (first..first + blocks_per_stage[stage])
+        .map(|i| rate * i as f64 / steps)
+        .collect()
 }
 
 thread_local! {
@@ -278,11 +286,11 @@ mod tests {
         assert_ne!(values, dropped(8));
         let eval = drop_path(x.inner(), 0.25);
         assert_eq!(to_host(eval.reshape([-1])), vec![1.0; 4000 * 6]);
-        assert_eq!(
-            drop_path_rates(0.2, 5),
-            [0.0, 0.05, 0.1, 0.15000000000000002, 0.2]
-        );
-        assert_eq!(drop_path_rates(0.2, 1), [0.0]);
+        let rates = |stage| stage_drop_path_rates(0.2, &[1, 3, 1], stage);
+        assert_eq!(rates(0), [0.0]);
+        assert_eq!(rates(1), [0.05, 0.1, 0.15000000000000002]);
+        assert_eq!(rates(2), [0.2]);
+        assert_eq!(stage_drop_path_rates(0.2, &[1], 0), [0.0]);
     }
 
     /// Training mode normalises each group of the batch by its per-channel mean and biased

@@ -14,7 +14,7 @@ use burn::tensor::backend::Backend;
 
 use super::authors_keys::{self, AuthorsWeightsError, KeyReport, Layout};
 
-use super::layers::drop_path_rates;
+use super::layers::stage_drop_path_rates;
 use super::mpvit_layers::{ConvBn, DwConvBn, MhcaEncoder, ResBlock};
 use crate::weights::NamedTensors;
 
@@ -135,10 +135,8 @@ impl<B: Backend> MhcaStage<B> {
     /// Stage `i` of `config`, emitting `out` channels.
     pub fn new(config: &MpvitConfig, i: usize, out: usize, device: &B::Device) -> Self {
         let (dim, paths) = (config.embed_dims[i], config.num_path[i]);
-        // The rates run over the layers of every stage; each path of a stage has its layers'.
-        let all = drop_path_rates(config.drop_path_rate, config.num_layers.iter().sum());
-        let first = config.num_layers[..i].iter().sum::<usize>();
-        let rates = &all[first..first + config.num_layers[i]];
+        // Each path of a stage has its layers' rates.
+        let rates = &stage_drop_path_rates(config.drop_path_rate, &config.num_layers, i);
         Self {
             mhca_blks: (0..paths)
                 .map(|_| {

@@ -17,7 +17,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 
 use super::authors_keys::{self, AuthorsWeightsError, KeyReport, Layout};
-use super::layers::{BatchNorm2d, conv2d, drop_path_rates, elu};
+use super::layers::{BatchNorm2d, conv2d, elu, stage_drop_path_rates};
 use super::swin_layers::{PatchEmbed, PatchMerging, SwinBlock, layer_norm, shift_mask};
 use crate::resize::resize_bilinear;
 use crate::weights::NamedTensors;
@@ -104,14 +104,13 @@ impl<B: Backend> BasicLayer<B> {
     pub fn new(config: &SwinConfig, i: usize, merge: bool, device: &B::Device) -> Self {
         let (dim, window) = (config.embed_dim << i, config.window_size);
         let hidden = (dim as f64 * config.mlp_ratio) as usize;
-        // The rates run over the blocks of every stage.
-        let all = drop_path_rates(config.drop_path_rate, config.depths.iter().sum());
-        let first = config.depths[..i].iter().sum::<usize>();
-        let blocks = (0..config.depths[i])
-            .map(|k| {
+        let rates = stage_drop_path_rates(config.drop_path_rate, &config.depths, i);
+        let blocks = rates
+            .into_iter()
+            .enumerate()
+            .map(|(k, rate)| {
                 let shift = if k % 2 == 0 { 0 } else { window / 2 };
                 let heads = config.num_heads[i];
-                let rate = all[first + k];
                 SwinBlock::new(dim, heads, [window, shift], hidden, rate, device)
             })
             .collect();

@@ -136,8 +136,7 @@ fn main() -> Result<()> {
             config.height = height;
             config.batch_size = batch;
             if let Some(encoder) = args.encoder {
-                config.model.encoder = Some(encoder);
-                config.model.drop_path = encoder.default_drop_path();
+                config.model.set_encoder(encoder);
             }
             if let Some(decoder) = args.decoder {
                 config.model.decoder = decoder;
