@@ -202,7 +202,14 @@ fn with_stop_reason(error: anyhow::Error, abort: &heartbeat::Abort) -> anyhow::E
 /// workers dial.
 async fn serve_peer(args: &Args, token: &Token, tls: Option<&TlsFiles>) -> Result<(Inbox, String)> {
     let incoming = TcpIncoming::bind(args.listen)
-        .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", args.listen))?
+        .map_err(|e| match e.kind() {
+            std::io::ErrorKind::AddrInUse => anyhow::anyhow!(
+                "cannot listen on {}: the port is taken (another worker on this machine? give \
+                 each its own --listen port, or port 0 for any free one)",
+                args.listen
+            ),
+            _ => anyhow::anyhow!("cannot listen on {}: {e}", args.listen),
+        })?
         .with_nodelay(Some(true));
     let local = incoming.local_addr()?;
     let advertised = match &args.advertise {

@@ -268,9 +268,17 @@ fn unary<T>(outcome: Result<tonic::Response<T>, tonic::Status>) -> Result<T> {
     outcome.map(tonic::Response::into_inner).map_err(status)
 }
 
-/// A status as an error that reads well: the coordinator's message first.
+/// A status as an error that reads well: the coordinator's message first, then, for a
+/// transport failure, what the connection said (an HTTP/2 protocol error names a server that
+/// is not gRPC).
 fn status(s: tonic::Status) -> anyhow::Error {
-    anyhow!("{} ({:?})", s.message(), s.code())
+    let mut text = format!("{} ({:?})", s.message(), s.code());
+    let mut cause = std::error::Error::source(&s);
+    while let Some(error) = cause {
+        text += &format!(": {error}");
+        cause = error.source();
+    }
+    anyhow!(text)
 }
 
 #[cfg(test)]
