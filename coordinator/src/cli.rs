@@ -147,9 +147,10 @@ pub struct Args {
     /// Backend of the local workers (which of them a worker has, it checks itself).
     #[arg(long, default_value = "cpu", value_parser = backends(), help_heading = "Local workers")]
     pub backend: String,
-    /// Devices of the local workers, one worker each, in rank order: `--gpus 0,1,2,3` puts
-    /// rank r on device r; a device may repeat (`0,0`: two workers share GPU 0). Sets
-    /// --workers [default: every worker on device 0].
+    /// Devices of the local workers, one worker each: `--gpus 0,1,2,3` starts four workers,
+    /// one per device (ranks go by registration; the log says which rank runs where); a
+    /// device may repeat (`0,0`: two workers share GPU 0). Sets --workers [default: every
+    /// worker on device 0].
     #[arg(
         long,
         value_delimiter = ',',

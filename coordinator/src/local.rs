@@ -13,18 +13,22 @@ pub struct LocalWorkers {
     logs: PathBuf,
 }
 
-/// One worker process: its command line, kept to start it again, and how often it was.
+/// One worker process: its command line, kept to start it again, how often it was, and
+/// where it logs.
 struct Worker {
     command: Command,
     child: Child,
     restarts: usize,
+    log: PathBuf,
+    /// The rank the process registered as, once it has.
+    rank: Option<usize>,
 }
 
 /// A local worker process that exited unsuccessfully.
 #[derive(Debug)]
 pub struct WorkerFailure {
     /// Which worker, in the order they were spawned (a worker's rank is the coordinator's
-    /// choice, at registration).
+    /// choice, at registration; the message names it where the worker got that far).
     pub index: usize,
     /// Its process id.
     pub pid: u32,
@@ -92,11 +96,14 @@ impl LocalWorkers {
         let workers = (0..options.count)
             .map(|index| {
                 let mut command = options.command(index);
-                let child = start(&mut command, index, &log_path(&logs, index, 0))?;
+                let log = unranked_log(&logs, index, 0);
+                let child = start(&mut command, index, &log)?;
                 Ok(Worker {
                     command,
                     child,
                     restarts: 0,
+                    log,
+                    rank: None,
                 })
             })
             .collect::<Result<_>>()?;
@@ -104,16 +111,39 @@ impl LocalWorkers {
     }
 
     /// Starts worker `index` again with the same command line, killing it first if it still
-    /// runs. Each start logs to a file of its own, `worker-N.restart-K.log` for the Kth
-    /// restart, so that the log of the process that died stays as it ended.
+    /// runs. Each start logs to a file of its own (`worker-I.restart-K.log` for the Kth
+    /// restart until it registers), so that the log of the process that died stays as it
+    /// ended.
     pub fn respawn(&mut self, index: usize) -> Result<()> {
-        let logs = &self.logs;
         let worker = &mut self.workers[index];
         stop(&mut worker.child);
         worker.restarts += 1;
-        let log = log_path(logs, index, worker.restarts);
-        worker.child = start(&mut worker.command, index, &log)?;
+        worker.log = unranked_log(&self.logs, index, worker.restarts);
+        worker.rank = None;
+        worker.child = start(&mut worker.command, index, &worker.log)?;
         Ok(())
+    }
+
+    /// Names the log of each worker that has registered since the last call by its rank,
+    /// the name a reader looks for: `rank-R.log`, then `rank-R.restart-K.log` for the Kth
+    /// process that took rank R. `rank_of_pid` is the run's record of who registered.
+    pub fn name_logs_by_rank(&mut self, rank_of_pid: impl Fn(u32) -> Option<usize>) {
+        for (index, worker) in self.workers.iter_mut().enumerate() {
+            let pid = worker.child.id();
+            let Some(rank) = worker.rank.is_none().then(|| rank_of_pid(pid)).flatten() else {
+                continue;
+            };
+            worker.rank = Some(rank);
+            let ranked = ranked_log(&self.logs, rank);
+            match std::fs::rename(&worker.log, &ranked) {
+                Ok(()) => worker.log = ranked,
+                Err(e) => tracing::warn!("cannot rename {}: {e}", worker.log.display()),
+            }
+            tracing::info!(
+                "local worker {index} (pid {pid}) is rank {rank}, log {}",
+                worker.log.display()
+            );
+        }
     }
 
     /// The index of the worker running as process `pid`, if one does.
@@ -124,22 +154,25 @@ impl LocalWorkers {
     /// A worker process that has exited unsuccessfully: which one, and a message naming it
     /// and its log.
     pub fn failure(&mut self) -> Option<WorkerFailure> {
-        let logs = &self.logs;
         self.workers
             .iter_mut()
             .enumerate()
             .find_map(|(index, worker)| match worker.child.try_wait() {
                 Ok(Some(status)) if !status.success() => {
-                    let log = log_path(logs, index, worker.restarts);
-                    let reason = last_error(&log).map(|e| format!(" ({e})"));
+                    let pid = worker.child.id();
+                    // A registered worker's rank is named by whoever reports its loss.
+                    let who = match worker.rank {
+                        Some(_) => format!("local worker {index} (pid {pid})"),
+                        None => format!("local worker {index} (pid {pid}, not registered)"),
+                    };
+                    let reason = last_error(&worker.log).map(|e| format!(" ({e})"));
                     Some(WorkerFailure {
                         index,
-                        pid: worker.child.id(),
+                        pid,
                         message: format!(
-                            "local worker {index} (pid {}) exited with {status}{}; see {}",
-                            worker.child.id(),
+                            "{who} exited with {status}{}; see {}",
                             reason.unwrap_or_default(),
-                            log.display()
+                            worker.log.display()
                         ),
                     })
                 }
@@ -172,12 +205,20 @@ fn last_error(log: &Path) -> Option<String> {
     Some(line.to_owned())
 }
 
-/// The log of worker `index` after `restarts` restarts.
-fn log_path(logs: &Path, index: usize, restarts: usize) -> PathBuf {
+/// The log of worker `index` after `restarts` restarts, until it registers.
+fn unranked_log(logs: &Path, index: usize, restarts: usize) -> PathBuf {
     match restarts {
         0 => logs.join(format!("worker-{index}.log")),
         k => logs.join(format!("worker-{index}.restart-{k}.log")),
     }
+}
+
+/// The first free name for the log of a process that registered as `rank`.
+fn ranked_log(logs: &Path, rank: usize) -> PathBuf {
+    std::iter::once(logs.join(format!("rank-{rank}.log")))
+        .chain((1..).map(|k| logs.join(format!("rank-{rank}.restart-{k}.log"))))
+        .find(|path| !path.exists())
+        .expect("an unbounded sequence of names has a free one")
 }
 
 /// Starts `command` as worker `index`, its output going to a new file at `log_path`.
@@ -237,29 +278,69 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_failed_worker_is_named_and_respawned_with_the_same_command_line_and_a_new_log() {
-        let dir = tempfile::tempdir().unwrap();
-        let bin = dir.path().join("fake-worker");
+    /// Two fake workers on `devices`, logging under `dir/logs`.
+    fn fake_workers(dir: &Path, devices: &[usize]) -> LocalWorkers {
+        let bin = dir.join("fake-worker");
         std::fs::write(&bin, FAKE_WORKER).unwrap();
         std::fs::set_permissions(&bin, std::fs::Permissions::from_mode(0o755)).unwrap();
-        let logs = dir.path().join("logs");
-        let token = Token::generate();
-        let mut workers = LocalWorkers::spawn(SpawnOptions {
+        LocalWorkers::spawn(SpawnOptions {
             count: 2,
             bin: &bin,
             coordinator: "http://127.0.0.1:1",
-            token: &token,
+            token: &Token::generate(),
             backend: "ndarray",
-            devices: &[0, 1],
+            devices,
             tls: Vec::new(),
-            logs: &logs,
+            logs: &dir.join("logs"),
         })
-        .unwrap();
+        .unwrap()
+    }
+
+    /// The log at `path` once the fake worker has said how it was started.
+    fn started_log(path: &Path) -> String {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            let text = std::fs::read_to_string(path).unwrap_or_default();
+            if text.contains("started with") || Instant::now() > deadline {
+                return text;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    #[test]
+    fn a_registered_worker_logs_under_its_rank_and_so_does_its_replacement() {
+        let dir = tempfile::tempdir().unwrap();
+        let logs = dir.path().join("logs");
+        let mut workers = fake_workers(dir.path(), &[0, 2]);
+        let first = workers.workers[0].child.id();
+        // Ranks go by registration: here the second worker registered first.
+        workers.name_logs_by_rank(|pid| Some(if pid == first { 1 } else { 0 }));
+        assert!(started_log(&logs.join("rank-1.log")).contains("--device 0"));
+        assert!(started_log(&logs.join("rank-0.log")).contains("--device 2"));
+        workers.respawn(0).unwrap();
+        assert!(logs.join("worker-0.restart-1.log").exists());
+        let replacement = workers.workers[0].child.id();
+        workers.name_logs_by_rank(|pid| (pid == replacement).then_some(1));
+        assert!(started_log(&logs.join("rank-1.restart-1.log")).contains("--device 0"));
+        let mut names: Vec<_> = std::fs::read_dir(&logs)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["rank-0.log", "rank-1.log", "rank-1.restart-1.log"]);
+    }
+
+    #[test]
+    fn a_failed_worker_is_named_and_respawned_with_the_same_command_line_and_a_new_log() {
+        let dir = tempfile::tempdir().unwrap();
+        let logs = dir.path().join("logs");
+        let mut workers = fake_workers(dir.path(), &[0, 1]);
         let failure = next_failure(&mut workers);
         assert_eq!(failure.index, 1);
         assert!(
             failure.message.starts_with("local worker 1 (pid ")
+                && failure.message.contains(", not registered) exited with")
                 && failure
                     .message
                     .contains("exited with exit status: 3 (error: device 1 is broken); see ")

@@ -427,6 +427,9 @@ async fn supervise(run: &Run, args: &Args, mut workers: Option<&mut LocalWorkers
                 if let Some(silent) = run.silent_workers(heartbeat_timeout) {
                     run.stop(silent);
                 }
+                if let Some(workers) = workers.as_mut() {
+                    workers.name_logs_by_rank(|pid| run.read(|state| state.rank_of_pid(pid)));
+                }
                 if let Some(workers) = workers.as_mut()
                     && let Some(failure) = workers.failure()
                     && run.lose_process(failure.pid, &failure.message)

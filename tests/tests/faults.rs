@@ -47,7 +47,7 @@ fn workers_exit_naming_the_coordinator_when_it_stops_answering() {
     // (The patience counts from a worker's last answer, up to a heartbeat interval before
     // the SIGSTOP: the error says it was the patience, not the time taken.)
     for i in 0..workers.len() {
-        let log = std::fs::read_to_string(out.path().join(format!("logs/worker-{i}.log")))
+        let log = std::fs::read_to_string(out.path().join(format!("logs/rank-{i}.log")))
             .expect("a worker log");
         let error = log
             .lines()
