@@ -41,6 +41,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::mark::Mark;
+use crate::run_folder::{Record, RunFolder};
 
 /// What a manifest lists, besides [`TEACHER`] where there is one.
 const FILES: [&str; 5] = [WEIGHTS, OPTIMIZER, CONFIG, STATE, METRICS];
@@ -66,8 +67,6 @@ pub enum CheckpointError {
         parent: PathBuf,
         skipped: Vec<Skipped>,
     },
-    #[error("{} already exists: use --resume, or another --out", .0.display())]
-    Exists(PathBuf),
     #[error(
         "rank 0 uploaded weights (sha256 {found}) other than those every replica holds \
          (sha256 {agreed}): refused"
@@ -222,7 +221,7 @@ pub struct Found {
 }
 
 pub fn checkpoints_dir(out: &Path) -> PathBuf {
-    out.join("checkpoints")
+    RunFolder::new(out).path(Record::Checkpoints)
 }
 
 /// The folder of the checkpoint after which the run goes on at `mark`.
@@ -476,15 +475,6 @@ fn json<T: Serialize + ?Sized>(value: &T) -> Result<String, CheckpointError> {
     })
 }
 
-/// Refuses to start a fresh run over an existing one.
-pub fn ensure_fresh(out: &Path) -> Result<(), CheckpointError> {
-    let parent = checkpoints_dir(out);
-    if !complete(&parent)?.is_empty() {
-        return Err(CheckpointError::Exists(parent));
-    }
-    Ok(())
-}
-
 /// Removes the hidden folders an interrupted write or prune left under `out`; returns them.
 pub fn remove_leftovers(out: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     let mut removed = Vec::new();
@@ -667,7 +657,6 @@ mod tests {
     fn the_newest_checkpoint_is_written_with_digests_and_verifies() {
         let out = tempfile::tempdir().unwrap();
         assert!(matches!(latest(out.path()), Err(CheckpointError::None(_))));
-        ensure_fresh(out.path()).unwrap();
         let config = write_epochs(out.path(), 2);
         let found = latest(out.path()).unwrap();
         assert!(found.skipped.is_empty());
@@ -688,10 +677,6 @@ mod tests {
             serde_json::from_slice(&fs::read(checkpoint.dir.join(STATE)).unwrap()).unwrap();
         assert_eq!(state["weights_sha256"], sha256(&[1u8; 3]));
         assert_eq!(state["epoch"], 1);
-        assert!(matches!(
-            ensure_fresh(out.path()),
-            Err(CheckpointError::Exists(_))
-        ));
     }
 
     #[test]

@@ -17,6 +17,7 @@ use config::{
 };
 
 use crate::presets::{MvcPose, Optimizer, Preset, Scheduler, Switch};
+use crate::run_folder::{Record, RunFolder};
 
 /// Coordinates a data-parallel monodist training run.
 ///
@@ -45,6 +46,11 @@ pub struct Args {
     // What may still change, `Args::command` adds from RESUME_MAY_CHANGE.
     #[arg(long, help_heading = "Run")]
     pub resume: bool,
+    /// Start a fresh run in an --out that holds one: removes its metrics.jsonl,
+    /// checkpoints/, tensorboard/ and logs/ first (other files stay). Without it, such an
+    /// --out is refused.
+    #[arg(long, conflicts_with = "resume", help_heading = "Run")]
+    pub overwrite: bool,
     /// The run's configuration from a file: TOML as --print-config writes it, or a
     /// checkpoint's config.json to repeat its run; flags given beside it override it.
     #[arg(long, conflicts_with_all = ["preset", "method", "resume"], help_heading = "Run")]
@@ -576,7 +582,7 @@ impl Args {
         Some(
             self.tensorboard
                 .clone()
-                .unwrap_or_else(|| self.out.join("tensorboard")),
+                .unwrap_or_else(|| RunFolder::new(&self.out).path(Record::TensorBoard)),
         )
     }
 

@@ -11,6 +11,7 @@ mod metrics;
 mod presets;
 mod recovery;
 mod run;
+mod run_folder;
 mod service;
 mod state;
 mod tally;
@@ -32,12 +33,12 @@ use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::server::TcpIncoming;
 
 use cli::Args;
 use local::{LocalWorkers, SpawnOptions};
 use metrics::{Event, Metrics};
 use run::{Run, Start};
+use run_folder::{Record, RunFolder};
 use service::CoordinatorService;
 use state::Initial;
 
@@ -57,30 +58,49 @@ struct Beginning {
 
 async fn run(args: Args) -> Result<()> {
     if args.print_config {
-        let placeholders = args.config.is_none() && args.data.is_none() && !args.spawn_local;
-        if placeholders {
-            println!(
-                "# `data` and `split` are placeholders: set them here, or give --data and \
-                 --split beside --config."
-            );
-        }
-        let config = match placeholders {
-            true => args.placeholder_config()?,
-            false => fresh_config(&args)?,
-        };
-        print!("{}", config_file::to_toml(&config));
-        return Ok(());
+        return print_config(&args);
     }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating --out {}", args.out.display()))?;
+    let folder = RunFolder::new(&args.out);
+    if !args.resume {
+        folder.prepare_fresh(args.overwrite)?;
+    }
+    let before = folder.survey();
+    let outcome = train(&args, &folder).await;
+    if outcome.is_err()
+        && let Err(e) = folder.undo_failed_start(&before)
+    {
+        tracing::warn!("cannot tidy --out after the failed start: {e:#}");
+    }
+    outcome
+}
+
+/// `--print-config`: the configuration the flags make, as TOML.
+fn print_config(args: &Args) -> Result<()> {
+    let placeholders = args.config.is_none() && args.data.is_none() && !args.spawn_local;
+    if placeholders {
+        println!(
+            "# `data` and `split` are placeholders: set them here, or give --data and \
+             --split beside --config."
+        );
+    }
+    let config = match placeholders {
+        true => args.placeholder_config()?,
+        false => fresh_config(args)?,
+    };
+    print!("{}", config_file::to_toml(&config));
+    Ok(())
+}
+
+/// The run: checked, served, recorded in `folder`, supervised to its end.
+async fn train(args: &Args, folder: &RunFolder) -> Result<()> {
     let Beginning {
         config,
         start,
         initial,
     } = if args.resume {
-        resumed(&args)?
+        resumed(args)?
     } else {
-        fresh(&args)?
+        fresh(args)?
     };
     log_plan(&config, &start);
     let token = match (Token::load(args.token_file.as_deref()), args.spawn_local) {
@@ -96,25 +116,29 @@ async fn run(args: Args) -> Result<()> {
         None,
     )?;
 
+    // The port first: a start that cannot serve has written nothing.
     let (events, receiver) = tokio::sync::mpsc::unbounded_channel();
-    let metrics_path = args.out.join("metrics.jsonl");
-    let mut metrics = Metrics::open(&metrics_path, &start, config.epochs)
+    let (epochs, workers) = (config.epochs, config.workers);
+    let mut run = Run::new(config, start.clone(), args.out.clone(), events, initial);
+    run.keep_last = args.keep_last;
+    let run = Arc::new(run);
+    let server = serve(&run, args, &token, tls.as_ref())?;
+    std::fs::create_dir_all(folder.root())
+        .with_context(|| format!("creating --out {}", folder.root().display()))?;
+    let metrics_path = folder.path(Record::Metrics);
+    let mut metrics = Metrics::open(&metrics_path, &start, epochs)
         .with_context(|| format!("opening {}", metrics_path.display()))?
         .with_log_frequency(args.log_frequency);
     if let Some(dir) = args.tensorboard_dir() {
         metrics = metrics
-            .with_tensorboard(&dir, config.workers)
+            .with_tensorboard(&dir, workers)
             .with_context(|| format!("creating TensorBoard files in {}", dir.display()))?;
         tracing::info!("TensorBoard: tensorboard --logdir {}", dir.display());
     }
     let metrics = tokio::spawn(metrics.run(receiver));
-    let mut run = Run::new(config, start, args.out.clone(), events, initial);
-    run.keep_last = args.keep_last;
-    let run = Arc::new(run);
-    let server = serve(&run, &args, &token, tls.as_ref())?;
     let mut workers = if args.spawn_local {
         Some(spawn_local(
-            &args,
+            args,
             run.world(),
             server.port,
             &token,
@@ -124,7 +148,7 @@ async fn run(args: Args) -> Result<()> {
         None
     };
 
-    let outcome = supervise(&run, &args, workers.as_mut()).await;
+    let outcome = supervise(&run, args, workers.as_mut()).await;
     if outcome.is_err() {
         // Let the workers hear of it through their heartbeats before the server goes.
         tokio::time::sleep(Duration::from_secs(3)).await;
@@ -139,7 +163,7 @@ async fn run(args: Args) -> Result<()> {
     outcome.map_err(|e| with_last_checkpoint(e, last_checkpoint))?;
     eprintln!(
         "done: checkpoints in {}, metrics in {}",
-        checkpoint::checkpoints_dir(&args.out).display(),
+        folder.path(Record::Checkpoints).display(),
         metrics_path.display()
     );
     Ok(())
@@ -159,7 +183,6 @@ fn with_last_checkpoint(error: anyhow::Error, last: Option<std::path::PathBuf>) 
 
 /// A new run in an empty --out, on --data or the built-in demo dataset.
 fn fresh(args: &Args) -> Result<Beginning> {
-    checkpoint::ensure_fresh(&args.out)?;
     prepare_checkpoints(args)?;
     Ok(Beginning {
         config: fresh_config(args)?,
@@ -326,9 +349,7 @@ fn serve(run: &Arc<Run>, args: &Args, token: &Token, tls: Option<&TlsFiles>) -> 
     } else {
         args.listen
     };
-    let incoming = TcpIncoming::bind(listen)
-        .map_err(|e| anyhow::anyhow!("cannot listen on {listen}: {e}"))?
-        .with_nodelay(Some(true));
+    let incoming = proto::transport::listen(listen)?;
     let address = incoming.local_addr()?;
     let service = CoordinatorServer::new(CoordinatorService::new(Arc::clone(run)))
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
@@ -383,7 +404,7 @@ fn spawn_local(
         backend: &args.backend,
         devices: &args.gpus,
         tls: tls_flags,
-        logs: &args.out.join("logs"),
+        logs: &RunFolder::new(&args.out).path(Record::Logs),
     })
 }
 

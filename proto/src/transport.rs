@@ -7,8 +7,10 @@
 //! connection open, and without pings every call on it would wait forever. Both ends ping:
 //! a client on an idle connection too, a server on every connection it accepted.
 
+use std::net::SocketAddr;
 use std::time::Duration;
 
+use tonic::transport::server::TcpIncoming;
 use tonic::transport::{Endpoint, Server};
 
 use crate::tls::{TlsError, TlsFiles, scheme};
@@ -46,6 +48,30 @@ pub enum TransportError {
         #[source]
         source: tonic::transport::Error,
     },
+    /// Another process holds the port to listen on.
+    #[error(
+        "cannot listen on {0}: the port is taken (a second worker or coordinator on this \
+         machine?): give --listen another port, or port 0 for any free one"
+    )]
+    PortTaken(SocketAddr),
+    /// The address cannot be listened on for another reason.
+    #[error("cannot listen on {address}: {source}")]
+    Listen {
+        /// The address, as given.
+        address: SocketAddr,
+        /// The operating system's error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// The connections to `address` (a daemon's `--listen`), without Nagle's delay.
+pub fn listen(address: SocketAddr) -> Result<TcpIncoming, TransportError> {
+    let incoming = TcpIncoming::bind(address).map_err(|source| match source.kind() {
+        std::io::ErrorKind::AddrInUse => TransportError::PortTaken(address),
+        _ => TransportError::Listen { address, source },
+    })?;
+    Ok(incoming.with_nodelay(Some(true)))
 }
 
 /// A server builder with the run's settings.

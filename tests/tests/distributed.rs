@@ -92,7 +92,11 @@ fn training_checkpoints_and_resume_as_if_never_stopped() {
         .output()
         .unwrap();
     assert!(!fresh.status.success());
-    assert!(String::from_utf8_lossy(&fresh.stderr).contains("use --resume"));
+    let refused = String::from_utf8_lossy(&fresh.stderr);
+    assert!(
+        refused.contains("already holds a run") && refused.contains("--overwrite"),
+        "{refused}"
+    );
     assert!(!again.status.success());
     assert!(
         String::from_utf8_lossy(&again.stderr).contains("nothing left to train"),

@@ -23,7 +23,6 @@ use config::{BackendKind, TrainConfig};
 use proto::auth::Token;
 use proto::tls::TlsFiles;
 use proto::{PROTOCOL_VERSION, Phase, RegisterRequest};
-use tonic::transport::server::TcpIncoming;
 
 use deadlines::Deadlines;
 use heartbeat::Position;
@@ -201,16 +200,7 @@ fn with_stop_reason(error: anyhow::Error, abort: &heartbeat::Abort) -> anyhow::E
 /// Serves the ring's Peer service on --listen; returns its inbox and the address the other
 /// workers dial.
 async fn serve_peer(args: &Args, token: &Token, tls: Option<&TlsFiles>) -> Result<(Inbox, String)> {
-    let incoming = TcpIncoming::bind(args.listen)
-        .map_err(|e| match e.kind() {
-            std::io::ErrorKind::AddrInUse => anyhow::anyhow!(
-                "cannot listen on {}: the port is taken (another worker on this machine? give \
-                 each its own --listen port, or port 0 for any free one)",
-                args.listen
-            ),
-            _ => anyhow::anyhow!("cannot listen on {}: {e}", args.listen),
-        })?
-        .with_nodelay(Some(true));
+    let incoming = proto::transport::listen(args.listen)?;
     let local = incoming.local_addr()?;
     let advertised = match &args.advertise {
         Some(a) => a.clone(),

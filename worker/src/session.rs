@@ -109,14 +109,15 @@ impl Session {
         let reply = self
             .within("Register", Kind::Wait, limit, call)
             .await
-            .map_err(|e| match format!("{e:#}").contains("h2 protocol error") {
-                // Something answered that is not a gRPC server.
-                true => e.context(format!(
-                    "{} answered, but not as a monodist coordinator speaks (gRPC over HTTP/2): \
-                     is --coordinator the coordinator's --listen address?",
+            .map_err(|e| match e.downcast_ref::<ConnectionFailed>() {
+                // The first call on a connection that opened: what listens there does not
+                // speak as a coordinator does.
+                Some(_) => e.context(format!(
+                    "{} accepted the connection but did not answer as a monodist coordinator \
+                     (gRPC over HTTP/2): is --coordinator the coordinator's --listen address?",
                     self.url
                 )),
-                false => e,
+                None => e,
             })?;
         self.credential = Some(Credential::parse(&reply.credential)?);
         Ok(reply)
@@ -268,18 +269,26 @@ fn unary<T>(outcome: Result<tonic::Response<T>, tonic::Status>) -> Result<T> {
     outcome.map(tonic::Response::into_inner).map_err(status)
 }
 
-/// A status as an error that reads well: the coordinator's message first, then, for a
-/// transport failure, what the connection said (an HTTP/2 protocol error names a server that
-/// is not gRPC).
+/// A status as an error that reads well: the coordinator's message first; a failure of the
+/// connection itself (a status with a cause, which a server's answer never has) is a
+/// [`ConnectionFailed`] naming what the connection said.
 fn status(s: tonic::Status) -> anyhow::Error {
-    let mut text = format!("{} ({:?})", s.message(), s.code());
-    let mut cause = std::error::Error::source(&s);
-    while let Some(error) = cause {
-        text += &format!(": {error}");
-        cause = error.source();
+    let text = format!("{} ({:?})", s.message(), s.code());
+    let Some(mut cause) = std::error::Error::source(&s) else {
+        return anyhow!(text);
+    };
+    let mut causes = vec![cause.to_string()];
+    while let Some(next) = cause.source() {
+        causes.push(next.to_string());
+        cause = next;
     }
-    anyhow!(text)
+    ConnectionFailed(format!("{text}: {}", causes.join(": "))).into()
 }
+
+/// A call that failed in the connection, before any answer.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct ConnectionFailed(String);
 
 #[cfg(test)]
 pub(crate) mod tests {
