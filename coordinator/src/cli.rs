@@ -457,7 +457,9 @@ impl Args {
         T: Into<std::ffi::OsString> + Clone,
     {
         let mut command = Self::command();
-        let matches = command.try_get_matches_from_mut(args)?;
+        let matches = command
+            .try_get_matches_from_mut(args)
+            .map_err(|e| with_monodepth2_hint(e, &mut command))?;
         refuse_recorded_flags_on_resume(&mut command, &matches)?;
         Self::from_arg_matches(&matches).map_err(|e| e.format(&mut command))
     }
@@ -652,6 +654,51 @@ impl Args {
         config.skip_missing |= self.skip_missing;
         config.skip_bad |= self.skip_bad;
         Ok(())
+    }
+}
+
+/// Monodepth2's flags whose counterparts here have another name (those that only change
+/// `_` to `-` are found by spelling).
+const MONODEPTH2_FLAGS: [(&str, &str); 9] = [
+    ("num-layers", "--encoder resnet18|resnet50"),
+    ("data-path", "--data"),
+    ("log-dir", "--out (the run's folder: LOG_DIR/MODEL_NAME)"),
+    ("model-name", "--out (the run's folder: LOG_DIR/MODEL_NAME)"),
+    ("learning-rate", "--lr"),
+    ("num-epochs", "--epochs"),
+    ("load-weights-folder", "--load-weights"),
+    (
+        "weights-init",
+        "--pretrained FILE (ImageNet weights) or --from-scratch",
+    ),
+    ("no-cuda", "--backend cpu"),
+];
+
+/// clap's error for an unknown flag, with its name here when it is one of Monodepth2's.
+fn with_monodepth2_hint(error: clap::Error, command: &mut clap::Command) -> clap::Error {
+    use clap::error::{ContextKind, ContextValue, ErrorKind};
+    let Some(ContextValue::String(given)) = error.get(ContextKind::InvalidArg) else {
+        return error;
+    };
+    let name = given.trim_start_matches('-');
+    let name = name
+        .split_once('=')
+        .map_or(name, |(name, _)| name)
+        .replace('_', "-");
+    let ours = MONODEPTH2_FLAGS
+        .iter()
+        .find(|(theirs, _)| *theirs == name)
+        .map(|(_, ours)| ours.to_string())
+        .or_else(|| {
+            let spelled = command.get_arguments().any(|a| a.get_long() == Some(&name));
+            (spelled && given.contains('_')).then(|| format!("--{name}"))
+        });
+    match (error.kind(), ours) {
+        (ErrorKind::UnknownArgument, Some(ours)) => command.error(
+            ErrorKind::UnknownArgument,
+            format!("unexpected argument '{given}': Monodepth2's {given} is {ours} here"),
+        ),
+        _ => error,
     }
 }
 
@@ -918,6 +965,20 @@ mod tests {
         std::fs::write(&split, "").unwrap();
         let split = split.to_str().unwrap().to_string();
         (dir, split)
+    }
+
+    #[test]
+    fn monodepth2_flags_are_answered_with_their_names_here() {
+        let error = |flag: &str| {
+            Args::try_parse_checked_from(["coordinator", flag, "50"])
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(error("--num_layers").contains("is --encoder resnet18|resnet50 here"));
+        assert!(error("--num-layers").contains("is --encoder resnet18|resnet50 here"));
+        assert!(error("--learning_rate=1e-4").contains("is --lr here"));
+        assert!(error("--batch_size").contains("--batch_size is --batch-size here"));
+        assert!(!error("--no-such-flag").contains("Monodepth2"));
     }
 
     #[test]
