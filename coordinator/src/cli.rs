@@ -504,6 +504,8 @@ impl Args {
     /// A fresh run's configuration from --config FILE, with the flags given beside it.
     pub fn file_config(&self, file: &Path) -> Result<TrainConfig> {
         let mut config = crate::config_file::read(file)?;
+        // A value out of range in the file is named where it is written.
+        check_ranges(&config).map_err(|e| crate::config_file::invalid(file, e.key, e.message))?;
         if let Some(data) = &self.data {
             config.data = data.clone();
         }
@@ -843,8 +845,6 @@ fn backends() -> PossibleValuesParser {
     PossibleValuesParser::new(BackendKind::ALL.map(BackendKind::name))
 }
 
-/// The configuration as a whole: flags are checked as clap reads them, but presets and, on
-/// --resume, a checkpoint's config.json reach here without clap.
 /// A fresh configuration without `encoder` (as recorded before it was a choice) trains the
 /// ResNet of `depth_layers`: only those an --encoder offers. (A run recorded with another
 /// still resumes.)
@@ -862,39 +862,72 @@ fn refuse_unoffered_resnet(config: &TrainConfig) -> Result<()> {
     Ok(())
 }
 
-fn validate(config: &TrainConfig) -> Result<()> {
+/// A setting outside its range: the flag that sets it and its key in a configuration file.
+#[derive(Debug, thiserror::Error)]
+#[error("{flag} {message}")]
+pub struct RangeError {
+    pub flag: &'static str,
+    pub key: &'static str,
+    pub message: String,
+}
+
+/// The settings that must be positive, or non-negative, or finite.
+fn check_ranges(config: &TrainConfig) -> Result<(), RangeError> {
     let positive = [
-        ("--workers", config.workers),
-        ("--batch-size", config.batch_size),
-        ("--grad-accum", config.grad_accum),
-        ("--epochs", config.epochs),
-        ("--steps", config.steps_per_epoch.unwrap_or(1)),
+        ("--workers", "workers", config.workers),
+        ("--batch-size", "batch_size", config.batch_size),
+        ("--grad-accum", "grad_accum", config.grad_accum),
+        ("--epochs", "epochs", config.epochs),
+        (
+            "--steps",
+            "steps_per_epoch",
+            config.steps_per_epoch.unwrap_or(1),
+        ),
         (
             "--save-every-steps",
+            "save_every_steps",
             config.save_every_steps.unwrap_or(1) as usize,
         ),
     ];
-    for (name, value) in positive {
+    for (flag, key, value) in positive {
         if value == 0 {
-            bail!("{name} must be at least 1");
+            let message = "must be at least 1".to_string();
+            return Err(RangeError { flag, key, message });
         }
     }
     let lr = config.optimizer.lr;
     if !(lr.is_finite() && lr > 0.0) {
-        bail!("--lr must be a finite number above 0 (got {lr})");
+        let message = format!("must be a finite number above 0 (got {lr})");
+        return Err(RangeError {
+            flag: "--lr",
+            key: "optimizer.lr",
+            message,
+        });
     }
     let method = &config.method;
     let weights = [
-        ("--alpha", method.alpha),
-        ("--beta", method.beta),
-        ("--gamma", method.gamma),
-        ("--disparity-smoothness", config.loss.disparity_smoothness),
+        ("--alpha", "method.alpha", method.alpha),
+        ("--beta", "method.beta", method.beta),
+        ("--gamma", "method.gamma", method.gamma),
+        (
+            "--disparity-smoothness",
+            "loss.disparity_smoothness",
+            config.loss.disparity_smoothness,
+        ),
     ];
-    for (name, value) in weights {
+    for (flag, key, value) in weights {
         if !(value.is_finite() && value >= 0.0) {
-            bail!("{name} must be a finite number of at least 0 (got {value})");
+            let message = format!("must be a finite number of at least 0 (got {value})");
+            return Err(RangeError { flag, key, message });
         }
     }
+    Ok(())
+}
+
+/// The configuration as a whole: flags are checked as clap reads them, but presets and, on
+/// --resume, a checkpoint's config.json reach here without clap.
+fn validate(config: &TrainConfig) -> Result<()> {
+    check_ranges(config)?;
     config
         .model
         .check(config.height, config.width)
@@ -965,6 +998,19 @@ mod tests {
         std::fs::write(&split, "").unwrap();
         let split = split.to_str().unwrap().to_string();
         (dir, split)
+    }
+
+    #[test]
+    fn a_value_out_of_range_in_a_config_file_is_named_by_file_line_and_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("run.toml");
+        let text = "data = \"d\"\nsplit = \"s\"\n\n[optimizer]\nlr = -1.0\n";
+        std::fs::write(&file, text).unwrap();
+        let error = parse(&[]).file_config(&file).unwrap_err().to_string();
+        assert!(
+            error.ends_with("run.toml:5: `optimizer.lr`: must be a finite number above 0 (got -1)"),
+            "{error}"
+        );
     }
 
     #[test]

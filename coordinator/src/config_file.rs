@@ -80,6 +80,18 @@ pub fn read(path: &Path) -> Result<TrainConfig, ConfigFileError> {
     Ok(config)
 }
 
+/// `message` about the value of the dotted `key` in the file at `path`, at its line.
+pub fn invalid(path: &Path, key: &str, message: String) -> ConfigFileError {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let json = path.extension().is_some_and(|e| e == "json");
+    ConfigFileError::Invalid {
+        line: line_of(&text, key, json),
+        path: path.to_path_buf(),
+        key: key.to_string(),
+        message,
+    }
+}
+
 /// The configuration as the TOML `read` takes back.
 pub fn to_toml(config: &TrainConfig) -> String {
     toml::to_string_pretty(config).expect("a TrainConfig is a TOML table")
