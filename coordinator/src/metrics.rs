@@ -100,7 +100,10 @@ impl Metrics {
 
     /// Also writes TensorBoard event files into `dir` for a run of `workers`.
     pub fn with_tensorboard(mut self, dir: &Path, workers: usize) -> std::io::Result<Self> {
-        let events = EventWriter::create(dir)?;
+        let mut events = EventWriter::create(dir)?;
+        if self.start.resume {
+            events.restart_at(self.start.global_step + 1)?;
+        }
         self.tensorboard = Some(Curves { events, workers });
         Ok(self)
     }
@@ -146,7 +149,7 @@ impl Metrics {
                 };
                 match mark.steps {
                     0 => {
-                        let epoch = (mark.epoch - 1) as u32;
+                        let epoch = mark.epoch as u32;
                         self.record_epoch(epoch, &written, &summary, &pictures)
                     }
                     _ => self.record_inside(mark, &written),
@@ -184,7 +187,7 @@ impl Metrics {
         let line = json!({
             "kind": "step",
             "rank": r.rank,
-            "epoch": r.epoch,
+            "epoch": r.epoch + 1,
             "step": r.step,
             "global_step": r.global_step,
             "losses": r.losses,
@@ -225,7 +228,8 @@ impl Metrics {
         Ok(())
     }
 
-    /// The epoch's line, written through to disk with the checkpoint it names.
+    /// The line of `epoch` (counted from 1, as the logs and checkpoint folders count),
+    /// written through to disk with the checkpoint it names.
     fn record_epoch(
         &mut self,
         epoch: u32,
@@ -249,7 +253,7 @@ impl Metrics {
         writeln!(self.file, "{line}")?;
         self.file.flush()?;
         if let Some(curves) = &mut self.tensorboard {
-            let step = u64::from(epoch) + 1;
+            let step = u64::from(epoch);
             curves.events.scalars(step, epoch_scalars(summary))?;
             curves.events.pictures(step, pictures)?;
             curves.events.flush()?;
@@ -258,7 +262,7 @@ impl Metrics {
         self.bar.suspend(|| {
             tracing::info!(
                 "epoch {}/{}: loss {:.4}{}, {:.2} images/s, checkpoint {}",
-                epoch + 1,
+                epoch,
                 self.epochs,
                 losses["total"].as_f64().unwrap_or(f64::NAN),
                 validation_line(&summary["validation"]),
@@ -287,7 +291,7 @@ impl Metrics {
         } = *written;
         let line = json!({
             "kind": "checkpoint",
-            "epoch": mark.epoch,
+            "epoch": mark.epoch + 1,
             "step": mark.steps,
             "global_step": global_step,
             "weights_hash": format!("{hash:016x}"),
@@ -320,6 +324,7 @@ fn keep_until(path: &Path, start: &Start) -> std::io::Result<()> {
         };
         match (record["global_step"].as_u64(), record["epoch"].as_u64()) {
             (Some(step), _) => step <= start.global_step,
+            // (Those files counted epochs from 0.)
             (None, Some(epoch)) => epoch < start.epoch as u64,
             (None, None) => true,
         }
@@ -487,6 +492,11 @@ mod tests {
         assert_eq!(lines[0]["losses"]["total"], 0.5);
         assert_eq!(lines[1]["kind"], "epoch");
         assert_eq!(lines[1]["weights_hash"], "00000000000000ab");
+        // Epochs count from 1, as the logs and checkpoint folders do.
+        assert_eq!(
+            (lines[0]["epoch"].as_u64(), lines[1]["epoch"].as_u64()),
+            (Some(1), Some(1))
+        );
         assert_eq!(lines[2]["kind"], "step");
     }
 

@@ -21,7 +21,7 @@ struct Event {
     wall_time: f64,
     #[prost(int64, tag = "2")]
     step: i64,
-    #[prost(oneof = "What", tags = "3, 5")]
+    #[prost(oneof = "What", tags = "3, 5, 7")]
     what: Option<What>,
 }
 
@@ -32,6 +32,17 @@ enum What {
     FileVersion(String),
     #[prost(message, tag = "5")]
     Summary(Summary),
+    #[prost(message, tag = "7")]
+    SessionLog(SessionLog),
+}
+
+/// `tensorflow.SessionLog`: here only its START, which tells TensorBoard that the run starts
+/// again at the event's step, so that it drops what earlier files hold from that step on.
+#[derive(Clone, PartialEq, Message)]
+struct SessionLog {
+    /// `SessionLog.SessionStatus`: 1 is START.
+    #[prost(int32, tag = "1")]
+    status: i32,
 }
 
 /// `tensorflow.Summary`.
@@ -99,6 +110,16 @@ impl EventWriter {
             what: Some(What::FileVersion("brain.Event:2".to_string())),
         })?;
         Ok(writer)
+    }
+
+    /// Says that the run starts again at `step` (a resumed run: the steps a stopped run
+    /// recorded past its checkpoint are then hidden, as `metrics.jsonl` drops them).
+    pub fn restart_at(&mut self, step: u64) -> std::io::Result<()> {
+        self.write(&Event {
+            wall_time: wall_time(),
+            step: step as i64,
+            what: Some(What::SessionLog(SessionLog { status: 1 })),
+        })
     }
 
     /// Scalars `(tag, value)` at `step`, as one event.
@@ -239,6 +260,67 @@ mod tests {
         assert_eq!(tags, [("loss/total", scalar(0.25)), ("lr", scalar(1e-4))]);
     }
 
+    /// What TensorBoard's own reader finds in `dir`: each tag's scalars as `[step, value]`
+    /// and pictures as `[step, width, height, bytes]`.
+    fn tensorboard_reads(dir: &Path) -> serde_json::Value {
+        let read = r#"
+import json, sys
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+acc = EventAccumulator(sys.argv[1])
+acc.Reload()
+scalars = {tag: [[e.step, e.value] for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+images = {tag: [[e.step, e.width, e.height, len(e.encoded_image_string)] for e in acc.Images(tag)]
+          for tag in acc.Tags()["images"]}
+print(json.dumps({"scalars": scalars, "images": images}))
+"#;
+        let out = std::process::Command::new("python3")
+            .args(["-c", read])
+            .arg(dir)
+            .output()
+            .expect("python3");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    }
+
+    #[test]
+    #[ignore = "needs python3 with the tensorboard package (.ci/run installs it)"]
+    fn tensorboard_drops_the_steps_a_resumed_run_records_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut stopped = EventWriter::create(dir.path()).unwrap();
+        for step in 1..=5u32 {
+            stopped
+                .scalars(u64::from(step), [("loss", f64::from(step))])
+                .unwrap();
+        }
+        drop(stopped);
+        // A new file: event files are named by the second they were created in.
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        let mut resumed = EventWriter::create(dir.path()).unwrap();
+        resumed.restart_at(4).unwrap();
+        for step in 4..=6u32 {
+            resumed
+                .scalars(u64::from(step), [("loss", f64::from(10 * step))])
+                .unwrap();
+        }
+        drop(resumed);
+        let read = tensorboard_reads(dir.path());
+        assert_eq!(
+            read["scalars"]["loss"],
+            serde_json::json!([
+                [1, 1.0],
+                [2, 2.0],
+                [3, 3.0],
+                [4, 40.0],
+                [5, 50.0],
+                [6, 60.0]
+            ])
+        );
+    }
+
     #[test]
     #[ignore = "needs python3 with the tensorboard package (.ci/run installs it)"]
     fn tensorboard_itself_reads_the_scalars_and_pictures_back() {
@@ -263,27 +345,7 @@ mod tests {
         };
         writer.pictures(2, &[picture]).unwrap();
         writer.flush().unwrap();
-        let read = r#"
-import json, sys
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-acc = EventAccumulator(sys.argv[1])
-acc.Reload()
-scalars = {tag: [[e.step, e.value] for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
-images = {tag: [[e.step, e.width, e.height, len(e.encoded_image_string)] for e in acc.Images(tag)]
-          for tag in acc.Tags()["images"]}
-print(json.dumps({"scalars": scalars, "images": images}))
-"#;
-        let out = std::process::Command::new("python3")
-            .args(["-c", read])
-            .arg(dir.path())
-            .output()
-            .expect("python3");
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let read: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let read = tensorboard_reads(dir.path());
         let scalars = &read["scalars"];
         assert_eq!(
             scalars["zero"][2][1], 0.0,
