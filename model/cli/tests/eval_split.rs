@@ -173,6 +173,24 @@ fn monodepth2s_pickled_gt_is_refused_naming_export_gt() {
         assert!(stderr.contains(&needle), "no `{needle}` in: {stderr}");
     }
 
+    // Before any prediction: the checkpoint it would predict with is never looked at.
+    let run = monodist(&[
+        "evaluate",
+        "--eval-split",
+        "eigen",
+        "--splits-dir",
+        &s(&splits),
+        "--weights",
+        &s(&dir.join("no-such-checkpoint")),
+        "--data-path",
+        &s(&dir),
+    ]);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        !run.status.success() && stderr.contains("pickled NumPy object array"),
+        "{stderr}"
+    );
+
     // A file that is merely broken keeps its own error.
     let broken = dir.join("broken.npz");
     std::fs::write(&broken, b"PK not really").unwrap();

@@ -15,7 +15,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use config::{BackendKind, Decoder, Encoder, MonodepthConfig};
 use data::calib::IntrinsicsSource;
-use data::gt::{GroundTruthSource, VelodyneDepth, export_ground_truth, write_ground_truth};
+use data::gt::{
+    DepthMap, GroundTruthSource, VelodyneDepth, export_ground_truth, write_ground_truth,
+};
 use data::image_io::ImageFormat;
 use data::kitti::SplitEntry;
 use data::kitti::{KittiRaw, read_split};
@@ -388,35 +390,96 @@ fn export_gt(args: ExportGtArgs) -> Result<()> {
 
 fn evaluate(mut args: EvaluateArgs) -> Result<()> {
     resolve_eval_split(&mut args)?;
-    let (pred, source) = predictions(&args)?;
     let scaling = Scaling {
         median: !args.disable_median_scaling,
         factor: args.pred_depth_scale_factor,
     };
+    // The ground truth first: a file that cannot be used must not wait for every prediction.
+    let truth = GroundTruth::read(&args, scaling)?;
+    let (pred, source) = predictions(&args)?;
     println!("-> Evaluating");
-    let report = match args.protocol() {
-        ProtocolArg::Make3d => {
-            let Some(root) = &args.make3d_root else {
-                bail!("--protocol make3d needs --make3d-root");
-            };
-            if scaling != Scaling::default() {
-                bail!("the Make3D protocol always median-scales; drop the scaling options");
-            }
-            let gt = make3d::read_ground_truth(root)?;
-            make3d::evaluate_make3d(&gt, &pred)?
-        }
-        ProtocolArg::Eigen => {
-            evaluate_on_kitti(&args, &pred, source, KittiProtocol::Eigen, scaling)?
-        }
-        ProtocolArg::EigenBenchmark => {
-            evaluate_on_kitti(&args, &pred, source, KittiProtocol::EigenBenchmark, scaling)?
-        }
-    };
+    let report = truth.evaluate(&pred, source, scaling)?;
     print_report(&report);
     if let Some(out) = &args.out {
         write_json(out, &report)?;
     }
     Ok(())
+}
+
+/// The ground truth of the chosen protocol, read and checked against the split.
+enum GroundTruth {
+    Make3d(Vec<DepthMap>),
+    Kitti {
+        maps: Vec<DepthMap>,
+        /// The --split-file line of each map, for errors.
+        lines: Vec<usize>,
+        path: PathBuf,
+        protocol: KittiProtocol,
+    },
+}
+
+impl GroundTruth {
+    fn read(args: &EvaluateArgs, scaling: Scaling) -> Result<Self> {
+        let protocol = match args.protocol() {
+            ProtocolArg::Make3d => {
+                let Some(root) = &args.make3d_root else {
+                    bail!("--protocol make3d needs --make3d-root");
+                };
+                if scaling != Scaling::default() {
+                    bail!("the Make3D protocol always median-scales; drop the scaling options");
+                }
+                return Ok(GroundTruth::Make3d(make3d::read_ground_truth(root)?));
+            }
+            ProtocolArg::Eigen => KittiProtocol::Eigen,
+            ProtocolArg::EigenBenchmark => KittiProtocol::EigenBenchmark,
+        };
+        let Some(path) = &args.gt else {
+            bail!("the KITTI protocols need --gt (from `monodist export-gt`)");
+        };
+        let maps = gt_file::read_gt(path, args.split_file.as_deref())?;
+        let lines: Vec<usize> = match &args.split_file {
+            Some(split) => {
+                let entries = read_split(split)?;
+                if entries.len() != maps.len() {
+                    bail!(
+                        "{} lists {} images but {} holds {} ground-truth maps",
+                        split.display(),
+                        entries.len(),
+                        path.display(),
+                        maps.len()
+                    );
+                }
+                entries.iter().map(|e| e.line).collect()
+            }
+            None => (1..=maps.len()).collect(),
+        };
+        Ok(GroundTruth::Kitti {
+            maps,
+            lines,
+            path: path.clone(),
+            protocol,
+        })
+    }
+
+    /// The report of `pred` (from `source`) against this ground truth.
+    fn evaluate(&self, pred: &Array, source: &Path, scaling: Scaling) -> Result<EvalReport> {
+        match self {
+            GroundTruth::Make3d(maps) => Ok(make3d::evaluate_make3d(maps, pred)?),
+            GroundTruth::Kitti {
+                maps,
+                lines,
+                path,
+                protocol,
+            } => {
+                if scaling.median {
+                    println!("   Mono evaluation - using median scaling");
+                }
+                evaluate_kitti(maps, pred, lines, *protocol, scaling).with_context(|| {
+                    format!("evaluating {} against {}", source.display(), path.display())
+                })
+            }
+        }
+    }
 }
 
 impl EvaluateArgs {
@@ -477,46 +540,6 @@ fn predictions(args: &EvaluateArgs) -> Result<(Array, &Path)> {
         }
         (None, None) => unreachable!("clap requires --pred-disps or --weights"),
     }
-}
-
-/// A KITTI protocol against --gt, errors naming the --split-file lines when given.
-fn evaluate_on_kitti(
-    args: &EvaluateArgs,
-    pred: &Array,
-    source: &Path,
-    protocol: KittiProtocol,
-    scaling: Scaling,
-) -> Result<EvalReport> {
-    let Some(gt_path) = &args.gt else {
-        bail!("the KITTI protocols need --gt (from `monodist export-gt`)");
-    };
-    let gt = gt_file::read_gt(gt_path, args.split_file.as_deref())?;
-    let lines: Vec<usize> = match &args.split_file {
-        Some(split) => {
-            let entries = read_split(split)?;
-            if entries.len() != gt.len() {
-                bail!(
-                    "{} lists {} images but {} holds {} ground-truth maps",
-                    split.display(),
-                    entries.len(),
-                    gt_path.display(),
-                    gt.len()
-                );
-            }
-            entries.iter().map(|e| e.line).collect()
-        }
-        None => (1..=gt.len()).collect(),
-    };
-    if scaling.median {
-        println!("   Mono evaluation - using median scaling");
-    }
-    evaluate_kitti(&gt, pred, &lines, protocol, scaling).with_context(|| {
-        format!(
-            "evaluating {} against {}",
-            source.display(),
-            gt_path.display()
-        )
-    })
 }
 
 fn predict(args: PredictArgs) -> Result<()> {
