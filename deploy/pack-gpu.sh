@@ -29,9 +29,11 @@ for bin in $BINS; do
   gzip -c "$target/release/$bin" >"dist/$bin.gz"
 done
 for name in $TESTS; do
-  # The test binary's path is the last line cargo prints for it.
+  # The test binary's path is the last line cargo prints for it (tests/NAME.rs, or
+  # tests/NAME/main.rs for a test of several files).
   test_bin=$(cargo test --release "${packages[@]}" --features "$features" --test "$name" \
-    --no-run 2>&1 | sed -n "s/.*Executable tests\/$name.rs (\(.*\))$/\1/p" | tail -1)
+    --no-run 2>&1 | sed -n "s/.*Executable tests\/$name\(\.rs\|\/main\.rs\) (\(.*\))$/\2/p" |
+    tail -1)
   [ -n "$test_bin" ] || { echo "pack-gpu: test $name did not build" >&2; exit 1; }
   gzip -c "$test_bin" >"dist/$name-cuda.gz"
 done
