@@ -8,7 +8,8 @@
 #   BIN           folder holding monodist-bench (built with --features cuda)      [dist]
 #   TORCH_REF     torch_reference_step.py; skipped when absent                    [$BIN/torch_reference_step.py]
 #   TORCH_SIZES   reference runs, WIDTHxHEIGHT:BATCH, space-separated   [640x192:12 1024x320:4]
-#   RUNS          our runs, WIDTHxHEIGHT:BATCH:METHOD:WARMUP:STEPS[:profile], space-separated
+#   RUNS          our runs, WIDTHxHEIGHT:BATCH:METHOD:WARMUP:STEPS[:profile], space-separated;
+#                 METHOD may name a variant after a slash (paper/authors: --variant authors)
 #                 (":profile" writes a per-kernel time table)  [640x192:12:baseline:3:20 1024x320:4:baseline:3:20]
 #                 "|" splits them into lanes that run at the same time, each in order, sharing
 #                 the kernel cache: a cold cache tunes sooner so (the compiler runs on the CPU),
@@ -80,21 +81,25 @@ fi
 # lane has the GPU to itself.
 run_lane() {
   local lane=$1 sample=$2 spec size batch method warmup steps profile budget extra t0 smi
+  local run variant
   for spec in $3; do
-    IFS=: read -r size batch method warmup steps profile <<<"$spec"
+    IFS=: read -r size batch run warmup steps profile <<<"$spec"
+    method=${run%/*} variant=()
+    [ "$run" != "$method" ] && variant=(--variant "${run#*/}")
+    run=${run//\//-}
     budget=$(left)
     if [ "$budget" -lt 20 ]; then say "== $spec: skipped, ${budget} s left"; continue; fi
     # A profiled run times each kernel (the file's last table is the last step); the others
     # print the phase split.
     extra=(--profile)
-    [ "${profile:-}" = profile ] && extra=(--kernel-profile "$OUT/kernels-$size-$method.txt")
-    say "== monodist-bench $size b$batch $method, lane $lane (${budget} s left)"
+    [ "${profile:-}" = profile ] && extra=(--kernel-profile "$OUT/kernels-$size-$run.txt")
+    say "== monodist-bench $size b$batch $method${variant[*]:+ ${variant[*]}}, lane $lane (${budget} s left)"
     [ "$sample" = yes ] && { nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits \
       -lms 200 >"$OUT/smi.txt" & smi=$!; }
     t0=$(date +%s)
     timeout "$budget" "$BIN/monodist-bench" --backend cuda --kernel-cache "$KERNEL_CACHE" \
-      --size "$size" --batch "$batch" --method "$method" --warmup "$warmup" --steps "$steps" \
-      --autotune-log "$OUT/autotune-$size-$method-lane$lane.txt" "${extra[@]}" 2>&1 | grep -v '^\s*$' | sed "s/^/[$lane] /" | tee -a "$log"
+      --size "$size" --batch "$batch" --method "$method" "${variant[@]}" --warmup "$warmup" \
+      --steps "$steps" --autotune-log "$OUT/autotune-$size-$run-lane$lane.txt" "${extra[@]}" 2>&1 | grep -v '^\s*$' | sed "s/^/[$lane] /" | tee -a "$log"
     if [ "$sample" = yes ]; then
       kill $smi
       say "   [$lane] wall $(( $(date +%s) - t0 )) s, peak nvidia-smi memory.used $(sort -n "$OUT/smi.txt" | tail -1) MiB"
