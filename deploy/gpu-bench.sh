@@ -10,6 +10,7 @@
 #   TORCH_SIZES   reference runs, WIDTHxHEIGHT:BATCH, space-separated   [640x192:12 1024x320:4]
 #   RUNS          our runs, WIDTHxHEIGHT:BATCH:METHOD:WARMUP:STEPS[:profile], space-separated;
 #                 METHOD may name a variant after a slash (paper/authors: --variant authors)
+#                 and an encoder after an at sign, with the HR decoder (baseline@mpvit-small)
 #                 (":profile" writes a per-kernel time table)  [640x192:12:baseline:3:20 1024x320:4:baseline:3:20]
 #                 "|" splits them into lanes that run at the same time, each in order, sharing
 #                 the kernel cache: a cold cache tunes sooner so (the compiler runs on the CPU),
@@ -84,9 +85,11 @@ run_lane() {
   local run variant
   for spec in $3; do
     IFS=: read -r size batch run warmup steps profile <<<"$spec"
-    method=${run%/*} variant=()
-    [ "$run" != "$method" ] && variant=(--variant "${run#*/}")
-    run=${run//\//-}
+    method=${run%@*} variant=()
+    [ "$run" != "$method" ] && variant=(--encoder "${run#*@}" --decoder hr)
+    [ "${method%/*}" != "$method" ] && variant+=(--variant "${method#*/}")
+    method=${method%/*}
+    run=${run//[\/@]/-}
     budget=$(left)
     if [ "$budget" -lt 20 ]; then say "== $spec: skipped, ${budget} s left"; continue; fi
     # A profiled run times each kernel (the file's last table is the last step); the others

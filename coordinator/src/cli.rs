@@ -991,6 +991,11 @@ mod tests {
             .to_string()
     }
 
+    /// A fresh run's configuration from `args` on `data`'s `split`.
+    fn config_on(data: &Path, split: &str, args: &[&str]) -> Result<TrainConfig> {
+        parse(&[args, &["--split", split]].concat()).train_config(data, false)
+    }
+
     /// A folder holding an empty split file, and that file's path.
     fn split_file() -> (tempfile::TempDir, String) {
         let dir = tempfile::tempdir().unwrap();
@@ -1377,11 +1382,7 @@ mod tests {
     #[test]
     fn encoder_and_decoder_follow_the_method_and_the_flags() {
         let (dir, split) = split_file();
-        let config = |args: &[&str]| {
-            let mut args = args.to_vec();
-            args.extend(["--split", split.as_str()]);
-            parse(&args).train_config(dir.path(), false).unwrap().model
-        };
+        let config = |args: &[&str]| config_on(dir.path(), &split, args).unwrap().model;
         let paper = config(&[]);
         assert_eq!((paper.encoder, paper.decoder), (None, Decoder::Hr));
         let baseline = config(&["--method", "baseline"]);
@@ -1433,11 +1434,7 @@ mod tests {
     #[test]
     fn drop_path_follows_the_encoder_unless_given() {
         let (dir, split) = split_file();
-        let config = |args: &[&str]| {
-            let mut args = args.to_vec();
-            args.extend(["--split", split.as_str()]);
-            parse(&args).train_config(dir.path(), false)
-        };
+        let config = |args: &[&str]| config_on(dir.path(), &split, args);
         let rate = |args: &[&str]| config(args).unwrap().model.drop_path;
         assert_eq!(rate(&[]), 0.0);
         assert_eq!(rate(&["--encoder", "mpvit-small"]), 0.2);
@@ -1451,11 +1448,7 @@ mod tests {
     #[test]
     fn the_authors_variant_sets_its_knobs_and_refuses_alpha() {
         let (dir, split) = split_file();
-        let config = |args: &[&str]| {
-            let mut args = args.to_vec();
-            args.extend(["--split", split.as_str()]);
-            parse(&args).train_config(dir.path(), false)
-        };
+        let config = |args: &[&str]| config_on(dir.path(), &split, args);
         let method = config(&["--variant", "authors"]).unwrap().method;
         assert_eq!(method.variant, Variant::Authors);
         assert_eq!(

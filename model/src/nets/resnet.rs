@@ -217,3 +217,27 @@ pub fn load_imagenet<B: Backend>(
 ) -> Result<KeyReport, AuthorsWeightsError> {
     authors_keys::load_reporting(encoder, tensors, "", torchvision_key, |_| false)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+    use crate::params::{Select, layout};
+
+    /// torchvision's ResNet18 and ResNet50 without their classifier (`fc`): 11,689,512 -
+    /// 513,000 and 25,557,032 - 2,049,000 trainable parameters (the BatchNorm running
+    /// statistics are not parameters).
+    #[test]
+    fn resnets_have_torchvisions_parameter_counts() {
+        for (layers, expected) in [(18, 11_176_512), (50, 23_508_032)] {
+            let encoder = ResnetEncoderConfig::new()
+                .with_layers(layers)
+                .init::<Cpu>(&Default::default());
+            let trainable: usize = layout(&encoder, Select::Params)
+                .iter()
+                .map(|(_, n)| n)
+                .sum();
+            assert_eq!(trainable, expected, "ResNet{layers}");
+        }
+    }
+}
