@@ -18,6 +18,7 @@ use config::{
 
 use crate::presets::{MvcPose, Optimizer, Preset, Scheduler, Switch};
 use crate::run_folder::{Record, RunFolder};
+use proto::tls::TlsArgs;
 
 /// Coordinates a data-parallel monodist training run.
 ///
@@ -131,21 +132,8 @@ pub struct Args {
     /// File holding the run's shared secret (else $MONODIST_TOKEN; --spawn-local makes one).
     #[arg(long, help_heading = "Security")]
     pub token_file: Option<PathBuf>,
-    /// PEM certificate of this server (TLS needs --tls-cert, --tls-key and --tls-ca).
-    #[arg(long, help_heading = "Security")]
-    pub tls_cert: Option<PathBuf>,
-    /// PEM private key of --tls-cert.
-    #[arg(long, help_heading = "Security")]
-    pub tls_key: Option<PathBuf>,
-    /// PEM CA certificate that signed every certificate of the run (passed to local workers).
-    #[arg(long, help_heading = "Security")]
-    pub tls_ca: Option<PathBuf>,
-    /// Mutual TLS: serve only callers whose certificate (a worker's --tls-cert) this PEM CA
-    /// signed; others fail the handshake [default: any caller that completes TLS, the token
-    /// still gating every call]. Passed to local workers, whose Peer service then requires
-    /// the same of the other workers.
-    #[arg(long, help_heading = "Security")]
-    pub tls_client_ca: Option<PathBuf>,
+    #[command(flatten)]
+    pub tls: TlsArgs,
 
     /// Start the workers on this machine (the `worker` binary next to this one).
     #[arg(long, help_heading = "Local workers")]

@@ -58,7 +58,7 @@ pub struct SpawnOptions<'a> {
     /// Each worker's `--device`, by rank; empty leaves every worker on its default device.
     pub devices: &'a [usize],
     /// `--tls-cert`, `--tls-key`, `--tls-ca` (and `--tls-client-ca`) to hand on.
-    pub tls: Vec<(&'static str, PathBuf)>,
+    pub tls: Vec<(String, PathBuf)>,
     pub logs: &'a Path,
 }
 

@@ -108,13 +108,7 @@ async fn train(args: &Args, folder: &RunFolder) -> Result<()> {
         (Err(proto::auth::AuthError::Missing), true) => Token::generate(),
         (Err(e), _) => return Err(e.into()),
     };
-    let tls = TlsFiles::from_options(
-        args.tls_cert.clone(),
-        args.tls_key.clone(),
-        args.tls_ca.clone(),
-        args.tls_client_ca.clone(),
-        None,
-    )?;
+    let tls = args.tls.files(None)?;
 
     // The port first: a start that cannot serve has written nothing.
     let (events, receiver) = tokio::sync::mpsc::unbounded_channel();
@@ -385,17 +379,7 @@ fn spawn_local(
         None => local::default_worker_bin()?,
     };
     let coordinator = format!("{}://127.0.0.1:{port}", proto::tls::scheme(tls));
-    let tls_flags = tls.map_or(Vec::new(), |t| {
-        let client_ca = t.client_ca.iter().map(|ca| ("--tls-client-ca", ca.clone()));
-        [
-            ("--tls-cert", t.cert.clone()),
-            ("--tls-key", t.key.clone()),
-            ("--tls-ca", t.ca.clone()),
-        ]
-        .into_iter()
-        .chain(client_ca)
-        .collect()
-    });
+    let tls_flags = tls.map_or(Vec::new(), TlsFiles::flags);
     LocalWorkers::spawn(SpawnOptions {
         count,
         bin: &bin,

@@ -47,7 +47,72 @@ pub struct TlsFiles {
     pub domain: Option<String>,
 }
 
+/// The TLS flags every daemon takes, for `#[command(flatten)]` (the worker adds
+/// `--tls-domain`). [`TlsFiles::flags`] hands them on to a spawned worker.
+#[cfg(feature = "clap")]
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct TlsArgs {
+    /// PEM certificate of this process: the one its service serves with, and its identity
+    /// where a service it calls asks for one (--tls-client-ca). TLS needs --tls-cert,
+    /// --tls-key and --tls-ca.
+    #[arg(long = flag::CERT, help_heading = "Security")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long = flag::KEY, help_heading = "Security")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate that signed every certificate of the run.
+    #[arg(long = flag::CA, help_heading = "Security")]
+    pub tls_ca: Option<PathBuf>,
+    /// Mutual TLS: this process's service takes only callers whose certificate this PEM CA
+    /// signed; others fail the handshake [default: any caller that completes TLS, the token
+    /// still gating every call].
+    #[arg(long = flag::CLIENT_CA, help_heading = "Security")]
+    pub tls_client_ca: Option<PathBuf>,
+}
+
+#[cfg(feature = "clap")]
+impl TlsArgs {
+    /// The files given, checked as [`TlsFiles::from_options`] checks them.
+    pub fn files(&self, domain: Option<String>) -> Result<Option<TlsFiles>, TlsError> {
+        TlsFiles::from_options(
+            self.tls_cert.clone(),
+            self.tls_key.clone(),
+            self.tls_ca.clone(),
+            self.tls_client_ca.clone(),
+            domain,
+        )
+    }
+}
+
+/// The TLS flags' names, one definition for the daemons' parsers and for the command lines
+/// a coordinator gives the workers it starts.
+pub mod flag {
+    /// This process's certificate.
+    pub const CERT: &str = "tls-cert";
+    /// Its private key.
+    pub const KEY: &str = "tls-key";
+    /// The run's CA.
+    pub const CA: &str = "tls-ca";
+    /// Mutual TLS's client CA.
+    pub const CLIENT_CA: &str = "tls-client-ca";
+}
+
 impl TlsFiles {
+    /// The flags that give a process these files (not the domain, a client's own choice),
+    /// as `(--flag, path)` pairs.
+    pub fn flags(&self) -> Vec<(String, PathBuf)> {
+        let given = [
+            (flag::CERT, Some(&self.cert)),
+            (flag::KEY, Some(&self.key)),
+            (flag::CA, Some(&self.ca)),
+            (flag::CLIENT_CA, self.client_ca.as_ref()),
+        ];
+        given
+            .into_iter()
+            .filter_map(|(name, path)| Some((format!("--{name}"), path?.clone())))
+            .collect()
+    }
+
     /// TLS when all three files are given, plain text when none is (nor `client_ca`); an
     /// error otherwise.
     pub fn from_options(
@@ -67,13 +132,13 @@ impl TlsFiles {
                 domain,
             })),
             (cert, key, ca) => {
-                let missing: Vec<&str> = [
-                    (cert.is_none(), "--tls-cert"),
-                    (key.is_none(), "--tls-key"),
-                    (ca.is_none(), "--tls-ca"),
+                let missing: Vec<String> = [
+                    (cert.is_none(), flag::CERT),
+                    (key.is_none(), flag::KEY),
+                    (ca.is_none(), flag::CA),
                 ]
                 .into_iter()
-                .filter_map(|(absent, name)| absent.then_some(name))
+                .filter_map(|(absent, name)| absent.then(|| format!("--{name}")))
                 .collect();
                 Err(TlsError::Incomplete(missing.join(", ")))
             }

@@ -21,7 +21,7 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use config::{BackendKind, TrainConfig};
 use proto::auth::Token;
-use proto::tls::TlsFiles;
+use proto::tls::{TlsArgs, TlsFiles};
 use proto::{PROTOCOL_VERSION, Phase, RegisterRequest};
 
 use deadlines::Deadlines;
@@ -71,23 +71,10 @@ struct Args {
     /// File holding the run's shared secret (else $MONODIST_TOKEN).
     #[arg(long)]
     token_file: Option<PathBuf>,
-    /// PEM certificate of this worker: its Peer service's, and its identity where a server
-    /// asks for one (--tls-client-ca). TLS needs --tls-cert, --tls-key and --tls-ca.
-    #[arg(long)]
-    tls_cert: Option<PathBuf>,
-    /// PEM private key of --tls-cert.
-    #[arg(long)]
-    tls_key: Option<PathBuf>,
-    /// PEM CA certificate that signed the coordinator's and every worker's certificate.
-    #[arg(long)]
-    tls_ca: Option<PathBuf>,
-    /// Mutual TLS: the Peer service takes ring streams only from workers whose certificate
-    /// this PEM CA signed [default: any caller that completes TLS, the token still gating
-    /// every call].
-    #[arg(long)]
-    tls_client_ca: Option<PathBuf>,
+    #[command(flatten)]
+    tls: TlsArgs,
     /// Name the certificates are checked against instead of the host dialled.
-    #[arg(long)]
+    #[arg(long, help_heading = "Security")]
     tls_domain: Option<String>,
     #[command(flatten)]
     deadlines: Deadlines,
@@ -114,13 +101,7 @@ fn run(args: Args) -> Result<()> {
         .enable_all()
         .build()?;
     let token = Token::load(args.token_file.as_deref())?;
-    let tls = TlsFiles::from_options(
-        args.tls_cert.clone(),
-        args.tls_key.clone(),
-        args.tls_ca.clone(),
-        args.tls_client_ca.clone(),
-        args.tls_domain.clone(),
-    )?;
+    let tls = args.tls.files(args.tls_domain.clone())?;
     // The Peer service is up before registering, so that its address is real.
     let (inbox, advertised) = runtime.block_on(serve_peer(&args, &token, tls.as_ref()))?;
     let mut session = runtime.block_on(Session::connect(
