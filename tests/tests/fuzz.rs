@@ -284,7 +284,9 @@ async fn grpc_call(target: SocketAddr, call: Call) -> Result<Option<String>, h2:
     let mut client = client.ready().await?;
     let (response, mut body) = client.send_request(request.body(()).unwrap(), false)?;
     let framed: Vec<u8> = call.messages.iter().flat_map(|m| prefixed(m)).collect();
-    body.send_data(Bytes::from(framed), true)?;
+    // A server that refuses on the headers alone may end the stream before the body is
+    // sent (h2 then calls the stream inactive): its answer is what counts.
+    let _ = body.send_data(Bytes::from(framed), true);
     let response = response.await?;
     let status = |headers: &http::HeaderMap| {
         let value = headers.get("grpc-status")?;
