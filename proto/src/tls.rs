@@ -138,7 +138,8 @@ impl TlsFiles {
                     (ca.is_none(), flag::CA),
                 ]
                 .into_iter()
-                .filter_map(|(absent, name)| absent.then(|| format!("--{name}")))
+                .filter(|(absent, _)| *absent)
+                .map(|(_, name)| format!("--{name}"))
                 .collect();
                 Err(TlsError::Incomplete(missing.join(", ")))
             }
