@@ -12,7 +12,7 @@ use config::TrainConfig;
 /// Why a configuration file cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigFileError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Io {
         path: PathBuf,
         #[source]
@@ -167,6 +167,14 @@ mod tests {
             read(&write(dir.path(), "config.json", &json)).unwrap(),
             config
         );
+    }
+
+    #[test]
+    fn a_missing_file_says_why_once() {
+        let error = anyhow::Error::new(read(Path::new("/no/such/run.toml")).unwrap_err());
+        let said = format!("{error:#}");
+        assert_eq!(said.matches("os error 2").count(), 1, "{said}");
+        assert!(said.starts_with("/no/such/run.toml: "), "{said}");
     }
 
     #[test]

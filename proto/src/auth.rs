@@ -19,7 +19,7 @@ pub const TOKEN_ENV: &str = "MONODIST_TOKEN";
 #[derive(Debug, thiserror::Error)]
 pub enum AuthError {
     /// The token file cannot be read.
-    #[error("cannot read the token file {path}: {source}")]
+    #[error("cannot read the token file {path}")]
     Read {
         /// The file, as displayed.
         path: String,

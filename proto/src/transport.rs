@@ -37,10 +37,10 @@ pub enum TransportError {
     #[error(transparent)]
     Tls(#[from] TlsError),
     /// tonic refused the TLS configuration (bad PEM contents, for instance).
-    #[error("invalid TLS configuration: {0}")]
+    #[error("invalid TLS configuration")]
     TlsConfig(#[source] tonic::transport::Error),
     /// The address is not a valid URI.
-    #[error("invalid address `{address}`: {source}")]
+    #[error("invalid address `{address}`")]
     Address {
         /// The address, as given.
         address: String,
@@ -55,7 +55,7 @@ pub enum TransportError {
     )]
     PortTaken(SocketAddr),
     /// The address cannot be listened on for another reason.
-    #[error("cannot listen on {address}: {source}")]
+    #[error("cannot listen on {address}")]
     Listen {
         /// The address, as given.
         address: SocketAddr,

@@ -107,6 +107,10 @@ pub fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// Monodepth2's step, the cheaper one, for runs whose subject is not the method (those about
+/// resuming, replacing and equivalence keep the paper's: its teacher must survive them).
+pub const BASELINE: [&str; 2] = ["--method", "baseline"];
+
 /// Runs share two cores: one at a time.
 pub fn serial() -> MutexGuard<'static, ()> {
     static LOCK: Mutex<()> = Mutex::new(());

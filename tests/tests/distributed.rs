@@ -148,6 +148,7 @@ fn a_worker_with_the_wrong_token_is_refused() {
         .arg("--data")
         .arg(dataset())
         .args(["--split", "synth", "--height", "64", "--width", "64"])
+        .args(BASELINE)
         .args([
             "--workers",
             "1",
@@ -205,10 +206,8 @@ fn a_worker_with_the_wrong_token_is_refused() {
 fn resume_skips_a_corrupt_checkpoint_for_the_one_before() {
     let _one_at_a_time = serial();
     let out = tempfile::tempdir().unwrap();
-    train(
-        out.path(),
-        &["--workers", "2", "--batch-size", "1", "--epochs", "2"],
-    );
+    let flags = ["--workers", "2", "--batch-size", "1", "--epochs", "2"];
+    train(out.path(), &[&flags[..], &BASELINE].concat());
     let second = checkpoint(out.path(), 1);
     let straight = read_json(&second.join("state.json"))["weights_hash"].clone();
     let weights = second.join("weights.safetensors");
@@ -370,7 +369,7 @@ fn batches_emptied_by_skip_bad_are_counted_and_never_trained_on() {
         "2",
         "--skip-bad",
     ];
-    train_on(&root, out.path(), &flags);
+    train_on(&root, out.path(), &[&flags[..], &BASELINE].concat());
 
     let steps = metrics(out.path(), "step");
     let skipped: Vec<_> = steps

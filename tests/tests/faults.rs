@@ -180,7 +180,11 @@ fn a_loss_that_is_not_finite_stops_the_run_naming_rank_step_and_the_last_checkpo
     let out = tempfile::tempdir().unwrap();
     // A learning rate this large (finite, so accepted) throws the weights to around 1e38 in
     // one step: what follows overflows.
-    let mut run = LocalRun::start(out.path(), KILL_EPOCHS, &["--lr", "1e38"]);
+    let mut run = LocalRun::start(
+        out.path(),
+        KILL_EPOCHS,
+        &[&BASELINE[..], &["--lr", "1e38"]].concat(),
+    );
     let workers = run.worker_pids(2);
     let status = run.coordinator.wait().unwrap();
     assert!(!status.success(), "a run that diverged is no success");
@@ -418,7 +422,8 @@ impl LocalRun {
     /// A run past its first step, long enough that it is still training when the test
     /// acts, and its two workers' process ids.
     fn training(out: &Path) -> (LocalRun, Vec<u32>) {
-        let mut run = LocalRun::start(out, 50, &[]);
+        // Monodepth2's step: what these runs test is the control plane, not the method.
+        let mut run = LocalRun::start(out, 50, &BASELINE);
         let workers = run.worker_pids(2);
         wait_for(STARTUP_BOUND, "a step in metrics.jsonl", || {
             has_step_line(out)
