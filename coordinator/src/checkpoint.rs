@@ -48,7 +48,7 @@ const FILES: [&str; 5] = [WEIGHTS, OPTIMIZER, CONFIG, STATE, METRICS];
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Io {
         path: PathBuf,
         #[source]

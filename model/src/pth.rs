@@ -41,7 +41,7 @@ const DATA_PARALLEL_PREFIX: &str = "module.";
 #[derive(Debug, thiserror::Error)]
 pub enum PthError {
     /// The file does not exist or cannot be opened.
-    #[error("cannot read {path}: {source}")]
+    #[error("cannot read {path}")]
     Io {
         /// The file.
         path: PathBuf,

@@ -22,7 +22,7 @@ pub type NamedTensors = BTreeMap<String, TensorData>;
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
     /// A weights file cannot be read or written.
-    #[error("cannot read {path}: {source}")]
+    #[error("cannot read {path}")]
     Io {
         /// The file.
         path: PathBuf,
