@@ -491,9 +491,8 @@ impl Args {
 
     /// A fresh run's configuration from --config FILE, with the flags given beside it.
     pub fn file_config(&self, file: &Path) -> Result<TrainConfig> {
-        let mut config = crate::config_file::read(file)?;
         // A value out of range in the file is named where it is written.
-        check_ranges(&config).map_err(|e| crate::config_file::invalid(file, e.key, e.message))?;
+        let mut config = crate::config_file::read(file, check_ranges)?;
         if let Some(data) = &self.data {
             config.data = data.clone();
         }

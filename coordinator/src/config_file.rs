@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 
 use config::TrainConfig;
 
+use crate::cli::RangeError;
+
 /// Why a configuration file cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigFileError {
@@ -40,8 +42,11 @@ fn at_line(line: Option<usize>) -> String {
 }
 
 /// Reads the configuration in `path` (JSON if it ends in `.json`, else TOML); every field it
-/// lacks takes its default.
-pub fn read(path: &Path) -> Result<TrainConfig, ConfigFileError> {
+/// lacks takes its default. A value `check` finds out of range is named at its line.
+pub fn read(
+    path: &Path,
+    check: impl FnOnce(&TrainConfig) -> Result<(), RangeError>,
+) -> Result<TrainConfig, ConfigFileError> {
     let text = std::fs::read_to_string(path).map_err(|source| ConfigFileError::Io {
         path: path.to_path_buf(),
         source,
@@ -77,19 +82,8 @@ pub fn read(path: &Path) -> Result<TrainConfig, ConfigFileError> {
             key,
         });
     }
+    check(&config).map_err(|e| invalid(e.key.to_string(), e.message))?;
     Ok(config)
-}
-
-/// `message` about the value of the dotted `key` in the file at `path`, at its line.
-pub fn invalid(path: &Path, key: &str, message: String) -> ConfigFileError {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let json = path.extension().is_some_and(|e| e == "json");
-    ConfigFileError::Invalid {
-        line: line_of(&text, key, json),
-        path: path.to_path_buf(),
-        key: key.to_string(),
-        message,
-    }
 }
 
 /// The configuration as the TOML `read` takes back.
@@ -133,6 +127,11 @@ fn toml_key_offset(text: &str, key: &str) -> Option<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The file at `path` as `read` reads it, no value out of range.
+    fn read(path: &Path) -> Result<TrainConfig, ConfigFileError> {
+        super::read(path, |_| Ok(()))
+    }
 
     fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
         let path = dir.join(name);

@@ -128,9 +128,14 @@ impl LocalWorkers {
     /// the name a reader looks for: `rank-R.log`, then `rank-R.restart-K.log` for the Kth
     /// process that took rank R. `rank_of_pid` is the run's record of who registered.
     pub fn name_logs_by_rank(&mut self, rank_of_pid: impl Fn(u32) -> Option<usize>) {
-        for (index, worker) in self.workers.iter_mut().enumerate() {
+        let unranked = self
+            .workers
+            .iter_mut()
+            .enumerate()
+            .filter(|(_, w)| w.rank.is_none());
+        for (index, worker) in unranked {
             let pid = worker.child.id();
-            let Some(rank) = worker.rank.is_none().then(|| rank_of_pid(pid)).flatten() else {
+            let Some(rank) = rank_of_pid(pid) else {
                 continue;
             };
             worker.rank = Some(rank);

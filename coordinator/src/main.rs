@@ -133,6 +133,7 @@ async fn train(args: &Args, folder: &RunFolder) -> Result<()> {
     let mut workers = if args.spawn_local {
         Some(spawn_local(
             args,
+            &folder.path(Record::Logs),
             run.world(),
             server.port,
             &token,
@@ -366,9 +367,10 @@ fn serve(run: &Arc<Run>, args: &Args, token: &Token, tls: Option<&TlsFiles>) -> 
     })
 }
 
-/// --spawn-local: the run's workers as processes on this machine, logging under OUT/logs.
+/// --spawn-local: the run's workers as processes on this machine, logging under `logs`.
 fn spawn_local(
     args: &Args,
+    logs: &std::path::Path,
     count: usize,
     port: u16,
     token: &Token,
@@ -388,7 +390,7 @@ fn spawn_local(
         backend: &args.backend,
         devices: &args.gpus,
         tls: tls_flags,
-        logs: &RunFolder::new(&args.out).path(Record::Logs),
+        logs,
     })
 }
 

@@ -274,14 +274,10 @@ fn unary<T>(outcome: Result<tonic::Response<T>, tonic::Status>) -> Result<T> {
 /// [`ConnectionFailed`] naming what the connection said.
 fn status(s: tonic::Status) -> anyhow::Error {
     let text = format!("{} ({:?})", s.message(), s.code());
-    let Some(mut cause) = std::error::Error::source(&s) else {
+    let Some(cause) = std::error::Error::source(&s) else {
         return anyhow!(text);
     };
-    let mut causes = vec![cause.to_string()];
-    while let Some(next) = cause.source() {
-        causes.push(next.to_string());
-        cause = next;
-    }
+    let causes: Vec<String> = anyhow::Chain::new(cause).map(|e| e.to_string()).collect();
     ConnectionFailed(format!("{text}: {}", causes.join(": "))).into()
 }
 
