@@ -65,6 +65,11 @@ impl LocalRanks {
         options: &RingOptions,
     ) -> Result<Vec<Ring>, RingError> {
         let world = self.peers.len();
+        // Every rank holds before any dials, as the workers do before they report ready: a
+        // rank still refusing between rings would refuse a quicker predecessor's stream.
+        for peer in &mut self.peers {
+            peer.inbox.hold().await;
+        }
         let addresses: Vec<_> = self.peers.iter().map(|p| p.address.to_string()).collect();
         let connecting: Vec<_> = std::mem::take(&mut self.peers)
             .into_iter()

@@ -196,15 +196,16 @@ async fn a_rank_that_leaves_is_named_at_once() {
     let mut rings = local_ring(2, &options(64)).await.unwrap();
     drop(rings.pop());
     let error = rings[0].all_reduce_mean(&mut [1.0; 100]).await.unwrap_err();
+    // In a ring of two, rank 1 is both the next and the previous rank: whichever stream
+    // notices first names it.
     assert!(
         matches!(
             error,
-            RingError::Closed { rank: 1, .. } | RingError::Receive { rank: 1, .. }
+            RingError::Closed { rank: 1, .. }
+                | RingError::Receive { rank: 1, .. }
+                | RingError::Send { rank: 1, .. }
         ),
         "{error}"
     );
-    assert!(
-        error.to_string().contains("previous rank 1 at 127.0.0.1:"),
-        "{error}"
-    );
+    assert!(error.to_string().contains("rank 1 at 127.0.0.1:"), "{error}");
 }
