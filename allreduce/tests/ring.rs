@@ -207,5 +207,8 @@ async fn a_rank_that_leaves_is_named_at_once() {
         ),
         "{error}"
     );
-    assert!(error.to_string().contains("rank 1 at 127.0.0.1:"), "{error}");
+    assert!(
+        error.to_string().contains("rank 1 at 127.0.0.1:"),
+        "{error}"
+    );
 }

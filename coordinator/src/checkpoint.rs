@@ -211,7 +211,7 @@ pub struct Contents<'a> {
     pub optimizer: &'a [u8],
     /// The epoch's teacher, for a checkpoint inside a distilling epoch.
     pub teacher: Option<&'a [u8]>,
-    pub metrics: &'a serde_json::Value,
+    pub metrics: &'a records::EpochSummary,
 }
 
 /// The checkpoint a resume continues from, and the newer folders passed over.
@@ -546,7 +546,10 @@ mod tests {
     /// The checkpoint of `epoch` under `out`, its weights `[epoch; 3]`.
     fn write_epoch(out: &Path, epoch: usize) -> TrainConfig {
         let config = TrainConfig::paper("d".into(), "s".into());
-        let metrics = serde_json::json!({"loss": 0.5});
+        let metrics = records::EpochSummary {
+            losses: [("total".to_string(), 0.5)].into(),
+            ..Default::default()
+        };
         let weights = [epoch as u8; 3];
         let agreed = sha256(&weights);
         let contents = Contents {
@@ -571,7 +574,7 @@ mod tests {
             agreed_sha256: &agreed,
             optimizer: b"opt",
             teacher,
-            metrics: &serde_json::json!({}),
+            metrics: &records::EpochSummary::default(),
         };
         let position = Position {
             step: Some(steps),
@@ -588,7 +591,7 @@ mod tests {
     fn weights_other_than_the_agreed_are_refused_and_nothing_is_written() {
         let out = tempfile::tempdir().unwrap();
         let config = TrainConfig::paper("d".into(), "s".into());
-        let metrics = serde_json::json!({});
+        let metrics = records::EpochSummary::default();
         let agreed = sha256(b"agreed");
         let contents = Contents {
             weights: b"other",

@@ -1549,7 +1549,7 @@ mod tests {
             agreed_sha256: &agreed,
             optimizer: b"opt",
             teacher: None,
-            metrics: &serde_json::json!({}),
+            metrics: &records::EpochSummary::default(),
         };
         crate::checkpoint::write(out, config, &position, &contents).unwrap()
     }

@@ -103,11 +103,7 @@ async fn train(args: &Args, folder: &RunFolder) -> Result<()> {
         fresh(args)?
     };
     log_plan(&config, &start);
-    let token = match (Token::load(args.token_file.as_deref()), args.spawn_local) {
-        (Ok(token), _) => token,
-        (Err(proto::auth::AuthError::Missing), true) => Token::generate(),
-        (Err(e), _) => return Err(e.into()),
-    };
+    let token = run_token(args)?;
     let tls = args.tls.files(None)?;
 
     // The port first: a start that cannot serve has written nothing.
@@ -119,16 +115,7 @@ async fn train(args: &Args, folder: &RunFolder) -> Result<()> {
     let server = serve(&run, args, &token, tls.as_ref())?;
     std::fs::create_dir_all(folder.root())
         .with_context(|| format!("creating --out {}", folder.root().display()))?;
-    let metrics_path = folder.path(Record::Metrics);
-    let mut metrics = Metrics::open(&metrics_path, &start, epochs)
-        .with_context(|| format!("opening {}", metrics_path.display()))?
-        .with_log_frequency(args.log_frequency);
-    if let Some(dir) = args.tensorboard_dir() {
-        metrics = metrics
-            .with_tensorboard(&dir, workers)
-            .with_context(|| format!("creating TensorBoard files in {}", dir.display()))?;
-        tracing::info!("TensorBoard: tensorboard --logdir {}", dir.display());
-    }
+    let metrics = open_metrics(args, folder, &start, epochs, workers)?;
     let metrics = tokio::spawn(metrics.run(receiver));
     let mut workers = if args.spawn_local {
         Some(spawn_local(
@@ -159,9 +146,40 @@ async fn train(args: &Args, folder: &RunFolder) -> Result<()> {
     eprintln!(
         "done: checkpoints in {}, metrics in {}",
         folder.path(Record::Checkpoints).display(),
-        metrics_path.display()
+        folder.path(Record::Metrics).display()
     );
     Ok(())
+}
+
+/// The run's shared secret: the given one, or for local workers a new one when none is given.
+fn run_token(args: &Args) -> Result<Token> {
+    match (Token::load(args.token_file.as_deref()), args.spawn_local) {
+        (Ok(token), _) => Ok(token),
+        (Err(proto::auth::AuthError::Missing), true) => Ok(Token::generate()),
+        (Err(e), _) => Err(e.into()),
+    }
+}
+
+/// The run's metrics records in `folder`: `metrics.jsonl`, and TensorBoard's files unless
+/// turned off.
+fn open_metrics(
+    args: &Args,
+    folder: &RunFolder,
+    start: &Start,
+    epochs: usize,
+    workers: usize,
+) -> Result<Metrics> {
+    let path = folder.path(Record::Metrics);
+    let metrics = Metrics::open(&path, start, epochs)
+        .with_context(|| format!("opening {}", path.display()))?
+        .with_log_frequency(args.log_frequency);
+    let Some(dir) = args.tensorboard_dir() else {
+        return Ok(metrics);
+    };
+    tracing::info!("TensorBoard: tensorboard --logdir {}", dir.display());
+    metrics
+        .with_tensorboard(&dir, workers)
+        .with_context(|| format!("creating TensorBoard files in {}", dir.display()))
 }
 
 /// A stopped run's error, and where it can go on from.

@@ -1,6 +1,7 @@
 //! `OUT/metrics.jsonl` (one line per worker step and per epoch), the progress bar, and the
 //! same figures as TensorBoard curves when asked for.
 
+use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
 use std::num::NonZeroU64;
@@ -8,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
 use proto::{Picture, StepReport};
-use serde_json::json;
+use records::{CheckpointLine, EpochLine, EpochSummary, Line, RestartLine, StepLine};
 use tokio::sync::mpsc;
 
 use crate::mark::Mark;
@@ -28,7 +29,7 @@ pub enum Event {
         global_step: u64,
         hash: u64,
         checkpoint: PathBuf,
-        summary: serde_json::Value,
+        summary: EpochSummary,
         /// Validation frames as pictures, for TensorBoard.
         pictures: Vec<Picture>,
     },
@@ -161,15 +162,12 @@ impl Metrics {
                 global_step,
                 donor,
             } => {
-                let line = json!({
-                    "kind": "restart",
-                    "generation": generation,
-                    "restarts": restarts,
-                    "global_step": global_step,
-                    "donor": donor,
-                });
-                writeln!(self.file, "{line}")?;
-                self.file.flush()?;
+                self.write(Line::Restart(RestartLine {
+                    generation,
+                    restarts,
+                    global_step,
+                    donor,
+                }))?;
                 self.bar.suspend(|| {
                     tracing::warn!(
                         "ring re-formed (generation {generation}, {restarts} workers replaced): \
@@ -184,25 +182,7 @@ impl Metrics {
 
     /// A line per worker step; rank 0's steps move the bar.
     fn record_step(&mut self, r: &StepReport) -> std::io::Result<()> {
-        let line = json!({
-            "kind": "step",
-            "rank": r.rank,
-            "epoch": r.epoch + 1,
-            "step": r.step,
-            "global_step": r.global_step,
-            "losses": r.losses,
-            "learning_rate": r.learning_rate,
-            "images": r.images,
-            "skipped_batches": r.skipped_batches,
-            "images_per_second": f64::from(r.images) / r.step_seconds.max(1e-9),
-            "step_seconds": r.step_seconds,
-            "data_seconds": r.data_seconds,
-            "compute_seconds": r.compute_seconds,
-            "allreduce_seconds": r.allreduce_seconds,
-        });
-        writeln!(self.file, "{line}")?;
-        // Per step, so that a crash loses no line and `tail -f` shows the run as it goes.
-        self.file.flush()?;
+        self.write(Line::Step(step_line(r)))?;
         if r.rank == 0 {
             self.bar.inc(1);
             if !logged(r.global_step, self.log_frequency) {
@@ -234,7 +214,7 @@ impl Metrics {
         &mut self,
         epoch: u32,
         written: &Written,
-        summary: &serde_json::Value,
+        summary: &EpochSummary,
         pictures: &[Picture],
     ) -> std::io::Result<()> {
         let Written {
@@ -242,35 +222,58 @@ impl Metrics {
             hash,
             checkpoint,
         } = *written;
-        let line = json!({
-            "kind": "epoch",
-            "epoch": epoch,
-            "global_step": global_step,
-            "weights_hash": format!("{hash:016x}"),
-            "checkpoint": checkpoint,
-            "summary": summary,
-        });
-        writeln!(self.file, "{line}")?;
-        self.file.flush()?;
+        self.write(Line::Epoch(EpochLine {
+            epoch,
+            global_step,
+            weights_hash: format!("{hash:016x}"),
+            checkpoint: checkpoint.to_path_buf(),
+            summary: summary.clone(),
+        }))?;
         if let Some(curves) = &mut self.tensorboard {
             let step = u64::from(epoch);
             curves.events.scalars(step, epoch_scalars(summary))?;
             curves.events.pictures(step, pictures)?;
             curves.events.flush()?;
         }
-        let losses = &summary["losses"];
         self.bar.suspend(|| {
             tracing::info!(
                 "epoch {}/{}: loss {:.4}{}, {:.2} images/s, checkpoint {}",
                 epoch,
                 self.epochs,
-                losses["total"].as_f64().unwrap_or(f64::NAN),
-                validation_line(&summary["validation"]),
-                summary["images_per_second"].as_f64().unwrap_or(0.0),
+                summary.losses.get("total").copied().unwrap_or(f64::NAN),
+                validation_line(&summary.validation),
+                summary.images_per_second,
                 checkpoint.display()
             )
         });
         Ok(())
+    }
+}
+
+impl Metrics {
+    /// Appends `line`, flushed: a crash loses no line, and `tail -f` shows the run as it goes.
+    fn write(&mut self, line: Line) -> std::io::Result<()> {
+        writeln!(self.file, "{line}")?;
+        self.file.flush()
+    }
+}
+
+/// A worker's step as its line records it (epochs counted from 1).
+fn step_line(r: &StepReport) -> StepLine {
+    StepLine {
+        rank: r.rank,
+        epoch: r.epoch + 1,
+        step: r.step,
+        global_step: r.global_step,
+        losses: r.losses.iter().map(|(k, v)| (k.clone(), *v)).collect(),
+        learning_rate: r.learning_rate,
+        images: r.images,
+        skipped_batches: r.skipped_batches,
+        images_per_second: f64::from(r.images) / r.step_seconds.max(1e-9),
+        step_seconds: r.step_seconds,
+        data_seconds: r.data_seconds,
+        compute_seconds: r.compute_seconds,
+        allreduce_seconds: r.allreduce_seconds,
     }
 }
 
@@ -289,16 +292,13 @@ impl Metrics {
             hash,
             checkpoint,
         } = *written;
-        let line = json!({
-            "kind": "checkpoint",
-            "epoch": mark.epoch + 1,
-            "step": mark.steps,
-            "global_step": global_step,
-            "weights_hash": format!("{hash:016x}"),
-            "checkpoint": checkpoint,
-        });
-        writeln!(self.file, "{line}")?;
-        self.file.flush()?;
+        self.write(Line::Checkpoint(CheckpointLine {
+            epoch: mark.epoch as u32 + 1,
+            step: mark.steps,
+            global_step,
+            weights_hash: format!("{hash:016x}"),
+            checkpoint: checkpoint.to_path_buf(),
+        }))?;
         self.bar.suspend(|| {
             tracing::info!(
                 "step {} of epoch {}: checkpoint {}",
@@ -311,24 +311,12 @@ impl Metrics {
     }
 }
 
-/// Rewrites `path` with the lines of the run up to where `start` resumes it: steps and
-/// checkpoints up to its global step, epochs before its first (by their global step, or
-/// their epoch in files from before epoch lines had one). Atomically: a crash leaves the
-/// old file or the new one.
+/// Rewrites `path` with the lines of the run up to where `start` resumes it: those up to
+/// its global step (a line a crash cut short goes too). Atomically: a crash leaves the old
+/// file or the new one.
 fn keep_until(path: &Path, start: &Start) -> std::io::Result<()> {
     let text = std::fs::read_to_string(path)?;
-    let kept = |line: &str| {
-        let Ok(record) = serde_json::from_str::<serde_json::Value>(line) else {
-            // A line a crash cut short.
-            return false;
-        };
-        match (record["global_step"].as_u64(), record["epoch"].as_u64()) {
-            (Some(step), _) => step <= start.global_step,
-            // (Those files counted epochs from 0.)
-            (None, Some(epoch)) => epoch < start.epoch as u64,
-            (None, None) => true,
-        }
-    };
+    let kept = |line: &str| Line::parse(line).is_some_and(|l| l.global_step() <= start.global_step);
     let mut kept_text = String::new();
     for line in text.lines().filter(|line| kept(line)) {
         kept_text.push_str(line);
@@ -349,8 +337,8 @@ fn logged(global_step: u64, n: NonZeroU64) -> bool {
 /// The validation figures of an epoch's line: its loss and, with ground truth, abs_rel and
 /// a1, the share of frames skipped as bad; that it failed, when it did on a rank; nothing
 /// when the run does not validate.
-fn validation_line(validation: &serde_json::Value) -> String {
-    let figure = |name: &str| validation[name].as_f64();
+fn validation_line(validation: &BTreeMap<String, f64>) -> String {
+    let figure = |name: &str| validation.get(name).copied();
     if let Some(failed) = figure("failed_ranks") {
         return format!(
             ", validation failed on {:.0}% of the ranks (their logs say why)",
@@ -404,29 +392,22 @@ fn step_scalars(r: &StepReport, workers: usize) -> Vec<(String, f64)> {
 
 /// An epoch's curves, at step epoch + 1: its mean losses, its validation figures and
 /// throughput.
-fn epoch_scalars(summary: &serde_json::Value) -> Vec<(String, f64)> {
-    let mut scalars: Vec<(String, f64)> = Vec::new();
-    if let Some(losses) = summary["losses"].as_object() {
-        for (name, value) in losses {
-            let tag = match name.as_str() {
-                "mask_kept" => "epoch/mask_kept".to_string(),
-                _ => format!("epoch/loss_{name}"),
-            };
-            scalars.extend(value.as_f64().map(|v| (tag, v)));
-        }
-    }
-    if let Some(figures) = summary["validation"].as_object() {
-        let figures = figures
-            .iter()
-            .filter_map(|(name, v)| Some((name, v.as_f64()?)));
-        scalars.extend(figures.map(|(name, v)| (format!("val/{name}"), v)));
-    }
-    scalars.extend(
-        summary["images_per_second"]
-            .as_f64()
-            .map(|v| ("epoch/images_per_second".to_string(), v)),
-    );
-    scalars
+fn epoch_scalars(summary: &EpochSummary) -> Vec<(String, f64)> {
+    let losses = summary
+        .losses
+        .iter()
+        .map(|(name, &value)| match name.as_str() {
+            "mask_kept" => ("epoch/mask_kept".to_string(), value),
+            _ => (format!("epoch/loss_{name}"), value),
+        });
+    let validation = (summary.validation.iter()).map(|(name, &v)| (format!("val/{name}"), v));
+    losses
+        .chain(validation)
+        .chain([(
+            "epoch/images_per_second".to_string(),
+            summary.images_per_second,
+        )])
+        .collect()
 }
 
 #[cfg(test)]
@@ -434,7 +415,7 @@ mod tests {
     use super::*;
 
     /// The checkpoint event of the end of 0-based `epoch`, after `global_step` steps.
-    fn epoch_end(epoch: usize, global_step: u64, summary: serde_json::Value) -> Event {
+    fn epoch_end(epoch: usize, global_step: u64, summary: EpochSummary) -> Event {
         Event::Checkpoint {
             mark: Mark::epoch_start(epoch + 1),
             global_step,
@@ -445,12 +426,20 @@ mod tests {
         }
     }
 
-    fn lines(path: &Path) -> Vec<serde_json::Value> {
-        std::fs::read_to_string(path)
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect()
+    fn lines(path: &Path) -> Vec<Line> {
+        let text = std::fs::read_to_string(path).unwrap();
+        let lines = records::lines(&text);
+        assert_eq!(lines.len(), text.lines().count(), "every line parses");
+        lines
+    }
+
+    /// A summary of a mean total loss of 0.5 at 4 images/s.
+    fn summary() -> EpochSummary {
+        EpochSummary {
+            losses: [("total".to_string(), 0.5)].into(),
+            images_per_second: 4.0,
+            ..EpochSummary::default()
+        }
     }
 
     #[test]
@@ -468,8 +457,7 @@ mod tests {
         };
         metrics.record(Event::Plan { steps_per_epoch: 4 }).unwrap();
         metrics.record(Event::Step(report)).unwrap();
-        let summary = serde_json::json!({"losses": {"total": 0.5}, "images_per_second": 4.0});
-        metrics.record(epoch_end(0, 3, summary)).unwrap();
+        metrics.record(epoch_end(0, 3, summary())).unwrap();
         drop(metrics);
         // A resumed run appends to the same file.
         let start = Start {
@@ -481,23 +469,16 @@ mod tests {
         let mut resumed = Metrics::open(&path, &start, 2).unwrap();
         resumed.record(Event::Step(StepReport::default())).unwrap();
         resumed.file.flush().unwrap();
-        let lines = lines(&path);
-        assert_eq!(lines.len(), 3);
-        assert_eq!(lines[0]["kind"], "step");
-        assert_eq!(
-            (lines[0]["rank"].as_u64(), lines[0]["global_step"].as_u64()),
-            (Some(1), Some(3))
-        );
-        assert_eq!(lines[0]["images_per_second"], 4.0);
-        assert_eq!(lines[0]["losses"]["total"], 0.5);
-        assert_eq!(lines[1]["kind"], "epoch");
-        assert_eq!(lines[1]["weights_hash"], "00000000000000ab");
+        let [Line::Step(step), Line::Epoch(epoch), Line::Step(_)] = &lines(&path)[..] else {
+            panic!("a step, an epoch, a step")
+        };
+        assert_eq!((step.rank, step.global_step), (1, 3));
+        assert_eq!(step.images_per_second, 4.0);
+        assert_eq!(step.losses["total"], 0.5);
+        assert_eq!(epoch.weights_hash, "00000000000000ab");
+        assert_eq!(epoch.summary, summary());
         // Epochs count from 1, as the logs and checkpoint folders do.
-        assert_eq!(
-            (lines[0]["epoch"].as_u64(), lines[1]["epoch"].as_u64()),
-            (Some(1), Some(1))
-        );
-        assert_eq!(lines[2]["kind"], "step");
+        assert_eq!((step.epoch, epoch.epoch), (1, 1));
     }
 
     #[test]
@@ -523,10 +504,9 @@ mod tests {
         assert_eq!(get("time/allreduce_share"), Some(0.25));
         metrics.record(Event::Step(report(0))).unwrap();
         metrics.record(Event::Step(report(1))).unwrap();
-        let summary = serde_json::json!({"losses": {"total": 0.5}, "images_per_second": 4.0});
-        metrics.record(epoch_end(0, 1, summary.clone())).unwrap();
+        metrics.record(epoch_end(0, 1, summary())).unwrap();
         assert_eq!(
-            epoch_scalars(&summary),
+            epoch_scalars(&summary()),
             [
                 ("epoch/loss_total".to_string(), 0.5),
                 ("epoch/images_per_second".to_string(), 4.0)
@@ -611,7 +591,7 @@ mod tests {
             metrics.record(step(global_step)).unwrap();
         }
         metrics
-            .record(epoch_end(0, 2, serde_json::json!({})))
+            .record(epoch_end(0, 2, EpochSummary::default()))
             .unwrap();
         metrics.record(step(3)).unwrap();
         metrics.record(step(4)).unwrap();
@@ -620,7 +600,7 @@ mod tests {
             global_step: 4,
             hash: 1,
             checkpoint: "epoch-0002-step-000002".into(),
-            summary: serde_json::Value::Null,
+            summary: EpochSummary::default(),
             pictures: Vec::new(),
         };
         metrics.record(inside).unwrap();
@@ -644,10 +624,13 @@ mod tests {
         let kinds: Vec<(String, u64)> = lines(&path)
             .iter()
             .map(|l| {
-                (
-                    l["kind"].as_str().unwrap().into(),
-                    l["global_step"].as_u64().unwrap(),
-                )
+                let kind = match l {
+                    Line::Step(_) => "step",
+                    Line::Epoch(_) => "epoch",
+                    Line::Checkpoint(_) => "checkpoint",
+                    Line::Restart(_) => "restart",
+                };
+                (kind.to_string(), l.global_step())
             })
             .collect();
         let expected = [

@@ -325,7 +325,7 @@ mod tests {
             weights: Bytes::new(),
             optimizer: Bytes::new(),
             teacher: None,
-            summary: serde_json::Value::Null,
+            summary: records::EpochSummary::default(),
             pictures: Vec::new(),
             num_samples: 0,
         }

@@ -243,7 +243,7 @@ pub struct Agreed {
     /// The epoch's teacher, for a checkpoint inside it (when the epoch has one).
     pub teacher: Option<Bytes>,
     /// The epoch's figures: all of them at its end, its steps so far inside it.
-    pub summary: serde_json::Value,
+    pub summary: records::EpochSummary,
     /// Rank 0's validation pictures, at an epoch's end.
     pub pictures: Vec<proto::Picture>,
     pub num_samples: u64,
@@ -1083,7 +1083,7 @@ mod tests {
         let agreed = state.end_epoch(0, 0, fingerprint(7)).unwrap().unwrap();
         assert_eq!((agreed.weights_hash, &agreed.weights[..]), (7, &b"w"[..]));
         assert_eq!(agreed.weights_sha256, fingerprint(7).sha256);
-        assert_eq!(agreed.summary["images"], 0);
+        assert_eq!(agreed.summary.images, 0);
         assert_eq!(agreed.mark, Mark::epoch_start(1));
         // The agreed epoch is over: its end is not taken twice; the next one's is.
         let again = state.check_epoch_end(1, &epoch_end(0, 7));

@@ -3,6 +3,7 @@
 use std::collections::BTreeMap;
 
 use proto::{Picture, StepReport};
+use records::EpochSummary;
 
 /// One step's wall time and how it splits into waiting for data, computing and all-reducing.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -89,30 +90,29 @@ impl EpochTally {
 
     /// Mean losses over the reports that have them, the micro-batches skipped, throughput, rank 0's mean time split and the
     /// validation figures, if any.
-    pub fn summary(&self) -> serde_json::Value {
+    pub fn summary(&self) -> EpochSummary {
         let n = self.reports.max(1) as f64;
-        let losses: BTreeMap<&String, f64> = self.losses.iter().map(|(k, v)| (k, v / n)).collect();
         let total = self.rank0;
         let mean = total.divided_by(self.rank0_steps.max(1) as f64);
-        let images_per_second = if total.step > 0.0 {
-            self.images as f64 / total.step
-        } else {
-            0.0
-        };
-        let mut summary = serde_json::json!({
-            "losses": losses,
-            "images": self.images,
-            "skipped_batches": self.skipped_batches,
-            "images_per_second": images_per_second,
-            "mean_step_seconds": mean.step,
-            "mean_data_seconds": mean.data,
-            "mean_compute_seconds": mean.compute,
-            "mean_allreduce_seconds": mean.allreduce,
-        });
-        if !self.validation.is_empty() {
-            summary["validation"] = serde_json::json!(self.validation);
+        EpochSummary {
+            losses: self
+                .losses
+                .iter()
+                .map(|(k, v)| (k.clone(), v / n))
+                .collect(),
+            images: self.images,
+            skipped_batches: self.skipped_batches,
+            images_per_second: if total.step > 0.0 {
+                self.images as f64 / total.step
+            } else {
+                0.0
+            },
+            mean_step_seconds: mean.step,
+            mean_data_seconds: mean.data,
+            mean_compute_seconds: mean.compute,
+            mean_allreduce_seconds: mean.allreduce,
+            validation: self.validation.clone(),
         }
-        summary
     }
 }
 
@@ -140,15 +140,15 @@ mod tests {
         tally.add(&report(1, 3.0, 100.0));
         tally.add(&report(0, 2.0, 4.0));
         let summary = tally.summary();
-        assert_eq!(summary["losses"]["total"], 2.0);
-        assert_eq!(summary["images"], 12);
+        assert_eq!(summary.losses["total"], 2.0);
+        assert_eq!(summary.images, 12);
         // Rank 0 stepped 6 s in all for the 12 images every rank trained.
-        assert_eq!(summary["images_per_second"], 2.0);
-        assert_eq!(summary["mean_step_seconds"], 3.0);
-        assert_eq!(summary["mean_data_seconds"], 0.75);
-        assert_eq!(summary["mean_compute_seconds"], 1.5);
-        assert_eq!(summary["mean_allreduce_seconds"], 0.75);
-        assert_eq!(summary["skipped_batches"], 0);
+        assert_eq!(summary.images_per_second, 2.0);
+        assert_eq!(summary.mean_step_seconds, 3.0);
+        assert_eq!(summary.mean_data_seconds, 0.75);
+        assert_eq!(summary.mean_compute_seconds, 1.5);
+        assert_eq!(summary.mean_allreduce_seconds, 0.75);
+        assert_eq!(summary.skipped_batches, 0);
     }
 
     #[test]
@@ -165,15 +165,15 @@ mod tests {
             ..report(0, 3.0, 2.0)
         });
         let summary = tally.summary();
-        assert_eq!(summary["losses"]["total"], 2.0);
-        assert_eq!(summary["skipped_batches"], 3);
-        assert_eq!(summary["images"], 8);
+        assert_eq!(summary.losses["total"], 2.0);
+        assert_eq!(summary.skipped_batches, 3);
+        assert_eq!(summary.images, 8);
     }
 
     #[test]
     fn an_empty_epoch_summarises_to_zeros() {
         let summary = EpochTally::default().summary();
-        assert_eq!(summary["images_per_second"], 0.0);
-        assert_eq!(summary["mean_step_seconds"], 0.0);
+        assert_eq!(summary.images_per_second, 0.0);
+        assert_eq!(summary.mean_step_seconds, 0.0);
     }
 }

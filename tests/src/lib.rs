@@ -7,6 +7,7 @@ use std::process::{Command, Output};
 use std::sync::{Mutex, MutexGuard, OnceLock};
 
 use data::synth::{SynthConfig, generate};
+use records::{EpochLine, Line, StepLine};
 
 pub mod remote;
 
@@ -224,25 +225,40 @@ pub fn relative_difference(a: &BTreeMap<String, Vec<f32>>, b: &BTreeMap<String, 
     diff / scale.max(f64::MIN_POSITIVE)
 }
 
-/// The metrics lines of `kind` (`step` or `epoch`).
-pub fn metrics(out: &Path, kind: &str) -> Vec<serde_json::Value> {
-    let text = std::fs::read_to_string(out.join("metrics.jsonl")).expect("metrics.jsonl");
-    text.lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("a JSON line"))
-        .filter(|v| v["kind"] == kind)
+/// The lines of `out`'s metrics.jsonl that parse (none before the file exists; a last line
+/// the coordinator is still writing is left out).
+pub fn metric_lines(out: &Path) -> Vec<Line> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap_or_default();
+    records::lines(&text)
+}
+
+/// The step lines of `out`'s metrics.jsonl.
+pub fn step_lines(out: &Path) -> Vec<StepLine> {
+    let steps = metric_lines(out).into_iter();
+    steps
+        .filter_map(|l| if let Line::Step(s) = l { Some(s) } else { None })
+        .collect()
+}
+
+/// The epoch lines of `out`'s metrics.jsonl.
+pub fn epoch_lines(out: &Path) -> Vec<EpochLine> {
+    let epochs = metric_lines(out).into_iter();
+    epochs
+        .filter_map(|l| {
+            if let Line::Epoch(e) = l {
+                Some(e)
+            } else {
+                None
+            }
+        })
         .collect()
 }
 
 /// Each step line's (rank, global step) in `out`'s metrics.jsonl, sorted.
 pub fn recorded_steps(out: &Path) -> Vec<(u64, u64)> {
-    let mut steps: Vec<(u64, u64)> = metrics(out, "step")
+    let mut steps: Vec<(u64, u64)> = step_lines(out)
         .iter()
-        .map(|s| {
-            (
-                s["rank"].as_u64().unwrap(),
-                s["global_step"].as_u64().unwrap(),
-            )
-        })
+        .map(|s| (u64::from(s.rank), s.global_step))
         .collect();
     steps.sort();
     steps

@@ -8,6 +8,7 @@ use burn::backend::Autodiff;
 use config::TrainConfig;
 use integration::*;
 use model::train::Replica;
+use records::Line;
 
 type Backend = Autodiff<model::backend::Cpu>;
 
@@ -21,16 +22,15 @@ fn training_checkpoints_and_resume_as_if_never_stopped() {
     );
 
     // Every worker reported every step; both epochs were checkpointed.
-    let steps = metrics(straight.path(), "step");
+    let steps = step_lines(straight.path());
     assert_eq!(steps.len(), 2 * 2 * 2, "2 workers x 2 epochs x 2 steps");
     for step in &steps {
-        let total = step["losses"]["total"].as_f64().unwrap();
-        assert!(total.is_finite() && total > 0.0, "{step}");
-        let parts = ["data_seconds", "compute_seconds", "allreduce_seconds"]
-            .map(|k| step[k].as_f64().unwrap());
-        assert!(parts.iter().sum::<f64>() <= step["step_seconds"].as_f64().unwrap() + 1e-6);
+        let total = step.losses["total"];
+        assert!(total.is_finite() && total > 0.0, "{step:?}");
+        let parts = step.data_seconds + step.compute_seconds + step.allreduce_seconds;
+        assert!(parts <= step.step_seconds + 1e-6, "{step:?}");
     }
-    assert_eq!(metrics(straight.path(), "epoch").len(), 2);
+    assert_eq!(epoch_lines(straight.path()).len(), 2);
     let last = checkpoint(straight.path(), 1);
     let state = read_json(&last.join("state.json"));
     assert_eq!(state["epoch"], 1);
@@ -71,7 +71,7 @@ fn training_checkpoints_and_resume_as_if_never_stopped() {
         "resumed run ends bit-identical to the straight one"
     );
     assert_eq!(
-        metrics(stopped.path(), "step").len(),
+        step_lines(stopped.path()).len(),
         8,
         "metrics continue the file"
     );
@@ -280,7 +280,7 @@ fn every_encoder_trains_with_the_hr_decoder() {
         let config = read_json(&checkpoint(out.path(), 0).join("config.json"));
         assert_eq!(config["model"]["encoder"], encoder);
         assert_eq!(config["model"]["decoder"], "hr");
-        assert_eq!(metrics(out.path(), "step").len(), 2 * 2, "{encoder}");
+        assert_eq!(step_lines(out.path()).len(), 2 * 2, "{encoder}");
     }
 }
 
@@ -309,9 +309,10 @@ fn validation_figures_are_the_whole_splits_whatever_the_workers() {
         let flags = ["--val-split", val_split.to_str().unwrap()];
         let gt = ["--val-gt", val_gt.to_str().unwrap(), "--epochs", "1"];
         train(&out, &[shape, &flags, &gt].concat());
-        let epoch = &metrics(&out, "epoch")[0];
+        let epoch = epoch_lines(&out).remove(0);
         let recorded = read_json(&checkpoint(&out, 0).join("metrics.json"));
-        assert_eq!(recorded["validation"], epoch["summary"]["validation"]);
+        let recorded: records::EpochSummary = serde_json::from_value(recorded).unwrap();
+        assert_eq!(recorded, epoch.summary);
         // TensorBoard's file holds the figures and rank 0's pictures (the coordinator's unit
         // test reads such a file back with TensorBoard itself).
         let events = std::fs::read_dir(out.join("tensorboard"))
@@ -328,7 +329,7 @@ fn validation_figures_are_the_whole_splits_whatever_the_workers() {
         ] {
             assert!(holds(needle), "{}", String::from_utf8_lossy(needle));
         }
-        epoch["summary"]["validation"].clone()
+        epoch.summary.validation
     };
     let two = validation("two", &["--workers", "2", "--batch-size", "1"]);
     let one = validation(
@@ -336,14 +337,14 @@ fn validation_figures_are_the_whole_splits_whatever_the_workers() {
         &["--workers", "1", "--batch-size", "1", "--grad-accum", "2"],
     );
     for name in ["loss", "photometric", "smoothness", "abs_rel", "rmse", "a1"] {
-        let (a, b) = (two[name].as_f64().unwrap(), one[name].as_f64().unwrap());
-        assert!(a.is_finite() && a >= 0.0, "{name}: {two}");
+        let (a, b) = (two[name], one[name]);
+        assert!(a.is_finite() && a >= 0.0, "{name}: {two:?}");
         assert!(
             (a - b).abs() <= 1e-5 * b.abs().max(1.0),
-            "{name}: {two} vs {one}"
+            "{name}: {two:?} vs {one:?}"
         );
     }
-    assert!(two["a1"].as_f64().unwrap() <= 1.0, "{two}");
+    assert!(two["a1"] <= 1.0, "{two:?}");
 }
 
 #[test]
@@ -371,23 +372,16 @@ fn batches_emptied_by_skip_bad_are_counted_and_never_trained_on() {
     ];
     train_on(&root, out.path(), &[&flags[..], &BASELINE].concat());
 
-    let steps = metrics(out.path(), "step");
-    let skipped: Vec<_> = steps
-        .iter()
-        .filter(|s| s["skipped_batches"].as_u64().unwrap() > 0)
-        .collect();
+    let steps = step_lines(out.path());
+    let skipped: Vec<_> = steps.iter().filter(|s| s.skipped_batches > 0).collect();
     assert!(!skipped.is_empty(), "no batch was emptied: {steps:?}");
     for step in &skipped {
-        assert_eq!(step["images"], 0, "{step}");
-        assert!(step["losses"].as_object().unwrap().is_empty(), "{step}");
+        assert_eq!(step.images, 0, "{step:?}");
+        assert!(step.losses.is_empty(), "{step:?}");
     }
-    let counted: u64 = metrics(out.path(), "epoch")
+    let counted: u64 = epoch_lines(out.path())
         .iter()
-        .map(|e| {
-            e["summary"]["skipped_batches"]
-                .as_u64()
-                .expect("counted per epoch")
-        })
+        .map(|e| e.summary.skipped_batches)
         .sum();
     assert_eq!(counted, skipped.len() as u64);
     let weights = read_tensors(&checkpoint(out.path(), 1).join("weights.safetensors"));
@@ -458,7 +452,9 @@ fn checkpoints_inside_epochs_resume_as_if_never_stopped() {
         (Some(1), Some(1))
     );
     assert_eq!(inside["global_step"], 3);
-    assert_eq!(metrics(straight.path(), "checkpoint").len(), 2);
+    let inside = metric_lines(straight.path());
+    let inside = inside.iter().filter(|l| matches!(l, Line::Checkpoint(_)));
+    assert_eq!(inside.count(), 2);
     let finished = read_json(&checkpoint(straight.path(), 1).join("state.json"));
 
     for (index, resumed_from) in [(0, written[0]), (2, written[2])] {
@@ -478,6 +474,6 @@ fn checkpoints_inside_epochs_resume_as_if_never_stopped() {
         let each_once: Vec<(u64, u64)> =
             (0..2).flat_map(|r| (1..=4).map(move |s| (r, s))).collect();
         assert_eq!(steps, each_once, "resumed from {resumed_from}");
-        assert_eq!(metrics(out.path(), "epoch").len(), 2);
+        assert_eq!(epoch_lines(out.path()).len(), 2);
     }
 }

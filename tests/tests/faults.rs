@@ -13,6 +13,7 @@ use integration::remote::{Running, start_coordinator, start_worker};
 use integration::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use records::Line;
 
 /// The workers' --heartbeat-patience in these tests (60 s by default), through the
 /// environment the coordinator's local workers inherit.
@@ -244,7 +245,9 @@ fn a_worker_lost_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_lost()
             expected,
             "SIG{fault} after step {global_step}: the run ends elsewhere than the clean one"
         );
-        assert_eq!(metrics(out.path(), "restart").len(), 1);
+        let lines = metric_lines(out.path());
+        let restarts = lines.iter().filter(|l| matches!(l, Line::Restart(_)));
+        assert_eq!(restarts.count(), 1);
         assert_each_step_recorded(out.path(), global_step);
         eprintln!(
             "SIG{fault} to a worker after step {global_step}: ring re-formed {recovered:.1?} \
@@ -261,9 +264,7 @@ fn lose_a_worker(out: &Path, fault: &str, global_step: u64) -> Duration {
     let mut run = LocalRun::start(out, KILL_EPOCHS, &RESTARTS);
     let victim = run.worker_pids(2)[1];
     wait_for(STARTUP_BOUND, "the step before the fault", || {
-        metrics(out, "step")
-            .iter()
-            .any(|s| s["global_step"] == global_step)
+        step_lines(out).iter().any(|s| s.global_step == global_step)
     });
     signal(fault, victim);
     let sent = Instant::now();
@@ -288,9 +289,7 @@ fn lose_a_remote_worker(out: &Path, global_step: u64) -> Duration {
     let _first = Running(start_worker(out, "0", &address, 0));
     let second = Running(start_worker(out, "1", &address, 0));
     wait_for(STARTUP_BOUND, "the step before the kill", || {
-        metrics(out, "step")
-            .iter()
-            .any(|s| s["global_step"] == global_step)
+        step_lines(out).iter().any(|s| s.global_step == global_step)
     });
     signal("KILL", second.0.id());
     let killed = Instant::now();
@@ -497,10 +496,7 @@ fn forward(stderr: ChildStderr) -> mpsc::Receiver<String> {
 /// Whether metrics.jsonl has a step line (the file grows as this reads: a last line may be
 /// incomplete).
 fn has_step_line(out: &Path) -> bool {
-    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap_or_default();
-    text.lines().any(|line| {
-        serde_json::from_str::<serde_json::Value>(line).is_ok_and(|v| v["kind"] == "step")
-    })
+    !step_lines(out).is_empty()
 }
 
 /// Polls `done` until it holds; panics after `limit`.

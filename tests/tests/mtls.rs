@@ -49,6 +49,6 @@ fn a_run_with_mutual_tls_trains() {
     let output = train(&run, &[&flags[..], &tls[..]].concat());
     let log = String::from_utf8_lossy(&output.stderr);
     assert!(log.contains("serving on https://"), "{log}");
-    assert_eq!(metrics(&run, "step").len(), 2 * 2, "2 workers x 2 steps");
+    assert_eq!(step_lines(&run).len(), 2 * 2, "2 workers x 2 steps");
     assert!(checkpoint(&run, 0).join("weights.safetensors").is_file());
 }

@@ -22,7 +22,7 @@ use clap::Parser;
 use config::{BackendKind, TrainConfig};
 use proto::auth::Token;
 use proto::tls::{TlsArgs, TlsFiles};
-use proto::{PROTOCOL_VERSION, Phase, RegisterRequest};
+use proto::{PROTOCOL_VERSION, Phase, RegisterReply, RegisterRequest};
 
 use deadlines::Deadlines;
 use heartbeat::Position;
@@ -87,15 +87,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
-    if !args.gpu.apply()? && args.gpu.any() {
-        tracing::warn!("the GPU runtime options are ignored: no GPU backend in this build");
-    }
-    if let (BackendKind::Cuda, Some(line)) = (args.backend, args.gpu.describe_convolutions()) {
-        tracing::info!("{line}");
-    }
-    // A worker that cannot train must not take a rank: the others would wait for it.
-    model::backend::check_device(args.backend, args.device)
-        .with_context(|| format!("--backend {} --device {}", args.backend, args.device))?;
+    check_device(&args)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -104,27 +96,9 @@ fn run(args: Args) -> Result<()> {
     let tls = args.tls.files(args.tls_domain.clone())?;
     // The Peer service is up before registering, so that its address is real.
     let (inbox, advertised) = runtime.block_on(serve_peer(&args, &token, tls.as_ref()))?;
-    let mut session = runtime.block_on(Session::connect(
-        &args.coordinator,
-        &token,
-        tls.as_ref(),
-        args.deadlines.calls(),
-    ))?;
-    let registration = runtime
-        .block_on(session.register(RegisterRequest {
-            protocol_version: PROTOCOL_VERSION,
-            peer_address: advertised.clone(),
-            hostname: std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".to_string()),
-            backend: args.backend.to_string(),
-            device: args.device as u32,
-            pid: std::process::id(),
-        }))
-        .context("registering with the coordinator")?;
+    let (mut session, registration) =
+        runtime.block_on(register(&args, &token, tls.as_ref(), advertised))?;
     let rank = registration.rank;
-    tracing::info!(
-        "rank {rank} of {}, peer service at {advertised}",
-        registration.world_size
-    );
     let config = received_config(&registration.config_json, &args)?;
     let position = Arc::new(Mutex::new(Position {
         phase: Phase::Starting,
@@ -136,13 +110,7 @@ fn run(args: Args) -> Result<()> {
         heartbeat::start(session.clone(), rank, Arc::clone(&position), patience)
     });
     let ring = RingJoin {
-        place: Place {
-            rank: rank as usize,
-            world: registration.world_size as usize,
-            run: registration.run_id.clone(),
-            next_address: registration.next_peer.clone(),
-            prev_address: registration.prev_peer.clone(),
-        },
+        place: place_in_ring(&registration),
         options: args.deadlines.ring(),
         inbox,
         token,
@@ -164,6 +132,58 @@ fn run(args: Args) -> Result<()> {
     }
     // Else the coordinator stopped the run, and knows, or it went silent, and cannot hear.
     outcome.map_err(|e| with_stop_reason(e, &stopped))
+}
+
+/// Applies the GPU runtime options and checks the device: a worker that cannot train must
+/// not take a rank, as the others would wait for it.
+fn check_device(args: &Args) -> Result<()> {
+    if !args.gpu.apply()? && args.gpu.any() {
+        tracing::warn!("the GPU runtime options are ignored: no GPU backend in this build");
+    }
+    if let (BackendKind::Cuda, Some(line)) = (args.backend, args.gpu.describe_convolutions()) {
+        tracing::info!("{line}");
+    }
+    model::backend::check_device(args.backend, args.device)
+        .with_context(|| format!("--backend {} --device {}", args.backend, args.device))
+}
+
+/// Connects to the coordinator and takes a rank, the Peer service reachable at `advertised`.
+async fn register(
+    args: &Args,
+    token: &Token,
+    tls: Option<&TlsFiles>,
+    advertised: String,
+) -> Result<(Session, RegisterReply)> {
+    let mut session =
+        Session::connect(&args.coordinator, token, tls, args.deadlines.calls()).await?;
+    let registration = session
+        .register(RegisterRequest {
+            protocol_version: PROTOCOL_VERSION,
+            peer_address: advertised.clone(),
+            hostname: std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".to_string()),
+            backend: args.backend.to_string(),
+            device: args.device as u32,
+            pid: std::process::id(),
+        })
+        .await
+        .context("registering with the coordinator")?;
+    tracing::info!(
+        "rank {} of {}, peer service at {advertised}",
+        registration.rank,
+        registration.world_size
+    );
+    Ok((session, registration))
+}
+
+/// Where the coordinator placed this rank in the ring.
+fn place_in_ring(registration: &RegisterReply) -> Place {
+    Place {
+        rank: registration.rank as usize,
+        world: registration.world_size as usize,
+        run: registration.run_id.clone(),
+        next_address: registration.next_peer.clone(),
+        prev_address: registration.prev_peer.clone(),
+    }
 }
 
 /// `error`, and why the run was stopped where that is not already its cause: a rank whose

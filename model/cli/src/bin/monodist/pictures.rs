@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use indicatif::ProgressBar;
 
-use super::{InferenceArgs, load_checkpoint, progress_bar};
+use crate::inference::{InferenceArgs, load_checkpoint};
+use crate::progress_bar;
 use data::image_io::{ImageFormat, write_rgb};
 use data::npy::{Array, write_npy};
 use eval::colormap::{magma, red_blue};
