@@ -40,7 +40,7 @@ use config::checkpoint_files::{CONFIG, MANIFEST, METRICS, OPTIMIZER, STATE, TEAC
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::mark::Mark;
+use crate::mark::{Mark, Point};
 use crate::run_folder::{Record, RunFolder};
 
 /// What a manifest lists, besides [`TEACHER`] where there is one.
@@ -128,7 +128,7 @@ fn listing(skipped: &[Skipped]) -> String {
 /// Where the run stands at a checkpoint: enough to continue as if never stopped (the data
 /// order of every epoch follows from `seed` and the epoch index alone).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Position {
+pub struct Recorded {
     /// The epoch the checkpoint is of, 0-based: completed, unless `step` says otherwise.
     pub epoch: usize,
     /// The steps of `epoch` done, for a checkpoint inside it (`--save-every-steps`); absent at
@@ -146,15 +146,25 @@ pub struct Position {
     pub protocol_version: u32,
 }
 
-impl Position {
+impl Recorded {
     /// Where the run goes on from this checkpoint.
     pub fn mark(&self) -> Mark {
         match self.step {
             None => Mark::epoch_start(self.epoch + 1),
-            Some(steps) => Mark {
+            Some(step) => Mark {
                 epoch: self.epoch,
-                steps,
+                step,
             },
+        }
+    }
+
+    /// Where the run goes on from this checkpoint, with the run's steps up to it.
+    pub fn point(&self) -> Point {
+        let Mark { epoch, step } = self.mark();
+        Point {
+            epoch,
+            step,
+            global_step: self.global_step,
         }
     }
 }
@@ -162,7 +172,7 @@ impl Position {
 /// The checkpoint folder's name: `epoch-0003` after three epochs, `epoch-0004-step-000120`
 /// 120 steps into the fourth (numbered from 1, as the logs do).
 fn dir_name(mark: Mark) -> String {
-    match mark.steps {
+    match mark.step {
         0 => format!("epoch-{:04}", mark.epoch),
         steps => format!("epoch-{:04}-step-{steps:06}", mark.epoch + 1),
     }
@@ -181,14 +191,14 @@ fn parse_dir_name(name: &str) -> Option<Mark> {
             )
         }
     };
-    Some(Mark { epoch, steps })
+    Some(Mark { epoch, step: steps })
 }
 
-/// `state.json`: the position and the digest of the agreed weights.
+/// `state.json`: what the checkpoint records of the run, and the digest of the agreed weights.
 #[derive(Serialize, Deserialize)]
 struct State {
     #[serde(flatten)]
-    position: Position,
+    recorded: Recorded,
     weights_sha256: String,
 }
 
@@ -196,7 +206,7 @@ struct State {
 pub struct Checkpoint {
     pub dir: PathBuf,
     pub config: TrainConfig,
-    pub position: Position,
+    pub recorded: Recorded,
     pub weights: Vec<u8>,
     pub optimizer: Vec<u8>,
     /// The teacher of a checkpoint inside a distilling epoch.
@@ -263,12 +273,12 @@ fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
         .map_err(io(path))
 }
 
-/// Writes the checkpoint at `position` atomically; returns its folder. The weights must be
+/// Writes the checkpoint of `recorded` atomically; returns its folder. The weights must be
 /// the bytes the replicas agreed on: other bytes are refused before anything is written.
 pub fn write(
     out: &Path,
     config: &TrainConfig,
-    position: &Position,
+    recorded: &Recorded,
     contents: &Contents,
 ) -> Result<PathBuf, CheckpointError> {
     let Contents {
@@ -288,14 +298,14 @@ pub fn write(
     }
     let parent = checkpoints_dir(out);
     fs::create_dir_all(&parent).map_err(io(&parent))?;
-    let target = dir_of(out, position.mark());
+    let target = dir_of(out, recorded.mark());
     let temp = temp_for(&target);
     if temp.exists() {
         fs::remove_dir_all(&temp).map_err(io(&temp))?;
     }
     fs::create_dir(&temp).map_err(io(&temp))?;
     let state = State {
-        position: position.clone(),
+        recorded: recorded.clone(),
         weights_sha256: weights_sha256.clone(),
     };
     let (config, metrics, state) = (json(config)?, json(metrics)?, json(&state)?);
@@ -396,10 +406,10 @@ pub fn load(dir: &Path) -> Result<Checkpoint, Rejection> {
     // Fields added since it was written take their defaults.
     let config = TrainConfig::from_recorded_json(&String::from_utf8_lossy(&config))
         .map_err(json_in(CONFIG))?;
-    let position = state.position;
+    let recorded = state.recorded;
     let teacher = match digests.contains_key(TEACHER) {
         true => Some(verified(TEACHER)?),
-        false if position.step.is_some() && config.distillation_weight(position.epoch) > 0.0 => {
+        false if recorded.step.is_some() && config.distillation_weight(recorded.epoch) > 0.0 => {
             return Err(Rejection::Missing(TEACHER));
         }
         false => None,
@@ -407,7 +417,7 @@ pub fn load(dir: &Path) -> Result<Checkpoint, Rejection> {
     Ok(Checkpoint {
         dir: dir.to_path_buf(),
         config,
-        position,
+        recorded,
         weights,
         optimizer,
         teacher,
@@ -529,8 +539,8 @@ fn remove_older(
 mod tests {
     use super::*;
 
-    fn position(epoch: usize) -> Position {
-        Position {
+    fn position(epoch: usize) -> Recorded {
+        Recorded {
             epoch,
             step: None,
             global_step: 10 * (epoch as u64 + 1),
@@ -576,7 +586,7 @@ mod tests {
             teacher,
             metrics: &records::EpochSummary::default(),
         };
-        let position = Position {
+        let position = Recorded {
             step: Some(steps),
             ..position(epoch)
         };
@@ -664,7 +674,7 @@ mod tests {
         let found = latest(out.path()).unwrap();
         assert!(found.skipped.is_empty());
         let checkpoint = found.checkpoint;
-        assert_eq!(checkpoint.position, position(1));
+        assert_eq!(checkpoint.recorded, position(1));
         assert_eq!(checkpoint.weights, vec![1u8; 3]);
         assert_eq!(checkpoint.optimizer, b"opt");
         assert_eq!(checkpoint.config, config);
@@ -689,7 +699,7 @@ mod tests {
         let newest = epoch_dir(out.path(), 1);
         flip_four_bytes(&newest.join(WEIGHTS));
         let found = latest(out.path()).unwrap();
-        assert_eq!(found.checkpoint.position, position(0));
+        assert_eq!(found.checkpoint.recorded, position(0));
         assert_eq!(found.checkpoint.weights, vec![0u8; 3]);
         let [skipped] = &found.skipped[..] else {
             panic!("one skipped: {:?}", found.skipped)
@@ -744,7 +754,7 @@ mod tests {
         let leftover = checkpoints_dir(out.path()).join(".epoch-0002.tmp");
         fs::create_dir_all(&leftover).unwrap();
         fs::write(leftover.join(WEIGHTS), b"partial").unwrap();
-        assert_eq!(latest(out.path()).unwrap().checkpoint.position, position(0));
+        assert_eq!(latest(out.path()).unwrap().checkpoint.recorded, position(0));
         assert_eq!(
             remove_leftovers(out.path()).unwrap(),
             vec![leftover.clone()]
@@ -795,19 +805,13 @@ mod tests {
         write_inside(out.path(), 1, 5, Some(b"older"));
         let found = latest(out.path()).unwrap().checkpoint;
         assert_eq!(found.dir, inside);
-        assert_eq!(
-            found.position.mark(),
-            Mark {
-                epoch: 1,
-                steps: 20
-            }
-        );
+        assert_eq!(found.recorded.mark(), Mark { epoch: 1, step: 20 });
         assert_eq!(found.teacher.as_deref(), Some(&b"teacher"[..]));
         assert_eq!(found.weights, vec![120u8; 3]);
         // The epoch's own checkpoint comes after every one inside it.
         write_epoch(out.path(), 1);
         let found = latest(out.path()).unwrap().checkpoint;
-        assert_eq!(found.position.mark(), Mark::epoch_start(2));
+        assert_eq!(found.recorded.mark(), Mark::epoch_start(2));
         assert_eq!(found.teacher, None);
         // A damaged teacher fails its digest; a distilling one without any is refused.
         flip_four_bytes(&inside.join(TEACHER));
@@ -821,7 +825,10 @@ mod tests {
         );
         let write_and_prune = |steps: u64| {
             write_inside(out.path(), 2, steps, Some(b"t"));
-            let written = Mark { epoch: 2, steps };
+            let written = Mark {
+                epoch: 2,
+                step: steps,
+            };
             prune(out.path(), written, NonZeroUsize::new(2).unwrap());
         };
         write_and_prune(10);
@@ -836,9 +843,9 @@ mod tests {
             Mark::epoch_start(3),
             Mark {
                 epoch: 3,
-                steps: 120,
+                step: 120,
             },
-            Mark { epoch: 0, steps: 1 },
+            Mark { epoch: 0, step: 1 },
         ] {
             assert_eq!(parse_dir_name(&dir_name(mark)), Some(mark));
         }

@@ -1531,7 +1531,7 @@ mod tests {
     /// weights: the coordinator never reads them), and its folder.
     fn checkpoint_of(out: &Path, config: &TrainConfig) -> PathBuf {
         use sha2::Digest;
-        let position = crate::checkpoint::Position {
+        let position = crate::checkpoint::Recorded {
             epoch: 0,
             step: None,
             global_step: 4,

@@ -245,41 +245,38 @@ fn resumed(args: &Args) -> Result<Beginning> {
     }
     let recorded_shape = (found.config.workers, found.config.steps_per_epoch);
     let config = args.resume_config(found.config)?;
-    let mark = found.position.mark();
     let start = Start {
-        epoch: mark.epoch,
-        step: mark.steps,
-        global_step: found.position.global_step,
+        at: found.recorded.point(),
         resume: true,
     };
-    if start.epoch >= config.epochs {
+    if start.at.epoch >= config.epochs {
         bail!(
             "{} completed epoch {} of {}: nothing left to train (raise --epochs)",
             found.dir.display(),
-            start.epoch,
+            start.at.epoch,
             config.epochs
         );
     }
-    if start.step > 0 && (config.workers, config.steps_per_epoch) != recorded_shape {
+    if start.at.step > 0 && (config.workers, config.steps_per_epoch) != recorded_shape {
         bail!(
             "{} is a checkpoint inside epoch {}: its epoch goes on only with the same \
              --workers and --steps (resume from an epoch's checkpoint to change them)",
             found.dir.display(),
-            start.epoch + 1
+            start.at.epoch + 1
         );
     }
     tracing::info!(
         "resuming {} at step {} of epoch {} (step {} of the run)",
         found.dir.display(),
-        start.step + 1,
-        start.epoch + 1,
-        start.global_step
+        start.at.step + 1,
+        start.at.epoch + 1,
+        start.at.global_step
     );
     let initial = Some(Initial {
         weights: Bytes::from(found.weights),
         optimizer: Bytes::from(found.optimizer),
         teacher: found.teacher.map(Bytes::from),
-        steps: start.step,
+        step: start.at.step,
     });
     Ok(Beginning {
         config,
@@ -296,7 +293,7 @@ fn log_plan(config: &TrainConfig, start: &Start) {
         config.batch_size,
         config.width,
         config.height,
-        start.epoch + 1,
+        start.at.epoch + 1,
         config.epochs,
         config.epochs,
         config

@@ -103,7 +103,7 @@ impl Metrics {
     pub fn with_tensorboard(mut self, dir: &Path, workers: usize) -> std::io::Result<Self> {
         let mut events = EventWriter::create(dir)?;
         if self.start.resume {
-            events.restart_at(self.start.global_step + 1)?;
+            events.restart_at(self.start.at.global_step + 1)?;
         }
         self.tensorboard = Some(Curves { events, workers });
         Ok(self)
@@ -128,9 +128,9 @@ impl Metrics {
     fn record(&mut self, event: Event) -> std::io::Result<()> {
         match event {
             Event::Plan { steps_per_epoch } => {
-                let epochs = (self.epochs - self.start.epoch) as u64;
+                let epochs = (self.epochs - self.start.at.epoch) as u64;
                 self.bar
-                    .set_length(steps_per_epoch * epochs - self.start.step);
+                    .set_length(steps_per_epoch * epochs - self.start.at.step);
                 self.bar.set_message("training");
                 Ok(())
             }
@@ -148,7 +148,7 @@ impl Metrics {
                     hash,
                     checkpoint: &checkpoint,
                 };
-                match mark.steps {
+                match mark.step {
                     0 => {
                         let epoch = mark.epoch as u32;
                         self.record_epoch(epoch, &written, &summary, &pictures)
@@ -294,7 +294,7 @@ impl Metrics {
         } = *written;
         self.write(Line::Checkpoint(CheckpointLine {
             epoch: mark.epoch as u32 + 1,
-            step: mark.steps,
+            step: mark.step,
             global_step,
             weights_hash: format!("{hash:016x}"),
             checkpoint: checkpoint.to_path_buf(),
@@ -302,7 +302,7 @@ impl Metrics {
         self.bar.suspend(|| {
             tracing::info!(
                 "step {} of epoch {}: checkpoint {}",
-                mark.steps,
+                mark.step,
                 mark.epoch + 1,
                 checkpoint.display()
             )
@@ -316,7 +316,8 @@ impl Metrics {
 /// file or the new one.
 fn keep_until(path: &Path, start: &Start) -> std::io::Result<()> {
     let text = std::fs::read_to_string(path)?;
-    let kept = |line: &str| Line::parse(line).is_some_and(|l| l.global_step() <= start.global_step);
+    let kept =
+        |line: &str| Line::parse(line).is_some_and(|l| l.global_step() <= start.at.global_step);
     let mut kept_text = String::new();
     for line in text.lines().filter(|line| kept(line)) {
         kept_text.push_str(line);
@@ -413,6 +414,7 @@ fn epoch_scalars(summary: &EpochSummary) -> Vec<(String, f64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mark::Point;
 
     /// The checkpoint event of the end of 0-based `epoch`, after `global_step` steps.
     fn epoch_end(epoch: usize, global_step: u64, summary: EpochSummary) -> Event {
@@ -461,10 +463,12 @@ mod tests {
         drop(metrics);
         // A resumed run appends to the same file.
         let start = Start {
-            epoch: 1,
-            global_step: 3,
+            at: Point {
+                epoch: 1,
+                step: 0,
+                global_step: 3,
+            },
             resume: true,
-            ..Start::fresh()
         };
         let mut resumed = Metrics::open(&path, &start, 2).unwrap();
         resumed.record(Event::Step(StepReport::default())).unwrap();
@@ -596,7 +600,7 @@ mod tests {
         metrics.record(step(3)).unwrap();
         metrics.record(step(4)).unwrap();
         let inside = Event::Checkpoint {
-            mark: Mark { epoch: 1, steps: 2 },
+            mark: Mark { epoch: 1, step: 2 },
             global_step: 4,
             hash: 1,
             checkpoint: "epoch-0002-step-000002".into(),
@@ -613,9 +617,11 @@ mod tests {
             .write_all(b"{\"kind\": \"st")
             .unwrap();
         let start = Start {
-            epoch: 1,
-            step: 2,
-            global_step: 4,
+            at: Point {
+                epoch: 1,
+                step: 2,
+                global_step: 4,
+            },
             resume: true,
         };
         let mut resumed = Metrics::open(&path, &start, 3).unwrap();

@@ -9,13 +9,7 @@
 //! allowed), the others load it, and the run goes on after that step. The data order
 //! depends on the step alone, so the run ends as one without the fault would.
 
-/// Where a rank stands: the steps of the run, and of `epoch`, it completed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Point {
-    pub epoch: u32,
-    pub step: u64,
-    pub global_step: u64,
-}
+use crate::mark::Point;
 
 /// A re-formed ring: its generation, where it goes on, who donates and who loads.
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use config::TrainConfig;
 use tokio::sync::{mpsc, watch};
 
-use crate::mark::Mark;
+use crate::mark::Point;
 use crate::metrics::Event;
 use crate::state::{Initial, RunState, STALL_FACTOR, StateError};
 
@@ -17,17 +17,8 @@ impl Start {
     /// A fresh run's: from the start.
     pub fn fresh() -> Start {
         Start {
-            epoch: 0,
-            step: 0,
-            global_step: 0,
+            at: Point::ORIGIN,
             resume: false,
-        }
-    }
-
-    pub fn mark(&self) -> Mark {
-        Mark {
-            epoch: self.epoch,
-            steps: self.step,
         }
     }
 }
@@ -35,12 +26,9 @@ impl Start {
 /// Where training starts.
 #[derive(Clone, Debug)]
 pub struct Start {
-    /// First epoch to train, 0-based.
-    pub epoch: usize,
-    /// Its steps done before (a resume from a checkpoint inside it).
-    pub step: u64,
-    /// Optimiser steps of the run before this start.
-    pub global_step: u64,
+    /// The first epoch to train (0-based), its steps done before (a resume from a checkpoint
+    /// inside it) and the run's optimiser steps before this start.
+    pub at: Point,
     /// A checkpoint provides the initial weights and optimizer state.
     pub resume: bool,
 }
@@ -70,7 +58,7 @@ impl Run {
         initial: Option<Initial>,
     ) -> Self {
         let config_json = serde_json::to_string(&config).expect("TrainConfig serialises");
-        let epochs = start.epoch as u32..config.epochs as u32;
+        let epochs = start.at.epoch as u32..config.epochs as u32;
         let state = RunState::new(config.workers, epochs, initial, config.max_restarts);
         Run {
             config,
@@ -148,7 +136,7 @@ impl Run {
     /// else the one it resumed.
     pub fn last_checkpoint(&self) -> Option<PathBuf> {
         let written = self.read(RunState::checkpointed);
-        let resumed = self.start.resume.then(|| self.start.mark());
+        let resumed = self.start.resume.then(|| self.start.at.mark());
         written
             .or(resumed)
             .map(|mark| crate::checkpoint::dir_of(&self.out, mark))
@@ -247,6 +235,7 @@ mod tests {
     use bytes::Bytes;
 
     use super::*;
+    use crate::mark::Mark;
 
     fn run(workers: usize) -> Arc<Run> {
         let mut config = TrainConfig::baseline("d".into(), "s".into());
@@ -290,16 +279,18 @@ mod tests {
         fresh.update(|state| state.checkpoint_written(&agreed(Mark::epoch_start(2))));
         let second = PathBuf::from("out/checkpoints/epoch-0002");
         assert_eq!(fresh.last_checkpoint(), Some(second));
-        let inside = Mark { epoch: 2, steps: 7 };
+        let inside = Mark { epoch: 2, step: 7 };
         fresh.update(|state| state.checkpoint_written(&agreed(inside)));
         let third = PathBuf::from("out/checkpoints/epoch-0003-step-000007");
         assert_eq!(fresh.last_checkpoint(), Some(third));
         let mut config = TrainConfig::baseline("d".into(), "s".into());
         config.epochs = 5;
         let start = Start {
-            epoch: 3,
-            step: 0,
-            global_step: 12,
+            at: Point {
+                epoch: 3,
+                step: 0,
+                global_step: 12,
+            },
             resume: true,
         };
         let (events, _) = mpsc::unbounded_channel();
@@ -307,7 +298,7 @@ mod tests {
             weights: Bytes::new(),
             optimizer: Bytes::new(),
             teacher: None,
-            steps: 0,
+            step: 0,
         });
         let resumed = Run::new(config, start, "out".into(), events, initial);
         let third = PathBuf::from("out/checkpoints/epoch-0003");
@@ -319,7 +310,7 @@ mod tests {
         crate::state::Agreed {
             mark,
             epoch: mark.epoch as u32,
-            step: mark.steps,
+            step: mark.step,
             weights_hash: 0,
             weights_sha256: String::new(),
             weights: Bytes::new(),

@@ -13,11 +13,12 @@ use proto::*;
 use tokio_stream::Stream;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-use crate::checkpoint::{self, Contents, Position};
+use crate::checkpoint::{self, Contents, Recorded};
+use crate::mark::Point;
 use crate::metrics::Event;
-use crate::recovery::{Point, Reformed};
+use crate::recovery::Reformed;
 use crate::run::Run;
-use crate::state::{Agreed, BlobKey, Fingerprint, Progress, StateError};
+use crate::state::{Agreed, BlobKey, Fingerprint, StateError};
 
 pub struct CoordinatorService {
     run: Arc<Run>,
@@ -77,7 +78,7 @@ impl CoordinatorService {
             run_id: self.run.ring_id(generation),
             next_peer,
             prev_peer,
-            start_epoch: epoch,
+            start_epoch: epoch as u32,
             start_step: step,
             global_step,
             upload_initial_weights: false,
@@ -110,7 +111,7 @@ impl CoordinatorService {
             run_id: self.run.ring_id(reformed.generation),
             next_peer,
             prev_peer,
-            epoch,
+            epoch: epoch as u32,
             step,
             global_step,
             donate: rank == reformed.donor,
@@ -207,9 +208,9 @@ impl Coordinator for CoordinatorService {
             run_id: self.run.run_id.clone(),
             next_peer,
             prev_peer,
-            start_epoch: start.epoch as u32,
-            start_step: start.step,
-            global_step: start.global_step,
+            start_epoch: start.at.epoch as u32,
+            start_step: start.at.step,
+            global_step: start.at.global_step,
             upload_initial_weights: rank == 0 && !start.resume,
             resume: start.resume,
             credential: credential.secret().to_string(),
@@ -274,11 +275,7 @@ impl Coordinator for CoordinatorService {
     ) -> Result<Response<HeartbeatReply>, Status> {
         let rank = self.caller(&request, request.get_ref().rank)?;
         let req = request.into_inner();
-        let progress = Progress {
-            phase: Phase::try_from(req.phase).unwrap_or(Phase::Unspecified),
-            epoch: req.epoch,
-            step: req.step,
-        };
+        let progress = Progress::of(&req);
         let stopped = self
             .run
             .update(|state| state.heartbeat(rank, progress, Instant::now()));
@@ -299,14 +296,14 @@ impl Coordinator for CoordinatorService {
         Ok(Response::new(StepReply {}))
     }
 
-    async fn epoch_end(
+    async fn checkpoint(
         &self,
-        request: Request<EpochEndRequest>,
-    ) -> Result<Response<EpochEndReply>, Status> {
+        request: Request<CheckpointRequest>,
+    ) -> Result<Response<CheckpointReply>, Status> {
         let rank = self.caller(&request, request.get_ref().rank)?;
         let mut req = request.into_inner();
         // A call that is not where the run is, is refused; the run goes on.
-        self.run.read(|state| state.check_epoch_end(rank, &req))?;
+        self.run.read(|state| state.check_checkpoint(rank, &req))?;
         let epoch = req.epoch;
         let pictures = std::mem::take(&mut req.pictures);
         let fingerprint = Fingerprint {
@@ -321,7 +318,7 @@ impl Coordinator for CoordinatorService {
                 if rank == 0 {
                     state.validated(&req.validation, pictures);
                 }
-                state.end_epoch(rank, epoch, fingerprint)
+                state.agree_checkpoint(rank, epoch, fingerprint)
             })
             .map_err(|e| self.stop_with(e))?;
         let mark = self.run.read(|state| state.mark_of(epoch, req.step));
@@ -332,10 +329,10 @@ impl Coordinator for CoordinatorService {
             .wait(|state| state.is_checkpointed(mark).then_some(Ok(())))
             .await?;
         // Inside an epoch the run goes on with the same teacher.
-        let next_epoch = (mark.steps == 0).then_some(mark.epoch);
+        let next_epoch = (mark.step == 0).then_some(mark.epoch);
         let last = next_epoch.is_some_and(|e| e >= self.run.config.epochs);
         let config = &self.run.config;
-        Ok(Response::new(EpochEndReply {
+        Ok(Response::new(CheckpointReply {
             load_teacher: next_epoch.is_some_and(|e| !last && config.distillation_weight(e) > 0.0),
             finished: last,
         }))
@@ -351,7 +348,7 @@ impl Coordinator for CoordinatorService {
             return Err(StateError::NotRecovering(rank).into());
         }
         let point = Point {
-            epoch: req.epoch,
+            epoch: req.epoch as usize,
             step: req.step,
             global_step: req.global_step,
         };
@@ -406,7 +403,7 @@ fn neighbours_in(peers: &[String], rank: usize) -> (String, String) {
 /// waiting for it.
 fn spawn_checkpoint(run: Arc<Run>, mut agreed: Agreed) {
     tokio::task::spawn_blocking(move || {
-        let position = position_of(&run, &agreed);
+        let recorded = recorded_at(&run, &agreed);
         // Only a distilling epoch's checkpoints inside it need its teacher.
         let teacher = agreed
             .teacher
@@ -419,12 +416,12 @@ fn spawn_checkpoint(run: Arc<Run>, mut agreed: Agreed) {
             teacher,
             metrics: &agreed.summary,
         };
-        let written = checkpoint::write(&run.out, &run.config, &position, &contents);
+        let written = checkpoint::write(&run.out, &run.config, &recorded, &contents);
         match written {
             Ok(dir) => {
                 let _ = run.events.send(Event::Checkpoint {
                     mark: agreed.mark,
-                    global_step: position.global_step,
+                    global_step: recorded.global_step,
                     hash: agreed.weights_hash,
                     checkpoint: dir,
                     summary: std::mem::take(&mut agreed.summary),
@@ -445,15 +442,16 @@ fn spawn_checkpoint(run: Arc<Run>, mut agreed: Agreed) {
 }
 
 /// Where the run stands at `agreed`, as its checkpoint records it.
-fn position_of(run: &Run, agreed: &Agreed) -> Position {
+fn recorded_at(run: &Run, agreed: &Agreed) -> Recorded {
     let steps = run.read(|state| state.steps_per_epoch()).unwrap_or(0);
     let start = &run.start;
     // Steps this start took: whole epochs from its first, then into the epoch of `agreed`.
-    let done = (u64::from(agreed.epoch) - start.epoch as u64) * steps + agreed.step - start.step;
-    Position {
+    let done =
+        (u64::from(agreed.epoch) - start.at.epoch as u64) * steps + agreed.step - start.at.step;
+    Recorded {
         epoch: agreed.epoch as usize,
-        step: (agreed.mark.steps > 0).then_some(agreed.step),
-        global_step: start.global_step + done,
+        step: (agreed.mark.step > 0).then_some(agreed.step),
+        global_step: start.at.global_step + done,
         steps_per_epoch: steps,
         seed: run.config.seed,
         workers: run.world(),

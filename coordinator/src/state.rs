@@ -11,12 +11,12 @@ use bytes::Bytes;
 use config::TrainConfig;
 use proto::blob::describe;
 use proto::credential::Credential;
-use proto::{BlobId, BlobKind, EpochEndRequest, Phase, ReadyRequest, StepReport};
+use proto::{BlobId, BlobKind, CheckpointRequest, Phase, Progress, ReadyRequest, StepReport};
 use tonic::metadata::MetadataMap;
 
 use crate::credentials::Credentials;
-use crate::mark::Mark;
-use crate::recovery::{Point, Recovery, Reformed};
+use crate::mark::{Mark, Point};
+use crate::recovery::{Recovery, Reformed};
 use crate::tally::EpochTally;
 
 /// A training worker whose position has not moved for this many times `--heartbeat-timeout`
@@ -82,13 +82,13 @@ impl ModelSize {
     pub fn max_blob_bytes(self, kind: BlobKind) -> u64 {
         let values = match kind {
             BlobKind::InitialWeights
-            | BlobKind::EpochWeights
+            | BlobKind::CheckpointWeights
             | BlobKind::InitialTeacher
             | BlobKind::RecoveryWeights
             | BlobKind::RecoveryTeacher => self.parameters.saturating_add(self.statistics),
-            BlobKind::InitialOptimizer | BlobKind::EpochOptimizer | BlobKind::RecoveryOptimizer => {
-                self.parameters.saturating_mul(2)
-            }
+            BlobKind::InitialOptimizer
+            | BlobKind::CheckpointOptimizer
+            | BlobKind::RecoveryOptimizer => self.parameters.saturating_mul(2),
             BlobKind::Unspecified => 0,
         };
         values.saturating_mul(4).saturating_add(BLOB_SLACK_BYTES)
@@ -194,15 +194,6 @@ fn for_rank(rank: &Option<u32>) -> String {
     rank.map_or("this call".to_string(), |r| format!("rank {r}"))
 }
 
-/// Where a worker said it was in a heartbeat.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Progress {
-    pub phase: Phase,
-    /// 0-based, as on the wire.
-    pub epoch: u32,
-    pub step: u64,
-}
-
 /// A registered worker.
 #[derive(Debug)]
 pub struct Registration {
@@ -257,7 +248,7 @@ pub struct Initial {
     /// The first epoch's teacher, for a checkpoint inside it.
     pub teacher: Option<Bytes>,
     /// The steps of the first epoch done: above 0 for a checkpoint inside it.
-    pub steps: u64,
+    pub step: u64,
 }
 
 /// The run's state. Ranks are indices into the registration order.
@@ -305,10 +296,10 @@ impl RunState {
         let mut blobs = HashMap::new();
         let mut teacher = None;
         if let Some(initial) = initial {
-            start.steps = initial.steps;
+            start.step = initial.step;
             // At an epoch's start the checkpoint is the student of the epoch before.
             teacher = initial.teacher.or_else(|| Some(initial.weights.clone()));
-            if let Some(bytes) = teacher.as_ref().filter(|_| initial.steps > 0) {
+            if let Some(bytes) = teacher.as_ref().filter(|_| initial.step > 0) {
                 blobs.insert(BlobKey::initial(BlobKind::InitialTeacher), bytes.clone());
             }
             blobs.insert(BlobKey::initial(BlobKind::InitialWeights), initial.weights);
@@ -547,7 +538,7 @@ impl RunState {
             }
             BlobKind::InitialWeights if initial => {}
             BlobKind::RecoveryWeights | BlobKind::RecoveryOptimizer => {}
-            BlobKind::EpochWeights | BlobKind::EpochOptimizer if of_the_epoch => {
+            BlobKind::CheckpointWeights | BlobKind::CheckpointOptimizer if of_the_epoch => {
                 if let Err(why) = self.next_checkpoint_step(key.step) {
                     return Err(refused(why));
                 }
@@ -587,8 +578,8 @@ impl RunState {
             BlobKind::InitialWeights => initial,
             BlobKind::InitialOptimizer => self.resume && initial,
             // Only a resume inside an epoch has a teacher of its own.
-            BlobKind::InitialTeacher => self.resume && initial && self.start.steps > 0,
-            BlobKind::EpochWeights => self.epochs.contains(&key.epoch) && epoch_end,
+            BlobKind::InitialTeacher => self.resume && initial && self.start.step > 0,
+            BlobKind::CheckpointWeights => self.epochs.contains(&key.epoch) && epoch_end,
             BlobKind::RecoveryWeights | BlobKind::RecoveryOptimizer => {
                 self.recovery.reformed(key.epoch).is_some()
             }
@@ -601,13 +592,13 @@ impl RunState {
                         .ok_or_else(|| StateError::NotServed(key.describe())),
                 );
             }
-            BlobKind::EpochOptimizer | BlobKind::Unspecified => false,
+            BlobKind::CheckpointOptimizer | BlobKind::Unspecified => false,
         };
         if !served {
             return Some(Err(StateError::NotServed(key.describe())));
         }
         let written = Mark::epoch_start(key.epoch as usize + 1);
-        if key.kind == BlobKind::EpochWeights && !self.is_checkpointed(written) {
+        if key.kind == BlobKind::CheckpointWeights && !self.is_checkpointed(written) {
             return None;
         }
         let of_a_ring = matches!(
@@ -638,7 +629,7 @@ impl RunState {
     /// Whether the epoch in progress may be checkpointed after its `step`-th step: one after
     /// the last agreed on, up to the epoch's end. Says why not.
     fn next_checkpoint_step(&self, step: u64) -> Result<(), String> {
-        let after = self.last_agreed().steps;
+        let after = self.last_agreed().step;
         let Some(steps_per_epoch) = self.steps_per_epoch else {
             return Err("not before every worker is ready".into());
         };
@@ -656,7 +647,7 @@ impl RunState {
             true => Mark::epoch_start(epoch as usize + 1),
             false => Mark {
                 epoch: epoch as usize,
-                steps: step,
+                step,
             },
         }
     }
@@ -673,10 +664,10 @@ impl RunState {
 
     /// Refuses a checkpoint that is not of the epoch in progress, not after the last one, or
     /// whose digest is not one.
-    pub fn check_epoch_end(
+    pub fn check_checkpoint(
         &self,
         rank: usize,
-        request: &EpochEndRequest,
+        request: &CheckpointRequest,
     ) -> Result<(), StateError> {
         let expected = self.epoch_in_progress();
         if request.epoch != expected {
@@ -690,7 +681,7 @@ impl RunState {
             return Err(StateError::WrongStep {
                 rank,
                 step: request.step,
-                after: self.last_agreed().steps,
+                after: self.last_agreed().step,
                 steps_per_epoch: self.steps_per_epoch.unwrap_or(0),
             });
         }
@@ -703,10 +694,10 @@ impl RunState {
     }
 
     /// Records `rank`'s fingerprint at a checkpoint of `epoch` (the one in progress, as
-    /// [`check_epoch_end`](Self::check_epoch_end) checked). When it is the last to arrive, the
+    /// [`check_checkpoint`](Self::check_checkpoint) checked). When it is the last to arrive, the
     /// fingerprints must agree and rank 0's uploads be there; what the checkpoint needs is
     /// then handed over, at an epoch's end its tally too (`Ok(None)` while ranks are missing).
-    pub fn end_epoch(
+    pub fn agree_checkpoint(
         &mut self,
         rank: usize,
         epoch: u32,
@@ -738,14 +729,14 @@ impl RunState {
         }
         let weights = self
             .blobs
-            .get(&BlobKey::at(BlobKind::EpochWeights, epoch, step));
+            .get(&BlobKey::at(BlobKind::CheckpointWeights, epoch, step));
         let optimizer = self
             .blobs
-            .get(&BlobKey::at(BlobKind::EpochOptimizer, epoch, step));
+            .get(&BlobKey::at(BlobKind::CheckpointOptimizer, epoch, step));
         let (Some(weights), Some(optimizer)) = (weights.cloned(), optimizer.cloned()) else {
             return Err(StateError::MissingUpload(epoch + 1));
         };
-        let at_end = mark.steps == 0;
+        let at_end = mark.step == 0;
         let (summary, pictures, teacher) = if at_end {
             let mut tally = std::mem::take(&mut self.tally);
             (tally.summary(), std::mem::take(&mut tally.pictures), None)
@@ -772,14 +763,14 @@ impl RunState {
     /// memory, but for an epoch's weights at its end: the next epoch's teacher.
     pub fn checkpoint_written(&mut self, agreed: &Agreed) {
         self.checkpointed = Some(agreed.mark);
-        if agreed.mark.steps == 0 {
-            let teacher = BlobKey::at(BlobKind::EpochWeights, agreed.epoch, agreed.step);
+        if agreed.mark.step == 0 {
+            let teacher = BlobKey::at(BlobKind::CheckpointWeights, agreed.epoch, agreed.step);
             self.blobs.retain(|key, _| *key == teacher);
             self.teacher = Some(agreed.weights.clone());
         } else {
             let of = |kind| BlobKey::at(kind, agreed.epoch, agreed.step);
-            self.blobs.remove(&of(BlobKind::EpochWeights));
-            self.blobs.remove(&of(BlobKind::EpochOptimizer));
+            self.blobs.remove(&of(BlobKind::CheckpointWeights));
+            self.blobs.remove(&of(BlobKind::CheckpointOptimizer));
         }
     }
 
@@ -1046,8 +1037,8 @@ mod tests {
         }
     }
 
-    fn epoch_end(epoch: u32, hash: u64) -> EpochEndRequest {
-        EpochEndRequest {
+    fn checkpoint_request(epoch: u32, hash: u64) -> CheckpointRequest {
+        CheckpointRequest {
             rank: 0,
             epoch,
             step: STEPS,
@@ -1064,11 +1055,11 @@ mod tests {
 
     /// Rank 0's uploads after `step` steps of `epoch`.
     fn upload_at(state: &mut RunState, epoch: u32, step: u64) {
-        let weights = BlobKey::at(BlobKind::EpochWeights, epoch, step);
+        let weights = BlobKey::at(BlobKind::CheckpointWeights, epoch, step);
         state
             .put_blob(0, weights, Bytes::from_static(b"w"))
             .unwrap();
-        let optimizer = BlobKey::at(BlobKind::EpochOptimizer, epoch, step);
+        let optimizer = BlobKey::at(BlobKind::CheckpointOptimizer, epoch, step);
         state
             .put_blob(0, optimizer, Bytes::from_static(b"o"))
             .unwrap();
@@ -1079,14 +1070,22 @@ mod tests {
         let mut state = two_planned();
         upload_epoch(&mut state, 0);
         state.tally(&StepReport::default());
-        assert!(state.end_epoch(1, 0, fingerprint(7)).unwrap().is_none());
-        let agreed = state.end_epoch(0, 0, fingerprint(7)).unwrap().unwrap();
+        assert!(
+            state
+                .agree_checkpoint(1, 0, fingerprint(7))
+                .unwrap()
+                .is_none()
+        );
+        let agreed = state
+            .agree_checkpoint(0, 0, fingerprint(7))
+            .unwrap()
+            .unwrap();
         assert_eq!((agreed.weights_hash, &agreed.weights[..]), (7, &b"w"[..]));
         assert_eq!(agreed.weights_sha256, fingerprint(7).sha256);
         assert_eq!(agreed.summary.images, 0);
         assert_eq!(agreed.mark, Mark::epoch_start(1));
         // The agreed epoch is over: its end is not taken twice; the next one's is.
-        let again = state.check_epoch_end(1, &epoch_end(0, 7));
+        let again = state.check_checkpoint(1, &checkpoint_request(0, 7));
         assert!(matches!(
             again,
             Err(StateError::WrongEpoch {
@@ -1095,32 +1094,32 @@ mod tests {
                 ..
             })
         ));
-        assert_eq!(state.check_epoch_end(1, &epoch_end(1, 7)), Ok(()));
+        assert_eq!(state.check_checkpoint(1, &checkpoint_request(1, 7)), Ok(()));
         // Its weights are served once the checkpoint is written, never before.
-        let teacher = BlobKey::at(BlobKind::EpochWeights, 0, STEPS);
+        let teacher = BlobKey::at(BlobKind::CheckpointWeights, 0, STEPS);
         assert!(state.download(teacher).is_none());
         state.checkpoint_written(&agreed);
         assert!(state.is_checkpointed(Mark::epoch_start(1)));
         // The teacher of the next epoch stays; the optimizer state goes.
         assert_eq!(state.download(teacher), Some(Ok(Bytes::from_static(b"w"))));
-        let optimizer = BlobKey::at(BlobKind::EpochOptimizer, 0, STEPS);
+        let optimizer = BlobKey::at(BlobKind::CheckpointOptimizer, 0, STEPS);
         assert!(!state.blobs.contains_key(&optimizer));
     }
 
     #[test]
     fn diverged_replicas_and_a_missing_upload_end_the_epoch_in_error() {
         let mut state = two_planned();
-        state.end_epoch(0, 0, fingerprint(1)).unwrap();
-        let err = state.end_epoch(1, 0, fingerprint(2)).unwrap_err();
+        state.agree_checkpoint(0, 0, fingerprint(1)).unwrap();
+        let err = state.agree_checkpoint(1, 0, fingerprint(2)).unwrap_err();
         assert_eq!(
             err.to_string(),
             "the replicas diverged: their weights differ in epoch 1 \
              (rank 0: 0000000000000001 sha256 0000000000000000.. after step 5, \
              rank 1: 0000000000000002 sha256 0000000000000000.. after step 5)"
         );
-        state.end_epoch(0, 1, fingerprint(5)).unwrap();
+        state.agree_checkpoint(0, 1, fingerprint(5)).unwrap();
         assert_eq!(
-            state.end_epoch(1, 1, fingerprint(5)).unwrap_err(),
+            state.agree_checkpoint(1, 1, fingerprint(5)).unwrap_err(),
             StateError::MissingUpload(2)
         );
     }
@@ -1128,9 +1127,9 @@ mod tests {
     #[test]
     fn an_epoch_end_names_the_epoch_in_progress_and_a_digest() {
         let state = two_planned();
-        assert_eq!(state.check_epoch_end(1, &epoch_end(0, 3)), Ok(()));
+        assert_eq!(state.check_checkpoint(1, &checkpoint_request(0, 3)), Ok(()));
         assert_eq!(
-            state.check_epoch_end(1, &epoch_end(u32::MAX, 3)),
+            state.check_checkpoint(1, &checkpoint_request(u32::MAX, 3)),
             Err(StateError::WrongEpoch {
                 rank: 1,
                 epoch: 1 << 32,
@@ -1138,12 +1137,12 @@ mod tests {
             })
         );
         for digest in ["", "ABCD", &"0".repeat(63), &"g".repeat(64)] {
-            let request = EpochEndRequest {
+            let request = CheckpointRequest {
                 weights_sha256: digest.to_string(),
-                ..epoch_end(0, 3)
+                ..checkpoint_request(0, 3)
             };
             assert_eq!(
-                state.check_epoch_end(1, &request),
+                state.check_checkpoint(1, &request),
                 Err(StateError::MalformedDigest(1)),
                 "{digest}"
             );
@@ -1229,7 +1228,7 @@ mod tests {
              rank 0 (host at w0:1) in step 4 of epoch 2: is its step hung?"
         );
         // Waiting at an epoch's end for the others, or starting, is no stall however long.
-        for phase in [Phase::EpochEnd, Phase::Starting] {
+        for phase in [Phase::Checkpointing, Phase::Starting] {
             let progress = Progress {
                 phase,
                 epoch: 1,
@@ -1263,11 +1262,11 @@ mod tests {
             statistics: 4,
         };
         assert_eq!(
-            size.max_blob_bytes(BlobKind::EpochWeights),
+            size.max_blob_bytes(BlobKind::CheckpointWeights),
             56 + BLOB_SLACK_BYTES
         );
         assert_eq!(
-            size.max_blob_bytes(BlobKind::EpochOptimizer),
+            size.max_blob_bytes(BlobKind::CheckpointOptimizer),
             80 + BLOB_SLACK_BYTES
         );
         assert_eq!(
@@ -1292,12 +1291,12 @@ mod tests {
         // Epoch blobs of the epoch in progress only; the initial optimizer state never.
         let epoch = |kind, epoch| BlobKey::at(kind, epoch, STEPS);
         assert_eq!(
-            state.admit_upload(0, epoch(BlobKind::EpochWeights, 0), 1),
+            state.admit_upload(0, epoch(BlobKind::CheckpointWeights, 0), 1),
             Ok(())
         );
         for refused in [
-            epoch(BlobKind::EpochWeights, 1),
-            epoch(BlobKind::EpochOptimizer, u32::MAX),
+            epoch(BlobKind::CheckpointWeights, 1),
+            epoch(BlobKind::CheckpointOptimizer, u32::MAX),
             epoch(BlobKind::InitialWeights, 1),
         ] {
             let err = state.admit_upload(0, refused, 1).unwrap_err().to_string();
@@ -1312,10 +1311,13 @@ mod tests {
         // Past the last epoch nothing is taken.
         for last in 0..3 {
             upload_epoch(&mut state, last);
-            state.end_epoch(0, last, fingerprint(1)).unwrap();
-            state.end_epoch(1, last, fingerprint(1)).unwrap().unwrap();
+            state.agree_checkpoint(0, last, fingerprint(1)).unwrap();
+            state
+                .agree_checkpoint(1, last, fingerprint(1))
+                .unwrap()
+                .unwrap();
         }
-        let err = state.admit_upload(0, epoch(BlobKind::EpochWeights, 3), 1);
+        let err = state.admit_upload(0, epoch(BlobKind::CheckpointWeights, 3), 1);
         assert!(
             matches!(err, Err(StateError::UploadRefused { .. })),
             "{err:?}"
@@ -1345,8 +1347,8 @@ mod tests {
         for never in [
             BlobKey::initial(BlobKind::InitialOptimizer),
             BlobKey::initial(BlobKind::InitialTeacher),
-            key(BlobKind::EpochOptimizer, 0),
-            key(BlobKind::EpochWeights, 3),
+            key(BlobKind::CheckpointOptimizer, 0),
+            key(BlobKind::CheckpointWeights, 3),
             key(BlobKind::InitialWeights, 1),
         ] {
             assert!(matches!(
@@ -1356,8 +1358,11 @@ mod tests {
         }
         // What a written checkpoint let go of is not waited for.
         upload_epoch(&mut state, 0);
-        state.end_epoch(0, 0, fingerprint(1)).unwrap();
-        let agreed = state.end_epoch(1, 0, fingerprint(1)).unwrap().unwrap();
+        state.agree_checkpoint(0, 0, fingerprint(1)).unwrap();
+        let agreed = state
+            .agree_checkpoint(1, 0, fingerprint(1))
+            .unwrap()
+            .unwrap();
         state.checkpoint_written(&agreed);
         assert!(matches!(
             state.download(initial),
@@ -1365,13 +1370,13 @@ mod tests {
         ));
     }
 
-    /// A resumed run's blobs, `steps` into its first epoch.
-    fn resumed_at(steps: u64) -> Initial {
+    /// A resumed run's blobs, `step` steps into its first epoch.
+    fn resumed_at(step: u64) -> Initial {
         Initial {
             weights: Bytes::from_static(b"student"),
             optimizer: Bytes::from_static(b"moments"),
-            teacher: (steps > 0).then(|| Bytes::from_static(b"teacher")),
-            steps,
+            teacher: (step > 0).then(|| Bytes::from_static(b"teacher")),
+            step,
         }
     }
 
@@ -1381,50 +1386,59 @@ mod tests {
     #[test]
     fn checkpoints_inside_an_epoch_follow_each_other_up_to_its_end() {
         let mut state = two_planned();
-        let at = |epoch, step| EpochEndRequest {
+        let at = |epoch, step| CheckpointRequest {
             step,
-            ..epoch_end(epoch, 3)
+            ..checkpoint_request(epoch, 3)
         };
-        assert_eq!(state.check_epoch_end(1, &at(0, 2)), Ok(()));
+        assert_eq!(state.check_checkpoint(1, &at(0, 2)), Ok(()));
         let fingerprint_at = |step| Fingerprint {
             step,
             ..fingerprint(3)
         };
         upload_at(&mut state, 0, 2);
-        state.end_epoch(0, 0, fingerprint_at(2)).unwrap();
-        let agreed = state.end_epoch(1, 0, fingerprint_at(2)).unwrap().unwrap();
-        assert_eq!(agreed.mark, Mark { epoch: 0, steps: 2 });
+        state.agree_checkpoint(0, 0, fingerprint_at(2)).unwrap();
+        let agreed = state
+            .agree_checkpoint(1, 0, fingerprint_at(2))
+            .unwrap()
+            .unwrap();
+        assert_eq!(agreed.mark, Mark { epoch: 0, step: 2 });
         assert_eq!(agreed.teacher, None, "epoch 1 has no teacher");
         state.checkpoint_written(&agreed);
-        assert!(state.is_checkpointed(Mark { epoch: 0, steps: 2 }));
+        assert!(state.is_checkpointed(Mark { epoch: 0, step: 2 }));
         assert!(!state.is_checkpointed(Mark::epoch_start(1)));
         for refused in [at(0, 2), at(0, 1), at(0, STEPS + 1), at(1, 3)] {
             assert!(
-                state.check_epoch_end(0, &refused).is_err(),
+                state.check_checkpoint(0, &refused).is_err(),
                 "{:?}",
                 (refused.epoch, refused.step)
             );
         }
-        let inside = BlobKey::at(BlobKind::EpochWeights, 0, 2);
+        let inside = BlobKey::at(BlobKind::CheckpointWeights, 0, 2);
         assert!(matches!(
             state.download(inside),
             Some(Err(StateError::NotServed(_)))
         ));
         assert_eq!(
-            state.check_epoch_end(1, &at(0, 3)),
+            state.check_checkpoint(1, &at(0, 3)),
             Ok(()),
             "the next step may checkpoint"
         );
         // Its end, then a checkpoint inside the next epoch with the first one's weights as
         // teacher.
         upload_epoch(&mut state, 0);
-        state.end_epoch(0, 0, fingerprint(4)).unwrap();
-        let end = state.end_epoch(1, 0, fingerprint(4)).unwrap().unwrap();
+        state.agree_checkpoint(0, 0, fingerprint(4)).unwrap();
+        let end = state
+            .agree_checkpoint(1, 0, fingerprint(4))
+            .unwrap()
+            .unwrap();
         state.checkpoint_written(&end);
         upload_at(&mut state, 1, 1);
-        state.end_epoch(0, 1, fingerprint_at(1)).unwrap();
-        let next = state.end_epoch(1, 1, fingerprint_at(1)).unwrap().unwrap();
-        assert_eq!(next.mark, Mark { epoch: 1, steps: 1 });
+        state.agree_checkpoint(0, 1, fingerprint_at(1)).unwrap();
+        let next = state
+            .agree_checkpoint(1, 1, fingerprint_at(1))
+            .unwrap()
+            .unwrap();
+        assert_eq!(next.mark, Mark { epoch: 1, step: 1 });
         assert_eq!(next.teacher, Some(Bytes::from_static(b"w")));
     }
 
@@ -1443,16 +1457,16 @@ mod tests {
             state.download(teacher),
             Some(Ok(Bytes::from_static(b"teacher")))
         );
-        let request = |step| EpochEndRequest {
+        let request = |step| CheckpointRequest {
             step,
-            ..epoch_end(1, 3)
+            ..checkpoint_request(1, 3)
         };
-        let refused = state.check_epoch_end(0, &request(3)).unwrap_err();
+        let refused = state.check_checkpoint(0, &request(3)).unwrap_err();
         assert!(
             matches!(refused, StateError::WrongStep { after: 3, .. }),
             "{refused}"
         );
-        assert_eq!(state.check_epoch_end(0, &request(4)), Ok(()));
+        assert_eq!(state.check_checkpoint(0, &request(4)), Ok(()));
         let at_start = RunState::new(2, 1..3, Some(resumed_at(0)), 0);
         assert!(matches!(
             at_start.download(teacher),
@@ -1499,7 +1513,9 @@ mod tests {
         assert!(spent.contains("--max-restarts 1 used up"), "{spent}");
 
         let mut checkpointing = planned();
-        checkpointing.end_epoch(0, 0, fingerprint(1)).unwrap();
+        checkpointing
+            .agree_checkpoint(0, 0, fingerprint(1))
+            .unwrap();
         let refused = checkpointing.lose(1, "rank 1 lost").unwrap_err();
         assert!(refused.contains("during a checkpoint"), "{refused}");
     }

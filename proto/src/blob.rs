@@ -201,7 +201,7 @@ mod tests {
 
     fn id() -> BlobId {
         BlobId {
-            kind: BlobKind::EpochWeights as i32,
+            kind: BlobKind::CheckpointWeights as i32,
             epoch: 3,
             step: 12,
         }
@@ -232,7 +232,7 @@ mod tests {
         assert_eq!(
             short,
             format!(
-                "epoch_weights (epoch 3, step 12): {} of {} bytes received",
+                "checkpoint_weights (epoch 3, step 12): {} of {} bytes received",
                 2 * BLOB_CHUNK_BYTES,
                 2 * BLOB_CHUNK_BYTES + 1
             )
@@ -245,7 +245,7 @@ mod tests {
         ));
         let mut parts: Vec<_> = chunks(id(), data).collect();
         parts[1].id = Some(BlobId {
-            kind: BlobKind::EpochOptimizer as i32,
+            kind: BlobKind::CheckpointOptimizer as i32,
             ..id()
         });
         assert!(matches!(

@@ -10,6 +10,7 @@ pub mod blob;
 pub mod codec;
 pub mod credential;
 pub mod daemon;
+pub mod progress;
 pub mod tls;
 pub mod transport;
 
@@ -20,11 +21,12 @@ pub mod v1 {
     tonic::include_proto!("monodist.v1");
 }
 
+pub use progress::Progress;
 pub use v1::*;
 
 /// Version of the protocol; a worker whose version differs is refused at registration.
 /// Bump it on every incompatible change of `monodist.proto` or of the semantics around it.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// Largest message either end accepts (tonic's default is 4 MiB); chunks stay well below it.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;

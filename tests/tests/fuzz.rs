@@ -11,7 +11,7 @@ use bytes::{BufMut, Bytes, BytesMut};
 use integration::remote::{Running, TOKEN, start_coordinator, start_worker, worker_logs};
 use integration::*;
 use prost::Message;
-use proto::{BlobChunk, BlobId, EpochEndRequest, GetBlobRequest, HeartbeatRequest};
+use proto::{BlobChunk, BlobId, CheckpointRequest, GetBlobRequest, HeartbeatRequest};
 use proto::{RegisterRequest, StepReport};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -32,7 +32,7 @@ const COORDINATOR_METHODS: [&str; 8] = [
     "GetBlob",
     "Heartbeat",
     "ReportStep",
-    "EpochEnd",
+    "Checkpoint",
     "Shutdown",
 ];
 
@@ -113,7 +113,7 @@ fn coordinator_calls(rng: &mut StdRng) -> Vec<Call> {
         (vec![], "Heartbeat"),
         (
             vec![("authorization", "Bearer wrong".to_string())],
-            "EpochEnd",
+            "Checkpoint",
         ),
         (token(), "NoSuchMethod"),
     ] {
@@ -175,8 +175,8 @@ fn out_of_range(method: &str, rng: &mut StdRng) -> Vec<Vec<u8>> {
             }
             .encode_to_vec(),
         ],
-        "EpochEnd" => vec![
-            EpochEndRequest {
+        "Checkpoint" => vec![
+            CheckpointRequest {
                 rank: rng.random(),
                 epoch: u32::MAX,
                 weights_hash: rng.random(),

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, anyhow};
-use proto::{HeartbeatRequest, Phase};
+use proto::Progress;
 use tokio::sync::watch;
 use tokio::time::MissedTickBehavior;
 
@@ -17,14 +17,6 @@ const INTERVAL: Duration = Duration::from_secs(2);
 /// without it: it is deaf to the abort only inside the computation of a step, which a GPU's
 /// first (kernels compiled and tuned) stretches to minutes.
 const GRACE: Duration = Duration::from_secs(30);
-
-/// Where training stands, for the heartbeat.
-#[derive(Clone, Copy)]
-pub struct Position {
-    pub phase: Phase,
-    pub epoch: u32,
-    pub step: u64,
-}
 
 /// Tells the trainer that the run stopped, and why.
 #[derive(Clone)]
@@ -62,12 +54,12 @@ impl Abort {
 pub fn start(
     session: Session,
     rank: u32,
-    position: Arc<Mutex<Position>>,
+    progress: Arc<Mutex<Progress>>,
     patience: Duration,
 ) -> Abort {
     let (stop, abort) = Abort::channel();
     tokio::spawn(async move {
-        let reason = beat(session, rank, position, patience).await;
+        let reason = beat(session, rank, progress, patience).await;
         let _ = stop.send(Some(reason.clone()));
         exit_unless_stopped_within(GRACE, reason);
     });
@@ -78,7 +70,7 @@ pub fn start(
 async fn beat(
     mut session: Session,
     rank: u32,
-    position: Arc<Mutex<Position>>,
+    progress: Arc<Mutex<Progress>>,
     patience: Duration,
 ) -> String {
     let mut last_answer = Instant::now();
@@ -87,13 +79,10 @@ async fn beat(
     tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
     loop {
         tick.tick().await;
-        let now = *position.lock().expect("no panics under the lock");
-        let request = HeartbeatRequest {
-            rank,
-            phase: now.phase as i32,
-            epoch: now.epoch,
-            step: now.step,
-        };
+        let request = progress
+            .lock()
+            .expect("no panics under the lock")
+            .heartbeat(rank);
         // A hung coordinator never answers: the call may wait only for the patience left.
         let left = patience.saturating_sub(last_answer.elapsed());
         match session.heartbeat(request, left).await {
@@ -126,6 +115,8 @@ fn exit_unless_stopped_within(grace: Duration, reason: String) {
 
 #[cfg(test)]
 mod tests {
+    use proto::Phase;
+
     use super::*;
 
     #[tokio::test]
@@ -144,14 +135,14 @@ mod tests {
         let url = silent_coordinator();
         let minute = Duration::from_secs(60);
         let session = session_with(&url, minute, minute).await;
-        let position = Arc::new(Mutex::new(Position {
+        let progress = Arc::new(Mutex::new(Progress {
             phase: Phase::Training,
             epoch: 0,
             step: 0,
         }));
         let patience = Duration::from_millis(500);
         let started = Instant::now();
-        let reason = beat(session, 0, position, patience).await;
+        let reason = beat(session, 0, progress, patience).await;
         // Each call waits only for the patience left, not for --rpc-timeout's minute.
         assert!(started.elapsed() < Duration::from_secs(3), "{reason}");
         assert!(

@@ -22,10 +22,9 @@ use clap::Parser;
 use config::{BackendKind, TrainConfig};
 use proto::auth::Token;
 use proto::tls::{TlsArgs, TlsFiles};
-use proto::{PROTOCOL_VERSION, Phase, RegisterReply, RegisterRequest};
+use proto::{PROTOCOL_VERSION, Phase, Progress, RegisterReply, RegisterRequest};
 
 use deadlines::Deadlines;
-use heartbeat::Position;
 use ring_join::RingJoin;
 use session::Session;
 use trainer::Setup;
@@ -100,14 +99,14 @@ fn run(args: Args) -> Result<()> {
         runtime.block_on(register(&args, &token, tls.as_ref(), advertised))?;
     let rank = registration.rank;
     let config = received_config(&registration.config_json, &args)?;
-    let position = Arc::new(Mutex::new(Position {
+    let progress = Arc::new(Mutex::new(Progress {
         phase: Phase::Starting,
         epoch: registration.start_epoch,
         step: 0,
     }));
     let patience = args.deadlines.heartbeat_patience();
     let abort = runtime.block_on(async {
-        heartbeat::start(session.clone(), rank, Arc::clone(&position), patience)
+        heartbeat::start(session.clone(), rank, Arc::clone(&progress), patience)
     });
     let ring = RingJoin {
         place: place_in_ring(&registration),
@@ -124,7 +123,7 @@ fn run(args: Args) -> Result<()> {
         config,
         ring,
         abort,
-        position,
+        progress,
     };
     let outcome = device::train_on(args.backend, args.device, setup);
     if stopped.check().is_ok() {

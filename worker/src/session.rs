@@ -184,11 +184,11 @@ impl Session {
         Ok(())
     }
 
-    pub async fn epoch_end(&mut self, request: EpochEndRequest) -> Result<EpochEndReply> {
+    pub async fn checkpoint(&mut self, request: CheckpointRequest) -> Result<CheckpointReply> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
         let request = self.request(request, limit);
-        let call = async move { unary(client.epoch_end(request).await) };
-        self.within("EpochEnd", Kind::Wait, limit, call).await
+        let call = async move { unary(client.checkpoint(request).await) };
+        self.within("Checkpoint", Kind::Wait, limit, call).await
     }
 
     /// Reports a failed ring and waits for the re-formed one (`--max-restarts`).
@@ -325,9 +325,9 @@ pub(crate) mod tests {
             )
         );
         assert!(waited >= ms(200) && waited < ms(2000), "{waited:?}");
-        let end = session.epoch_end(EpochEndRequest::default()).await;
+        let end = session.checkpoint(CheckpointRequest::default()).await;
         let end = format!("{:#}", end.unwrap_err());
-        assert!(end.contains("EpochEnd within 400 ms"), "{end}");
+        assert!(end.contains("Checkpoint within 400 ms"), "{end}");
         assert!(end.contains("--wait-timeout"), "{end}");
         // A download's deadline names what it was downloading.
         let blob = session.get_blob(BlobId::default()).await;

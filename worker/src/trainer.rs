@@ -17,13 +17,14 @@ use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletData
 use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
 use model::validation::validation_maps;
 use proto::{
-    BlobId, BlobKind, EpochEndRequest, Phase, Picture, ReadyRequest, RegisterReply, StepReport,
+    BlobId, BlobKind, CheckpointRequest, Phase, Picture, Progress, ReadyRequest, RegisterReply,
+    StepReport,
 };
 use sha2::{Digest, Sha256};
 use tokio::runtime::Runtime;
 
 use crate::finite::{self, NonFinite};
-use crate::heartbeat::{Abort, Position};
+use crate::heartbeat::Abort;
 use crate::pictures::{SHOWN, pictures};
 use crate::ring_join::RingJoin;
 use crate::session::Session;
@@ -42,7 +43,7 @@ pub struct Setup<'a> {
     /// Joins the ring once every worker is ready, and again when it re-forms.
     pub ring: RingJoin,
     pub abort: Abort,
-    pub position: Arc<Mutex<Position>>,
+    pub progress: Arc<Mutex<Progress>>,
 }
 
 /// Trains every epoch left of the run; returns when the coordinator ends it. With
@@ -78,7 +79,7 @@ struct Trainer<'a, B: AutodiffBackend> {
     /// The held-out split, when the run validates.
     validator: Option<Validator>,
     ring: Ring,
-    position: Arc<Mutex<Position>>,
+    progress: Arc<Mutex<Progress>>,
     /// Optimiser steps done in the run, and at this process's start.
     global_step: u64,
     first_global_step: u64,
@@ -112,7 +113,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             config,
             ring: mut join,
             abort,
-            position,
+            progress,
         } = setup;
         let block = Blocker { runtime, abort };
         let rank = reg.rank as usize;
@@ -153,7 +154,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             device,
             validator,
             ring,
-            position,
+            progress,
             global_step: reg.global_step,
             first_global_step: reg.global_step,
             join,
@@ -211,7 +212,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         let mut loaders = self.loaders(epoch, first_step)?;
         for step in first_step..self.steps_per_epoch {
             self.block.abort.check()?;
-            self.set_position(Phase::Training, epoch, step);
+            self.set_progress(Phase::Training, epoch, step);
             let report = self.step(&mut loaders, epoch, step)?;
             self.block.on(self.session.report_step(report))?;
             let done = step + 1;
@@ -401,7 +402,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     /// end the teacher loaded. Returns whether the run is finished.
     fn checkpoint(&mut self, epoch: usize, step: usize) -> Result<bool> {
         let at_end = step == self.steps_per_epoch;
-        self.set_position(Phase::EpochEnd, epoch, step);
+        self.set_progress(Phase::Checkpointing, epoch, step);
         let started = Instant::now();
         let mut stats = self.replica.running_stats_host();
         let ring = &mut self.ring;
@@ -424,11 +425,11 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             let id = |kind| epoch_blob(kind, epoch, step);
             let session = &mut self.session;
             self.block
-                .on(session.put_blob(id(BlobKind::EpochWeights), weights))?;
+                .on(session.put_blob(id(BlobKind::CheckpointWeights), weights))?;
             self.block
-                .on(session.put_blob(id(BlobKind::EpochOptimizer), optimizer))?;
+                .on(session.put_blob(id(BlobKind::CheckpointOptimizer), optimizer))?;
         }
-        let end = self.block.on(self.session.epoch_end(EpochEndRequest {
+        let end = self.block.on(self.session.checkpoint(CheckpointRequest {
             rank: self.rank as u32,
             epoch: epoch as u32,
             step: step as u64,
@@ -443,7 +444,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         };
         tracing::info!("rank {}: {point}, weights {hash:016x}", self.rank);
         if end.load_teacher {
-            let id = epoch_blob(BlobKind::EpochWeights, epoch, step);
+            let id = epoch_blob(BlobKind::CheckpointWeights, epoch, step);
             let teacher = self.block.on(self.session.get_blob(id))?;
             self.replica
                 .load_teacher_bytes(&teacher)
@@ -488,8 +489,8 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     }
 
     /// What the heartbeat tells the coordinator this rank is doing.
-    fn set_position(&self, phase: Phase, epoch: usize, step: usize) {
-        *self.position.lock().expect("no panics under the lock") = Position {
+    fn set_progress(&self, phase: Phase, epoch: usize, step: usize) {
+        *self.progress.lock().expect("no panics under the lock") = Progress {
             phase,
             epoch: epoch as u32,
             step: step as u64,

@@ -181,11 +181,11 @@ async fn a_call_without_its_ranks_credential_is_refused_and_the_run_goes_on() {
         rank: 0,
         error: "a stranger stops the run".into(),
     };
-    let end = EpochEndRequest::default();
+    let end = CheckpointRequest::default();
     let get = GetBlobRequest::default();
     let refused = [
         refusal(client.shutdown(carrying(run.of(1), shutdown))).await,
-        refusal(client.epoch_end(carrying(Some(&stranger), end))).await,
+        refusal(client.checkpoint(carrying(Some(&stranger), end))).await,
         refusal(client.ready(carrying(run.of(1), ReadyRequest::default()))).await,
         refusal(client.get_blob(carrying(Some(&stranger), get))).await,
         refusal(client.put_blob(carrying(None, tokio_stream::iter(Vec::new())))).await,
@@ -248,7 +248,7 @@ async fn only_rank_0_uploads_and_no_more_than_the_model_needs() {
         twice.message().ends_with("it is uploaded already"),
         "{twice}"
     );
-    let later = upload(BlobKind::EpochWeights, 1, b"w");
+    let later = upload(BlobKind::CheckpointWeights, 1, b"w");
     let early = refusal(client.put_blob(carrying(run.of(0), stream(later)))).await;
     assert!(
         early.message().ends_with("the run is in epoch 1"),
@@ -281,35 +281,35 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
                 refusal(client.heartbeat(carrying(credential, request))).await
             }
             1 => {
-                let request = EpochEndRequest {
+                let request = CheckpointRequest {
                     rank: rank as u32,
                     epoch: rng.random_range(1..=u32::MAX),
                     weights_hash: rng.random(),
                     weights_sha256: format!("{:064x}", rng.random::<u128>()),
                     ..Default::default()
                 };
-                refusal(client.epoch_end(carrying(credential, request))).await
+                refusal(client.checkpoint(carrying(credential, request))).await
             }
             2 => {
                 let digest: String = (0..rng.random_range(0..100))
                     .map(|_| rng.random_range(b' '..=b'~') as char)
                     .filter(|c| !c.is_ascii_hexdigit())
                     .collect();
-                let request = EpochEndRequest {
+                let request = CheckpointRequest {
                     rank: rank as u32,
                     epoch: 0,
                     weights_hash: rng.random(),
                     weights_sha256: digest,
                     ..Default::default()
                 };
-                refusal(client.epoch_end(carrying(credential, request))).await
+                refusal(client.checkpoint(carrying(credential, request))).await
             }
             3 => {
                 let (kind, epoch) = match rng.random_range(0..3) {
                     0 => (rng.random_range(9..=i32::MAX), rng.random()),
-                    1 => (BlobKind::EpochOptimizer as i32, rng.random()),
+                    1 => (BlobKind::CheckpointOptimizer as i32, rng.random()),
                     _ => (
-                        BlobKind::EpochWeights as i32,
+                        BlobKind::CheckpointWeights as i32,
                         rng.random_range(2..=u32::MAX),
                     ),
                 };
@@ -323,7 +323,7 @@ async fn random_out_of_range_fields_are_refused_and_the_run_goes_on() {
                 refusal(client.get_blob(carrying(credential, request))).await
             }
             _ => {
-                let mut chunk = upload(BlobKind::EpochWeights, 0, b"w").remove(0);
+                let mut chunk = upload(BlobKind::CheckpointWeights, 0, b"w").remove(0);
                 chunk.total_len = rng.random_range(proto::blob::MAX_BLOB_BYTES..=u64::MAX);
                 let stream = tokio_stream::iter(vec![chunk]);
                 refusal(client.put_blob(carrying(run.of(0), stream))).await

@@ -30,13 +30,13 @@ impl<B: AutodiffBackend> Trainer<'_, B> {
         self.ring = Ring::single();
         self.replica.set_running_stats_host(&self.agreed_stats)?;
         self.join.hold(self.block.runtime);
-        let position = *self.position.lock().expect("no panics under the lock");
+        let progress = *self.progress.lock().expect("no panics under the lock");
         let reply = self.block.on(self.session.recover(RecoverRequest {
             rank: self.rank as u32,
             generation: self.generation,
-            epoch: position.epoch,
+            epoch: progress.epoch,
             // The steps done: a step in flight, or the checkpoint after them.
-            step: position.step,
+            step: progress.step,
             global_step: self.global_step,
         }))?;
         self.take_state(&reply)?;
