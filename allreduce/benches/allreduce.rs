@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use std::net::SocketAddr;
 
-use allreduce::local::{local_ring, start_peer};
+use allreduce::loopback::{local_ring, start_peer};
 use allreduce::{Place, Ring, RingOptions};
 use anyhow::{Context, Result};
 use clap::Parser;

@@ -2,7 +2,7 @@
 //!
 //! Each of N ranks streams to its successor and receives from its predecessor (one
 //! long-lived `Peer.Ring` stream per link, framed by hand so that payloads are never
-//! copied: [`wire`]). A buffer is cut into N segments;
+//! copied: `wire`). A buffer is cut into N segments;
 //! in N - 1 reduce-scatter steps every segment travels once around the ring accumulating the
 //! sum, in N - 1 all-gather steps its final value travels on. Each rank sends and receives
 //! 2 (N - 1) / N of the buffer, the minimum for an all-reduce. Segments are cut into pieces so
@@ -13,12 +13,10 @@
 //!
 //! This crate knows bytes and `f32` slices; nothing about what they mean.
 
-#![warn(missing_docs)]
-
-mod codec;
 mod error;
+mod f32_wire;
 mod layout;
-pub mod local;
+pub mod loopback;
 mod memory;
 mod peer;
 mod ring;

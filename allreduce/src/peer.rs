@@ -52,7 +52,7 @@ impl Offer {
     }
 }
 
-/// Serves `Peer` (written by hand over HTTP/2, see [`crate::wire`]); serve it through
+/// Serves `Peer` (written by hand over HTTP/2, see the `wire` module); serve it through
 /// [`PeerService::into_server`].
 #[derive(Clone)]
 pub struct PeerService {
@@ -260,7 +260,7 @@ mod tests {
     use tokio::task::JoinHandle;
     use tonic::{Code, Status};
 
-    use crate::local::LocalPeer;
+    use crate::loopback::LocalPeer;
     use crate::ring::{Outgoing, open_stream};
     use crate::{Place, Ring, RingError, RingOptions};
 

@@ -12,7 +12,7 @@ use tonic::Status;
 use tonic::metadata::MetadataMap;
 
 use crate::RingError;
-use crate::codec::{copy_into, encode, mean_encode, sum_encode};
+use crate::f32_wire::{copy_into, encode, mean_encode, sum_encode};
 use crate::layout::Layout;
 use crate::peer::{Inbox, Link, RANK_HEADER, RUN_HEADER};
 use crate::wire;
@@ -395,7 +395,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     use super::*;
-    use crate::local::start_peer;
+    use crate::loopback::start_peer;
 
     /// Values each rank reduces: two segments of 32, one piece each.
     const VALUES: usize = 64;

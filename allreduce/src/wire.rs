@@ -331,7 +331,7 @@ mod tests {
         use tonic::{Code, Request, Response, Status, Streaming};
 
         use super::chunk;
-        use crate::local::start_peer;
+        use crate::loopback::start_peer;
         use crate::peer::{RANK_HEADER, RUN_HEADER};
         use crate::wire::{call, encode};
 

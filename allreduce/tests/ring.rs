@@ -1,6 +1,6 @@
 //! Rings of several ranks in one process, over real loopback gRPC streams.
 
-use allreduce::local::{LocalPeer, LocalRanks, local_ring};
+use allreduce::loopback::{LocalPeer, LocalRanks, local_ring};
 use allreduce::{Ring, RingError, RingOptions};
 
 fn options(piece_bytes: usize) -> RingOptions {

@@ -5,10 +5,10 @@ mod cli;
 mod config_file;
 mod credentials;
 mod demo;
-mod local;
+mod local_workers;
 mod mark;
-mod metrics;
 mod presets;
+mod recorder;
 mod recovery;
 mod run;
 mod run_folder;
@@ -35,8 +35,8 @@ use tokio::task::JoinHandle;
 use tonic::service::interceptor::InterceptedService;
 
 use cli::Args;
-use local::{LocalWorkers, SpawnOptions};
-use metrics::{Event, Metrics};
+use local_workers::{LocalWorkers, SpawnOptions};
+use recorder::{Event, Metrics};
 use run::{Run, Start};
 use run_folder::{Record, RunFolder};
 use service::CoordinatorService;
@@ -393,7 +393,7 @@ fn spawn_local(
 ) -> Result<LocalWorkers> {
     let bin = match &args.worker_bin {
         Some(bin) => bin.clone(),
-        None => local::default_worker_bin()?,
+        None => local_workers::default_worker_bin()?,
     };
     let coordinator = format!("{}://127.0.0.1:{port}", proto::tls::scheme(tls));
     let tls_flags = tls.map_or(Vec::new(), TlsFiles::flags);

@@ -10,7 +10,7 @@ use config::TrainConfig;
 use tokio::sync::{mpsc, watch};
 
 use crate::mark::Point;
-use crate::metrics::Event;
+use crate::recorder::Event;
 use crate::state::{Initial, RunState, STALL_FACTOR, StateError};
 
 impl Start {

@@ -15,7 +15,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::checkpoint::{self, Contents, Recorded};
 use crate::mark::Point;
-use crate::metrics::Event;
+use crate::recorder::Event;
 use crate::recovery::Reformed;
 use crate::run::Run;
 use crate::state::{Agreed, BlobKey, Fingerprint, StateError};

@@ -10,7 +10,8 @@ use config::weights_folder::{FolderKind, MONODEPTH2_PARTS, WeightsFolder, Weight
 
 use crate::nets::Monodepth;
 use crate::weights::{
-    NamedTensors, WeightsError, apply_named, load_monodepth2, read_safetensors, read_weights,
+    NamedTensors, WeightsError, apply_named, monodepth2_key, pose_encoder_from_depth_encoder,
+    read_safetensors, read_weights,
 };
 
 /// Why a folder's weights cannot be loaded into networks.
@@ -55,4 +56,21 @@ pub fn load<B: Backend>(
         FolderKind::Monodepth2(_) => load_monodepth2(model, tensors)?,
     }
     Ok(())
+}
+
+/// Load a Monodepth2-named state dict into the networks. Without `pose_encoder.*` keys the
+/// pose encoder is derived from the depth encoder, as Monodepth2 builds it from ImageNet
+/// weights.
+pub fn load_monodepth2<B: Backend>(
+    model: &mut Monodepth<B>,
+    state_dict: NamedTensors,
+) -> Result<(), WeightsError> {
+    let mut mapped: NamedTensors = state_dict
+        .into_iter()
+        .filter_map(|(k, v)| Some((monodepth2_key(&k)?, v)))
+        .collect();
+    if !mapped.keys().any(|k| k.starts_with("pose.encoder.")) {
+        pose_encoder_from_depth_encoder(&mut mapped, 2);
+    }
+    apply_named(model, mapped)
 }

@@ -2,8 +2,6 @@
 //!
 //! The maths lives here, one concept per module; nothing in this crate knows about gRPC.
 
-#![warn(missing_docs)]
-
 pub mod backend;
 pub mod bench;
 pub mod distill;

@@ -13,8 +13,6 @@ use burn::tensor::{DType, TensorData};
 use burn_store::{ModuleSnapshot, TensorSnapshot};
 use safetensors::{Dtype, SafeTensors};
 
-use crate::nets::Monodepth;
-
 /// Named host tensors, sorted by name.
 pub type NamedTensors = BTreeMap<String, TensorData>;
 
@@ -313,23 +311,6 @@ pub(crate) fn repeat_input_channels(weight: &TensorData, times: usize) -> Tensor
         }
     }
     TensorData::new(repeated, [out_c, in_c * times, kh, kw])
-}
-
-/// Load a Monodepth2-named state dict into the networks. Without `pose_encoder.*` keys the
-/// pose encoder is derived from the depth encoder, as Monodepth2 builds it from ImageNet
-/// weights.
-pub fn load_monodepth2<B: Backend>(
-    model: &mut Monodepth<B>,
-    state_dict: NamedTensors,
-) -> Result<(), WeightsError> {
-    let mut mapped: NamedTensors = state_dict
-        .into_iter()
-        .filter_map(|(k, v)| Some((monodepth2_key(&k)?, v)))
-        .collect();
-    if !mapped.keys().any(|k| k.starts_with("pose.encoder.")) {
-        pose_encoder_from_depth_encoder(&mut mapped, 2);
-    }
-    apply_named(model, mapped)
 }
 
 /// Save a module's tensors, by path, as safetensors.

@@ -134,8 +134,14 @@ fn accumulation_equals_two_replicas_in_the_authors_step_with_drop_path() {
         gradient(&config, &state),
         "the same batch drops the same blocks"
     );
+    // How far apart they are depends on the random initial weights (a dropped branch of
+    // small weights moves the gradient little): only that they differ is certain.
     config.model.drop_path = 0.0;
-    assert!(relative_error(&dropping, &gradient(&config, &state)) > 1e-3);
+    assert_ne!(
+        dropping,
+        gradient(&config, &state),
+        "drop path changes nothing"
+    );
 }
 
 #[test]

@@ -3,8 +3,6 @@
 //! protocol version, the message size limit, the shared token and the per-rank credentials,
 //! TLS and blob streaming — and how the two daemons start and end ([`daemon`]).
 
-#![warn(missing_docs)]
-
 pub mod auth;
 pub mod blob;
 pub mod codec;

@@ -4,11 +4,11 @@ mod deadlines;
 mod device;
 mod finite;
 mod heartbeat;
-mod pictures;
+mod held_out;
 mod ring_join;
 mod session;
 mod trainer;
-mod validation;
+mod val_pictures;
 
 use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;

@@ -25,14 +25,14 @@ use tokio::runtime::Runtime;
 
 use crate::finite::{self, NonFinite};
 use crate::heartbeat::Abort;
-use crate::pictures::{SHOWN, pictures};
+use crate::held_out::{Validator, figures};
 use crate::ring_join::RingJoin;
 use crate::session::Session;
-use crate::validation::{Validator, figures};
+use crate::val_pictures::{SHOWN, pictures};
 
-mod recovery;
+mod rejoin;
 
-use recovery::RingFailed;
+use rejoin::RingFailed;
 
 /// Everything a replica needs besides its backend.
 pub struct Setup<'a> {

@@ -11,15 +11,20 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Line {
+    /// `"kind": "step"`.
     Step(StepLine),
+    /// `"kind": "epoch"`.
     Epoch(EpochLine),
+    /// `"kind": "checkpoint"`.
     Checkpoint(CheckpointLine),
+    /// `"kind": "restart"`.
     Restart(RestartLine),
 }
 
 /// One worker's step.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct StepLine {
+    /// The worker's rank.
     pub rank: u32,
     /// Counted from 1, as the logs and checkpoint folders count.
     pub epoch: u32,
@@ -29,6 +34,7 @@ pub struct StepLine {
     pub global_step: u64,
     /// This worker's loss terms (mean over its micro-batches), by name.
     pub losses: BTreeMap<String, f64>,
+    /// The optimiser's learning rate in the step.
     pub learning_rate: f64,
     /// Images this worker trained on in the step.
     pub images: u32,
@@ -36,9 +42,13 @@ pub struct StepLine {
     pub skipped_batches: u32,
     /// This worker's images over its step's wall time.
     pub images_per_second: f64,
+    /// The step's wall time ...
     pub step_seconds: f64,
+    /// ... of it waiting for data,
     pub data_seconds: f64,
+    /// forward and backward,
     pub compute_seconds: f64,
+    /// and the all-reduce (the rest is the optimiser update).
     pub allreduce_seconds: f64,
 }
 
@@ -47,10 +57,13 @@ pub struct StepLine {
 pub struct EpochLine {
     /// Counted from 1.
     pub epoch: u32,
+    /// Steps since the run began.
     pub global_step: u64,
     /// The agreed weights' digest, 16 hex digits.
     pub weights_hash: String,
+    /// The checkpoint's folder.
     pub checkpoint: PathBuf,
+    /// The epoch's figures.
     pub summary: EpochSummary,
 }
 
@@ -61,14 +74,18 @@ pub struct CheckpointLine {
     pub epoch: u32,
     /// Steps of the epoch done.
     pub step: u64,
+    /// Steps since the run began.
     pub global_step: u64,
+    /// The agreed weights' digest, 16 hex digits.
     pub weights_hash: String,
+    /// The checkpoint's folder.
     pub checkpoint: PathBuf,
 }
 
 /// The ring re-formed after a worker was lost (`--max-restarts`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RestartLine {
+    /// The ring's generation: one more at each re-forming.
     pub generation: u32,
     /// Lost workers replaced so far.
     pub restarts: u32,
@@ -84,15 +101,20 @@ pub struct RestartLine {
 pub struct EpochSummary {
     /// Mean over the step reports that carry losses.
     pub losses: BTreeMap<String, f64>,
+    /// Images the workers trained on.
     pub images: u64,
     /// Micro-batches `--skip-bad` emptied, so not trained on.
     pub skipped_batches: u64,
+    /// The run's images over rank 0's stepping time.
     pub images_per_second: f64,
     /// Rank 0's mean step and its split: every rank waits for the slowest in the
     /// all-reduce, so one rank's split tells where the step goes.
     pub mean_step_seconds: f64,
+    /// Of it, waiting for data.
     pub mean_data_seconds: f64,
+    /// Of it, forward and backward.
     pub mean_compute_seconds: f64,
+    /// Of it, the all-reduce.
     pub mean_allreduce_seconds: f64,
     /// The held-out split's figures at the epoch's end, if it was validated.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]

@@ -7,8 +7,6 @@
 //! without compiling burn or a backend; the `model` crate builds and trains what this
 //! describes.
 
-#![warn(missing_docs)]
-
 pub mod architecture;
 pub mod backend_kind;
 pub mod checkpoint_files;

@@ -5,7 +5,7 @@
 //! is one field of [`StepRules`], and [`Variant::rules`] is the one place that says which
 //! differences exist and what each variant does: the step reads the fields, never the variant.
 //! Where a paper knob exists already (which sources and pose the multiview check uses, the
-//! thresholds), the variant sets its value instead ([`crate::MethodConfig::authors`]).
+//! thresholds), the variant sets its value instead ([`crate::MethodConfig::set_variant`]).
 
 use serde::{Deserialize, Serialize};
 

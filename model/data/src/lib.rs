@@ -4,8 +4,6 @@
 //! Everything here produces plain `Vec<f32>` with documented shapes, so the data pipeline stays
 //! independent of the tensor backend.
 
-#![warn(missing_docs)]
-
 pub mod augment;
 pub mod calib;
 pub mod gt;

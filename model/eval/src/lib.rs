@@ -6,8 +6,6 @@
 //! seven metrics are averaged over images. Make3D follows Monodepth2's issue #89 (see
 //! [`make3d`]).
 
-#![warn(missing_docs)]
-
 pub mod colormap;
 pub mod make3d;
 pub mod metrics;

@@ -20,9 +20,10 @@ use data::image_io::{read_rgb, resize_rgb, write_planar};
 use data::kitti::{KittiRaw, SplitEntry};
 use data::npy::Array;
 use model::folder_weights;
+use model::folder_weights::load_monodepth2;
 use model::nets::{DepthNet, Monodepth};
 use model::train::to_host;
-use model::weights::{NamedTensors, WeightsError, apply_named, load_monodepth2, read_weights};
+use model::weights::{NamedTensors, WeightsError, apply_named, read_weights};
 
 /// Lower end of Monodepth2's depth range for turning the sigmoid output into disparity, in
 /// metres: the range of a bare weights file unless told otherwise.

@@ -70,7 +70,7 @@ pub(crate) fn load<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
     load_reporting(module, tensors, prefix, key_of, |_| false).map(drop)
 }
 
-/// What [`load_reporting`] left aside: nothing is dropped without being named.
+/// What `load_reporting` left aside: nothing is dropped without being named.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct KeyReport {
     /// Tensors loaded.

@@ -13,13 +13,14 @@ use burn::tensor::{ElementConversion, Tensor, TensorData};
 use common::{golden_dir, mpvit_golden_config, swin_golden_config};
 use config::train_config::{MAX_DEPTH, MIN_DEPTH};
 use config::{LossConfig, MonodepthConfig};
+use model::folder_weights::load_monodepth2;
 use model::geometry::{
     backproject, disp_to_depth, inverse_intrinsics, project, transformation_from_parameters, warp,
 };
 use model::loss::{LossInputs, mean_normalised, photometric_loss, reprojection_loss, smooth_loss};
 use model::nets::Monodepth;
 use model::ssim::ssim_loss;
-use model::weights::{NamedTensors, load_monodepth2, read_safetensors};
+use model::weights::{NamedTensors, read_safetensors};
 
 /// Layer functions: relative L2 error.
 const LAYER_TOLERANCE: f64 = 1e-4;

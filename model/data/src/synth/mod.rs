@@ -13,7 +13,7 @@
 //! (0 = sky); the velodyne points lie exactly on the scene's surfaces. Everything follows from
 //! the seed.
 
-mod geometry;
+mod linalg;
 mod render;
 mod rig;
 mod scene;

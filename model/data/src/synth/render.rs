@@ -3,7 +3,7 @@
 use image::RgbImage;
 use rayon::prelude::*;
 
-use super::geometry::{Pose, Vec3};
+use super::linalg::{Pose, Vec3};
 use super::rig::Rig;
 use super::scene::{Block, trace};
 use super::texture::{albedo, luminance, shade, sky};

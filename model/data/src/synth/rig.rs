@@ -8,7 +8,7 @@
 
 use rand::Rng;
 
-use super::geometry::{Mat3, Pose, Vec3};
+use super::linalg::{Mat3, Pose, Vec3};
 use crate::calib::format_calib;
 use crate::kitti::Side;
 

@@ -4,7 +4,7 @@
 
 use rand::Rng;
 
-use super::geometry::Vec3;
+use super::linalg::Vec3;
 
 /// Camera height above the road (KITTI's colour cameras sit 1.65 m up).
 pub const GROUND_Y: f64 = 1.65;

@@ -5,7 +5,7 @@
 //! Patterns finer than the pixel footprint fade to their mean colour, so distant surfaces do
 //! not alias into noise that changes from frame to frame.
 
-use super::geometry::Vec3;
+use super::linalg::Vec3;
 use super::scene::{GROUND_Y, Hit, Material, ROAD_HALF_WIDTH};
 
 pub type Rgb = [f32; 3];

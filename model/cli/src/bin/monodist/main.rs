@@ -1,14 +1,18 @@
 //! `monodist`: synthetic KITTI data, ground-truth export, prediction, evaluation and loader
 //! benchmarks; one module a subcommand.
 
+// The flags' doc comments are their `--help`, where `<stem>` and `<split>` are meant as
+// written, not as HTML.
+#![allow(rustdoc::invalid_html_tags)]
+
 mod bench_loader;
+mod depth_pictures;
 mod eval_split;
 mod evaluate;
 mod export_gt;
 mod gt_file;
 mod inference;
-mod pictures;
-mod predict;
+mod prediction;
 mod synth;
 
 use anyhow::Result;
@@ -40,7 +44,7 @@ enum Command {
     /// Predict disparities with a trained depth network: for a split's lines, saved as one
     /// N x H x W `.npy` (Monodepth2's --save_pred_disps), or for any images, as a depth
     /// picture and a `.npy` each (Monodepth2's test_simple.py).
-    Predict(predict::PredictArgs),
+    Predict(prediction::PredictArgs),
     /// Measure the training loader's throughput in triplets per second.
     BenchLoader(bench_loader::BenchLoaderArgs),
 }
@@ -50,7 +54,7 @@ fn main() -> Result<()> {
         Command::Synth(args) => synth::run(args),
         Command::ExportGt(args) => export_gt::run(args),
         Command::Evaluate(args) => evaluate::run(args),
-        Command::Predict(args) => predict::run(args),
+        Command::Predict(args) => prediction::run(args),
         Command::BenchLoader(args) => bench_loader::run(args),
     }
 }

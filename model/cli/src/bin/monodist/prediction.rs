@@ -9,8 +9,8 @@ use clap::{ArgGroup, Args};
 use data::kitti::read_split;
 use data::npy::write_npy;
 
+use crate::depth_pictures;
 use crate::inference::{InferenceArgs, run_network};
-use crate::pictures;
 
 /// Predicts for a split (--split-file) or for pictures (--image-path), never both.
 #[derive(Args)]
@@ -57,7 +57,7 @@ pub struct PredictArgs {
 
 pub fn run(args: PredictArgs) -> Result<()> {
     if let Some(image_path) = &args.image_path {
-        return pictures::predict_pictures(pictures::PictureJob {
+        return depth_pictures::predict_pictures(depth_pictures::PictureJob {
             weights: &args.weights,
             image_path,
             out: args.out.as_deref(),
