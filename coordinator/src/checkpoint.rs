@@ -539,7 +539,8 @@ fn remove_older(
 mod tests {
     use super::*;
 
-    fn position(epoch: usize) -> Recorded {
+    /// What the checkpoint at the end of 0-based `epoch` records.
+    fn at_end_of(epoch: usize) -> Recorded {
         Recorded {
             epoch,
             step: None,
@@ -569,7 +570,7 @@ mod tests {
             teacher: None,
             metrics: &metrics,
         };
-        write(out, &config, &position(epoch), &contents).unwrap();
+        write(out, &config, &at_end_of(epoch), &contents).unwrap();
         config
     }
 
@@ -586,11 +587,11 @@ mod tests {
             teacher,
             metrics: &records::EpochSummary::default(),
         };
-        let position = Recorded {
+        let inside = Recorded {
             step: Some(steps),
-            ..position(epoch)
+            ..at_end_of(epoch)
         };
-        write(out, &config, &position, &contents).unwrap()
+        write(out, &config, &inside, &contents).unwrap()
     }
 
     fn epoch_dir(out: &Path, epoch: usize) -> PathBuf {
@@ -610,7 +611,7 @@ mod tests {
             teacher: None,
             metrics: &metrics,
         };
-        let written = write(out.path(), &config, &position(0), &contents);
+        let written = write(out.path(), &config, &at_end_of(0), &contents);
         let refused = written.unwrap_err().to_string();
         assert!(
             refused.starts_with("rank 0 uploaded weights (sha256 "),
@@ -674,7 +675,7 @@ mod tests {
         let found = latest(out.path()).unwrap();
         assert!(found.skipped.is_empty());
         let checkpoint = found.checkpoint;
-        assert_eq!(checkpoint.recorded, position(1));
+        assert_eq!(checkpoint.recorded, at_end_of(1));
         assert_eq!(checkpoint.weights, vec![1u8; 3]);
         assert_eq!(checkpoint.optimizer, b"opt");
         assert_eq!(checkpoint.config, config);
@@ -699,7 +700,7 @@ mod tests {
         let newest = epoch_dir(out.path(), 1);
         flip_four_bytes(&newest.join(WEIGHTS));
         let found = latest(out.path()).unwrap();
-        assert_eq!(found.checkpoint.recorded, position(0));
+        assert_eq!(found.checkpoint.recorded, at_end_of(0));
         assert_eq!(found.checkpoint.weights, vec![0u8; 3]);
         let [skipped] = &found.skipped[..] else {
             panic!("one skipped: {:?}", found.skipped)
@@ -723,7 +724,7 @@ mod tests {
         let dirs: Vec<_> = (0..4).map(|e| epoch_dir(out.path(), e)).collect();
         // From a monodist older than the digests: no manifest, no agreed weights' digest.
         fs::remove_file(dirs[0].join(MANIFEST)).unwrap();
-        let state = serde_json::to_vec(&position(0)).unwrap();
+        let state = serde_json::to_vec(&at_end_of(0)).unwrap();
         fs::write(dirs[0].join(STATE), state).unwrap();
         fs::remove_file(dirs[1].join(OPTIMIZER)).unwrap();
         rewrite(&dirs[2], CONFIG, b"{ not json");
@@ -754,7 +755,10 @@ mod tests {
         let leftover = checkpoints_dir(out.path()).join(".epoch-0002.tmp");
         fs::create_dir_all(&leftover).unwrap();
         fs::write(leftover.join(WEIGHTS), b"partial").unwrap();
-        assert_eq!(latest(out.path()).unwrap().checkpoint.recorded, position(0));
+        assert_eq!(
+            latest(out.path()).unwrap().checkpoint.recorded,
+            at_end_of(0)
+        );
         assert_eq!(
             remove_leftovers(out.path()).unwrap(),
             vec![leftover.clone()]

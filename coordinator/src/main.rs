@@ -176,10 +176,11 @@ fn open_metrics(
     let Some(dir) = args.tensorboard_dir() else {
         return Ok(metrics);
     };
-    tracing::info!("TensorBoard: tensorboard --logdir {}", dir.display());
-    metrics
+    let metrics = metrics
         .with_tensorboard(&dir, workers)
-        .with_context(|| format!("creating TensorBoard files in {}", dir.display()))
+        .with_context(|| format!("creating TensorBoard files in {}", dir.display()))?;
+    tracing::info!("TensorBoard: tensorboard --logdir {}", dir.display());
+    Ok(metrics)
 }
 
 /// A stopped run's error, and where it can go on from.

@@ -33,15 +33,8 @@ pub enum Event {
         /// Validation frames as pictures, for TensorBoard.
         pictures: Vec<Picture>,
     },
-    /// The ring re-formed after a worker was lost (`--max-restarts`), going on after
-    /// `global_step` from rank `donor`'s state.
-    Restart {
-        generation: u32,
-        /// Lost workers replaced so far.
-        restarts: u32,
-        global_step: u64,
-        donor: usize,
-    },
+    /// The ring re-formed after a worker was lost (`--max-restarts`).
+    Restart(RestartLine),
     /// The run is over: the files are completed. Not the channel's closing: a handler of a
     /// connection still open holds the run, and with it the sender, until its peer's
     /// keepalive gives up (30 s for a stopped worker).
@@ -156,18 +149,14 @@ impl Metrics {
                     _ => self.record_inside(mark, &written),
                 }
             }
-            Event::Restart {
-                generation,
-                restarts,
-                global_step,
-                donor,
-            } => {
-                self.write(Line::Restart(RestartLine {
+            Event::Restart(restart) => {
+                let RestartLine {
                     generation,
                     restarts,
                     global_step,
                     donor,
-                }))?;
+                } = restart;
+                self.write(Line::Restart(restart))?;
                 self.bar.suspend(|| {
                     tracing::warn!(
                         "ring re-formed (generation {generation}, {restarts} workers replaced): \

@@ -364,12 +364,12 @@ impl Coordinator for CoordinatorService {
             .wait(|state| state.reformed_after(req.generation).map(Ok))
             .await?;
         if rank == reformed.donor {
-            let _ = self.run.events.send(Event::Restart {
+            let _ = self.run.events.send(Event::Restart(records::RestartLine {
                 generation: reformed.generation,
                 restarts: self.run.read(|state| state.recovery.restarts()),
                 global_step: reformed.point.global_step,
                 donor: rank,
-            });
+            }));
         }
         Ok(Response::new(self.recovered(rank, &reformed)?))
     }

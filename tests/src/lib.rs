@@ -225,22 +225,35 @@ pub fn relative_difference(a: &BTreeMap<String, Vec<f32>>, b: &BTreeMap<String, 
     diff / scale.max(f64::MIN_POSITIVE)
 }
 
-/// The lines of `out`'s metrics.jsonl that parse (none before the file exists; a last line
-/// the coordinator is still writing is left out).
+/// Every line of `out`'s metrics.jsonl, of a run that has ended: a line that does not parse
+/// fails the test.
 pub fn metric_lines(out: &Path) -> Vec<Line> {
-    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap_or_default();
-    records::lines(&text)
+    let path = out.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let parse = |l: &str| Line::parse(l).unwrap_or_else(|| panic!("not a metrics line: {l}"));
+    text.lines().map(parse).collect()
 }
 
-/// The step lines of `out`'s metrics.jsonl.
+/// The step lines of `out`'s metrics.jsonl, of a run that has ended.
 pub fn step_lines(out: &Path) -> Vec<StepLine> {
-    let steps = metric_lines(out).into_iter();
+    steps_of(metric_lines(out))
+}
+
+/// The step lines of a run still going: none before the file exists, and a last line the
+/// coordinator is still writing is left out.
+pub fn step_lines_so_far(out: &Path) -> Vec<StepLine> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap_or_default();
+    steps_of(records::lines(&text))
+}
+
+fn steps_of(lines: Vec<Line>) -> Vec<StepLine> {
+    let steps = lines.into_iter();
     steps
         .filter_map(|l| if let Line::Step(s) = l { Some(s) } else { None })
         .collect()
 }
 
-/// The epoch lines of `out`'s metrics.jsonl.
+/// The epoch lines of `out`'s metrics.jsonl, of a run that has ended.
 pub fn epoch_lines(out: &Path) -> Vec<EpochLine> {
     let epochs = metric_lines(out).into_iter();
     epochs

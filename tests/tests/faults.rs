@@ -264,7 +264,9 @@ fn lose_a_worker(out: &Path, fault: &str, global_step: u64) -> Duration {
     let mut run = LocalRun::start(out, KILL_EPOCHS, &RESTARTS);
     let victim = run.worker_pids(2)[1];
     wait_for(STARTUP_BOUND, "the step before the fault", || {
-        step_lines(out).iter().any(|s| s.global_step == global_step)
+        step_lines_so_far(out)
+            .iter()
+            .any(|s| s.global_step == global_step)
     });
     signal(fault, victim);
     let sent = Instant::now();
@@ -289,7 +291,9 @@ fn lose_a_remote_worker(out: &Path, global_step: u64) -> Duration {
     let _first = Running(start_worker(out, "0", &address, 0));
     let second = Running(start_worker(out, "1", &address, 0));
     wait_for(STARTUP_BOUND, "the step before the kill", || {
-        step_lines(out).iter().any(|s| s.global_step == global_step)
+        step_lines_so_far(out)
+            .iter()
+            .any(|s| s.global_step == global_step)
     });
     signal("KILL", second.0.id());
     let killed = Instant::now();
@@ -496,7 +500,7 @@ fn forward(stderr: ChildStderr) -> mpsc::Receiver<String> {
 /// Whether metrics.jsonl has a step line (the file grows as this reads: a last line may be
 /// incomplete).
 fn has_step_line(out: &Path) -> bool {
-    !step_lines(out).is_empty()
+    !step_lines_so_far(out).is_empty()
 }
 
 /// Polls `done` until it holds; panics after `limit`.
