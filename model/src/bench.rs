@@ -8,23 +8,26 @@ use rand::{Rng, SeedableRng};
 
 use crate::train::{BatchTensors, LossTerms, Replica, TrainError, train_step};
 use data::calib::NormalizedIntrinsics;
+use data::image_io::PlanarValue;
 use data::loader::{Batch, fill_standard_normal};
 
-/// A batch of smooth random frames (sinusoids, so the losses have gradients) with KITTI's
-/// normalised intrinsics, at `height` x `width`.
+/// A batch of smooth random frames (sinusoids, so the losses have gradients, in bytes as
+/// decoded images are) with KITTI's normalised intrinsics, at `height` x `width`.
 pub fn random_batch(seed: u64, n: usize, height: usize, width: usize) -> Batch {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut frame = |h: usize, w: usize, phase: f32| -> Vec<f32> {
+    let mut frame = |h: usize, w: usize, phase: f32| -> Vec<u8> {
         let (a, b, c): (f32, f32, f32) = (rng.random(), rng.random(), rng.random());
         (0..3 * h * w)
             .map(|i| {
                 let (ch, y, x) = (i / (h * w), (i / w) % h, i % w);
                 let (x, y) = (x as f32 / w as f32, y as f32 / h as f32);
-                0.5 + 0.4 * ((7.0 * a + 3.0) * x + 5.0 * b * y + phase + ch as f32 + c).sin()
+                let v =
+                    0.5 + 0.4 * ((7.0 * a + 3.0) * x + 5.0 * b * y + phase + ch as f32 + c).sin();
+                (v * 255.0).round() as u8
             })
             .collect()
     };
-    let mut triplets = |h: usize, w: usize| -> Vec<f32> {
+    let mut triplets = |h: usize, w: usize| -> Vec<u8> {
         (0..n)
             .flat_map(|_| {
                 (0..3)
@@ -38,11 +41,20 @@ pub fn random_batch(seed: u64, n: usize, height: usize, width: usize) -> Batch {
     let k = NormalizedIntrinsics::MONODEPTH2_KITTI;
     let mut identity_noise = vec![0.0; n * 2 * height * width];
     fill_standard_normal(&mut rng, &mut identity_noise);
+    // Every other sample jittered, as half of them are in training (the copy stands for
+    // the jitter).
+    let jittered: Vec<bool> = (0..n).map(|i| i % 2 == 0).collect();
+    let sample_len = (images.len() / n.max(1)).max(1);
+    let images_aug = (images.chunks(sample_len).zip(&jittered))
+        .filter(|(_, j)| **j)
+        .flat_map(|(sample, _)| sample.iter().map(|&b| f32::from_byte(b)))
+        .collect();
     Batch {
         indices: (0..n).collect(),
         height,
         width,
-        images_aug: images.clone(),
+        images_aug,
+        jittered,
         images,
         scaled,
         k: (0..n).flat_map(|_| k.k(width, height)).collect(),

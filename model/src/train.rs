@@ -10,9 +10,10 @@ use std::hash::Hasher;
 
 use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::{AutodiffBackend, Backend};
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{DType, Int, Tensor, TensorData};
 use config::{MvcSources, TeacherFrames, TeacherNorm, TrainConfig};
 use data::batch_draws_seed;
+use data::image_io::PlanarValue;
 use data::loader::Batch;
 
 use crate::distill::distillation_loss;
@@ -100,39 +101,42 @@ pub struct BatchTensors<B: Backend> {
 impl<B: Backend> BatchTensors<B> {
     /// Uploads `batch` to `device`, splitting its frames. The buffers move (no host copy),
     /// staged first where the backend has a faster path for staged data (page-locked memory
-    /// on CUDA).
+    /// on CUDA); the frames travel as bytes and become floats on the device.
     pub fn upload(batch: Batch, device: &B::Device) -> Self {
         let [n, _, _, h, w] = batch.images_shape();
-        let scale_sizes: Vec<[usize; 5]> = (1..=batch.scaled.len())
-            .map(|s| [n, 3, 3, h >> s, w >> s])
-            .collect();
-        let mut frames = vec![
-            TensorData::new(batch.images, [n, 3, 3, h, w]),
-            TensorData::new(batch.images_aug, [n, 3, 3, h, w]),
-        ];
-        frames.extend(
-            batch
-                .scaled
-                .into_iter()
-                .zip(scale_sizes)
-                .map(|(values, shape)| TensorData::new(values, shape)),
+        let mut bytes = vec![TensorData::new(batch.images, [n, 3, 3, h, w])];
+        bytes.extend(
+            (batch.scaled.into_iter().enumerate())
+                .map(|(i, values)| TensorData::new(values, [n, 3, 3, h >> (i + 1), w >> (i + 1)])),
         );
+        let jittered = batch.jittered.iter().filter(|&&j| j).count();
+        let mut frames_aug = TensorData::new(batch.images_aug, [jittered, 3, 3, h, w]);
         let draws = batch.identity_noise.len() / (n * 2 * h * w);
         let mut noise =
             (draws > 0).then(|| TensorData::new(batch.identity_noise, [n, draws, 2, h, w]));
-        B::staging(frames.iter_mut().chain(noise.as_mut()), device);
-        let split = |data: TensorData| {
-            let [n, _, _, h, w] = data.shape.as_slice().try_into().expect("5-D frames");
-            let all = Tensor::<B, 5>::from_data(data, device);
+        let staged = bytes
+            .iter_mut()
+            .chain([&mut frames_aug])
+            .chain(noise.as_mut());
+        B::staging(staged, device);
+        let split = |all: Tensor<B, 5>| {
+            let [n, _, _, h, w] = all.dims();
             [0, 1, 2].map(|f| all.clone().narrow(1, f, 1).reshape([n, 3, h, w]))
         };
-        let mut frames = frames.into_iter().map(split);
+        let mut frames = bytes.into_iter().map(|data| unit_floats(data, device));
+        let full = frames.next().expect("the frames");
+        let full_aug = with_jittered(full.clone(), &batch.jittered, frames_aug);
         let matrices =
             |values: Vec<f32>| Tensor::from_data(TensorData::new(values, [n, 4, 4]), device);
         Self {
-            frames: frames.next().expect("the frames"),
-            frames_aug: frames.next().expect("the jittered frames"),
-            target_scaled: frames.map(|[_, target, _]| target).collect(),
+            frames: split(full),
+            frames_aug: split(full_aug),
+            target_scaled: frames
+                .map(|all| {
+                    let [_, target, _] = split(all);
+                    target
+                })
+                .collect(),
             k: matrices(batch.k),
             inv_k: matrices(batch.k_inv),
             // Scale after scale, as the loss stacks its scales.
@@ -179,6 +183,51 @@ impl<B: Backend> BatchTensors<B> {
             identity_noise: self.identity_noise.clone().map(|t| t.inner()),
         }
     }
+}
+
+/// The networks' input `[B, 3, 3, H, W]`: `frames` with the samples `jittered` marks replaced,
+/// in order, by the rows of `jittered_rows`.
+fn with_jittered<B: Backend>(
+    frames: Tensor<B, 5>,
+    jittered: &[bool],
+    jittered_rows: TensorData,
+) -> Tensor<B, 5> {
+    let count = jittered_rows.shape[0];
+    if count == 0 {
+        return frames;
+    }
+    let device = frames.device();
+    let rows = Tensor::<B, 5>::from_data(jittered_rows, &device);
+    if count == jittered.len() {
+        return rows;
+    }
+    // Row i of [frames; rows]: sample i itself, or its jittered row after the B samples.
+    let mut next = jittered.len() as i64;
+    let pick: Vec<i64> = (0..jittered.len() as i64)
+        .zip(jittered)
+        .map(|(i, &j)| {
+            if !j {
+                return i;
+            }
+            next += 1;
+            next - 1
+        })
+        .collect();
+    let pick = Tensor::<B, 1, Int>::from_data(TensorData::new(pick, [jittered.len()]), &device);
+    Tensor::cat(vec![frames, rows], 0).select(0, pick)
+}
+
+/// Image bytes as the `[0, 1]` floats `ToTensor` makes of them: `v / 255`, one correctly
+/// rounded division as the loader's table computes it. Converted on the device where it holds
+/// bytes (WGSL has none: there, on the host).
+fn unit_floats<B: Backend>(data: TensorData, device: &B::Device) -> Tensor<B, 5> {
+    if B::supports_dtype(device, DType::U8) {
+        return Tensor::<B, 5, Int>::from_data(data, (device, DType::U8)).float() / 255.0;
+    }
+    let shape = data.shape.clone();
+    let bytes = data.as_slice::<u8>().expect("image bytes");
+    let values: Vec<f32> = bytes.iter().map(|&b| f32::from_byte(b)).collect();
+    Tensor::from_data(TensorData::new(values, shape), device)
 }
 
 /// `T_target->source` for the previous and the next frame, from pairs in temporal order.
@@ -756,6 +805,46 @@ mod tests {
     use burn::backend::Autodiff;
     use burn::tensor::Distribution;
     use config::{Encoder, MonodepthConfig};
+
+    /// The frames travel as bytes and an un-jittered sample's input not at all: on the device
+    /// the loss target is `v / 255` exactly, as the loader's table, and the networks' input
+    /// takes each jittered sample's own rows and the others' frames.
+    #[test]
+    fn upload_builds_frames_from_bytes_and_jittered_rows() {
+        let (n, h, w) = (3, 8, 16);
+        let mut batch = crate::bench::random_batch(5, n, h, w);
+        assert_eq!(batch.jittered, [true, false, true]);
+        batch.images_aug.iter_mut().for_each(|v| *v = 1.0 - *v);
+        let unit = |bytes: &[u8]| bytes.iter().map(|&b| f32::from_byte(b)).collect::<Vec<_>>();
+        let (target, aug, half) = (
+            unit(&batch.images),
+            batch.images_aug.clone(),
+            unit(&batch.scaled[0]),
+        );
+        let tensors = BatchTensors::<Cpu>::upload(batch, &Default::default());
+        let rows = |t: &Tensor<Cpu, 4>| to_host(t.clone().reshape([-1]));
+        let (frame, sample) = (3 * h * w, 9 * h * w);
+        for f in 0..3 {
+            let (frames, frames_aug) = (rows(&tensors.frames[f]), rows(&tensors.frames_aug[f]));
+            for i in 0..n {
+                let own = &frames[i * frame..][..frame];
+                assert_eq!(own, &target[i * sample + f * frame..][..frame]);
+                let input = &frames_aug[i * frame..][..frame];
+                match i {
+                    1 => assert_eq!(input, own),
+                    _ => assert_eq!(input, &aug[(i / 2) * sample + f * frame..][..frame]),
+                }
+            }
+        }
+        let (frame, sample) = (frame / 4, sample / 4);
+        let scaled = rows(&tensors.target_scaled[0]);
+        for i in 0..n {
+            assert_eq!(
+                scaled[i * frame..][..frame],
+                half[i * sample + frame..][..frame]
+            );
+        }
+    }
 
     /// With drop path in a train-mode teacher, a source forward of its own per scale gives
     /// each scale's source disparities draws of their own; the target's and scale 0's stay.

@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use std::mem::MaybeUninit;
 use std::sync::Mutex;
 
-use burn_backend::ops::FloatTensorOps;
+use burn_backend::ops::{FloatTensorOps, IntTensorOps};
 use burn_backend::{Shape, TensorData};
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::Runtime;
@@ -50,10 +50,24 @@ pub(crate) fn stage<'a>(data: impl Iterator<Item = &'a mut TensorData>, device: 
     }
 }
 
-/// `data` on `device`: staged data written as it is, anything else as CubeCL does it.
+/// Float `data` on `device`: staged data written as it is, anything else as CubeCL does it.
 pub(crate) fn float_from_data(data: TensorData, device: &CudaDevice) -> CubeTensor<CudaRuntime> {
+    from_data(data, device, Inner::float_from_data)
+}
+
+/// Integer `data` (image bytes) on `device`, as [`float_from_data`].
+pub(crate) fn int_from_data(data: TensorData, device: &CudaDevice) -> CubeTensor<CudaRuntime> {
+    from_data(data, device, Inner::int_from_data)
+}
+
+/// Staged `data` written to `device` as it is; `unstaged` for anything else.
+fn from_data(
+    data: TensorData,
+    device: &CudaDevice,
+    unstaged: fn(TensorData, &CudaDevice) -> CubeTensor<CudaRuntime>,
+) -> CubeTensor<CudaRuntime> {
     if data.bytes.property() != AllocationProperty::Pinned {
-        return Inner::float_from_data(data, device);
+        return unstaged(data, device);
     }
     let client = CudaRuntime::client(device);
     let len = data.bytes.len();

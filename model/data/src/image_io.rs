@@ -79,9 +79,28 @@ const UNIT_FROM_BYTE: [f32; 256] = {
     table
 };
 
-/// Writes the image as planar `[3, H, W]` floats in [0, 1] (what `ToTensor` produces) into
-/// `out`, which holds exactly 3 x H x W values.
-pub fn write_planar(img: &RgbImage, out: &mut [f32]) {
+/// A value a planar image holds per byte of the source: the byte itself, or the `[0, 1]` float
+/// `ToTensor` makes of it.
+pub trait PlanarValue: Copy {
+    /// The value of `byte`.
+    fn from_byte(byte: u8) -> Self;
+}
+
+impl PlanarValue for u8 {
+    fn from_byte(byte: u8) -> Self {
+        byte
+    }
+}
+
+impl PlanarValue for f32 {
+    fn from_byte(byte: u8) -> Self {
+        UNIT_FROM_BYTE[usize::from(byte)]
+    }
+}
+
+/// Writes the image as planar `[3, H, W]` values into `out`, which holds exactly 3 x H x W
+/// of them: bytes as they are, or floats in [0, 1] as `ToTensor` produces them.
+pub fn write_planar<T: PlanarValue>(img: &RgbImage, out: &mut [T]) {
     let plane = (img.width() * img.height()) as usize;
     assert_eq!(
         out.len(),
@@ -93,9 +112,9 @@ pub fn write_planar(img: &RgbImage, out: &mut [f32]) {
     let (r, rest) = out.split_at_mut(plane);
     let (g, b) = rest.split_at_mut(plane);
     for (((px, r), g), b) in img.as_raw().chunks_exact(3).zip(r).zip(g).zip(b) {
-        *r = UNIT_FROM_BYTE[usize::from(px[0])];
-        *g = UNIT_FROM_BYTE[usize::from(px[1])];
-        *b = UNIT_FROM_BYTE[usize::from(px[2])];
+        *r = T::from_byte(px[0]);
+        *g = T::from_byte(px[1]);
+        *b = T::from_byte(px[2]);
     }
 }
 
@@ -209,5 +228,11 @@ mod tests {
         assert_eq!(planar[0], 10.0 / 255.0);
         assert_eq!(planar[16 * 8], 200.0 / 255.0);
         assert_eq!(planar[2 * 16 * 8 + 5], 51.0 / 255.0);
+        let mut bytes = vec![0u8; 3 * 16 * 8];
+        write_planar(&small, &mut bytes);
+        assert_eq!(
+            (bytes[0], bytes[16 * 8], bytes[2 * 16 * 8 + 5]),
+            (10, 200, 51)
+        );
     }
 }

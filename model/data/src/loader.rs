@@ -117,19 +117,20 @@ impl TripletDataset {
     ) -> Result<Batch, DataError> {
         let mut batch = Batch::with_samples(1, config);
         let slot = batch.slots().pop().expect("a batch of one has one slot");
-        batch.flipped[0] = self.load_into(index, config, epoch, slot)?;
-        batch.indices[0] = index;
+        let augmentation = self.load_into(index, config, epoch, slot)?;
+        batch.set_sample(0, index, augmentation);
+        batch.keep_jittered_only();
         Ok(batch)
     }
 
-    /// Loads triplet `index` into its place in a batch; returns whether it was flipped.
+    /// Loads triplet `index` into its place in a batch; returns how it was augmented.
     fn load_into(
         &self,
         index: usize,
         config: &LoaderConfig,
         epoch: u64,
         slot: SampleSlot<'_>,
-    ) -> Result<bool, DataError> {
+    ) -> Result<Augmentation, DataError> {
         let triplet = &self.triplets[index];
         let augmentation = if config.augment {
             Augmentation::sample(&mut sample_rng(config.seed, epoch, index))
@@ -168,7 +169,7 @@ impl TripletDataset {
         k.copy_from_slice(&self.intrinsics[index].k(w, h));
         k_inv.copy_from_slice(&self.intrinsics[index].k_inv(w, h));
         // Split every array of the sample into its three frames.
-        let mut frame_scaled: Vec<Vec<&mut [f32]>> = (0..3).map(|_| Vec::new()).collect();
+        let mut frame_scaled: Vec<Vec<&mut [u8]>> = (0..3).map(|_| Vec::new()).collect();
         for level in scaled {
             let frame_len = level.len() / 3;
             for (frame, chunk) in frame_scaled.iter_mut().zip(level.chunks_mut(frame_len)) {
@@ -184,26 +185,26 @@ impl TripletDataset {
             .for_each(|(((img, full), augmented), scaled)| {
                 write_frame(&img, config, augmentation, full, augmented, scaled)
             });
-        Ok(augmentation.flip)
+        Ok(augmentation)
     }
 }
 
-/// One frame at every scale into planar `[3, h, w]` floats: `full` (flipped if drawn),
-/// `augmented` (also jittered) and scales 1.. (`scaled[0]` is half size).
+/// One frame at every scale into planar `[3, h, w]` values: `full` (flipped if drawn) and
+/// scales 1.. (`scaled[0]` is half size) as bytes, `augmented` (also jittered) as floats.
 fn write_frame(
     img: &RgbImage,
     config: &LoaderConfig,
     augmentation: Augmentation,
-    full: &mut [f32],
+    full: &mut [u8],
     augmented: &mut [f32],
-    scaled: Vec<&mut [f32]>,
+    scaled: Vec<&mut [u8]>,
 ) {
     let mut level = resize_rgb(img, config.width as u32, config.height as u32);
     if augmentation.flip {
         image::imageops::flip_horizontal_in_place(&mut level);
     }
     write_planar(&level, full);
-    augmented.copy_from_slice(full);
+    write_planar(&level, augmented);
     if let Some(jitter) = augmentation.jitter {
         jitter.apply(augmented);
     }
@@ -220,9 +221,9 @@ fn write_frame(
 
 /// One sample's rows of every array of a batch.
 struct SampleSlot<'a> {
-    images: &'a mut [f32],
+    images: &'a mut [u8],
     images_aug: &'a mut [f32],
-    scaled: Vec<&'a mut [f32]>,
+    scaled: Vec<&'a mut [u8]>,
     k: &'a mut [f32],
     k_inv: &'a mut [f32],
     identity_noise: &'a mut [f32],
@@ -368,12 +369,18 @@ pub struct Batch {
     pub height: usize,
     /// Width at scale 0, in pixels.
     pub width: usize,
-    /// `[B, 3 frames, 3, H, W]` un-jittered (flipped where drawn).
-    pub images: Vec<f32>,
-    /// `[B, 3 frames, 3, H, W]` jittered: the networks' input.
+    /// `[B, 3 frames, 3, H, W]` un-jittered (flipped where drawn), as the decoded bytes: a
+    /// quarter of the floats' size to upload, and `v / 255` exactly on the device.
+    pub images: Vec<u8>,
+    /// `[J, 3 frames, 3, H, W]`: the J samples `jittered` marks, jittered, in order. The
+    /// networks' input is these for those samples and `images` for the others (half of them
+    /// on average, which so need not travel twice).
     pub images_aug: Vec<f32>,
-    /// `scaled[s - 1]`: `[B, 3 frames, 3, H >> s, W >> s]` un-jittered, for s = 1..num_scales.
-    pub scaled: Vec<Vec<f32>>,
+    /// Whether each sample drew a colour jitter (and so has its rows in `images_aug`).
+    pub jittered: Vec<bool>,
+    /// `scaled[s - 1]`: `[B, 3 frames, 3, H >> s, W >> s]` un-jittered bytes, for s =
+    /// 1..num_scales.
+    pub scaled: Vec<Vec<u8>>,
     /// `[B, 4, 4]` intrinsics at H x W.
     pub k: Vec<f32>,
     /// `[B, 4, 4]` inverses of `k`.
@@ -414,6 +421,7 @@ impl Batch {
             k: Vec::new(),
             k_inv: Vec::new(),
             flipped: Vec::new(),
+            jittered: Vec::new(),
             identity_noise: Vec::new(),
         };
         batch.set_samples(n, config);
@@ -425,11 +433,12 @@ impl Batch {
         let frames = 3 * 3;
         self.indices.resize(n, 0);
         self.flipped.resize(n, false);
+        self.jittered.resize(n, false);
         self.images
-            .resize(n * frames * config.height * config.width, 0.0);
+            .resize(n * frames * config.height * config.width, 0);
         self.images_aug.resize(self.images.len(), 0.0);
         for (level, (h, w)) in self.scaled.iter_mut().zip(&config.scale_sizes()[1..]) {
-            level.resize(n * frames * h * w, 0.0);
+            level.resize(n * frames * h * w, 0);
         }
         self.k.resize(n * 16, 0.0);
         self.k_inv.resize(n * 16, 0.0);
@@ -446,7 +455,7 @@ impl Batch {
 
     /// Every sample's rows of every array, in order.
     fn slots(&mut self) -> Vec<SampleSlot<'_>> {
-        fn per_sample(v: &mut [f32], n: usize) -> std::slice::ChunksMut<'_, f32> {
+        fn per_sample<T>(v: &mut [T], n: usize) -> std::slice::ChunksMut<'_, T> {
             let len = v.len() / n;
             v.chunks_mut(len)
         }
@@ -460,7 +469,7 @@ impl Batch {
         } else {
             per_sample(&mut self.identity_noise, n).collect()
         };
-        let mut scaled: Vec<Vec<&mut [f32]>> = (0..n).map(|_| Vec::new()).collect();
+        let mut scaled: Vec<Vec<&mut [u8]>> = (0..n).map(|_| Vec::new()).collect();
         for level in self.scaled.iter_mut() {
             for (sample, chunk) in scaled.iter_mut().zip(per_sample(level, n)) {
                 sample.push(chunk);
@@ -489,24 +498,43 @@ impl Batch {
     fn retain_samples(&mut self, keep: &[bool]) {
         let n = self.len();
         let kept: Vec<usize> = (0..n).filter(|&i| keep[i]).collect();
-        fn compact<T: Copy>(v: &mut Vec<T>, n: usize, kept: &[usize]) {
-            let len = v.len() / n;
-            for (dst, &src) in kept.iter().enumerate() {
-                v.copy_within(src * len..(src + 1) * len, dst * len);
-            }
-            v.truncate(kept.len() * len);
-        }
-        compact(&mut self.indices, n, &kept);
-        compact(&mut self.flipped, n, &kept);
-        compact(&mut self.images, n, &kept);
-        compact(&mut self.images_aug, n, &kept);
+        compact_rows(&mut self.indices, n, &kept);
+        compact_rows(&mut self.flipped, n, &kept);
+        compact_rows(&mut self.jittered, n, &kept);
+        compact_rows(&mut self.images, n, &kept);
+        compact_rows(&mut self.images_aug, n, &kept);
         for level in self.scaled.iter_mut() {
-            compact(level, n, &kept);
+            compact_rows(level, n, &kept);
         }
-        compact(&mut self.k, n, &kept);
-        compact(&mut self.k_inv, n, &kept);
-        compact(&mut self.identity_noise, n, &kept);
+        compact_rows(&mut self.k, n, &kept);
+        compact_rows(&mut self.k_inv, n, &kept);
+        compact_rows(&mut self.identity_noise, n, &kept);
     }
+
+    /// Records what sample `position` is and how it was augmented.
+    fn set_sample(&mut self, position: usize, index: usize, augmentation: Augmentation) {
+        self.indices[position] = index;
+        self.flipped[position] = augmentation.flip;
+        self.jittered[position] = augmentation.jitter.is_some();
+    }
+
+    /// Drops the jittered rows of the samples that drew no jitter (they equal `images`).
+    fn keep_jittered_only(&mut self) {
+        let n = self.len();
+        let jittered: Vec<usize> = (0..n).filter(|&i| self.jittered[i]).collect();
+        if n > 0 {
+            compact_rows(&mut self.images_aug, n, &jittered);
+        }
+    }
+}
+
+/// Keeps the rows `kept` (in order) of `v`, which holds `n` rows of equal length.
+fn compact_rows<T: Copy>(v: &mut Vec<T>, n: usize, kept: &[usize]) {
+    let len = v.len() / n;
+    for (dst, &src) in kept.iter().enumerate() {
+        v.copy_within(src * len..(src + 1) * len, dst * len);
+    }
+    v.truncate(kept.len() * len);
 }
 
 /// One epoch of batches for one rank, decoded ahead by a background thread.
@@ -612,7 +640,7 @@ fn load_batch(
         }
         None => Batch::with_samples(indices.len(), config),
     };
-    let results: Vec<Result<bool, DataError>> = batch
+    let results: Vec<Result<Augmentation, DataError>> = batch
         .slots()
         .into_par_iter()
         .zip(indices.par_iter())
@@ -621,9 +649,8 @@ fn load_batch(
     let mut keep = Vec::with_capacity(results.len());
     for (position, result) in results.into_iter().enumerate() {
         match result {
-            Ok(flipped) => {
-                batch.indices[position] = indices[position];
-                batch.flipped[position] = flipped;
+            Ok(augmentation) => {
+                batch.set_sample(position, indices[position], augmentation);
                 keep.push(true);
             }
             Err(_) if config.skip_bad => {
@@ -636,6 +663,7 @@ fn load_batch(
     if keep.contains(&false) {
         batch.retain_samples(&keep);
     }
+    batch.keep_jittered_only();
     Ok(batch)
 }
 

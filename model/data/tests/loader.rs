@@ -34,7 +34,9 @@ fn loader_is_deterministic_and_shapes_are_as_documented() {
     assert_eq!(batch.scaled[2].len(), 2 * 3 * 3 * 4 * 12);
     assert_eq!(batch.k.len(), 32);
     assert_eq!(batch.k[0], (0.58f64 * 96.0) as f32);
-    assert!(batch.images.iter().all(|v| (0.0..=1.0).contains(v)));
+    let jittered = batch.jittered.iter().filter(|&&j| j).count();
+    assert_eq!(batch.images_aug.len(), jittered * 3 * 3 * 32 * 96);
+    assert!(batch.images_aug.iter().all(|v| (0.0..=1.0).contains(v)));
     let other_epoch = collect_epoch(&data, &config, 1);
     let order = |batches: &[data::loader::Batch]| {
         batches
@@ -43,25 +45,34 @@ fn loader_is_deterministic_and_shapes_are_as_documented() {
             .collect::<Vec<_>>()
     };
     assert_ne!(order(&first), order(&other_epoch), "epochs reshuffle");
-    // Augmentation draws both outcomes over a few epochs, and jitter changes only images_aug.
+    // Augmentation draws both outcomes over a few epochs, and a jittered sample's input is
+    // not its loss target.
     let all: Vec<_> = (0..4)
         .flat_map(|e| collect_epoch(&data, &config, e))
         .collect();
-    assert!(
-        all.iter().any(|b| b.flipped.contains(&true))
-            && all.iter().any(|b| b.flipped.contains(&false))
-    );
-    assert!(all.iter().any(|b| b.images != b.images_aug));
-    // Un-augmented, the network input is the loss target.
+    let some = |of: fn(&data::loader::Batch) -> &Vec<bool>, value: bool| {
+        all.iter().any(|b| of(b).contains(&value))
+    };
+    assert!(some(|b| &b.flipped, true) && some(|b| &b.flipped, false));
+    assert!(some(|b| &b.jittered, true) && some(|b| &b.jittered, false));
+    let sample = 3 * 3 * 32 * 96;
+    let batch = all
+        .iter()
+        .find(|b| b.jittered[0])
+        .expect("a jittered first sample");
+    let target: Vec<f32> = batch.images[..sample]
+        .iter()
+        .map(|&v| f32::from(v) / 255.0)
+        .collect();
+    assert_ne!(batch.images_aug[..sample], target[..]);
+    // Un-augmented, the network input is the loss target: no jittered rows travel.
     let plain = LoaderConfig {
         augment: false,
         ..config
     };
-    assert!(
-        collect_epoch(&data, &plain, 0)
-            .iter()
-            .all(|b| b.images == b.images_aug && !b.flipped.contains(&true))
-    );
+    assert!(collect_epoch(&data, &plain, 0).iter().all(|b| {
+        b.images_aug.is_empty() && !b.jittered.contains(&true) && !b.flipped.contains(&true)
+    }));
 }
 
 #[test]
@@ -87,10 +98,7 @@ fn flip_mirrors_the_images() {
             for x in 0..w {
                 let a = plain.images[plane * h * w + y * w + x];
                 let b = flipped.images[plane * h * w + y * w + (w - 1 - x)];
-                assert!(
-                    (a - b).abs() < 1.5 / 255.0,
-                    "plane {plane} ({x}, {y}): {a} vs {b}"
-                );
+                assert!(a.abs_diff(b) <= 1, "plane {plane} ({x}, {y}): {a} vs {b}");
             }
         }
     }
