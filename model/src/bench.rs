@@ -107,12 +107,16 @@ pub fn time_steps<B: AutodiffBackend>(
     let start = Instant::now();
     let (mut replica, epoch) = bench_replica::<B>(config, device)?;
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
-    // Each step's time, from its batch in hand to its update done.
+    // Each step's time, from its batch on the device to its update done, the next batch
+    // uploaded meanwhile as the worker does.
+    let mut next = Some(replica.upload(batch.clone()));
     let mut step = |replica: &mut Replica<B>, index: usize| {
         // A loader hands each step a batch of its own; the copy is not the step's.
         let own = batch.clone();
         let began = Instant::now();
-        let (terms, grads) = replica.gradients(vec![own], epoch);
+        let current = next.take().expect("each step uploads the next batch");
+        let (terms, grads) = replica.gradients_of(vec![current], epoch);
+        next = Some(replica.upload(own));
         replica.apply(grads, epoch);
         // Reading a weight back waits for the device queue: the step is complete.
         B::sync(device).expect("device sync");

@@ -4,6 +4,7 @@
 
 pub mod backend;
 pub mod bench;
+pub mod bilinear;
 pub mod distill;
 pub mod folder_weights;
 pub mod geometry;

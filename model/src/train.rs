@@ -230,6 +230,13 @@ fn unit_floats<B: Backend>(data: TensorData, device: &B::Device) -> Tensor<B, 5>
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
+/// A micro-batch on a replica's device ([`Replica::upload`]).
+pub struct DeviceBatch<B: Backend> {
+    tensors: BatchTensors<B>,
+    /// The first sample's index: a batch's drop-path draws follow it.
+    first_sample: u64,
+}
+
 /// `T_target->source` for the previous and the next frame, from pairs in temporal order.
 pub fn poses<B: Backend>(pose_net: &PoseNet<B>, frames: &[Tensor<B, 4>; 3]) -> [Tensor<B, 3>; 2] {
     let [prev, target, next] = frames.clone();
@@ -590,6 +597,29 @@ impl<B: AutodiffBackend> Replica<B> {
         PendingLossTerms<B::InnerBackend>,
         Tensor<B::InnerBackend, 1>,
     ) {
+        let uploaded = micro_batches.into_iter().map(|b| self.upload(b)).collect();
+        self.gradients_of(uploaded, epoch)
+    }
+
+    /// `batch` on this replica's device, for a later [`gradients_of`](Self::gradients_of):
+    /// uploaded while the device still works on the step before, its host-side work and its
+    /// transfer overlap that step.
+    pub fn upload(&self, batch: Batch) -> DeviceBatch<B> {
+        DeviceBatch {
+            first_sample: batch.indices.first().copied().unwrap_or_default() as u64,
+            tensors: BatchTensors::upload(batch, &self.device),
+        }
+    }
+
+    /// [`gradients`](Self::gradients) of micro-batches already on the device.
+    pub fn gradients_of(
+        &mut self,
+        micro_batches: Vec<DeviceBatch<B>>,
+        epoch: usize,
+    ) -> (
+        PendingLossTerms<B::InnerBackend>,
+        Tensor<B::InnerBackend, 1>,
+    ) {
         // One micro-batch keeps its own update: no snapshot to restore, no mean to take (each
         // costs a kernel per BatchNorm tensor on a GPU).
         let start = (micro_batches.len() > 1).then(|| self.running_stats());
@@ -602,14 +632,13 @@ impl<B: AutodiffBackend> Replica<B> {
                 self.set_running_stats_tensor(start.clone());
             }
             if self.config.model.drop_path > 0.0 {
-                let first = batch.indices.first().copied().unwrap_or_default() as u64;
+                let first = batch.first_sample;
                 seed_drop_path(batch_draws_seed(self.config.seed, epoch as u64, first));
             }
-            let tensors = BatchTensors::<B>::upload(batch, &self.device);
             let (t, g) = train_step(
                 &self.student,
                 self.teacher.as_ref(),
-                &tensors,
+                &batch.tensors,
                 &self.config,
                 epoch,
                 &mut |_| {},

@@ -14,7 +14,7 @@ use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 use config::TrainConfig;
 use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
-use model::train::{LossTerms, PendingLossTerms, Replica, to_host};
+use model::train::{DeviceBatch, LossTerms, PendingLossTerms, Replica, to_host};
 use model::validation::validation_maps;
 use proto::{
     BlobId, BlobKind, CheckpointRequest, Phase, Picture, Progress, ReadyRequest, RegisterReply,
@@ -210,10 +210,11 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     /// checkpointing inside it where the run asks to.
     fn train_epoch(&mut self, epoch: usize, first_step: usize) -> Result<()> {
         let mut loaders = self.loaders(epoch, first_step)?;
+        let mut next = None;
         for step in first_step..self.steps_per_epoch {
             self.block.abort.check()?;
             self.set_progress(Phase::Training, epoch, step);
-            let report = self.step(&mut loaders, epoch, step)?;
+            let report = self.step(&mut loaders, &mut next, epoch, step)?;
             self.block.on(self.session.report_step(report))?;
             let done = step + 1;
             if done < self.steps_per_epoch && self.config.saves_after(self.global_step) {
@@ -223,30 +224,29 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         Ok(())
     }
 
-    /// One optimiser step: load, compute, average with the other ranks, apply.
+    /// One optimiser step: load, compute, average with the other ranks, apply. `next` holds
+    /// the step's batches when the step before loaded them, and this step loads the next
+    /// one's while the device computes.
     fn step(
         &mut self,
         loaders: &mut [EpochLoader],
+        next: &mut Option<Result<StepBatches<B>>>,
         epoch: usize,
         step: usize,
     ) -> Result<StepReport> {
         let started = Instant::now();
-        let batches: Vec<Batch> = loaders
-            .iter_mut()
-            .map(|l| {
-                l.next()
-                    .ok_or_else(|| anyhow!("the loader ended before step {step}"))?
-                    .context("loading a batch")
-            })
-            .collect::<Result<_>>()?;
+        let batches = match next.take() {
+            Some(batches) => batches?,
+            None => self.load(loaders, step)?,
+        };
         let loaded = Instant::now();
-        // A micro-batch --skip-bad emptied is not trained on: a batch of nothing has no loss.
-        let (trained, emptied): (Vec<Batch>, Vec<Batch>) =
-            batches.into_iter().partition(|b| !b.is_empty());
-        let images = trained.iter().map(Batch::len).sum::<usize>() as u32;
-        let skipped = emptied.len() as u32;
-        // The trained batches' buffers move to the device; the emptied ones go back.
-        let own = (!trained.is_empty()).then(|| self.replica.gradients(trained, epoch));
+        let (images, skipped) = (batches.images, batches.skipped);
+        let trained = batches.trained;
+        let own = (!trained.is_empty()).then(|| self.replica.gradients_of(trained, epoch));
+        // Queued, not waited for: the next step's batches are read and uploaded meanwhile.
+        if step + 1 < self.steps_per_epoch {
+            *next = Some(self.load(loaders, step + 1));
+        }
         let Reduced {
             terms,
             computed,
@@ -273,13 +273,38 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             );
         }
         self.global_step += 1;
-        let report = self.report(epoch, step, terms.as_ref(), (images, skipped), &clock);
-        // Hand the buffers back to be refilled: no page faults on fresh allocations. Any
-        // loader takes any batch, as they all load batches of one size.
+        Ok(self.report(epoch, step, terms.as_ref(), (images, skipped), &clock))
+    }
+
+    /// Step `step`'s micro-batches, one from each loader, the trained ones on the device.
+    fn load(&self, loaders: &mut [EpochLoader], step: usize) -> Result<StepBatches<B>> {
+        let batches: Vec<Batch> = loaders
+            .iter_mut()
+            .map(|l| {
+                l.next()
+                    .ok_or_else(|| anyhow!("the loader ended before step {step}"))?
+                    .context("loading a batch")
+            })
+            .collect::<Result<_>>()?;
+        // A micro-batch --skip-bad emptied is not trained on: a batch of nothing has no loss.
+        let (trained, emptied): (Vec<Batch>, Vec<Batch>) =
+            batches.into_iter().partition(|b| !b.is_empty());
+        let images = trained.iter().map(Batch::len).sum::<usize>() as u32;
+        let skipped = emptied.len() as u32;
+        // Hand the emptied buffers back to be refilled: no page faults on fresh allocations.
+        // Any loader takes any batch, as they all load batches of one size. The trained
+        // batches' buffers move to the device.
         for (loader, batch) in loaders.iter().cycle().zip(emptied) {
             loader.recycle(batch);
         }
-        Ok(report)
+        Ok(StepBatches {
+            trained: trained
+                .into_iter()
+                .map(|b| self.replica.upload(b))
+                .collect(),
+            images,
+            skipped,
+        })
     }
 
     /// The gradient averaged over the ring (kept on the device when alone), the step's loss
@@ -661,6 +686,15 @@ fn alone<B: burn::tensor::backend::Backend>(
         computed: Instant::now(),
         gradient: Some(gradient),
     })
+}
+
+/// A step's micro-batches on the device, and what its report counts of them.
+struct StepBatches<B: AutodiffBackend> {
+    trained: Vec<DeviceBatch<B>>,
+    /// Samples trained on.
+    images: u32,
+    /// Micro-batches --skip-bad emptied.
+    skipped: u32,
 }
 
 /// This rank's loss terms and gradient of a step, still on the device.

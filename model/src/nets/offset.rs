@@ -5,10 +5,10 @@ use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 use burn::tensor::backend::Backend;
-use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 
-use super::layers::{BatchNorm2d, Conv3x3, conv2d, elu, tensor_from};
-use crate::geometry::{pixel_grid, sampling_grid};
+use super::layers::{BatchNorm2d, Conv3x3, conv2d, elu};
+use crate::bilinear::sample_bilinear;
+use crate::geometry::pixel_grid;
 use crate::precision::{in_dtype, in_f32};
 use crate::resize::resize_bilinear;
 
@@ -47,27 +47,27 @@ impl<B: Backend> OffsetHead<B> {
 }
 
 /// `Warp(O_s, d_{s+1})`: sample the coarser disparity at the pixel grid of the fine scale moved
-/// by the offsets (bilinear, align_corners=true, zeros outside).
+/// by the offsets (bilinear, align_corners=true, zeros outside), with a gradient that reaches
+/// the coarser disparity in parallel ([`sample_bilinear`]).
 /// Computed in f32 whatever the network's format: in f16 a pixel coordinate near 1000 moves in
 /// steps of half a pixel.
 pub fn warp_by_offset<B: Backend>(coarse_disp: Tensor<B, 4>, offset: Tensor<B, 4>) -> Tensor<B, 4> {
     let dtype = coarse_disp.dtype();
     let (coarse_disp, offset) = (in_f32(coarse_disp), in_f32(offset));
     let [b, _, h, w] = offset.dims();
+    let [_, channels, coarse_h, coarse_w] = coarse_disp.dims();
     let device = offset.device();
     let pixels = pixel_grid::<B>(h, w, &device).narrow(1, 0, 2);
-    // Pixels of the fine scale to normalised units of align_corners=true.
-    let scale = tensor_from::<B, 3>(
-        vec![2.0 / (w.max(2) - 1) as f32, 2.0 / (h.max(2) - 1) as f32],
-        [1, 2, 1],
-        &device,
-    );
-    let moved = (pixels + offset.reshape([b, 2, h * w])) * scale - 1.0;
-    let options = GridSampleOptions::new(InterpolateMode::Bilinear)
-        .with_padding_mode(GridSamplePaddingMode::Zeros)
-        .with_align_corners(true);
+    let moved = pixels + offset.reshape([b, 2, h * w]);
+    // With align_corners the corner pixels of both scales coincide: a fine pixel is
+    // (size_coarse - 1) / (size_fine - 1) coarse ones.
+    let axis = |i: usize, coarse: usize, fine: usize| {
+        moved.clone().narrow(1, i, 1).reshape([b, h * w])
+            * ((coarse - 1) as f32 / (fine.max(2) - 1) as f32)
+    };
+    let (x, y) = (axis(0, coarse_w, w), axis(1, coarse_h, h));
     in_dtype(
-        coarse_disp.grid_sample_2d(sampling_grid(moved, [h, w]), options),
+        sample_bilinear(coarse_disp, x, y).reshape([b, channels, h, w]),
         dtype,
     )
 }
