@@ -7,7 +7,7 @@
 # Environment:
 #   BIN           folder holding monodist-bench (built with --features cuda)      [dist]
 #   TORCH_REF     torch_reference_step.py; skipped when absent                    [$BIN/torch_reference_step.py]
-#   TORCH_SIZES   reference runs, WIDTHxHEIGHT:BATCH, space-separated   [640x192:12 1024x320:4]
+#   TORCH_SIZES   reference runs, WIDTHxHEIGHT:BATCH, space-separated (empty: none) [640x192:12 1024x320:4]
 #   RUNS          our runs, WIDTHxHEIGHT:BATCH:METHOD:WARMUP:STEPS[:profile], space-separated;
 #                 METHOD may name a variant after a slash (paper/authors: --variant authors)
 #                 and an encoder after an at sign, with the HR decoder (baseline@mpvit-small)
@@ -31,7 +31,7 @@ set -u
 BIN=${BIN:-dist}
 OUT=${OUT:-.}
 TORCH_REF=${TORCH_REF:-$BIN/torch_reference_step.py}
-TORCH_SIZES=${TORCH_SIZES:-640x192:12 1024x320:4}
+TORCH_SIZES=${TORCH_SIZES-640x192:12 1024x320:4}
 RUNS=${RUNS-640x192:12:baseline:3:20 1024x320:4:baseline:3:20}
 KERNEL_CACHE=${KERNEL_CACHE:-/tmp/monodist-kernel-cache}
 DEADLINE=${DEADLINE:-570}

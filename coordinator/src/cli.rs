@@ -187,8 +187,9 @@ pub struct Args {
         help_heading = "Training"
     )]
     pub drop_path: Option<f64>,
-    /// The depth network's decoder: `hr` (HR-Depth's, with offset refinement, as the SRD
-    /// authors train) or `monodepth2` [default: --method paper's hr, baseline's monodepth2].
+    /// The depth network's decoder: `hr` (HR-Depth's, as the SRD authors train) or
+    /// `monodepth2`, either with or without --offset-refinement [default: --method paper's
+    /// hr with offset refinement, baseline's monodepth2 without].
     #[arg(long, value_enum, help_heading = "Training")]
     pub decoder: Option<Decoder>,
     /// Samples per worker per micro-batch.

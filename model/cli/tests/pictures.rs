@@ -237,9 +237,11 @@ fn refuses_an_empty_folder_and_mixed_modes() {
 #[test]
 fn a_bare_weights_file_of_another_architecture_names_it_with_flags() {
     let dir = scratch("picture-bare-mpvit");
+    // As the SRD authors' checkpoints: the HR decoder with offset refinement.
     let config = MonodepthConfig {
         encoder: Some(Encoder::MpvitTiny),
         decoder: Decoder::Hr,
+        offset_refinement: true,
         ..MonodepthConfig::default()
     };
     let net = Monodepth::<Cpu>::init(&config, &Default::default());

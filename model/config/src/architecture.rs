@@ -48,10 +48,10 @@ impl Encoder {
 #[serde(rename_all = "kebab-case")]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Decoder {
-    /// Monodepth2's decoder; offset refinement as `offset_refinement` says.
+    /// Monodepth2's decoder.
     #[default]
     Monodepth2,
-    /// HR-Depth's nested decoder as the SRD authors use it: always with offset refinement.
+    /// HR-Depth's nested decoder as the SRD authors use it.
     Hr,
 }
 
@@ -95,8 +95,11 @@ pub struct MonodepthConfig {
     pub depth_layers: usize,
     /// ResNet depth for the pose encoder (Monodepth2 uses 18).
     pub pose_layers: usize,
-    /// The paper's disparity offset refinement in Monodepth2's decoder (the HR decoder always
-    /// refines).
+    /// The paper's disparity offset refinement (DA) in the depth decoder, either decoder.
+    /// Recorded as `refine_offsets`: configurations recorded before the HR decoder could go
+    /// without it recorded `offset_refinement`, which it then ignored
+    /// ([`read_offset_refinement`]).
+    #[serde(rename = "refine_offsets")]
     pub offset_refinement: bool,
     /// The depth encoder; unset, the ResNet of `depth_layers`.
     pub encoder: Option<Encoder>,
@@ -137,10 +140,9 @@ impl MonodepthConfig {
         }
     }
 
-    /// Whether the depth decoder refines disparities by predicted offsets (the paper's Fig. 4):
-    /// HR-Depth's always does, Monodepth2's with `offset_refinement`.
+    /// Whether the depth decoder refines disparities by predicted offsets (the paper's Fig. 4).
     pub fn refines_offsets(&self) -> bool {
-        self.decoder == Decoder::Hr || self.offset_refinement
+        self.offset_refinement
     }
 
     /// The architecture in words (`resnet18 encoder, monodepth2 decoder with offset
@@ -187,6 +189,23 @@ impl MonodepthConfig {
         }
         Ok(())
     }
+}
+
+/// A recorded model configuration of an earlier version read as this one: it recorded
+/// `offset_refinement`, which the HR decoder ignored (it always refined), where this version
+/// records `refine_offsets`, which both decoders follow.
+pub fn read_offset_refinement(model: &mut serde_json::Value) {
+    let Some(fields) = model.as_object_mut() else {
+        return;
+    };
+    let Some(old) = fields.remove("offset_refinement") else {
+        return;
+    };
+    let hr = fields.get("decoder").and_then(|d| d.as_str()) == Some("hr");
+    let refines = old.as_bool().unwrap_or(false) || hr;
+    fields
+        .entry("refine_offsets")
+        .or_insert(serde_json::Value::Bool(refines));
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::architecture::{Decoder, Encoder, MonodepthConfig, NUM_SCALES};
+use crate::architecture::{Decoder, Encoder, MonodepthConfig, NUM_SCALES, read_offset_refinement};
 use crate::variant::{StepRules, Variant};
 
 /// Depth of sigmoid disparity 1 (Monodepth2's `min_depth`), in the network's up-to-scale units.
@@ -471,6 +471,9 @@ impl TrainConfig {
         }
         let mut recorded = recorded;
         read_imagenet_weights(&mut recorded);
+        if let Some(model) = recorded.get_mut("model") {
+            read_offset_refinement(model);
+        }
         let mut merged = serde_json::to_value(Self::baseline(PathBuf::new(), PathBuf::new()))?;
         fill_in(&mut merged, recorded);
         Ok(merged)
@@ -627,6 +630,35 @@ mod tests {
         );
     }
 
+    /// Before the HR decoder could go without offset refinement, configurations recorded
+    /// `offset_refinement`, which it ignored: an HR run read back refines, as it trained.
+    #[test]
+    fn earlier_records_keep_the_offset_refinement_they_trained_with() {
+        let recorded = |decoder: &str, old: bool| {
+            let mut json =
+                serde_json::to_value(TrainConfig::baseline("d".into(), "s".into())).unwrap();
+            let model = json["model"].as_object_mut().unwrap();
+            model.remove("refine_offsets");
+            model.insert("offset_refinement".into(), old.into());
+            model.insert("decoder".into(), decoder.into());
+            TrainConfig::from_recorded_json(&json.to_string())
+                .unwrap()
+                .model
+        };
+        assert!(recorded("hr", false).offset_refinement);
+        assert!(recorded("monodepth2", true).offset_refinement);
+        assert!(!recorded("monodepth2", false).offset_refinement);
+        let mut hr_without = TrainConfig::baseline("d".into(), "s".into());
+        hr_without.model.decoder = Decoder::Hr;
+        let json = serde_json::to_string(&hr_without).unwrap();
+        assert!(
+            !TrainConfig::from_recorded_json(&json)
+                .unwrap()
+                .model
+                .offset_refinement
+        );
+    }
+
     /// Checkpoints' `config.json` has recorded `new`'s fields first since burn's `Config`
     /// derive wrote it, the rest in declaration order: what the declaration order keeps.
     #[test]
@@ -634,7 +666,7 @@ mod tests {
         let json = serde_json::to_string(&TrainConfig::baseline("d".into(), "s".into())).unwrap();
         let expected = concat!(
             r#"{"data":"d","split":"s","#,
-            r#""model":{"depth_layers":18,"pose_layers":18,"offset_refinement":false,"#,
+            r#""model":{"depth_layers":18,"pose_layers":18,"refine_offsets":false,"#,
             r#""encoder":null,"decoder":"monodepth2","drop_path":0.0},"#,
             r#""optimizer":{"lr":0.0001,"beta1":0.9,"beta2":0.999,"epsilon":1e-8,"#,
             r#""weight_decay":0.01,"schedule":{"Exponential":{"gamma":0.9}}},"#,

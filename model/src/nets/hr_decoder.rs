@@ -66,6 +66,10 @@ pub struct HrDepthDecoderConfig {
     /// Channels of the encoder's five feature maps (the authors' `ch_enc`). The first must be
     /// 64; the other four are fused to [`FUSED_CH`].
     pub num_ch_enc: [usize; 5],
+    /// The paper's disparity offset refinement (DA); without it each scale's disparity head
+    /// sees its decoded features alone, as in HR-Depth.
+    #[config(default = true)]
+    pub offset_refinement: bool,
 }
 
 impl HrDepthDecoderConfig {
@@ -90,14 +94,17 @@ impl HrDepthDecoderConfig {
                 .collect(),
             tail_low: ConvBlock::new([tail_width, NUM_CH_DEC[0]], device),
             tail_high: ConvBlock::new([NUM_CH_DEC[0], NUM_CH_DEC[0]], device),
-            // Scales 0..2 also see the warped coarser disparity.
+            // With refinement, scales 0..2 also see the warped coarser disparity.
             dispconvs: (0..NUM_SCALES)
                 .map(|s| {
-                    let warped = usize::from(s < NUM_SCALES - 1);
+                    let warped = usize::from(self.offset_refinement && s < NUM_SCALES - 1);
                     Conv3x3::new([NUM_CH_DEC[s] + warped, 1], true, device)
                 })
                 .collect(),
-            offset_heads: offset_heads(NUM_CH_DEC, device),
+            offset_heads: match self.offset_refinement {
+                true => offset_heads(NUM_CH_DEC, device),
+                false => Vec::new(),
+            },
         }
     }
 }
@@ -174,7 +181,7 @@ impl<B: Backend> NestNode<B> {
     }
 }
 
-/// HR-Depth's decoder with offset refinement.
+/// HR-Depth's decoder, with or without offset refinement.
 #[derive(Module, Debug)]
 pub struct HrDepthDecoder<B: Backend> {
     /// Fusion of encoder features 1..4 (the authors' `convs.f1..f4`).
@@ -187,17 +194,18 @@ pub struct HrDepthDecoder<B: Backend> {
     pub tail_high: ConvBlock<B>,
     /// The disparity heads of scales 0..3 (`dispconv0..3`).
     pub dispconvs: Vec<Conv3x3<B>>,
-    /// The offset heads of scales 0..2 (`delta_gen1..3`).
+    /// The offset heads of scales 0..2 (`delta_gen1..3`); none without refinement.
     pub offset_heads: Vec<OffsetHead<B>>,
 }
 
-/// Sigmoid disparities at scales 0..3 and the offsets of scales 0..2.
+/// Sigmoid disparities at scales 0..3 and, with refinement, the offsets of scales 0..2.
 #[derive(Debug, Clone)]
 pub struct HrOutputs<B: Backend> {
     /// Disparities `[B, 1, H >> s, W >> s]` in (0, 1), scale 0 (the input's resolution) first.
     pub disps: [Tensor<B, 4>; NUM_SCALES],
-    /// Offsets `[B, 2, H >> s, W >> s]` of scales 0..2 in pixels of their scale, (dx, dy).
-    pub deltas: [Tensor<B, 4>; NUM_SCALES - 1],
+    /// Offsets `[B, 2, H >> s, W >> s]` of scales 0..2 in pixels of their scale, (dx, dy);
+    /// empty without refinement.
+    pub deltas: Vec<Tensor<B, 4>>,
 }
 
 impl<B: Backend> HrDepthDecoder<B> {
@@ -225,7 +233,17 @@ impl<B: Backend> HrDepthDecoder<B> {
 
     /// Coarse to fine: disparity 3 directly, then at s = 2, 1, 0 the coarser disparity warped
     /// by the offsets of `decoded[s]` and `decoded[s + 1]`, concatenated *before* `decoded[s]`.
+    /// Without refinement, each scale's disparity from its decoded features.
     fn refine(&self, decoded: [Tensor<B, 4>; NUM_SCALES]) -> HrOutputs<B> {
+        if self.offset_heads.is_empty() {
+            let disps = (self.dispconvs.iter().zip(decoded))
+                .map(|(head, x)| sigmoid(head.forward(x)))
+                .collect::<Vec<_>>();
+            return HrOutputs {
+                disps: disps.try_into().expect("one disparity per scale"),
+                deltas: Vec::new(),
+            };
+        }
         let coarsest = NUM_SCALES - 1;
         let mut disps = vec![sigmoid(
             self.dispconvs[coarsest].forward(decoded[coarsest].clone()),
@@ -244,7 +262,7 @@ impl<B: Backend> HrDepthDecoder<B> {
         deltas.reverse();
         HrOutputs {
             disps: disps.try_into().expect("one disparity per scale"),
-            deltas: deltas.try_into().expect("one offset per refined scale"),
+            deltas,
         }
     }
 }
@@ -388,6 +406,51 @@ mod tests {
                 .sum();
             assert_eq!(trainable, expected, "widths {num_ch_enc:?}");
         }
+    }
+
+    /// Without offset refinement the decoder lacks the three offset heads (1x1 squeeze,
+    /// BatchNorm, 3x3 to two channels, none with a bias) and its disparity heads the warped
+    /// disparity's input channel; it predicts four disparities and no offsets.
+    #[test]
+    fn hr_decoder_without_offset_refinement_is_hr_depths() {
+        let device = Default::default();
+        let num_ch_enc = ResnetEncoderConfig::new().num_ch_enc();
+        let trainable = |refine: bool| -> usize {
+            let config = HrDepthDecoderConfig::new(num_ch_enc).with_offset_refinement(refine);
+            let decoder = config.init::<Cpu>(&device);
+            layout(&decoder, Select::Params)
+                .iter()
+                .map(|(_, n)| n)
+                .sum()
+        };
+        let heads: usize = (0..3)
+            .map(|s| {
+                let inputs = NUM_CH_DEC[s] + NUM_CH_DEC[s + 1];
+                inputs * (inputs / 2) + 2 * (inputs / 2) + 9 * (inputs / 2) * 2
+            })
+            .sum();
+        assert_eq!(trainable(true) - trainable(false), heads + 3 * 9);
+
+        let decoder = HrDepthDecoderConfig::new(num_ch_enc)
+            .with_offset_refinement(false)
+            .init::<Cpu>(&device);
+        let features = num_ch_enc
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| Tensor::<Cpu, 4>::zeros([1, c, 32 >> i, 64 >> i], &device))
+            .collect::<Vec<_>>();
+        let out = decoder.forward(features.try_into().unwrap());
+        assert!(out.deltas.is_empty());
+        let sizes: Vec<_> = out.disps.iter().map(|d| d.dims()).collect();
+        assert_eq!(
+            sizes,
+            [
+                [1, 1, 64, 128],
+                [1, 1, 32, 64],
+                [1, 1, 16, 32],
+                [1, 1, 8, 16]
+            ]
+        );
     }
 
     /// Every tensor has an authors' key of its own, and what is exported loads back exactly.

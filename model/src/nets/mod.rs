@@ -88,7 +88,9 @@ impl<B: Backend> DepthNet<B> {
                 net.decoder = Some(decoder.init(device));
             }
             Decoder::Hr => {
-                net.hr_decoder = Some(HrDepthDecoderConfig::new(num_ch_enc).init(device))
+                let decoder = HrDepthDecoderConfig::new(num_ch_enc)
+                    .with_offset_refinement(config.offset_refinement);
+                net.hr_decoder = Some(decoder.init(device))
             }
         }
         net
@@ -106,7 +108,7 @@ impl<B: Backend> DepthNet<B> {
         let out = decoder.forward(features);
         DepthOutput {
             disps: out.disps.into(),
-            offsets: out.deltas.into(),
+            offsets: out.deltas,
         }
     }
 
@@ -195,13 +197,14 @@ mod tests {
         assert!(stray.is_empty(), "{stray:?}");
     }
 
-    /// A ResNet with the HR decoder gives what Monodepth2's gives the losses: four disparities
-    /// at 1, 1/2, 1/4, 1/8 and three offset fields.
+    /// A ResNet with the HR decoder and offset refinement gives what Monodepth2's gives the
+    /// losses: four disparities at 1, 1/2, 1/4, 1/8 and three offset fields.
     #[test]
     fn hr_decoder_outputs_like_monodepth2s() {
         let device = Default::default();
         let config = MonodepthConfig {
             decoder: Decoder::Hr,
+            offset_refinement: true,
             ..MonodepthConfig::default()
         };
         let net = Monodepth::<Cpu>::init(&config, &device);

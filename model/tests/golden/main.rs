@@ -514,7 +514,7 @@ fn hr_decoder<B: Backend>(g: &Golden<B>) {
         "train",
         HrOutputs {
             disps: out.disps.map(|t| t.inner()),
-            deltas: out.deltas.map(|t| t.inner()),
+            deltas: out.deltas.into_iter().map(|t| t.inner()).collect(),
         },
     );
     // `valid()` syncs the running statistics the forward pass updated.

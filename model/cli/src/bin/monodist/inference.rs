@@ -47,7 +47,8 @@ pub struct InferenceArgs {
     /// The depth decoder, for a bare weights file.
     #[arg(long, value_enum, default_value = "monodepth2")]
     pub decoder: Decoder,
-    /// Monodepth2's decoder has disparity offset refinement, for a bare weights file.
+    /// The decoder has disparity offset refinement, for a bare weights file (an HR decoder's
+    /// always has: the SRD authors' checkpoints refine).
     #[arg(long)]
     pub offset_refinement: bool,
     /// Depth of the network's largest disparity (its training's --min-depth), for a bare
@@ -75,7 +76,7 @@ pub fn load_checkpoint(weights: &Path, args: &InferenceArgs) -> Result<Checkpoin
             depth_layers: args.depth_layers,
             encoder: args.encoder,
             decoder: args.decoder,
-            offset_refinement: args.offset_refinement,
+            offset_refinement: args.offset_refinement || args.decoder == Decoder::Hr,
             ..MonodepthConfig::default()
         },
         height: args.height,
