@@ -117,4 +117,6 @@ sample=yes
 [ "${#lanes[@]}" -gt 1 ] && sample=no
 for i in "${!lanes[@]}"; do run_lane "$i" "$sample" "${lanes[$i]}" & done
 wait
+# A call brings back at most 8 files: a run whose kernels were all cached logged no tuning.
 rm -f "$OUT/smi.txt"
+find "$OUT" -maxdepth 1 -name 'autotune-*.txt' -empty -delete
