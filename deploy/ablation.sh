@@ -1,14 +1,21 @@
 #!/usr/bin/env bash
-# The paper's ablation (its Tables 2 and 3) on synthetic KITTI-format data: every variant
-# trains on the same data with the same budget through the real coordinator and two local
-# workers, then is evaluated on the synthetic test split with the Eigen protocol.
+# The paper's ablation (its Table II) on synthetic KITTI-format data: every row trains on the
+# same data with the same budget through the real coordinator and two local workers, then is
+# evaluated on the synthetic test split with the Eigen protocol. Rows in the paper's order:
+#   components  Baseline, +DA, +SRD, +SRD+DA, full (+MVC): ENCODER with the HR decoder in
+#               every row, DA switched by --offset-refinement;
+#   masks       the full method with each distillation mask (w/o = +SRD+DA, hard = full);
+#   backbones   Baseline and Ours for ResNet18, ResNet50, Swin-T and MPViT-S, HR decoder.
+# The paper's auto-mask and self-discovered-mask rows are not runnable yet (no such
+# --mask); the table says so in their place.
 #
 #   deploy/ablation.sh [OUT]            (defaults: OUT=ablation-out)
 #
 # Sizes come from the environment: HEIGHT, WIDTH, BATCH (per worker), EPOCHS, STEPS (per
-# epoch), BACKEND; BIN names a folder of built binaries (default: build them into
-# target/release); ONLY, a regular expression, runs the variants whose names match.
-# Finished variants are kept: rerunning resumes. The table goes to OUT/ablation.md.
+# epoch), BACKEND, ENCODER (the first two blocks' encoder, default mpvit-small as the paper;
+# resnet18 is the quick one); BIN names a folder of built binaries (default: build them into
+# target/release); ONLY, a regular expression, runs the rows whose names match.
+# Finished rows are kept: rerunning resumes. The table goes to OUT/ablation.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-ablation-out}"
@@ -28,25 +35,36 @@ test_split="$data/splits/synth/test_files.txt"
 [ -f "$out/gt_depths.npz" ] || "$bin/monodist" export-gt --data-path "$data" \
   --split-file "$test_split" --velodyne-depth camera-z --out "$out/gt_depths.npz"
 
-# name | flags on top of the common ones
+# name | flags on top of the common ones: "=name" repeats another row's figures, "-" marks a
+# row with no flags yet. A run is filed by its flags, so rows of equal flags train once.
+encoder="${ENCODER:-mpvit-small}"
+hr="--decoder hr --encoder $encoder"
 variants=(
-  "baseline|--method baseline"
-  "+DA|--method baseline --offset-refinement on"
-  "+SRD|--method paper --offset-refinement off --mask none"
-  "+SRD+MVC|--method paper --offset-refinement off"
-  "+SRD+DA|--method paper --mask none"
-  "full (SRD+MVC+DA, hard mask)|--method paper"
-  "full, soft mask|--method paper --mask soft"
-  "full, seed 2|--method paper --seed 2"
+  "Baseline|--method baseline $hr"
+  "Baseline+DA|--method baseline $hr --offset-refinement on"
+  "Baseline+SRD|--method paper $hr --offset-refinement off --mask none"
+  "Baseline+SRD+DA|--method paper $hr --mask none"
+  "Baseline+SRD+DA+MVC (full)|--method paper $hr"
+  "Ours (w/o mask)|=Baseline+SRD+DA"
+  "Ours (w/auto mask)|-"
+  "Ours (w/self-discovered mask)|-"
+  "Ours (w/soft mask)|--method paper $hr --mask soft"
+  "Ours (w/hard mask)|=Baseline+SRD+DA+MVC (full)"
 )
+for backbone in resnet18 resnet50 swin-tiny mpvit-small; do
+  variants+=("Baseline ($backbone)|--method baseline --decoder hr --encoder $backbone"
+    "Ours ($backbone)|--method paper --decoder hr --encoder $backbone")
+done
+run_dir() { echo "$out/runs/$(echo "$1" | tr -c 'A-Za-z0-9\n' '_')"; }
 port=50100
 selected=()
 for entry in "${variants[@]}"; do
   name="${entry%%|*}" flags="${entry#*|}"
   [[ "$name" =~ ${ONLY:-.} ]] || continue
   selected+=("$entry")
+  [[ "$flags" == -* || "$flags" == =* ]] && continue
   [[ "$flags" == *--seed* ]] || flags="$flags --seed 1"
-  run="$out/runs/$(echo "$name" | tr -c 'A-Za-z0-9\n' '_')"
+  run=$(run_dir "$flags")
   if [ ! -f "$run/eval.json" ]; then
     echo "== $name: $flags"
     # shellcheck disable=SC2086
@@ -66,9 +84,20 @@ out, variants = pathlib.Path(sys.argv[1]), sys.argv[2:]
 names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"]
 header = names + ["compute ms/step, epoch 1", "epochs 2+"]
 lines = ["| variant | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
-for entry in variants:
-    name = entry.split("|")[0]
-    run = out / "runs" / re.sub(r"[^A-Za-z0-9\n]", "_", name)
+rows = [entry.split("|", 1) for entry in variants]
+flags_of = dict(rows)
+for name, flags in rows:
+    if flags.startswith("="):
+        flags = flags_of.get(flags[1:], "-")
+    if flags == "-":
+        lines.append(f"| {name} | " + " | ".join(["not runnable yet"] + [""] * (len(header) - 1)) + " |")
+        continue
+    if "--seed" not in flags:
+        flags += " --seed 1"
+    run = out / "runs" / re.sub(r"[^A-Za-z0-9\n]", "_", flags)
+    if not (run / "eval.json").exists():
+        lines.append(f"| {name} | " + " | ".join(["not run"] + [""] * (len(header) - 1)) + " |")
+        continue
     metrics = json.loads((run / "eval.json").read_text())["metrics"]
     # Compute time per step (forward, backward, optimiser; no data, no all-reduce), over both
     # workers: epoch 1 has no teacher yet, later epochs run it.
@@ -77,7 +106,8 @@ for entry in variants:
     def mean_ms(keep):
         times = [s["compute_seconds"] for s in steps if keep(s["epoch"])]
         return f"{1000 * sum(times) / len(times):.0f}" if times else "-"
-    cost = [mean_ms(lambda e: e == 0), mean_ms(lambda e: e > 0)]
+    # metrics.jsonl counts epochs from 1.
+    cost = [mean_ms(lambda e: e == 1), mean_ms(lambda e: e > 1)]
     lines.append(f"| {name} | " + " | ".join([f"{metrics[n]:.4f}" for n in names] + cost) + " |")
 table = "\n".join(lines)
 (out / "ablation.md").write_text(table + "\n")
