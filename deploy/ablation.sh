@@ -6,8 +6,8 @@
 #               every row, DA switched by --offset-refinement;
 #   masks       the full method with each distillation mask (w/o = +SRD+DA, hard = full);
 #   backbones   Baseline and Ours for ResNet18, ResNet50, Swin-T and MPViT-S, HR decoder.
-# The paper's auto-mask and self-discovered-mask rows are not runnable yet (no such
-# --mask); the table says so in their place.
+# The paper's self-discovered-mask row is not runnable yet (no such --mask); the table says
+# so in its place.
 #
 #   deploy/ablation.sh [OUT]            (defaults: OUT=ablation-out)
 #
@@ -46,7 +46,7 @@ variants=(
   "Baseline+SRD+DA|--method paper $hr --mask none"
   "Baseline+SRD+DA+MVC (full)|--method paper $hr"
   "Ours (w/o mask)|=Baseline+SRD+DA"
-  "Ours (w/auto mask)|-"
+  "Ours (w/auto mask)|--method paper $hr --mask auto"
   "Ours (w/self-discovered mask)|-"
   "Ours (w/soft mask)|--method paper $hr --mask soft"
   "Ours (w/hard mask)|=Baseline+SRD+DA+MVC (full)"

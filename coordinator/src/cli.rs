@@ -927,6 +927,7 @@ fn validate(config: &TrainConfig) -> Result<()> {
         LossConfigError::DepthRange { .. } => anyhow!("--min-depth and --max-depth: {err}"),
         _ => anyhow!("--scales: {err}"),
     })?;
+    config.method.check(&config.loss)?;
     if config.val_gt.is_some() && config.val_split.is_none() {
         bail!("--val-gt needs a validation split (--val-split)");
     }

@@ -5,7 +5,7 @@
 //! gather is a scatter-add, which CubeCL runs serially along the gathered axis: one thread per
 //! (sample, channel) walks every point. For the offset refinement's warp of a 640x192 batch of
 //! 12 that is 12.8 ms per corner on an H200, 67 ms of a `paper` step. Here the points are cut
-//! into [`CHUNKS`] rows, each gathering from the map broadcast to it: the scatter then runs a
+//! into up to 64 rows, each gathering from the map broadcast to it: the scatter then runs a
 //! thread per (sample, channel, row), and the broadcast's gradient sums the rows in a fixed
 //! order, so the result stays deterministic.
 

@@ -62,16 +62,7 @@ pub fn per_pixel_error<B: Backend>(
     let warped = reduce(warped_losses);
     let combined = match identity_losses.map(reduce) {
         None => warped,
-        Some(identity) => {
-            let identity = match identity_noise {
-                Some(noise) => {
-                    let channels = identity.dims()[1];
-                    identity + noise.narrow(1, 0, channels) * TIE_BREAK_SCALE
-                }
-                None => identity,
-            };
-            Tensor::cat(vec![identity, warped], 1)
-        }
+        Some(identity) => Tensor::cat(vec![with_tie_break(identity, identity_noise), warped], 1),
     };
     // One channel is its own minimum; the reduction would be a kernel for nothing.
     if combined.dims()[1] == 1 {
@@ -79,6 +70,36 @@ pub fn per_pixel_error<B: Backend>(
     } else {
         combined.min_dim(1)
     }
+}
+
+/// The unwarped sources' errors with Monodepth2's tie-break noise added, where there is one.
+fn with_tie_break<B: Backend>(identity: Tensor<B, 4>, noise: Option<Tensor<B, 4>>) -> Tensor<B, 4> {
+    match noise {
+        Some(noise) => {
+            let channels = identity.dims()[1];
+            identity + noise.narrow(1, 0, channels) * TIE_BREAK_SCALE
+        }
+        None => identity,
+    }
+}
+
+/// Monodepth2's auto-mask `[N, 1, H, W]`, 1 where a warped source explains the target better
+/// than every unwarped one (its `identity_selection`: a tie goes to the unwarped, as its
+/// argmin does). The errors as [`per_pixel_error`] takes them.
+pub fn auto_mask<B: Backend>(
+    warped_losses: Tensor<B, 4>,
+    identity_losses: Tensor<B, 4>,
+    identity_noise: Option<Tensor<B, 4>>,
+    average: bool,
+) -> Tensor<B, 4> {
+    let reduce = |losses: Tensor<B, 4>| {
+        if average { losses.mean_dim(1) } else { losses }
+    };
+    let identity = with_tie_break(reduce(identity_losses), identity_noise);
+    (reduce(warped_losses).min_dim(1))
+        .lower(identity.min_dim(1))
+        .float()
+        .detach()
 }
 
 /// A target frame, its source frames with the poses that map target to source, and cameras.
@@ -99,6 +120,8 @@ pub struct LossInputs<B: Backend> {
     pub identity_noise: Option<Tensor<B, 4>>,
     /// The warp's `grid_sample` convention ([`warp`]'s `align_corners`).
     pub warp_align_corners: bool,
+    /// Also give the auto-mask of every scale ([`PhotometricLoss::auto_masks`]).
+    pub want_auto_masks: bool,
 }
 
 /// Monodepth2's loss and its two parts.
@@ -111,6 +134,9 @@ pub struct PhotometricLoss<B: Backend> {
     pub smoothness: Tensor<B, 1>,
     /// Depth at full resolution for each scale used (for distillation), `[B, 1, H, W]`.
     pub depths: Vec<Tensor<B, 4>>,
+    /// Each scale's auto-mask `[B, 1, H, W]` ([`auto_mask`]), no gradient, where asked for
+    /// and the loss auto-masks.
+    pub auto_masks: Option<Vec<Tensor<B, 4>>>,
 }
 
 /// Full-resolution depth from a disparity at any scale, as the loss and the teacher use it.
@@ -193,6 +219,18 @@ pub fn photometric_loss<B: Backend>(
     });
     // All scales have the same number of pixels: the mean over them all is the mean of the
     // per-scale means.
+    let auto_masks = identity
+        .clone()
+        .filter(|_| inputs.want_auto_masks)
+        .map(|identity| {
+            let masks = auto_mask(
+                warped.clone(),
+                identity,
+                noise.clone(),
+                options.avg_reprojection,
+            );
+            masks.chunk(scales, 0)
+        });
     let reprojection = per_pixel_error(warped, identity, noise, options.avg_reprojection).mean();
     let smoothness = options
         .scales
@@ -209,5 +247,31 @@ pub fn photometric_loss<B: Backend>(
         reprojection,
         smoothness,
         depths,
+        auto_masks,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+
+    /// Three pixels, two sources: kept where the warped minimum is below the unwarped one,
+    /// not on a tie; with averaging, the means compare.
+    #[test]
+    fn the_auto_mask_keeps_pixels_a_warp_explains_better() {
+        let device = Default::default();
+        let errors = |rows: [[f32; 3]; 2]| {
+            Tensor::<Cpu, 2>::from_floats(rows, &device).reshape([1, 2, 1, 3])
+        };
+        let warped = errors([[0.1, 0.5, 0.3], [0.2, 0.4, 0.6]]);
+        let identity = errors([[0.2, 0.3, 0.3], [0.5, 0.1, 0.4]]);
+        let mask = |average| -> Vec<f32> {
+            let mask = auto_mask(warped.clone(), identity.clone(), None, average);
+            mask.into_data().to_vec().unwrap()
+        };
+        assert_eq!(mask(false), [1.0, 0.0, 0.0]);
+        // Means: warped 0.15, 0.45, 0.45 against 0.35, 0.2, 0.35.
+        assert_eq!(mask(true), [1.0, 0.0, 0.0]);
     }
 }

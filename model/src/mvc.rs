@@ -200,7 +200,8 @@ pub fn distillation_mask<B: Backend>(
             .reshape([batch, 1, h, w])
     };
     match method.mask {
-        MaskKind::None => Tensor::ones([batch, 1, h, w], &checks.valid.device()),
+        // The auto-mask is the loss's, which the step takes instead of this one.
+        MaskKind::None | MaskKind::Auto => Tensor::ones([batch, 1, h, w], &checks.valid.device()),
         MaskKind::Hard => {
             let test = method.rules().check_test;
             over_views(keep_hard(checks, test, method.alpha, method.beta).float())

@@ -11,7 +11,7 @@ use std::hash::Hasher;
 use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{DType, Int, Tensor, TensorData};
-use config::{MvcSources, TeacherFrames, TeacherNorm, TrainConfig};
+use config::{MaskKind, MvcSources, TeacherFrames, TeacherNorm, TrainConfig};
 use data::batch_draws_seed;
 use data::image_io::PlanarValue;
 use data::loader::Batch;
@@ -163,6 +163,7 @@ impl<B: Backend> BatchTensors<B> {
             inv_k: self.inv_k.clone(),
             identity_noise: self.identity_noise.clone(),
             warp_align_corners: config.method.rules().warp_align_corners,
+            want_auto_masks: config.method.mask == MaskKind::Auto,
         }
     }
 
@@ -445,11 +446,17 @@ pub fn train_step<B: AutodiffBackend>(
                     teacher_targets(&teacher, batch, detached, config, phase_done)
                 }
             };
-            let mask_kept = Tensor::cat(targets.masks.clone(), 0).mean().inner();
+            let masks = match config.method.mask {
+                MaskKind::Auto => photometric.auto_masks.clone().expect(
+                    "the loss gives its auto-masks when --mask auto asks (checked at start)",
+                ),
+                _ => targets.masks,
+            };
+            let mask_kept = Tensor::cat(masks.clone(), 0).mean().inner();
             let loss = distillation_loss(
                 &targets.depths,
                 &photometric.depths,
-                &targets.masks,
+                &masks,
                 rules.distill_mean,
             );
             phase_done("distillation loss");
@@ -488,6 +495,9 @@ pub enum TrainError {
     /// The loss options make no loss.
     #[error(transparent)]
     Loss(#[from] config::LossConfigError),
+    /// The method cannot run with the loss options.
+    #[error(transparent)]
+    Method(#[from] config::MethodConfigError),
     /// A weights or optimizer file cannot be read or does not fit the network.
     #[error(transparent)]
     Weights(#[from] WeightsError),
@@ -541,6 +551,7 @@ impl<B: AutodiffBackend> Replica<B> {
     pub fn new(config: &TrainConfig, device: &B::Device) -> Result<Self, TrainError> {
         config.model.check(config.height, config.width)?;
         config.loss.check()?;
+        config.method.check(&config.loss)?;
         B::seed(device, config.seed);
         let mut student = Monodepth::<B>::init(&config.model, device);
         let pretrained = load_configured(&mut student, config)?;

@@ -233,6 +233,7 @@ fn an_images_gradients_ignore_the_other_images() {
             inv_k: per_image(inverse_intrinsics(&k)),
             identity_noise: None,
             warp_align_corners: false,
+            want_auto_masks: false,
         };
         let grads = photometric_loss(&all, &inputs, &LossConfig::default())
             .total

@@ -3,7 +3,7 @@
 
 use burn::backend::Autodiff;
 use config::weights_folder::WeightsFolder;
-use config::{Decoder, Precision, TrainConfig};
+use config::{Decoder, MaskKind, Precision, TrainConfig};
 use data::loader::Batch;
 use model::backend::Cpu;
 use model::train::{Replica, to_host};
@@ -530,4 +530,44 @@ fn a_monodepth2_folder_gives_every_network() {
     std::fs::remove_file(folder.path().join("pose.safetensors")).unwrap();
     let err = WeightsFolder::open(folder.path()).unwrap_err().to_string();
     assert!(err.ends_with("(missing pose.pth)"), "{err}");
+}
+
+/// One step of every Table II configuration, the HR decoder in each as in the paper's blocks,
+/// in the second epoch so that the distilling rows distil: no row can rot unnoticed.
+#[test]
+fn every_table_two_configuration_takes_a_step() {
+    let rows = [
+        ("Baseline", false, false, MaskKind::Hard),
+        ("Baseline+DA", false, true, MaskKind::Hard),
+        ("Baseline+SRD", true, false, MaskKind::None),
+        ("Baseline+SRD+DA", true, true, MaskKind::None),
+        ("full (hard mask)", true, true, MaskKind::Hard),
+        ("auto mask", true, true, MaskKind::Auto),
+        ("soft mask", true, true, MaskKind::Soft),
+    ];
+    for (name, distillation, refine, mask) in rows {
+        let mut config = tiny_config();
+        config.model.decoder = Decoder::Hr;
+        config.model.offset_refinement = refine;
+        config.method.distillation = distillation;
+        config.method.mask = mask;
+        let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
+        replica.load_teacher_bytes(&replica.state_bytes()).unwrap();
+        let (terms, grads) = replica.gradients(vec![random_batch(4, 2)], 1);
+        let terms = terms.read();
+        let finite = to_host(grads).iter().all(|g| g.is_finite());
+        assert!(terms.total.is_finite() && finite, "{name}: {terms:?}");
+        // The teacher normalises with its running statistics, the student with the batch's.
+        assert_eq!(terms.distillation > 0.0, distillation, "{name}: {terms:?}");
+        assert!((0.0..=1.0).contains(&terms.mask_kept), "{name}: {terms:?}");
+    }
+    let mut config = tiny_config();
+    (config.method.mask, config.loss.automasking) = (MaskKind::Auto, false);
+    let refused = Replica::<B>::new(&config, &Default::default())
+        .err()
+        .unwrap();
+    assert!(
+        refused.to_string().contains("--disable-automasking"),
+        "{refused}"
+    );
 }

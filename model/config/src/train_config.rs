@@ -85,6 +85,10 @@ pub enum MaskKind {
     /// `M = 1`: distil every pixel.
     #[serde(alias = "None")]
     None,
+    /// Monodepth2's auto-mask, applied to the distillation (the paper's Table II): keep the
+    /// pixels where a warped source explains the target better than every unwarped one, from
+    /// the student's photometric errors at each scale. Needs the loss's auto-masking.
+    Auto,
 }
 
 /// Which source frames the multiview check uses.
@@ -284,6 +288,25 @@ impl MethodConfig {
     pub fn rules(&self) -> StepRules {
         self.variant.rules()
     }
+
+    /// Refuses a method the loss cannot serve.
+    pub fn check(&self, loss: &LossConfig) -> Result<(), MethodConfigError> {
+        if self.mask == MaskKind::Auto && !loss.automasking {
+            return Err(MethodConfigError::AutoMaskWithoutAutomasking);
+        }
+        Ok(())
+    }
+}
+
+/// Why a [`MethodConfig`] cannot run with the loss it is given.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MethodConfigError {
+    /// `--mask auto` with the loss's auto-masking off.
+    #[error(
+        "--mask auto distils where the loss's auto-mask keeps pixels, and \
+         --disable-automasking turns that mask off: drop one of them"
+    )]
+    AutoMaskWithoutAutomasking,
 }
 
 /// Everything a training run is: data, input size, batching, networks, optimiser and method.

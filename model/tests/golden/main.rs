@@ -225,6 +225,7 @@ fn losses<B: Backend>(g: &Golden<B>) {
         inv_k: inv_k(g, "K"),
         identity_noise: None,
         warp_align_corners: false,
+        want_auto_masks: false,
     };
     g.check(
         "loss.total",

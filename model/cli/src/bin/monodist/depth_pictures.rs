@@ -50,8 +50,8 @@ pub fn predict_pictures(job: PictureJob) -> Result<()> {
     let checkpoint = load_checkpoint(job.weights, job.inference)?;
     if job.save_offsets && !checkpoint.trained.model.refines_offsets() {
         bail!(
-            "--save-offsets: this depth network has no offset refinement (Monodepth2's decoder \
-             without it), so it predicts no offsets"
+            "--save-offsets: this depth network has no offset refinement (it was trained \
+             without --offset-refinement), so it predicts no offsets"
         );
     }
     println!(
