@@ -355,17 +355,18 @@ fn monodepth2_loss_options_change_the_terms_as_monodepth2s() {
     assert_ne!(range.photometric, default.photometric);
 }
 
+/// Why a replica refuses `config`.
+fn refusal(config: &TrainConfig) -> String {
+    let refused = Replica::<B>::new(config, &Default::default()).err();
+    refused.expect("the replica refuses").to_string()
+}
+
 #[test]
 fn a_replica_refuses_loss_options_that_make_no_loss() {
     let mut config = tiny_config();
     config.loss.scales = vec![1, 4];
-    let err = Replica::<B>::new(&config, &Default::default())
-        .err()
-        .unwrap();
-    assert!(
-        err.to_string().contains("4 is not a decoder scale"),
-        "{err}"
-    );
+    let err = refusal(&config);
+    assert!(err.contains("4 is not a decoder scale"), "{err}");
 }
 
 /// Validation runs the student in eval mode: the same weights give the same figures, and the
@@ -563,11 +564,6 @@ fn every_table_two_configuration_takes_a_step() {
     }
     let mut config = tiny_config();
     (config.method.mask, config.loss.automasking) = (MaskKind::Auto, false);
-    let refused = Replica::<B>::new(&config, &Default::default())
-        .err()
-        .unwrap();
-    assert!(
-        refused.to_string().contains("--disable-automasking"),
-        "{refused}"
-    );
+    let err = refusal(&config);
+    assert!(err.contains("--disable-automasking"), "{err}");
 }
