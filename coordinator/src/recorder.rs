@@ -206,16 +206,11 @@ impl Metrics {
         summary: &EpochSummary,
         pictures: &[Picture],
     ) -> std::io::Result<()> {
-        let Written {
-            global_step,
-            hash,
-            checkpoint,
-        } = *written;
         self.write(Line::Epoch(EpochLine {
             epoch,
-            global_step,
-            weights_hash: format!("{hash:016x}"),
-            checkpoint: checkpoint.to_path_buf(),
+            global_step: written.global_step,
+            weights_hash: written.weights_hash(),
+            checkpoint: written.checkpoint.to_path_buf(),
             summary: summary.clone(),
         }))?;
         if let Some(curves) = &mut self.tensorboard {
@@ -232,7 +227,7 @@ impl Metrics {
                 summary.losses.get("total").copied().unwrap_or(f64::NAN),
                 validation_line(&summary.validation),
                 summary.images_per_second,
-                checkpoint.display()
+                written.checkpoint.display()
             )
         });
         Ok(())
@@ -273,27 +268,29 @@ struct Written<'a> {
     checkpoint: &'a Path,
 }
 
+impl Written<'_> {
+    /// The weights hash as the lines spell it: 16 hex digits.
+    fn weights_hash(&self) -> String {
+        format!("{:016x}", self.hash)
+    }
+}
+
 impl Metrics {
     /// The line of a checkpoint inside an epoch (`--save-every-steps`).
     fn record_inside(&mut self, mark: Mark, written: &Written) -> std::io::Result<()> {
-        let Written {
-            global_step,
-            hash,
-            checkpoint,
-        } = *written;
         self.write(Line::Checkpoint(CheckpointLine {
             epoch: mark.epoch as u32 + 1,
             step: mark.step,
-            global_step,
-            weights_hash: format!("{hash:016x}"),
-            checkpoint: checkpoint.to_path_buf(),
+            global_step: written.global_step,
+            weights_hash: written.weights_hash(),
+            checkpoint: written.checkpoint.to_path_buf(),
         }))?;
         self.bar.suspend(|| {
             tracing::info!(
                 "step {} of epoch {}: checkpoint {}",
                 mark.step,
                 mark.epoch + 1,
-                checkpoint.display()
+                written.checkpoint.display()
             )
         });
         Ok(())
