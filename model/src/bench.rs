@@ -72,6 +72,10 @@ pub struct StepTiming {
     pub first_step: Duration,
     /// Mean over the warm steps.
     pub per_step: Duration,
+    /// Mean over the warm steps of the host's part: from the step's start until its last
+    /// operation is queued, before the sync that waits for the device. Near `per_step`, the
+    /// host is what the step waits on (launches, fusion, autodiff bookkeeping), not the GPU.
+    pub host_per_step: Duration,
     /// Number of warm steps timed.
     pub steps: usize,
     /// The first step's loss terms, read after the timed steps: runs of the same shape and
@@ -118,26 +122,31 @@ pub fn time_steps<B: AutodiffBackend>(
         let (terms, grads) = replica.gradients_of(vec![current], epoch);
         next = Some(replica.upload(own));
         replica.apply(grads, epoch);
+        let queued = began.elapsed();
         // Reading a weight back waits for the device queue: the step is complete.
         B::sync(device).expect("device sync");
         let took = began.elapsed();
         on_step(index, took);
-        (terms, took)
+        (terms, took, queued)
     };
     // The first step is always run, and counts as warm-up.
     let warmup = warmup.max(1);
-    let (first_terms, _) = step(&mut replica, 0);
+    let (first_terms, ..) = step(&mut replica, 0);
     let first_step = start.elapsed();
     for index in 1..warmup {
         step(&mut replica, index);
     }
-    let timed: Duration = (warmup..warmup + steps)
-        .map(|index| step(&mut replica, index).1)
-        .sum();
-    let per_step = timed / steps.max(1) as u32;
+    let (mut timed, mut queued) = (Duration::ZERO, Duration::ZERO);
+    for index in warmup..warmup + steps {
+        let (_, took, host) = step(&mut replica, index);
+        timed += took;
+        queued += host;
+    }
+    let steps_timed = steps.max(1) as u32;
     Ok(StepTiming {
         first_step,
-        per_step,
+        per_step: timed / steps_timed,
+        host_per_step: queued / steps_timed,
         steps,
         first_loss: first_terms.read(),
     })
@@ -151,22 +160,27 @@ pub fn profile_phases<B: AutodiffBackend>(
     config: &TrainConfig,
     device: &B::Device,
     steps: usize,
-) -> Result<Vec<(&'static str, Duration)>, TrainError> {
+) -> Result<Vec<PhaseTime>, TrainError> {
     let (mut replica, epoch) = bench_replica::<B>(config, device)?;
     let batch = random_batch(config.seed, config.batch_size, config.height, config.width);
     // Phases in the order a step first reaches them.
-    let mut totals: Vec<(&'static str, Duration)> = Vec::new();
+    let mut totals: Vec<PhaseTime> = Vec::new();
     for step in 0..steps + 1 {
         let own = batch.clone();
         let mut last = Instant::now();
         let mut phase_done = |phase: &'static str| {
+            let queued = Instant::now();
             B::sync(device).expect("device sync");
             let now = Instant::now();
-            let time = if step > 0 { now - last } else { Duration::ZERO };
+            let counted = |t: Duration| if step > 0 { t } else { Duration::ZERO };
+            let (wall, host) = (counted(now - last), counted(queued - last));
             last = now;
-            match totals.iter_mut().find(|(name, _)| *name == phase) {
-                Some((_, total)) => *total += time,
-                None => totals.push((phase, time)),
+            match totals.iter_mut().find(|time| time.phase == phase) {
+                Some(total) => {
+                    total.wall += wall;
+                    total.host += host;
+                }
+                None => totals.push(PhaseTime { phase, wall, host }),
             }
         };
         let tensors = BatchTensors::<B>::upload(own, device);
@@ -186,6 +200,21 @@ pub fn profile_phases<B: AutodiffBackend>(
     let steps = steps.max(1) as u32;
     Ok(totals
         .into_iter()
-        .map(|(name, t)| (name, t / steps))
+        .map(|time| PhaseTime {
+            wall: time.wall / steps,
+            host: time.host / steps,
+            ..time
+        })
         .collect())
+}
+
+/// One phase's mean time in [`profile_phases`].
+#[derive(Debug, Clone, Copy)]
+pub struct PhaseTime {
+    /// The phase's name, as the step's `phase_done` calls it.
+    pub phase: &'static str,
+    /// Until the device finished the phase.
+    pub wall: Duration,
+    /// Until the host had queued the phase's last operation.
+    pub host: Duration,
 }

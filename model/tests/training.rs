@@ -290,7 +290,7 @@ fn the_phase_profile_follows_the_real_step() {
         model::bench::profile_phases::<B>(config, &Default::default(), 1)
             .unwrap()
             .into_iter()
-            .map(|(name, _)| name)
+            .map(|time| time.phase)
             .collect()
     };
     let student = ["upload", "depth forward", "pose forward", "loss forward"];

@@ -1,7 +1,8 @@
 //! `monodist-bench`: time warm training steps of the real model on random batches.
 //!
 //! Prints one table row per run: backend, card, resolution, batch, method, encoder, decoder,
-//! parameters (both networks, millions), ms/step, images/s,
+//! parameters (both networks, millions), ms/step, the host's part of it (until the step's last
+//! operation is queued), images/s,
 //! the device memory the backend's pool holds afterwards and the time to the first step
 //! (kernel compilation and autotuning on GPUs; run twice with the same `--kernel-cache` to see
 //! the warm figure).
@@ -84,8 +85,14 @@ impl BackendTask for Bench<'_> {
         })?;
         eprintln!("    first step's loss: {:?}", timing.first_loss);
         if args.profile {
-            for (phase, time) in profile_phases::<B>(config, &device, args.steps.min(5))? {
-                eprintln!("    {:>18}: {:8.2} ms", phase, time.as_secs_f64() * 1e3);
+            for time in profile_phases::<B>(config, &device, args.steps.min(5))? {
+                let ms = |t: std::time::Duration| t.as_secs_f64() * 1e3;
+                eprintln!(
+                    "    {:>18}: {:8.2} ms (host {:.2} ms)",
+                    time.phase,
+                    ms(time.wall),
+                    ms(time.host)
+                );
             }
         }
         Ok((timing, params))
@@ -110,9 +117,9 @@ fn main() -> Result<()> {
     // The pool keeps most of what earlier rows allocated, so the memory column of a later row
     // includes theirs: run one size and method per invocation for memory figures.
     println!(
-        "| backend | card | resolution | batch | method | encoder | decoder | params (M) | ms/step | images/s | pool memory (GiB) | first step (s) |"
+        "| backend | card | resolution | batch | method | encoder | decoder | params (M) | ms/step | host ms/step | images/s | pool memory (GiB) | first step (s) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (i, size) in args.size.iter().enumerate() {
         let (width, height) = parse_size(size)?;
         let batch = *args
@@ -156,7 +163,7 @@ fn main() -> Result<()> {
                 format!("{:.2}", bytes as f64 / (1u64 << 30) as f64)
             });
             println!(
-                "| {} | {} | {width}x{height} | {batch} | {method} | {} | {} | {:.2} | {ms:.1} | {:.1} | {memory} | {:.1} |",
+                "| {} | {} | {width}x{height} | {batch} | {method} | {} | {} | {:.2} | {ms:.1} | {:.1} | {:.1} | {memory} | {:.1} |",
                 args.backend,
                 device.name,
                 config.model.encoder.map_or_else(
@@ -165,6 +172,7 @@ fn main() -> Result<()> {
                 ),
                 choice_name(config.model.decoder),
                 params as f64 / 1e6,
+                timing.host_per_step.as_secs_f64() * 1e3,
                 batch as f64 / timing.per_step.as_secs_f64(),
                 timing.first_step.as_secs_f64()
             );
