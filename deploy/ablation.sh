@@ -6,8 +6,6 @@
 #               every row, DA switched by --offset-refinement;
 #   masks       the full method with each distillation mask (w/o = +SRD+DA, hard = full);
 #   backbones   Baseline and Ours for ResNet18, ResNet50, Swin-T and MPViT-S, HR decoder.
-# The paper's self-discovered-mask row is not runnable yet (no such --mask); the table says
-# so in its place.
 #
 #   deploy/ablation.sh [OUT]            (defaults: OUT=ablation-out)
 #
@@ -35,8 +33,8 @@ test_split="$data/splits/synth/test_files.txt"
 [ -f "$out/gt_depths.npz" ] || "$bin/monodist" export-gt --data-path "$data" \
   --split-file "$test_split" --velodyne-depth camera-z --out "$out/gt_depths.npz"
 
-# name | flags on top of the common ones: "=name" repeats another row's figures, "-" marks a
-# row with no flags yet. A run is filed by its flags, so rows of equal flags train once.
+# name | flags on top of the common ones: "=name" repeats another row's figures. A run is
+# filed by its flags, so rows of equal flags train once.
 encoder="${ENCODER:-mpvit-small}"
 hr="--decoder hr --encoder $encoder"
 variants=(
@@ -47,7 +45,7 @@ variants=(
   "Baseline+SRD+DA+MVC (full)|--method paper $hr"
   "Ours (w/o mask)|=Baseline+SRD+DA"
   "Ours (w/auto mask)|--method paper $hr --mask auto"
-  "Ours (w/self-discovered mask)|-"
+  "Ours (w/self-discovered mask)|--method paper $hr --mask self-discovered"
   "Ours (w/soft mask)|--method paper $hr --mask soft"
   "Ours (w/hard mask)|=Baseline+SRD+DA+MVC (full)"
 )
@@ -62,7 +60,7 @@ for entry in "${variants[@]}"; do
   name="${entry%%|*}" flags="${entry#*|}"
   [[ "$name" =~ ${ONLY:-.} ]] || continue
   selected+=("$entry")
-  [[ "$flags" == -* || "$flags" == =* ]] && continue
+  [[ "$flags" == =* ]] && continue
   [[ "$flags" == *--seed* ]] || flags="$flags --seed 1"
   run=$(run_dir "$flags")
   if [ ! -f "$run/eval.json" ]; then
@@ -88,10 +86,7 @@ rows = [entry.split("|", 1) for entry in variants]
 flags_of = dict(rows)
 for name, flags in rows:
     if flags.startswith("="):
-        flags = flags_of.get(flags[1:], "-")
-    if flags == "-":
-        lines.append(f"| {name} | " + " | ".join(["not runnable yet"] + [""] * (len(header) - 1)) + " |")
-        continue
+        flags = flags_of[flags[1:]]
     if "--seed" not in flags:
         flags += " --seed 1"
     run = out / "runs" / re.sub(r"[^A-Za-z0-9\n]", "_", flags)

@@ -292,7 +292,8 @@ pub struct Args {
     /// Disparity offset refinement in the depth decoder (default: --method's).
     #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub offset_refinement: Option<Switch>,
-    /// Which teacher pixels the distillation trusts [default: hard].
+    /// Which teacher pixels the distillation trusts, or (self-discovered) how the teacher's
+    /// depth consistency weights the photometric loss [default: hard].
     #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub mask: Option<MaskKind>,
     /// Source frames of the multiview check [default: both].

@@ -79,8 +79,9 @@ pub struct StepTiming {
     /// Number of warm steps timed.
     pub steps: usize,
     /// The first step's loss terms, read after the timed steps: runs of the same shape and
-    /// seed start from the same weights and batch, so these compare across backends and
-    /// teacher formats.
+    /// seed on one backend start from the same weights and batch, so these compare across
+    /// builds, math modes and teacher formats (not across backends: each draws the initial
+    /// weights with its own generator).
     pub first_loss: LossTerms,
 }
 

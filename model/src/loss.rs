@@ -122,6 +122,9 @@ pub struct LossInputs<B: Backend> {
     pub warp_align_corners: bool,
     /// Also give the auto-mask of every scale ([`PhotometricLoss::auto_masks`]).
     pub want_auto_masks: bool,
+    /// Weights of each pixel's error `[B, 1, H, W]` (no gradient), one for every scale or one
+    /// per loss scale: the self-discovered mask. `None` weighs every pixel 1.
+    pub pixel_weights: Option<Vec<Tensor<B, 4>>>,
 }
 
 /// Monodepth2's loss and its two parts.
@@ -231,7 +234,12 @@ pub fn photometric_loss<B: Backend>(
             );
             masks.chunk(scales, 0)
         });
-    let reprojection = per_pixel_error(warped, identity, noise, options.avg_reprojection).mean();
+    let errors = per_pixel_error(warped, identity, noise, options.avg_reprojection);
+    let reprojection = match &inputs.pixel_weights {
+        None => errors.mean(),
+        Some(weights) if weights.len() == 1 => (errors * tile(weights[0].clone(), scales)).mean(),
+        Some(weights) => (errors * Tensor::cat(weights.clone(), 0)).mean(),
+    };
     let smoothness = options
         .scales
         .iter()

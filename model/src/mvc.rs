@@ -27,6 +27,10 @@ pub struct ViewCheck<B: Backend> {
     /// `|Z0' - Z0| / Z0` at every pixel, invalid ones included (where a point outside the
     /// source reads the sampling's border value).
     pub e_geo_everywhere: Tensor<B, 4>,
+    /// Bian et al.'s depth inconsistency `|Zs - Z1| / (Zs + Z1)` in `[0, 1]`: the target
+    /// point's depth seen from the source, `Z1`, against the source's depth sampled there,
+    /// `Zs`. Zero where invalid.
+    pub depth_inconsistency: Tensor<B, 4>,
 }
 
 /// Pixel coordinates `[B, 2, N]` and camera depth `[B, 1, N]` of points `[B, 4, N]`.
@@ -73,6 +77,8 @@ pub fn check_views<B: Backend>(
         DepthSampling::Remap32 => remap32_at(source_depth, p1),
     };
 
+    let inconsistency =
+        ((zs.clone() - z1.clone()).abs() / (zs.clone() + z1.clone())).clamp(0.0, 1.0);
     let ratio = (zs - z1.clone()) / z1;
     let rotation_t = pose.narrow(1, 0, 3).narrow(2, 0, 3).swap_dims(1, 2);
     let displacement = small_matmul(k3, small_matmul(rotation_t, p1_cam) * ratio); // K (P0' - P0)
@@ -85,8 +91,10 @@ pub fn check_views<B: Backend>(
     let e_reproj = pixel_shift.square().sum_dim(1).sqrt() * valid.clone();
     let e_geo_everywhere = dz.abs() / z0;
     let e_geo = e_geo_everywhere.clone() * valid.clone();
+    let depth_inconsistency = inconsistency * valid.clone();
     let shape = [b, 1, h, w];
     ViewCheck {
+        depth_inconsistency: depth_inconsistency.reshape(shape),
         valid: valid.reshape(shape),
         e_reproj: e_reproj.reshape(shape),
         e_geo: e_geo.reshape(shape),
@@ -191,17 +199,14 @@ pub fn distillation_mask<B: Backend>(
     views: usize,
     method: &MethodConfig,
 ) -> Tensor<B, 4> {
-    let [stacked, _, h, w] = checks.valid.dims();
-    let batch = stacked / views;
-    assert_eq!(batch * views, stacked, "{stacked} checks of {views} views");
-    let over_views = |t: Tensor<B, 4>| {
-        t.reshape([views, batch, h, w])
-            .min_dim(0)
-            .reshape([batch, 1, h, w])
-    };
+    let over_views = |t| every_view(t, views);
     match method.mask {
-        // The auto-mask is the loss's, which the step takes instead of this one.
-        MaskKind::None | MaskKind::Auto => Tensor::ones([batch, 1, h, w], &checks.valid.device()),
+        // The auto-mask is the loss's, which the step takes instead of this one; the
+        // self-discovered mask weights the photometric loss instead.
+        MaskKind::None | MaskKind::Auto | MaskKind::SelfDiscovered => {
+            let [stacked, _, h, w] = checks.valid.dims();
+            Tensor::ones([stacked / views, 1, h, w], &checks.valid.device())
+        }
         MaskKind::Hard => {
             let test = method.rules().check_test;
             over_views(keep_hard(checks, test, method.alpha, method.beta).float())
@@ -211,6 +216,26 @@ pub fn distillation_mask<B: Backend>(
             over_views((checks.e_geo.clone().neg() + 1.0).clamp(0.0, 1.0) * checks.valid.clone())
         }
     }
+}
+
+/// Bian et al.'s self-discovered mask `[B, 1, H, W]` from the checks of `views` source views
+/// stacked along the batch: `1 - |Zs - Z1| / (Zs + Z1)` where the view is valid, 0 where not,
+/// and like the soft mask the fuzzy intersection of the views.
+pub fn self_discovered_mask<B: Backend>(checks: &ViewCheck<B>, views: usize) -> Tensor<B, 4> {
+    let weight = (checks.depth_inconsistency.clone().neg() + 1.0) * checks.valid.clone();
+    every_view(weight, views)
+}
+
+/// The per-pixel minimum over `views` masks stacked along the batch (view, image): what every
+/// view keeps.
+fn every_view<B: Backend>(masks: Tensor<B, 4>, views: usize) -> Tensor<B, 4> {
+    let [stacked, _, h, w] = masks.dims();
+    let batch = stacked / views;
+    assert_eq!(batch * views, stacked, "{stacked} checks of {views} views");
+    masks
+        .reshape([views, batch, h, w])
+        .min_dim(0)
+        .reshape([batch, 1, h, w])
 }
 
 #[cfg(test)]
@@ -266,6 +291,7 @@ mod tests {
             e_reproj: map([0.1, 0.1, 0.1, 0.0]),
             e_geo: map([0.1, 0.2, 0.6, 0.0]),
             e_geo_everywhere: map([0.1, 0.2, 0.6, 1.1]),
+            depth_inconsistency: map([0.0; 4]),
         };
         let mut method = MethodConfig::default();
         (method.alpha, method.beta) = (2.0, 1.0);
@@ -289,6 +315,38 @@ mod tests {
         assert_eq!(
             values(distillation_mask(&check, 1, &method)),
             [1.0, 1.0, 1.0, 1.0]
+        );
+    }
+
+    /// Two views under the identity pose and intrinsics: each target pixel lands on itself and
+    /// reads the source's depth there. Target depth 2 against a source's 3 is
+    /// `|3 - 2| / (3 + 2) = 0.2` inconsistent, against 8 it is 0.6; a pixel keeps what its
+    /// worse view gives.
+    #[test]
+    fn the_self_discovered_mask_is_one_minus_the_depth_inconsistency() {
+        let device = Default::default();
+        let depth = |v: [f32; 4]| Tensor::<Cpu, 1>::from_floats(v, &device).reshape([1, 1, 2, 2]);
+        let eye = || {
+            Tensor::<Cpu, 2>::eye(4, &device)
+                .reshape([1, 4, 4])
+                .repeat_dim(0, 2)
+        };
+        let checks = check_views(
+            Tensor::cat(vec![depth([2.0; 4]), depth([2.0; 4])], 0),
+            Tensor::cat(
+                vec![depth([2.0, 3.0, 2.0, 2.0]), depth([2.0, 2.0, 2.0, 8.0])],
+                0,
+            ),
+            eye(),
+            eye(),
+            eye(),
+            DepthSampling::Bilinear,
+        );
+        let mask = values(self_discovered_mask(&checks, 2));
+        let expected = [1.0, 0.8, 1.0, 0.4];
+        assert!(
+            mask.iter().zip(expected).all(|(m, e)| (m - e).abs() < 1e-6),
+            "{mask:?} against {expected:?}"
         );
     }
 }

@@ -20,7 +20,7 @@ use crate::distill::distillation_loss;
 use crate::folder_weights;
 use crate::geometry::transformation_from_parameters;
 use crate::loss::{LossInputs, full_resolution_depth, photometric_loss, tile};
-use crate::mvc::{check_views, distillation_mask};
+use crate::mvc::{check_views, distillation_mask, self_discovered_mask};
 use crate::nets::layers::seed_drop_path;
 use crate::nets::{Monodepth, PoseNet};
 use crate::optim::AdamW;
@@ -164,6 +164,7 @@ impl<B: Backend> BatchTensors<B> {
             identity_noise: self.identity_noise.clone(),
             warp_align_corners: config.method.rules().warp_align_corners,
             want_auto_masks: config.method.mask == MaskKind::Auto,
+            pixel_weights: None,
         }
     }
 
@@ -273,6 +274,9 @@ pub struct TeacherTargets<B: Backend> {
     pub depths: Vec<Tensor<B, 4>>,
     /// Distillation masks `[B, 1, H, W]` (1 kept): one, or one per loss scale.
     pub masks: Vec<Tensor<B, 4>>,
+    /// With `--mask self-discovered`, the photometric loss's pixel weights `[B, 1, H, W]`:
+    /// one, or one per loss scale.
+    pub photometric_weights: Option<Vec<Tensor<B, 4>>>,
 }
 
 impl<B: Backend> TeacherTargets<B> {
@@ -282,6 +286,7 @@ impl<B: Backend> TeacherTargets<B> {
         TeacherTargets {
             depths: lift(self.depths),
             masks: lift(self.masks),
+            photometric_weights: self.photometric_weights.map(lift),
         }
     }
 }
@@ -398,10 +403,40 @@ pub fn teacher_targets<B: Backend>(
         tile(batch.inv_k.clone(), views * n),
         rules.depth_sampling,
     );
-    let mask = distillation_mask(&checks, views, method);
-    let masks = (0..n).map(|i| mask.clone().narrow(0, i * b, b)).collect();
+    let per_scale = |mask: Tensor<B, 4>| (0..n).map(|i| mask.clone().narrow(0, i * b, b)).collect();
+    let masks = per_scale(distillation_mask(&checks, views, method));
+    let photometric_weights = (method.mask == MaskKind::SelfDiscovered)
+        .then(|| per_scale(self_discovered_mask(&checks, views)));
     phase_done("multiview check");
-    TeacherTargets { depths, masks }
+    TeacherTargets {
+        depths,
+        masks,
+        photometric_weights,
+    }
+}
+
+/// The teacher's targets for the student's step, on the autodiff backend without gradient,
+/// with the student's poses detached where the check uses them.
+fn distillation_targets<B: AutodiffBackend>(
+    teacher: &Monodepth<B::InnerBackend>,
+    batch: &BatchTensors<B>,
+    student_poses: &[Tensor<B, 3>; 2],
+    config: &TrainConfig,
+    phase_done: &mut impl FnMut(&'static str),
+) -> TeacherTargets<B> {
+    let detached = student_poses.clone().map(|p| p.detach());
+    match config.method.rules().teacher_norm {
+        TeacherNorm::Running => {
+            let poses = detached.map(|p| p.inner());
+            teacher_targets(teacher, &batch.inner(), poses, config, phase_done).lifted()
+        }
+        // Batch statistics follow the autodiff backend (`BatchNorm2d::forward`), so the
+        // teacher runs there, with nothing requiring a gradient.
+        TeacherNorm::Batch => {
+            let teacher = Monodepth::<B>::from_inner(teacher.clone()).no_grad();
+            teacher_targets(&teacher, batch, detached, config, phase_done)
+        }
+    }
 }
 
 /// One step's loss and the gradient of every trainable parameter, flattened in parameter
@@ -424,28 +459,21 @@ pub fn train_step<B: AutodiffBackend>(
     phase_done("depth forward");
     let student_poses = poses(&student.pose, &batch.frames_aug);
     phase_done("pose forward");
-    let inputs = batch.loss_inputs(&student_poses, config);
+    // The teacher before the loss: the self-discovered mask weights the photometric loss.
+    let gamma = config.distillation_weight(epoch);
+    let targets = teacher
+        .filter(|_| gamma > 0.0)
+        .map(|teacher| distillation_targets(teacher, batch, &student_poses, config, phase_done));
+    let mut inputs = batch.loss_inputs(&student_poses, config);
+    inputs.pixel_weights = targets
+        .as_ref()
+        .and_then(|targets| targets.photometric_weights.clone());
     let photometric = photometric_loss(&disps, &inputs, &config.loss);
     phase_done("loss forward");
 
-    let gamma = config.distillation_weight(epoch);
     let device = photometric.total.device();
-    let (total, distillation, mask_kept) = match teacher.filter(|_| gamma > 0.0) {
-        Some(teacher) => {
-            let rules = config.method.rules();
-            let detached = student_poses.map(|p| p.detach());
-            let targets = match rules.teacher_norm {
-                TeacherNorm::Running => {
-                    let poses = detached.map(|p| p.inner());
-                    teacher_targets(teacher, &batch.inner(), poses, config, phase_done).lifted()
-                }
-                // Batch statistics follow the autodiff backend (`BatchNorm2d::forward`), so
-                // the teacher runs there, with nothing requiring a gradient.
-                TeacherNorm::Batch => {
-                    let teacher = Monodepth::<B>::from_inner(teacher.clone()).no_grad();
-                    teacher_targets(&teacher, batch, detached, config, phase_done)
-                }
-            };
+    let (total, distillation, mask_kept) = match targets {
+        Some(targets) => {
             let masks = match config.method.mask {
                 MaskKind::Auto => photometric.auto_masks.clone().expect(
                     "the loss gives its auto-masks when --mask auto asks (checked at start)",
@@ -457,7 +485,7 @@ pub fn train_step<B: AutodiffBackend>(
                 &targets.depths,
                 &photometric.depths,
                 &masks,
-                rules.distill_mean,
+                config.method.rules().distill_mean,
             );
             phase_done("distillation loss");
             (

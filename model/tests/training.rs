@@ -293,16 +293,15 @@ fn the_phase_profile_follows_the_real_step() {
             .map(|time| time.phase)
             .collect()
     };
-    let student = ["upload", "depth forward", "pose forward", "loss forward"];
+    let student = ["upload", "depth forward", "pose forward"];
     let end = ["backward", "flatten gradients", "AdamW"];
     let paper = tiny_config();
-    let teacher = [
-        "teacher depth",
-        "teacher pose",
-        "multiview check",
-        "distillation loss",
-    ];
-    assert_eq!(names(&paper), [&student[..], &teacher, &end].concat());
+    let teacher = ["teacher depth", "teacher pose", "multiview check"];
+    let losses = ["loss forward", "distillation loss"];
+    assert_eq!(
+        names(&paper),
+        [&student[..], &teacher, &losses, &end].concat()
+    );
     let mut student_pose = tiny_config();
     student_pose.method.teacher_pose = false;
     assert!(!names(&student_pose).contains(&"teacher pose"));
@@ -310,7 +309,10 @@ fn the_phase_profile_follows_the_real_step() {
         method: TrainConfig::baseline("-".into(), "-".into()).method,
         ..tiny_config()
     };
-    assert_eq!(names(&baseline), [&student[..], &end].concat());
+    assert_eq!(
+        names(&baseline),
+        [&student[..], &["loss forward"], &end].concat()
+    );
 }
 
 /// Monodepth2's loss options move the loss the way its code does, from the same weights.
@@ -545,6 +547,7 @@ fn every_table_two_configuration_takes_a_step() {
         ("full (hard mask)", true, true, MaskKind::Hard),
         ("auto mask", true, true, MaskKind::Auto),
         ("soft mask", true, true, MaskKind::Soft),
+        ("self-discovered mask", true, true, MaskKind::SelfDiscovered),
     ];
     for (name, distillation, refine, mask) in rows {
         let mut config = tiny_config();
@@ -566,4 +569,33 @@ fn every_table_two_configuration_takes_a_step() {
     (config.method.mask, config.loss.automasking) = (MaskKind::Auto, false);
     let err = refusal(&config);
     assert!(err.contains("--disable-automasking"), "{err}");
+    let mut config = tiny_config();
+    (config.method.mask, config.method.distillation) = (MaskKind::SelfDiscovered, false);
+    let err = refusal(&config);
+    assert!(err.contains("--distillation on"), "{err}");
+}
+
+/// The self-discovered mask weights the photometric errors by numbers in [0, 1], from the
+/// teacher's check: from the same weights and batch, the loss shrinks against no mask, and
+/// the distillation, which it leaves unmasked, stays as it was.
+#[test]
+fn the_self_discovered_mask_weights_the_photometric_loss() {
+    let state = Replica::<B>::new(&tiny_config(), &Default::default())
+        .unwrap()
+        .state_bytes();
+    let terms = |mask| {
+        let mut config = tiny_config();
+        config.method.mask = mask;
+        let mut replica = Replica::<B>::new(&config, &Default::default()).unwrap();
+        replica.load_state_bytes(&state).unwrap();
+        replica.load_teacher_bytes(&state).unwrap();
+        replica.gradients(vec![random_batch(5, 2)], 1).0.read()
+    };
+    let (plain, weighted) = (terms(MaskKind::None), terms(MaskKind::SelfDiscovered));
+    assert!(
+        weighted.photometric < plain.photometric,
+        "{weighted:?} against {plain:?}"
+    );
+    assert_eq!(weighted.distillation, plain.distillation);
+    assert_eq!(weighted.mask_kept, 1.0);
 }

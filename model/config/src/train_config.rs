@@ -89,6 +89,11 @@ pub enum MaskKind {
     /// pixels where a warped source explains the target better than every unwarped one, from
     /// the student's photometric errors at each scale. Needs the loss's auto-masking.
     Auto,
+    /// Bian et al. 2019's self-discovered mask, on the photometric loss instead of the
+    /// distillation (the paper's Table II): each pixel's error weighted by
+    /// `1 - |D_t->s - D_s| / (D_t->s + D_s)`, the teacher's depth consistency between the
+    /// target point seen from the source and the source's depth there; every pixel distilled.
+    SelfDiscovered,
 }
 
 /// Which source frames the multiview check uses.
@@ -294,6 +299,9 @@ impl MethodConfig {
         if self.mask == MaskKind::Auto && !loss.automasking {
             return Err(MethodConfigError::AutoMaskWithoutAutomasking);
         }
+        if self.mask == MaskKind::SelfDiscovered && !self.distillation {
+            return Err(MethodConfigError::SelfDiscoveredWithoutTeacher);
+        }
         Ok(())
     }
 }
@@ -307,6 +315,13 @@ pub enum MethodConfigError {
          --disable-automasking turns that mask off: drop one of them"
     )]
     AutoMaskWithoutAutomasking,
+    /// `--mask self-discovered` without a teacher to check the depths.
+    #[error(
+        "--mask self-discovered weights the photometric loss by the teacher's depth \
+         consistency, and only distillation has a teacher: add --distillation on \
+         (or --method paper), or choose another --mask"
+    )]
+    SelfDiscoveredWithoutTeacher,
 }
 
 /// Everything a training run is: data, input size, batching, networks, optimiser and method.

@@ -1,6 +1,7 @@
 //! cuDNN's C API for one convolution: descriptors that free themselves, the three passes, and
 //! their timed algorithm searches. Raw device pointers come from CubeCL's buffers.
 
+use std::collections::HashMap;
 use std::ffi::c_void;
 
 use cudarc::cudnn::sys as dnn;
@@ -149,12 +150,17 @@ pub(crate) struct Buffers {
     pub output: CUdeviceptr,
 }
 
-/// A per-device cuDNN handle on a stream of its own, with the workspace its algorithms use.
+/// A per-device cuDNN handle, a stream of its own for searches, the workspace its algorithms
+/// use and the descriptors of every problem it ran.
 pub(crate) struct Context {
     handle: dnn::cudnnHandle_t,
-    pub stream: CUstream,
+    stream: CUstream,
     workspace: CUdeviceptr,
     workspace_bytes: usize,
+    /// The stream whose queued passes may still read the workspace.
+    workspace_user: Option<CUstream>,
+    /// By problem and math type: built once, as a step repeats its convolutions.
+    descriptors: HashMap<(Problem, u32), Descriptors>,
 }
 
 impl Context {
@@ -178,42 +184,70 @@ impl Context {
             stream,
             workspace: 0,
             workspace_bytes: 0,
+            workspace_user: None,
+            descriptors: HashMap::new(),
         })
     }
 
-    /// A workspace of at least `bytes`, reallocated when smaller (the stream is idle between
-    /// convolutions, so the old one is unused).
-    pub(crate) fn reserve(&mut self, bytes: usize) -> Result<(), CallError> {
-        if bytes <= self.workspace_bytes {
-            return Ok(());
+    /// A workspace of at least `bytes` for passes queued on `stream`. Passes queued on another
+    /// stream may still read the current one, and a smaller one is freed to grow: either way
+    /// its last user is waited for first (rare: a step's streams and sizes settle at once).
+    fn reserve(&mut self, bytes: usize, stream: CUstream) -> Result<(), CallError> {
+        let grows = bytes > self.workspace_bytes;
+        if let Some(user) = self.workspace_user.filter(|&user| grows || user != stream) {
+            // SAFETY: CubeCL's streams and this context's live as long as the device.
+            driver("cuStreamSynchronize", unsafe {
+                cu::stream::synchronize(user)
+            })?;
         }
-        self.release();
-        // SAFETY: a plain device allocation, freed by `release`.
-        self.workspace = driver("cuMemAlloc", unsafe { cu::malloc_sync(bytes) })?;
-        self.workspace_bytes = bytes;
+        if grows {
+            self.release();
+            // SAFETY: a plain device allocation, freed by `release`.
+            self.workspace = driver("cuMemAlloc", unsafe { cu::malloc_sync(bytes) })?;
+            self.workspace_bytes = bytes;
+        }
+        self.workspace_user = Some(stream);
         Ok(())
     }
 
-    /// Frees the workspace: after a search, whose workspace was the largest offered.
-    pub(crate) fn release(&mut self) {
+    /// Frees the workspace, whose users are idle: after a search, whose workspace was the
+    /// largest offered.
+    fn release(&mut self) {
         if self.workspace_bytes > 0 {
-            // SAFETY: allocated by `reserve`, unused once the stream is idle.
+            // SAFETY: allocated by `reserve`, unused once its users are idle.
             unsafe {
                 let _ = cu::free_sync(self.workspace);
             }
         }
-        (self.workspace, self.workspace_bytes) = (0, 0);
+        (self.workspace, self.workspace_bytes, self.workspace_user) = (0, 0, None);
     }
 
-    pub(crate) fn synchronize(&self) -> Result<(), CallError> {
-        // SAFETY: the stream lives as long as the context.
-        driver("cuStreamSynchronize", unsafe {
-            cu::stream::synchronize(self.stream)
-        })
+    /// Queues `pass` of `problem` with `algo` on `stream` (CubeCL's), in order with the work
+    /// queued there, not waited for.
+    pub(crate) fn run_on(
+        &mut self,
+        stream: CUstream,
+        pass: Pass,
+        problem: &Problem,
+        math: dnn::cudnnMathType_t,
+        (algo, workspace): (u32, usize),
+        buffers: Buffers,
+    ) -> Result<(), CallError> {
+        self.reserve(workspace, stream)?;
+        // SAFETY: the handle is live; `stream` is a live CUDA stream of this context.
+        check("cudnnSetStream", unsafe {
+            dnn::cudnnSetStream(self.handle, stream as dnn::cudaStream_t)
+        })?;
+        let key = (*problem, math as u32);
+        if !self.descriptors.contains_key(&key) {
+            self.descriptors
+                .insert(key, Descriptors::new(problem, math)?);
+        }
+        self.run(pass, &self.descriptors[&key], algo, buffers)
     }
 
-    /// Runs `pass` with `algo` on `buffers` (on this context's stream, not waited for).
-    pub(crate) fn run(
+    /// Runs `pass` with `algo` on `buffers`, on the handle's stream, not waited for.
+    fn run(
         &self,
         pass: Pass,
         d: &Descriptors,
@@ -260,8 +294,32 @@ impl Context {
     }
 
     /// cuDNN's timed search (`cudnnFind*AlgorithmEx`: every algorithm run on `buffers`, whose
-    /// output it overwrites), fastest first, with the workspace reserved now.
+    /// output it overwrites), fastest first, offering `workspace` bytes; on this context's own
+    /// stream, waited for, its workspace freed after. The buffers must be written.
     pub(crate) fn search(
+        &mut self,
+        pass: Pass,
+        problem: &Problem,
+        math: dnn::cudnnMathType_t,
+        buffers: Buffers,
+        workspace: usize,
+    ) -> Result<Vec<Measured>, CallError> {
+        let descriptors = Descriptors::new(problem, math)?;
+        self.reserve(workspace, self.stream)?;
+        // SAFETY: the handle and its own stream are live.
+        check("cudnnSetStream", unsafe {
+            dnn::cudnnSetStream(self.handle, self.stream as dnn::cudaStream_t)
+        })?;
+        let measured = self.find(pass, &descriptors, buffers);
+        // SAFETY: the stream lives as long as the context.
+        driver("cuStreamSynchronize", unsafe {
+            cu::stream::synchronize(self.stream)
+        })?;
+        self.release();
+        measured
+    }
+
+    fn find(
         &self,
         pass: Pass,
         d: &Descriptors,
@@ -312,6 +370,10 @@ impl Context {
 
 impl Drop for Context {
     fn drop(&mut self) {
+        if let Some(user) = self.workspace_user {
+            // SAFETY: as in `reserve`; a failure leaves nothing more to do.
+            let _ = unsafe { cu::stream::synchronize(user) };
+        }
         self.release();
         // SAFETY: created by `Context::new`; nothing runs on them any more.
         unsafe {

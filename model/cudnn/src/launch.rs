@@ -1,10 +1,11 @@
 //! Running a pass on CubeCL's device thread, in order with the kernels queued before it.
 //!
-//! CubeCL 0.10 gives no access to its CUDA stream. A task submitted to the device's thread
-//! runs after every launch queued before it, so there: the buffers' pointers are resolved,
-//! CubeCL's stream is waited for (its kernels wrote the inputs), cuDNN runs on a stream of
-//! its own, and that stream is waited for before the thread goes on to the kernels that read
-//! the output. The waits are on the device thread, not the caller's: the host keeps queueing.
+//! A task submitted to the device's thread runs after every launch queued before it. There the
+//! buffers' pointers are resolved and the pass is queued on CubeCL's own CUDA stream (the one
+//! method the patched cubecl-cuda adds, `patched/PATCH.md`), between the kernels that wrote its
+//! inputs and those that read its output: nothing waits. Only a search, the first time a
+//! problem is seen, waits for the stream (it times algorithms on the real inputs) and runs on
+//! a stream of its own.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -17,7 +18,7 @@ use cubecl::future::block_on;
 use cubecl::server::{Binding, ComputeServer};
 use cubecl::stream_id::StreamId;
 
-use crate::ffi::{self, Buffers, CallError, Context, Descriptors};
+use crate::ffi::{self, Buffers, CallError, Context};
 use cudnn_plan::{Choice, Measured, pick};
 use cudnn_plan::{Pass, Problem};
 
@@ -57,7 +58,8 @@ thread_local! {
     static CONTEXTS: RefCell<HashMap<usize, Context>> = RefCell::new(HashMap::new());
 }
 
-/// Runs `job` and waits for it: the algorithm it ran with, or why it could not.
+/// Runs `job` on the device thread and waits for that thread (not for the device): the
+/// algorithm the pass was queued with, or why it could not be.
 pub(crate) fn run_waiting(device: &CudaDevice, job: Job) -> Result<Choice, LaunchError> {
     let (index, stream) = (device.index, StreamId::current());
     DeviceHandle::<Server>::new(device.to_id())
@@ -91,7 +93,12 @@ fn execute(
         tf32,
     } = job;
     let server_error = |e: cubecl::server::ServerError| LaunchError::Server(format!("{e:?}"));
-    // Held to the end: they keep the buffers allocated while cuDNN uses them.
+    // The stream CubeCL's kernels run on, aligned with the inputs' writers: the pass queues
+    // there, after the kernels that wrote its inputs and before those that read its output.
+    let cuda_stream = server
+        .cuda_stream(stream, inputs.iter().chain([&output]))
+        .map_err(server_error)?;
+    // Held to the end: they keep the buffers allocated while cuDNN is handed them.
     let [a, b] = inputs.map(|binding| server.get_resource(binding, stream));
     let (a, b, out) = (
         a.map_err(server_error)?,
@@ -102,7 +109,6 @@ fn execute(
         inputs: [a.resource().ptr, b.resource().ptr],
         output: out.resource().ptr,
     };
-    block_on(server.sync(stream)).map_err(server_error)?;
     CONTEXTS.with_borrow_mut(|contexts| {
         let context = match contexts.entry(device) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
@@ -110,22 +116,24 @@ fn execute(
         };
         let choice = match choice {
             Some(choice) => choice,
-            None => search(context, pass, &problem, buffers, tf32)?,
+            None => {
+                // The search runs every algorithm on the inputs: they must be written.
+                block_on(server.sync(stream)).map_err(server_error)?;
+                search(context, pass, &problem, buffers, tf32)?
+            }
         };
         let math = if tf32 {
             ffi::math_from(choice.math)
         } else {
             ffi::math(false)
         };
-        let descriptors = Descriptors::new(&problem, math)?;
-        context.reserve(choice.workspace)?;
-        context.run(pass, &descriptors, choice.algo, buffers)?;
-        context.synchronize()?;
+        let algorithm = (choice.algo, choice.workspace);
+        context.run_on(cuda_stream, pass, &problem, math, algorithm, buffers)?;
         Ok(choice)
     })
 }
 
-/// cuDNN's timed search for `problem`'s pass; its temporary workspace is freed after.
+/// cuDNN's timed search for `problem`'s pass, its inputs written.
 fn search(
     context: &mut Context,
     pass: Pass,
@@ -133,14 +141,9 @@ fn search(
     buffers: Buffers,
     tf32: bool,
 ) -> Result<Choice, LaunchError> {
-    let descriptors = Descriptors::new(problem, ffi::math(tf32))?;
     let (free, _) = ffi::driver("cuMemGetInfo", cudarc::driver::result::mem_get_info())?;
     let limit = SEARCH_WORKSPACE.min(free / 4);
-    context.reserve(limit)?;
-    let measured = context.search(pass, &descriptors, buffers);
-    context.synchronize()?;
-    context.release();
-    let measured = measured?;
+    let measured = context.search(pass, problem, ffi::math(tf32), buffers, limit)?;
     pick(&measured, limit).ok_or_else(|| LaunchError::NoAlgorithm {
         limit,
         found: found(&measured),
