@@ -234,6 +234,7 @@ fn an_images_gradients_ignore_the_other_images() {
             identity_noise: None,
             warp_align_corners: false,
             want_auto_masks: false,
+            pixel_weights: None,
         };
         let grads = photometric_loss(&all, &inputs, &LossConfig::default())
             .total

@@ -226,6 +226,7 @@ fn losses<B: Backend>(g: &Golden<B>) {
         identity_noise: None,
         warp_align_corners: false,
         want_auto_masks: false,
+        pixel_weights: None,
     };
     g.check(
         "loss.total",
