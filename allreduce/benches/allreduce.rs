@@ -2,7 +2,11 @@
 //!
 //! ```text
 //! cargo bench -p allreduce -- [--megabytes 108] [--workers 2,4] [--rounds 3] [--piece-kib 1024]
+//!     [--dtype f32|bf16|f16]
 //! ```
+//!
+//! `--dtype` is the ring's wire format; bandwidths count the f32 buffer's bytes whatever it is,
+//! so a half-width wire's figure is what it gives a gradient of that size.
 //!
 //! The ring runs twice: every rank in this process with its own Peer server on 127.0.0.1, and
 //! one process per rank (as deployed: this program started N times), so the ring pays the
@@ -20,7 +24,7 @@ use std::time::{Duration, Instant};
 use std::net::SocketAddr;
 
 use allreduce::loopback::{local_ring, start_peer};
-use allreduce::{Place, Ring, RingOptions};
+use allreduce::{Place, Ring, RingOptions, WireDtype};
 use anyhow::{Context, Result};
 use clap::Parser;
 use proto::auth::Token;
@@ -43,6 +47,9 @@ struct Args {
     /// Payload of one ring chunk, KiB.
     #[arg(long, default_value_t = 1024)]
     piece_kib: usize,
+    /// The ring's wire format: f32, bf16 or f16.
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    dtype: WireDtype,
 
     /// Passed by `cargo bench`; ignored.
     #[arg(long, hide = true)]
@@ -51,6 +58,37 @@ struct Args {
     /// listening on consecutive ports from PORT) and print each round's time.
     #[arg(long, hide = true)]
     child: Option<String>,
+}
+
+/// The wire formats by the name `--dtype` gives them.
+const DTYPES: [(&str, WireDtype); 3] = [
+    ("f32", WireDtype::F32),
+    ("bf16", WireDtype::Bf16),
+    ("f16", WireDtype::F16),
+];
+
+fn dtype_name(dtype: WireDtype) -> &'static str {
+    DTYPES
+        .iter()
+        .find(|(_, d)| *d == dtype)
+        .expect("every format is named")
+        .0
+}
+
+fn parse_dtype(name: &str) -> Result<WireDtype, String> {
+    let found = DTYPES.iter().find(|(n, _)| *n == name);
+    found
+        .map(|(_, d)| *d)
+        .ok_or_else(|| format!("`{name}`: expected f32, bf16 or f16"))
+}
+
+/// The ring's options from the flags.
+fn ring_options(args: &Args) -> RingOptions {
+    RingOptions {
+        piece_bytes: args.piece_kib * 1024,
+        wire_dtype: args.dtype,
+        ..RingOptions::default()
+    }
 }
 
 fn main() -> Result<()> {
@@ -71,8 +109,8 @@ async fn run(args: Args) -> Result<()> {
     let len = bytes / 4;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!(
-        "buffer: {} MB of f32 ({len} values), {} timed rounds (best kept), chunks of {} KiB, {cores} cores",
-        args.megabytes, args.rounds, args.piece_kib
+        "buffer: {} MB of f32 ({len} values) sent as {:?}, {} timed rounds (best kept), chunks of {} KiB, {cores} cores",
+        args.megabytes, args.dtype, args.rounds, args.piece_kib
     );
     let tcp = best(args.rounds, || raw_tcp_ring(1, bytes)).await?;
     let tcp_gbps = bytes as f64 / tcp.as_secs_f64() / 1e9;
@@ -95,11 +133,7 @@ async fn run(args: Args) -> Result<()> {
             raw.as_secs_f64() * 1e3,
             100.0 * raw_bus / tcp_gbps
         );
-        let options = RingOptions {
-            piece_bytes: args.piece_kib * 1024,
-            ..RingOptions::default()
-        };
-        let in_process = ring(world, len, args.rounds, &options).await?;
+        let in_process = ring(world, len, args.rounds, &ring_options(&args)).await?;
         let processes = ring_of_processes(world, &args)?;
         for (how, time) in [
             ("one process", in_process),
@@ -131,6 +165,7 @@ fn ring_of_processes(world: usize, args: &Args) -> Result<Duration> {
                 .args(["--megabytes", &args.megabytes.to_string()])
                 .args(["--rounds", &args.rounds.to_string()])
                 .args(["--piece-kib", &args.piece_kib.to_string()])
+                .args(["--dtype", dtype_name(args.dtype)])
                 .stdout(std::process::Stdio::piped())
                 .spawn()
                 .context("starting a rank process")
@@ -177,10 +212,7 @@ async fn child(spec: &str, args: Args) -> Result<()> {
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let options = RingOptions {
-        piece_bytes: args.piece_kib * 1024,
-        ..RingOptions::default()
-    };
+    let options = ring_options(&args);
     let place = Place {
         rank,
         world,

@@ -11,18 +11,22 @@
 //! The mean of a segment is computed (sum, then divided by N) on one rank only and copied
 //! everywhere else, so every rank ends with bit-identical values.
 //!
+//! Values travel as `f32` or, to halve the traffic, rounded to bf16 or f16 (`WireDtype`); the
+//! sums are `f32` either way.
+//!
 //! This crate knows bytes and `f32` slices; nothing about what they mean.
 
 mod error;
-mod f32_wire;
 mod layout;
 pub mod loopback;
 mod memory;
 mod peer;
 mod ring;
 mod wire;
+mod wire_values;
 
 pub use error::RingError;
 pub use memory::keep_freed_memory;
 pub use peer::{Inbox, PeerService};
 pub use ring::{Place, Ring, RingOptions};
+pub use wire_values::WireDtype;

@@ -12,16 +12,19 @@ use tonic::Status;
 use tonic::metadata::MetadataMap;
 
 use crate::RingError;
-use crate::f32_wire::{copy_into, encode, mean_encode, sum_encode};
 use crate::layout::Layout;
 use crate::peer::{Inbox, Link, RANK_HEADER, RUN_HEADER};
 use crate::wire;
+use crate::wire_values::WireDtype;
 
 /// Tuning of a ring: chunk size and deadlines.
 #[derive(Clone, Debug)]
 pub struct RingOptions {
     /// Payload of one chunk on the wire.
     pub piece_bytes: usize,
+    /// The format values travel in; every rank of a ring must use the same. A ring of one
+    /// sends nothing and rounds nothing.
+    pub wire_dtype: WireDtype,
     /// How long to wait for the predecessor to connect.
     pub accept_timeout: Duration,
     /// How long one read may wait for the predecessor's next piece. A rank waits there for
@@ -37,6 +40,7 @@ impl Default for RingOptions {
     fn default() -> Self {
         RingOptions {
             piece_bytes: 1 << 20,
+            wire_dtype: WireDtype::F32,
             accept_timeout: Duration::from_secs(120),
             read_timeout: Duration::from_secs(900),
         }
@@ -65,6 +69,7 @@ pub struct Ring {
     rank: usize,
     world: usize,
     piece_len: usize,
+    dtype: WireDtype,
     round: u64,
     /// Absent for a ring of one.
     links: Option<Links>,
@@ -90,6 +95,7 @@ impl Ring {
             rank: 0,
             world: 1,
             piece_len: 1,
+            dtype: WireDtype::F32,
             round: 0,
             links: None,
         }
@@ -145,7 +151,8 @@ impl Ring {
         Ok(Ring {
             rank,
             world,
-            piece_len: (options.piece_bytes / 4).max(1),
+            piece_len: (options.piece_bytes / options.wire_dtype.size()).max(1),
+            dtype: options.wire_dtype,
             round: 0,
             links: Some(Links {
                 to_next,
@@ -193,7 +200,7 @@ impl Ring {
     /// (without a usable result) if a peer fails, sends something unexpected, or the mean is
     /// not finite.
     pub async fn all_reduce_mean(&mut self, data: &mut [f32]) -> Result<(), RingError> {
-        let (rank, world, round) = (self.rank, self.world, self.round);
+        let (rank, world, round, dtype) = (self.rank, self.world, self.round, self.dtype);
         self.round += 1;
         let Some(links) = self.links.as_mut() else {
             return check_finite(data);
@@ -209,7 +216,7 @@ impl Ring {
         for piece in 0..layout.num_pieces(first) {
             let values = &data[layout.piece(first, piece)];
             links
-                .send(chunk(round, 0, first, piece, encode(values)))
+                .send(chunk(round, 0, first, piece, dtype.encode(values)))
                 .await?;
         }
         for step in 0..steps {
@@ -218,12 +225,12 @@ impl Ring {
                 let range = layout.piece(segment, piece);
                 let message = links.receive(round, step).await?;
                 check_header(&message, links.prev, round, step, segment, piece)?;
-                if message.data.len() != range.len() * 4 {
+                if message.data.len() != range.len() * dtype.size() {
                     return Err(RingError::Size {
                         rank: links.prev,
                         segment,
                         piece,
-                        found: message.data.len() / 4,
+                        found: message.data.len() / dtype.size(),
                         expected: range.len(),
                     });
                 }
@@ -231,14 +238,15 @@ impl Ring {
                 let forward = step + 1 < steps;
                 let outgoing = if step + 2 < world {
                     // A partial sum, passed on and not needed here again.
-                    sum_encode(values, &message.data)
+                    dtype.sum_encode(values, &message.data)
                 } else if step + 2 == world {
                     // This rank owns the segment: the one place its mean is computed.
-                    let (wire, segment_finite) = mean_encode(values, &message.data, world as f32);
+                    let (wire, segment_finite) =
+                        dtype.mean_encode(values, &message.data, world as f32);
                     finite &= segment_finite;
                     wire
                 } else {
-                    finite &= copy_into(values, &message.data);
+                    finite &= dtype.copy_into(values, &message.data);
                     message.data
                 };
                 if forward {

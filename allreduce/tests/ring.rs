@@ -1,7 +1,7 @@
 //! Rings of several ranks in one process, over real loopback gRPC streams.
 
 use allreduce::loopback::{LocalPeer, LocalRanks, local_ring};
-use allreduce::{Ring, RingError, RingOptions};
+use allreduce::{Ring, RingError, RingOptions, WireDtype};
 
 fn options(piece_bytes: usize) -> RingOptions {
     RingOptions {
@@ -27,13 +27,34 @@ async fn ranks_agree_bit_for_bit_on_the_mean() {
         (2, 0, 8),
     ] {
         let rings = local_ring(world, &options(piece)).await.unwrap();
-        assert_ranks_agree_on_the_mean(rings, len).await;
+        assert_ranks_agree_on_the_mean(rings, len, F32_TOLERANCE).await;
+    }
+}
+
+/// How far an f32 ring's mean may be from the exact one, relative to the largest value.
+const F32_TOLERANCE: f64 = 1e-6;
+
+/// A half-width wire rounds each partial sum and the mean: every rank still ends with the same
+/// bits, within `world` roundings of the exact mean (bf16 keeps 8 bits of mantissa, f16 11).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn half_width_wires_agree_bit_for_bit_within_their_rounding() {
+    for (dtype, bits) in [(WireDtype::Bf16, 8), (WireDtype::F16, 11)] {
+        let options = RingOptions {
+            piece_bytes: 64,
+            wire_dtype: dtype,
+            ..RingOptions::default()
+        };
+        let world = 3;
+        let rings = local_ring(world, &options).await.unwrap();
+        let tolerance = world as f64 * 2f64.powi(-bits);
+        assert_ranks_agree_on_the_mean(rings, 1001, tolerance).await;
     }
 }
 
 /// Three all-reduces of [`buffer`]s of `len` values (rank r's shifted by the round) over one
-/// connection of `rings`: every rank's mean is the same bits, and near the exact mean.
-async fn assert_ranks_agree_on_the_mean(rings: Vec<Ring>, len: usize) {
+/// connection of `rings`: every rank's mean is the same bits, and within `tolerance` times
+/// the largest of the ranks' values of the exact mean.
+async fn assert_ranks_agree_on_the_mean(rings: Vec<Ring>, len: usize, tolerance: f64) {
     let world = rings.len();
     let tasks: Vec<_> = rings
         .into_iter()
@@ -64,12 +85,13 @@ async fn assert_ranks_agree_on_the_mean(rings: Vec<Ring>, len: usize) {
             );
         }
         for (i, &got) in reference.iter().enumerate() {
-            let mean: f64 = (0..world)
+            let values: Vec<f64> = (0..world)
                 .map(|r| buffer(r + round, len)[i] as f64)
-                .sum::<f64>()
-                / world as f64;
+                .collect();
+            let mean = values.iter().sum::<f64>() / world as f64;
+            let largest = values.iter().fold(0f64, |m, v| m.max(v.abs()));
             assert!(
-                (got as f64 - mean).abs() < 1e-5,
+                (got as f64 - mean).abs() <= tolerance * largest,
                 "index {i}: {got} vs {mean}"
             );
         }
@@ -101,7 +123,7 @@ async fn survivors_and_a_replacement_re_form_the_ring() {
     }
     ranks.peers[1] = LocalPeer::start(&ranks.token).unwrap();
     let rings = ranks.connect("run.1", &options(40)).await.unwrap();
-    assert_ranks_agree_on_the_mean(rings, 1001).await;
+    assert_ranks_agree_on_the_mean(rings, 1001, F32_TOLERANCE).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -12,8 +12,8 @@ use clap::{ArgMatches, CommandFactory, FromArgMatches, Parser, ValueEnum};
 use config::pretrained_urls::{TORCHVISION_RESNET18_URL, official_url};
 use config::weights_folder::{FolderKind, WeightsFolder};
 use config::{
-    ArchitectureError, BackendKind, CheckTest, Decoder, Encoder, LossConfig, LossConfigError,
-    MaskKind, Method, MvcSources, Precision, TrainConfig, Variant,
+    AllreduceDtype, ArchitectureError, BackendKind, CheckTest, Decoder, Encoder, LossConfig,
+    LossConfigError, MaskKind, Method, MvcSources, Precision, TrainConfig, Variant,
 };
 
 use crate::presets::{MvcPose, Optimizer, Preset, Scheduler, Switch};
@@ -277,6 +277,11 @@ pub struct Args {
     /// the multiview check stay f32 [default: f32].
     #[arg(long, value_enum, help_heading = "Training")]
     pub teacher_precision: Option<Precision>,
+    /// The format gradients travel in between workers: bf16 and f16 halve the all-reduce's
+    /// bytes and round the gradient (the sums stay f32, every worker ends with the same
+    /// bits); f16 stops the run on a gradient beyond 65504 [default: f32].
+    #[arg(long, value_enum, help_heading = "Training")]
+    pub allreduce_dtype: Option<AllreduceDtype>,
 
     /// Where the paper's text and the SRD authors' code differ, which step to run: `paper`,
     /// the rule as written, or `authors`, their trainer_single_gpu.py, which the published
@@ -394,10 +399,10 @@ impl LossFlags {
 
 /// The flags of what a checkpoint records that --resume may still change: the run's length
 /// and width, how often it checkpoints and may restart, what it validates on, the teacher's
-/// number format, and what becomes of missing or bad input. Every other flag under
+/// and the all-reduce's number formats, and what becomes of missing or bad input. Every other flag under
 /// CONFIGURATION_HEADINGS is refused with --resume, since the checkpoint's configuration
 /// holds it; `--help` lists these under --resume.
-pub const RESUME_MAY_CHANGE: [&str; 11] = [
+pub const RESUME_MAY_CHANGE: [&str; 12] = [
     "epochs",
     "steps",
     "workers",
@@ -407,6 +412,7 @@ pub const RESUME_MAY_CHANGE: [&str; 11] = [
     "val-gt",
     "no-validation",
     "teacher-precision",
+    "allreduce-dtype",
     "skip-missing",
     "skip-bad",
 ];
@@ -617,7 +623,8 @@ impl Args {
     }
 
     /// What may differ between a run and its resumption (RESUME_MAY_CHANGE): how long, how
-    /// wide, how fast, what it is validated on, and what becomes of bad input.
+    /// wide, how fast, in what formats, what it is validated on, and what becomes of bad
+    /// input.
     fn apply_run_shape(&self, config: &mut TrainConfig) -> Result<()> {
         if self.no_validation {
             (config.val_split, config.val_gt) = (None, None);
@@ -632,6 +639,7 @@ impl Args {
             &mut config.method.teacher_precision,
             self.teacher_precision.map(Some),
         );
+        set(&mut config.allreduce_dtype, self.allreduce_dtype);
         set(&mut config.epochs, self.epochs);
         set(
             &mut config.save_every_steps,

@@ -16,10 +16,10 @@ use std::process::ExitCode;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use allreduce::{Inbox, PeerService, Place};
+use allreduce::{Inbox, PeerService, Place, RingOptions, WireDtype};
 use anyhow::{Context, Result};
 use clap::Parser;
-use config::{BackendKind, TrainConfig};
+use config::{AllreduceDtype, BackendKind, TrainConfig};
 use proto::auth::Token;
 use proto::tls::{TlsArgs, TlsFiles};
 use proto::{PROTOCOL_VERSION, Phase, Progress, RegisterReply, RegisterRequest};
@@ -110,7 +110,10 @@ fn run(args: Args) -> Result<()> {
     });
     let ring = RingJoin {
         place: place_in_ring(&registration),
-        options: args.deadlines.ring(),
+        options: RingOptions {
+            wire_dtype: wire_dtype(config.allreduce_dtype),
+            ..args.deadlines.ring()
+        },
         inbox,
         token,
         tls,
@@ -172,6 +175,15 @@ async fn register(
         registration.world_size
     );
     Ok((session, registration))
+}
+
+/// The ring's format for the run's `--allreduce-dtype`.
+fn wire_dtype(dtype: AllreduceDtype) -> WireDtype {
+    match dtype {
+        AllreduceDtype::F32 => WireDtype::F32,
+        AllreduceDtype::Bf16 => WireDtype::Bf16,
+        AllreduceDtype::F16 => WireDtype::F16,
+    }
 }
 
 /// Where the coordinator placed this rank in the ring.

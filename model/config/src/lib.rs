@@ -18,8 +18,8 @@ pub mod weights_folder;
 pub use architecture::{ArchitectureError, Decoder, Encoder, MonodepthConfig};
 pub use backend_kind::{BackendError, BackendKind, ConvEngine};
 pub use train_config::{
-    LossConfig, LossConfigError, LrSchedule, MaskKind, Method, MethodConfig, MethodConfigError,
-    MvcSources, OptimizerConfig, Precision, TrainConfig,
+    AllreduceDtype, LossConfig, LossConfigError, LrSchedule, MaskKind, Method, MethodConfig,
+    MethodConfigError, MvcSources, OptimizerConfig, Precision, TrainConfig,
 };
 pub use variant::{
     CheckTest, DepthSampling, DistillMean, StepRules, TeacherFrames, TeacherNorm, Variant,

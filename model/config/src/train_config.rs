@@ -96,6 +96,22 @@ pub enum MaskKind {
     SelfDiscovered,
 }
 
+/// The format gradients travel in between workers. The all-reduce sums in f32 in a fixed
+/// order either way, so every worker ends with the same bits; a half-width wire halves the
+/// bytes and rounds each partial sum and the mean (to nearest, ties to even).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
+pub enum AllreduceDtype {
+    /// Exact: the sum's order is the only rounding.
+    #[default]
+    F32,
+    /// bfloat16: f32's range, 8 bits of mantissa.
+    Bf16,
+    /// IEEE half: 11 bits of mantissa, gradients beyond 65504 overflow and stop the run.
+    F16,
+}
+
 /// Which source frames the multiview check uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
@@ -396,6 +412,8 @@ pub struct TrainConfig {
     pub skip_missing: bool,
     /// Drop samples whose images cannot be decoded instead of failing.
     pub skip_bad: bool,
+    /// The format gradients travel in between workers (the all-reduce's wire).
+    pub allreduce_dtype: AllreduceDtype,
 }
 
 impl TrainConfig {
@@ -434,6 +452,7 @@ impl TrainConfig {
             tie_break_noise: true,
             skip_missing: false,
             skip_bad: false,
+            allreduce_dtype: AllreduceDtype::F32,
         }
     }
 
