@@ -1259,12 +1259,15 @@ mod tests {
             "5",
             "--teacher-precision",
             "f16",
+            "--allreduce-dtype",
+            "bf16",
             "--skip-bad",
         ])
         .resume_config(config)
         .unwrap();
         assert_eq!(resumed.epochs, 5);
         assert_eq!(resumed.method.teacher_precision, Some(Precision::F16));
+        assert_eq!(resumed.allreduce_dtype, AllreduceDtype::Bf16);
         assert!(resumed.skip_bad);
     }
 
