@@ -328,7 +328,8 @@ fn teacher_disparities<B: Backend>(
 
 /// The teacher's depths and the multiview check's masks for `batch`, with the student's poses
 /// where the check uses them; the variant's rules decide the teacher's inputs and mode and the
-/// check's scales, sampling and test.
+/// check's scales, sampling and test. A mask that needs no check (none, auto) gets the
+/// target's depths alone and every pixel kept.
 pub fn teacher_targets<B: Backend>(
     teacher: &Monodepth<B>,
     batch: &BatchTensors<B>,
@@ -339,9 +340,11 @@ pub fn teacher_targets<B: Backend>(
     let [b, _, h, w] = batch.frames[1].dims();
     let method = &config.method;
     let rules = method.rules();
-    let sources: &[usize] = match method.sources {
-        MvcSources::Both => &[0, 2],
-        MvcSources::Next => &[2],
+    // None and auto take the teacher's target depths alone: no sources, pose or check.
+    let sources: &[usize] = match (method.mask.checks_views(), method.sources) {
+        (false, _) => &[],
+        (true, MvcSources::Both) => &[0, 2],
+        (true, MvcSources::Next) => &[2],
     };
     let frames = match rules.teacher_frames {
         TeacherFrames::Plain => &batch.frames,
@@ -374,6 +377,14 @@ pub fn teacher_targets<B: Backend>(
         None => depth_at(s, 0, 1),
     };
     phase_done("teacher depth");
+    if sources.is_empty() {
+        let every_pixel = Tensor::ones([b, 1, h, w], &batch.k.device());
+        return TeacherTargets {
+            depths,
+            masks: vec![every_pixel],
+            photometric_weights: None,
+        };
+    }
     let poses = if method.teacher_pose {
         let poses = poses(&teacher.pose, &frames);
         phase_done("teacher pose");

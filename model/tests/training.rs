@@ -305,6 +305,16 @@ fn the_phase_profile_follows_the_real_step() {
     let mut student_pose = tiny_config();
     student_pose.method.teacher_pose = false;
     assert!(!names(&student_pose).contains(&"teacher pose"));
+    // Without a mask from the check, the teacher runs on the target alone.
+    for mask in [MaskKind::None, MaskKind::Auto] {
+        let mut unchecked = tiny_config();
+        unchecked.method.mask = mask;
+        let phases = names(&unchecked);
+        assert!(
+            !phases.contains(&"teacher pose") && !phases.contains(&"multiview check"),
+            "{mask:?}: {phases:?}"
+        );
+    }
     let baseline = TrainConfig {
         method: TrainConfig::baseline("-".into(), "-".into()).method,
         ..tiny_config()

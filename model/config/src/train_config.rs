@@ -96,6 +96,17 @@ pub enum MaskKind {
     SelfDiscovered,
 }
 
+impl MaskKind {
+    /// Whether the mask comes from the teacher's multiview check (hard, soft, self-discovered);
+    /// none and auto need only the teacher's depths of the target.
+    pub fn checks_views(self) -> bool {
+        match self {
+            MaskKind::Hard | MaskKind::Soft | MaskKind::SelfDiscovered => true,
+            MaskKind::None | MaskKind::Auto => false,
+        }
+    }
+}
+
 /// The format gradients travel in between workers. The all-reduce sums in f32 in a fixed
 /// order either way, so every worker ends with the same bits; a half-width wire halves the
 /// bytes and rounds each partial sum and the mean (to nearest, ties to even).
@@ -736,7 +747,8 @@ mod tests {
             r#""disparity_smoothness":0.001,"scales":[0,1,2,3],"min_depth":0.1,"#,
             r#""max_depth":100.0},"#,
             r#""pretrained":null,"pose_pretrained":null,"load_weights":null,"augment":true,"#,
-            r#""tie_break_noise":true,"skip_missing":false,"skip_bad":false}"#,
+            r#""tie_break_noise":true,"skip_missing":false,"skip_bad":false,"#,
+            r#""allreduce_dtype":"f32"}"#,
         );
         assert_eq!(json, expected);
     }
