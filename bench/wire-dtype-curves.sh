@@ -32,11 +32,11 @@ for dtype in f32 bf16 f16; do
   port=$((port + 1))
 done
 
-python3 - "$out" "$steps" <<'EOF'
+python3 - "$out" <<'EOF'
 import json, pathlib, sys
 from PIL import Image, ImageDraw
 
-out, per_epoch = pathlib.Path(sys.argv[1]), int(sys.argv[2])
+out = pathlib.Path(sys.argv[1])
 colours = {"f32": (0, 0, 0), "bf16": (220, 50, 32), "f16": (0, 90, 181)}
 curves = {}
 for dtype in colours:
@@ -47,7 +47,8 @@ for dtype in colours:
         by_step.setdefault(s["global_step"], []).append(s["losses"]["total"])
     curves[dtype] = [sum(v) / len(v) for _, v in sorted(by_step.items())]
     digests = [l["weights_hash"] for l in lines if l.get("kind") == "epoch"]
-    last = curves[dtype][-per_epoch:]
+    final = max(s["epoch"] for s in steps)
+    last = [s["losses"]["total"] for s in steps if s["epoch"] == final]
     print(f"{dtype}: {len(curves[dtype])} steps, last epoch's mean loss "
           f"{sum(last) / max(len(last), 1):.5f}, final weights {digests[-1] if digests else '-'}")
 

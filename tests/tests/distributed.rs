@@ -107,8 +107,43 @@ fn training_checkpoints_and_resume_as_if_never_stopped() {
 
 #[test]
 fn two_workers_equal_one_worker_accumulating_two_micro_batches() {
+    assert_two_workers_equal_one_accumulating(1, &[]);
+}
+
+/// The authors' step from its second epoch, where their train-mode teacher distils, with drop
+/// path: each sample drops the same blocks wherever it trains.
+#[test]
+fn two_workers_equal_one_worker_accumulating_in_the_authors_step_with_drop_path() {
+    assert_two_workers_equal_one_accumulating(
+        2,
+        &[
+            "--variant",
+            "authors",
+            "--encoder",
+            "mpvit-tiny",
+            "--drop-path",
+            "0.2",
+        ],
+    );
+}
+
+/// Two workers of batch 1 and one worker accumulating two micro-batches of 1, with `extra`
+/// flags, end the last of `epochs` with the same weights, and trained them.
+fn assert_two_workers_equal_one_accumulating(epochs: usize, extra: &[&str]) {
     let _one_at_a_time = serial();
-    let common = ["--batch-size", "1", "--epochs", "1", "--seed", "11"];
+    let epochs_flag = epochs.to_string();
+    let common = [
+        &[
+            "--batch-size",
+            "1",
+            "--seed",
+            "11",
+            "--epochs",
+            &epochs_flag,
+        ],
+        extra,
+    ]
+    .concat();
     let parallel = tempfile::tempdir().unwrap();
     train(
         parallel.path(),
@@ -119,18 +154,15 @@ fn two_workers_equal_one_worker_accumulating_two_micro_batches() {
         accumulated.path(),
         &[&common[..], &["--workers", "1", "--grad-accum", "2"]].concat(),
     );
-    let weights = |dir: &tempfile::TempDir| {
-        read_tensors(&checkpoint(dir.path(), 0).join("weights.safetensors"))
-    };
+    let last = |dir: &tempfile::TempDir| checkpoint(dir.path(), epochs - 1);
+    let weights = |dir: &tempfile::TempDir| read_tensors(&last(dir).join("weights.safetensors"));
     let (a, b) = (weights(&parallel), weights(&accumulated));
     let error = relative_difference(&a, &b);
     assert!(error < 1e-5, "relative difference {error}");
     // And training did change the weights: the comparison is not between two initialisations.
     let untrained = {
-        let config: TrainConfig = serde_json::from_value(read_json(
-            &checkpoint(parallel.path(), 0).join("config.json"),
-        ))
-        .unwrap();
+        let config: TrainConfig =
+            serde_json::from_value(read_json(&last(&parallel).join("config.json"))).unwrap();
         let replica = Replica::<Backend>::new(&config, &Default::default()).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("init.safetensors");
