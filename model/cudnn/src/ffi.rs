@@ -2,6 +2,7 @@
 //! their timed algorithm searches. Raw device pointers come from CubeCL's buffers.
 
 use std::collections::HashMap;
+use std::collections::hash_map::Entry;
 use std::ffi::c_void;
 
 use cudarc::cudnn::sys as dnn;
@@ -239,9 +240,8 @@ impl Context {
             dnn::cudnnSetStream(self.handle, stream as dnn::cudaStream_t)
         })?;
         let key = (*problem, math as u32);
-        if !self.descriptors.contains_key(&key) {
-            self.descriptors
-                .insert(key, Descriptors::new(problem, math)?);
+        if let Entry::Vacant(entry) = self.descriptors.entry(key) {
+            entry.insert(Descriptors::new(problem, math)?);
         }
         self.run(pass, &self.descriptors[&key], algo, buffers)
     }
