@@ -424,7 +424,8 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
     /// BatchNorm statistics averaged, at the end the validation, weights uploaded (rank 0),
     /// checkpoint written and fingerprints compared by the coordinator (each rank's weights
     /// hash, and the digest of the bytes rank 0 uploads, which the checkpoint must be), at the
-    /// end the teacher loaded. Returns whether the run is finished.
+    /// end the teacher loaded from this rank's own weights. Returns whether the run is
+    /// finished.
     fn checkpoint(&mut self, epoch: usize, step: usize) -> Result<bool> {
         let at_end = step == self.steps_per_epoch;
         self.set_progress(Phase::Checkpointing, epoch, step);
@@ -450,7 +451,7 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             let id = |kind| epoch_blob(kind, epoch, step);
             let session = &mut self.session;
             self.block
-                .on(session.put_blob(id(BlobKind::CheckpointWeights), weights))?;
+                .on(session.put_blob(id(BlobKind::CheckpointWeights), weights.clone()))?;
             self.block
                 .on(session.put_blob(id(BlobKind::CheckpointOptimizer), optimizer))?;
         }
@@ -469,10 +470,10 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
         };
         tracing::info!("rank {}: {point}, weights {hash:016x}", self.rank);
         if end.load_teacher {
-            let id = epoch_blob(BlobKind::CheckpointWeights, epoch, step);
-            let teacher = self.block.on(self.session.get_blob(id))?;
+            // The coordinator found every rank's digest equal to the checkpoint's: this rank's
+            // own weights are the teacher, with no download (a joiner downloads them).
             self.replica
-                .load_teacher_bytes(&teacher)
+                .load_teacher_bytes(&weights)
                 .context("loading the teacher")?;
         }
         tracing::info!(
