@@ -27,10 +27,9 @@ pub struct ViewCheck<B: Backend> {
     /// `|Z0' - Z0| / Z0` at every pixel, invalid ones included (where a point outside the
     /// source reads the sampling's border value).
     pub e_geo_everywhere: Tensor<B, 4>,
-    /// Bian et al.'s depth inconsistency `|Zs - Z1| / (Zs + Z1)` in `[0, 1]`: the target
-    /// point's depth seen from the source, `Z1`, against the source's depth sampled there,
-    /// `Zs`. Zero where invalid.
-    pub depth_inconsistency: Tensor<B, 4>,
+    /// `r = (Zs - Z1) / Z1`: the source's depth sampled where the target point lands, `Zs`,
+    /// against that point's depth seen from the source, `Z1` (the round trip's own ratio).
+    pub depth_ratio: Tensor<B, 4>,
 }
 
 /// Pixel coordinates `[B, 2, N]` and camera depth `[B, 1, N]` of points `[B, 4, N]`.
@@ -77,11 +76,9 @@ pub fn check_views<B: Backend>(
         DepthSampling::Remap32 => remap32_at(source_depth, p1),
     };
 
-    let inconsistency =
-        ((zs.clone() - z1.clone()).abs() / (zs.clone() + z1.clone())).clamp(0.0, 1.0);
     let ratio = (zs - z1.clone()) / z1;
     let rotation_t = pose.narrow(1, 0, 3).narrow(2, 0, 3).swap_dims(1, 2);
-    let displacement = small_matmul(k3, small_matmul(rotation_t, p1_cam) * ratio); // K (P0' - P0)
+    let displacement = small_matmul(k3, small_matmul(rotation_t, p1_cam) * ratio.clone()); // K (P0' - P0)
     let dz = displacement.clone().narrow(1, 2, 1);
     let z0_back = z0.clone() + dz.clone();
     let valid = inside.bool_and(z0_back.clone().greater_elem(0.0)).float();
@@ -91,10 +88,9 @@ pub fn check_views<B: Backend>(
     let e_reproj = pixel_shift.square().sum_dim(1).sqrt() * valid.clone();
     let e_geo_everywhere = dz.abs() / z0;
     let e_geo = e_geo_everywhere.clone() * valid.clone();
-    let depth_inconsistency = inconsistency * valid.clone();
     let shape = [b, 1, h, w];
     ViewCheck {
-        depth_inconsistency: depth_inconsistency.reshape(shape),
+        depth_ratio: ratio.reshape(shape),
         valid: valid.reshape(shape),
         e_reproj: e_reproj.reshape(shape),
         e_geo: e_geo.reshape(shape),
@@ -219,11 +215,13 @@ pub fn distillation_mask<B: Backend>(
 }
 
 /// Bian et al.'s self-discovered mask `[B, 1, H, W]` from the checks of `views` source views
-/// stacked along the batch: `1 - |Zs - Z1| / (Zs + Z1)` where the view is valid, 0 where not,
-/// and like the soft mask the fuzzy intersection of the views.
+/// stacked along the batch: `1 - |Zs - Z1| / (Zs + Z1)`, which is `1 - |r| / (2 + r)` in the
+/// check's ratio, where the view is valid, 0 where not, and like the soft mask the fuzzy
+/// intersection of the views. Computed here, not in every check: only this mask needs it.
 pub fn self_discovered_mask<B: Backend>(checks: &ViewCheck<B>, views: usize) -> Tensor<B, 4> {
-    let weight = (checks.depth_inconsistency.clone().neg() + 1.0) * checks.valid.clone();
-    every_view(weight, views)
+    let r = checks.depth_ratio.clone();
+    let inconsistency = (r.clone().abs() / (r + 2.0)).clamp(0.0, 1.0);
+    every_view((inconsistency.neg() + 1.0) * checks.valid.clone(), views)
 }
 
 /// The per-pixel minimum over `views` masks stacked along the batch (view, image): what every
@@ -291,7 +289,7 @@ mod tests {
             e_reproj: map([0.1, 0.1, 0.1, 0.0]),
             e_geo: map([0.1, 0.2, 0.6, 0.0]),
             e_geo_everywhere: map([0.1, 0.2, 0.6, 1.1]),
-            depth_inconsistency: map([0.0; 4]),
+            depth_ratio: map([0.0; 4]),
         };
         let mut method = MethodConfig::default();
         (method.alpha, method.beta) = (2.0, 1.0);
