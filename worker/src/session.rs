@@ -130,9 +130,10 @@ impl Session {
         self.within("Ready", Kind::Wait, limit, call).await
     }
 
-    pub async fn put_blob(&mut self, id: BlobId, data: Vec<u8>) -> Result<()> {
+    /// Uploads `data` (a `Vec<u8>`, or `Bytes` that the caller keeps using without a copy).
+    pub async fn put_blob(&mut self, id: BlobId, data: impl Into<Bytes>) -> Result<()> {
         let (mut client, limit) = (self.client.clone(), self.limit(Kind::Wait));
-        let stream = tokio_stream::iter(chunks(id, Bytes::from(data)));
+        let stream = tokio_stream::iter(chunks(id, data.into()));
         let request = self.request(stream, limit);
         let call = async move { unary(client.put_blob(request).await) };
         self.within("PutBlob", Kind::Wait, limit, call)

@@ -12,6 +12,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use burn::module::AutodiffModule;
 use burn::tensor::Tensor;
 use burn::tensor::backend::AutodiffBackend;
+use bytes::Bytes;
 use config::TrainConfig;
 use data::loader::{Batch, DatasetOptions, EpochLoader, LoaderConfig, TripletDataset};
 use model::train::{DeviceBatch, LossTerms, PendingLossTerms, Replica, to_host};
@@ -442,7 +443,8 @@ impl<'a, B: AutodiffBackend> Trainer<'a, B> {
             false => Default::default(),
         };
         let hash = self.replica.weights_hash();
-        let weights = self.replica.state_bytes();
+        // Shared, not copied, between the upload and the teacher.
+        let weights = Bytes::from(self.replica.state_bytes());
         refuse_non_finite("the weights", &weights, epoch)?;
         let weights_sha256 = format!("{:x}", Sha256::digest(&weights));
         if self.rank == 0 {
