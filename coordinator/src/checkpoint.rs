@@ -409,7 +409,7 @@ pub fn load(dir: &Path) -> Result<Checkpoint, Rejection> {
     let recorded = state.recorded;
     let teacher = match digests.contains_key(TEACHER) {
         true => Some(verified(TEACHER)?),
-        false if recorded.step.is_some() && config.distillation_weight(recorded.epoch) > 0.0 => {
+        false if recorded.step.is_some() && config.teacher_from_last_epoch(recorded.epoch) => {
             return Err(Rejection::Missing(TEACHER));
         }
         false => None,

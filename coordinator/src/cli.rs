@@ -13,7 +13,7 @@ use config::pretrained_urls::{TORCHVISION_RESNET18_URL, official_url};
 use config::weights_folder::{FolderKind, WeightsFolder};
 use config::{
     AllreduceDtype, ArchitectureError, BackendKind, CheckTest, Decoder, Encoder, LossConfig,
-    LossConfigError, MaskKind, Method, MvcSources, Precision, TrainConfig, Variant,
+    LossConfigError, MaskKind, Method, MvcSources, Precision, TeacherWeights, TrainConfig, Variant,
 };
 
 use crate::presets::{MvcPose, Optimizer, Preset, Scheduler, Switch};
@@ -294,6 +294,13 @@ pub struct Args {
     /// Self-reference distillation from the previous epoch's snapshot (default: --method's).
     #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub distillation: Option<Switch>,
+    /// Two-stage distillation, the scheme the paper compares against: distil from the first
+    /// epoch on from this frozen teacher (a finished run's checkpoint folder, or Monodepth2's
+    /// model folder) instead of last epoch's weights. It must be the run's networks; every
+    /// worker reads it from this path; the run records it with its digest, and refuses the
+    /// folder once changed.
+    #[arg(long, value_name = "FOLDER", help_heading = "Method (ablations)")]
+    pub teacher_weights: Option<PathBuf>,
     /// Disparity offset refinement in the depth decoder (default: --method's).
     #[arg(long, value_enum, help_heading = "Method (ablations)")]
     pub offset_refinement: Option<Switch>,
@@ -538,6 +545,11 @@ impl Args {
         config.augment &= !self.no_augment;
         config.tie_break_noise &= !self.no_tie_break_noise;
         self.apply_method_switches(&mut config);
+        if let Some(dir) = &self.teacher_weights {
+            let teacher = frozen_teacher(dir, &config)
+                .with_context(|| format!("--teacher-weights {}", dir.display()))?;
+            config.method.teacher_weights = Some(teacher);
+        }
         if self.alpha.is_some() && config.method.rules().check_test == CheckTest::GeometricOverAll {
             bail!(
                 "--alpha is the paper's reprojection threshold; --variant authors' multiview \
@@ -954,6 +966,39 @@ fn validate(config: &TrainConfig) -> Result<()> {
     if let Some(dir) = &config.load_weights {
         check_load_weights(dir, config)
             .with_context(|| format!("--load-weights {}", dir.display()))?;
+    }
+    if let Some(teacher) = &config.method.teacher_weights {
+        check_frozen_teacher(teacher, config)
+            .with_context(|| format!("--teacher-weights {}", teacher.folder.display()))?;
+    }
+    Ok(())
+}
+
+/// The frozen teacher in `dir`, recorded with its digest: the run's networks, a checkpoint
+/// verified against its manifest.
+fn frozen_teacher(dir: &Path, config: &TrainConfig) -> Result<TeacherWeights> {
+    let folder = WeightsFolder::open(dir)?;
+    folder.check_fits(&config.model)?;
+    if let FolderKind::Checkpoint(_) = folder.kind {
+        crate::checkpoint::load(dir)?;
+    }
+    let sha256 = folder.sha256().context("reading its weights")?;
+    Ok(TeacherWeights {
+        folder: dir.to_path_buf(),
+        sha256,
+    })
+}
+
+/// The recorded teacher's folder holds what it held when the run began.
+fn check_frozen_teacher(teacher: &TeacherWeights, config: &TrainConfig) -> Result<()> {
+    let found = frozen_teacher(&teacher.folder, config)?;
+    if found.sha256 != teacher.sha256 {
+        bail!(
+            "its weights changed since the run began (SHA-256 {}, recorded {}): the teacher \
+             must stay the one the run was started with",
+            found.sha256,
+            teacher.sha256
+        );
     }
     Ok(())
 }
@@ -1618,6 +1663,78 @@ mod tests {
         recorded.pretrained = Some(dir.path().join("train.txt"));
         let err = parse(&["--resume"]).resume_config(recorded).unwrap_err();
         assert!(format!("{err:#}").contains("drop --pretrained"), "{err:#}");
+    }
+
+    /// --teacher-weights records a verified checkpoint of the run's networks with its digest,
+    /// needs distillation, and a run whose teacher changed since is refused.
+    #[test]
+    fn teacher_weights_record_a_frozen_teacher_and_refuse_it_once_changed() {
+        let (dir, split) = split_file();
+        let earlier = TrainConfig::paper(dir.path().into(), split.clone().into());
+        let folder = checkpoint_of(&dir.path().join("earlier"), &earlier);
+        let folder_arg = folder.to_str().unwrap();
+        let preset = [
+            "--preset",
+            "paper-640x192",
+            "--from-scratch",
+            "--split",
+            &split,
+        ];
+        let with =
+            |args: &[&str]| parse(&[&preset[..], args].concat()).train_config(dir.path(), false);
+        let config = with(&["--teacher-weights", folder_arg]).unwrap();
+        let teacher = config
+            .method
+            .teacher_weights
+            .clone()
+            .expect("a frozen teacher");
+        assert_eq!(teacher.folder, folder);
+        let weights = std::fs::read(folder.join("weights.safetensors")).unwrap();
+        use sha2::Digest;
+        assert_eq!(
+            teacher.sha256,
+            format!("{:x}", sha2::Sha256::digest(&weights))
+        );
+        assert!(config.distillation_weight(0) > 0.0 && !config.teacher_from_last_epoch(1));
+        let err = with(&["--teacher-weights", folder_arg, "--distillation", "off"]).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("add --distillation on"),
+            "{err:#}"
+        );
+        let err = with(&["--teacher-weights", folder_arg, "--decoder", "monodepth2"]).unwrap_err();
+        let err = format!("{err:#}");
+        assert!(
+            err.contains("this run trains a resnet18 encoder, monodepth2"),
+            "{err}"
+        );
+
+        // Monodepth2's model folder has no manifest: its files' digest tells a change.
+        let monodepth2 = dir.path().join("monodepth2");
+        std::fs::create_dir(&monodepth2).unwrap();
+        for part in ["encoder", "depth", "pose_encoder", "pose"] {
+            std::fs::write(monodepth2.join(format!("{part}.pth")), part).unwrap();
+        }
+        let m2 = monodepth2.to_str().unwrap();
+        let baseline = [
+            "--method",
+            "baseline",
+            "--split",
+            &split,
+            "--distillation",
+            "on",
+        ];
+        let args = [&baseline[..], &["--teacher-weights", m2]].concat();
+        let config = parse(&args).train_config(dir.path(), false).unwrap();
+        let resumed = parse(&["--resume"]).resume_config(config.clone()).unwrap();
+        assert_eq!(
+            resumed.method.teacher_weights,
+            config.method.teacher_weights
+        );
+        std::fs::write(monodepth2.join("depth.pth"), "retrained").unwrap();
+        let err = parse(&["--resume"]).resume_config(config).unwrap_err();
+        let err = format!("{err:#}");
+        assert!(err.starts_with(&format!("--teacher-weights {m2}")), "{err}");
+        assert!(err.contains("changed since the run began"), "{err}");
     }
 
     #[test]

@@ -333,7 +333,7 @@ impl Coordinator for CoordinatorService {
         let last = next_epoch.is_some_and(|e| e >= self.run.config.epochs);
         let config = &self.run.config;
         Ok(Response::new(CheckpointReply {
-            load_teacher: next_epoch.is_some_and(|e| !last && config.distillation_weight(e) > 0.0),
+            load_teacher: next_epoch.is_some_and(|e| !last && config.teacher_from_last_epoch(e)),
             finished: last,
         }))
     }
@@ -404,11 +404,11 @@ fn neighbours_in(peers: &[String], rank: usize) -> (String, String) {
 fn spawn_checkpoint(run: Arc<Run>, mut agreed: Agreed) {
     tokio::task::spawn_blocking(move || {
         let recorded = recorded_at(&run, &agreed);
-        // Only a distilling epoch's checkpoints inside it need its teacher.
+        // Only the checkpoints inside an epoch taught by the one before need its teacher.
         let teacher = agreed
             .teacher
             .as_deref()
-            .filter(|_| run.config.distillation_weight(agreed.epoch as usize) > 0.0);
+            .filter(|_| run.config.teacher_from_last_epoch(agreed.epoch as usize));
         let contents = Contents {
             weights: &agreed.weights,
             agreed_sha256: &agreed.weights_sha256,

@@ -5,6 +5,7 @@
 pub mod backend;
 pub mod bench;
 pub mod bilinear;
+pub mod count;
 pub mod distill;
 pub mod folder_weights;
 pub mod geometry;

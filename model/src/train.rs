@@ -11,7 +11,8 @@ use std::hash::Hasher;
 use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{DType, Int, Tensor, TensorData};
-use config::{MaskKind, MvcSources, TeacherFrames, TeacherNorm, TrainConfig};
+use config::weights_folder::WeightsFolder;
+use config::{MaskKind, MvcSources, TeacherFrames, TeacherNorm, TeacherWeights, TrainConfig};
 use data::batch_draws_seed;
 use data::image_io::PlanarValue;
 use data::loader::Batch;
@@ -546,6 +547,28 @@ pub enum TrainError {
     /// The configured `load_weights` folder cannot be read or does not hold these networks.
     #[error(transparent)]
     WeightsFolder(#[from] folder_weights::LoadError),
+    /// The frozen teacher's folder cannot be read.
+    #[error("cannot read the teacher's weights in {}: {source}", folder.display())]
+    TeacherUnreadable {
+        /// The folder.
+        folder: std::path::PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The frozen teacher's folder no longer holds the weights the run began with.
+    #[error(
+        "the teacher's weights in {} changed since the run began (SHA-256 {found}, recorded \
+         {recorded}): a frozen teacher stays the one the run started with",
+        folder.display()
+    )]
+    TeacherChanged {
+        /// The folder.
+        folder: std::path::PathBuf,
+        /// The digest the run recorded.
+        recorded: String,
+        /// The digest of what it holds now.
+        found: String,
+    },
     /// A flat vector (gradient, statistics, moment) has the wrong length for this network.
     #[error("{what} has {actual} values; this network needs {expected}")]
     Size {
@@ -586,7 +609,8 @@ pub struct Replica<B: AutodiffBackend> {
 impl<B: AutodiffBackend> Replica<B> {
     /// A replica with freshly initialised networks (seeded by the config), the encoders from
     /// the ImageNet files the config names ([`crate::pretrained::load_configured`]), then
-    /// every network from the `load_weights` folder, if any.
+    /// every network from the `load_weights` folder, if any; the frozen teacher from its
+    /// folder when the method has one.
     pub fn new(config: &TrainConfig, device: &B::Device) -> Result<Self, TrainError> {
         config.model.check(config.height, config.width)?;
         config.loss.check()?;
@@ -605,7 +629,7 @@ impl<B: AutodiffBackend> Replica<B> {
             .iter()
             .map(|(_, n)| n)
             .sum();
-        Ok(Self {
+        let mut replica = Self {
             config: config.clone(),
             student,
             teacher: None,
@@ -615,7 +639,11 @@ impl<B: AutodiffBackend> Replica<B> {
             num_params,
             num_running_stats,
             device: device.clone(),
-        })
+        };
+        if let Some(teacher) = &config.method.teacher_weights {
+            replica.load_frozen_teacher(teacher)?;
+        }
+        Ok(replica)
     }
 
     /// The networks being trained. Read-only: [`Replica::apply`] keeps their parameters as
@@ -792,9 +820,37 @@ impl<B: AutodiffBackend> Replica<B> {
 
     /// Make the teacher an exact copy of the given state (the epoch-end snapshot), frozen.
     pub fn load_teacher_bytes(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
+        self.load_teacher_tensors(decode_named(bytes)?)
+    }
+
+    /// Make the teacher the configured frozen one, from its folder, refusing a folder whose
+    /// files changed since the run recorded their digest.
+    fn load_frozen_teacher(&mut self, recorded: &TeacherWeights) -> Result<(), TrainError> {
+        let folder =
+            WeightsFolder::open(&recorded.folder).map_err(folder_weights::LoadError::from)?;
+        let found = folder
+            .sha256()
+            .map_err(|source| TrainError::TeacherUnreadable {
+                folder: recorded.folder.clone(),
+                source,
+            })?;
+        if found != recorded.sha256 {
+            return Err(TrainError::TeacherChanged {
+                folder: recorded.folder.clone(),
+                recorded: recorded.sha256.clone(),
+                found,
+            });
+        }
+        let mut teacher = Monodepth::<B::InnerBackend>::init(&self.config.model, &self.device);
+        folder_weights::load(&recorded.folder, &mut teacher, &self.config.model)?;
+        self.load_teacher_tensors(named_tensors(&teacher))
+    }
+
+    /// Make the teacher these networks' tensors, in the teacher's number format.
+    fn load_teacher_tensors(&mut self, tensors: NamedTensors) -> Result<(), TrainError> {
         let mut teacher = Monodepth::<B::InnerBackend>::init(&self.config.model, &self.device);
         let dtype = teacher_dtype(&self.config.method);
-        let tensors = decode_named(bytes)?
+        let tensors = tensors
             .into_iter()
             .map(|(name, data)| {
                 let data = if data.dtype.is_float() {

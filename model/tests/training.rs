@@ -3,7 +3,7 @@
 
 use burn::backend::Autodiff;
 use config::weights_folder::WeightsFolder;
-use config::{Decoder, MaskKind, Precision, TrainConfig};
+use config::{Decoder, MaskKind, Precision, TeacherWeights, TrainConfig};
 use data::loader::Batch;
 use model::backend::Cpu;
 use model::train::{Replica, to_host};
@@ -438,6 +438,55 @@ fn a_replica_told_to_load_a_checkpoint_starts_from_its_weights() {
     assert_eq!(
         opened.unused_optimizer(),
         Some(folder.path().join("optimizer.safetensors"))
+    );
+}
+
+/// `--teacher-weights`: the teacher is the folder's networks from the first epoch on, the
+/// same as a teacher loaded from their bytes, and a folder changed since it was recorded is
+/// refused.
+#[test]
+fn a_frozen_teacher_teaches_from_the_first_epoch_and_must_not_change() {
+    let device = Default::default();
+    let folder = tempfile::tempdir().unwrap();
+    let mut trained = Replica::<B>::new(&tiny_config(), &device).unwrap();
+    let (_, grads) = trained.gradients(vec![random_batch(8, 2)], 0);
+    trained.apply(grads, 0);
+    write_checkpoint(folder.path(), &trained);
+    let sha256 = WeightsFolder::open(folder.path())
+        .unwrap()
+        .sha256()
+        .unwrap();
+
+    let mut config = tiny_config();
+    config.method.teacher_weights = Some(TeacherWeights {
+        folder: folder.path().into(),
+        sha256,
+    });
+    let mut frozen = Replica::<B>::new(&config, &device).unwrap();
+    // The same student (burn's seed is global: tests beside this one draw from it too).
+    let mut reference = Replica::<B>::new(&tiny_config(), &device).unwrap();
+    reference.load_state_bytes(&frozen.state_bytes()).unwrap();
+    reference
+        .load_teacher_bytes(&trained.state_bytes())
+        .unwrap();
+    let batch = random_batch(9, 2);
+    let taught = frozen.gradients(vec![batch.clone()], 0).0.read();
+    assert!(taught.distillation > 0.0, "{taught:?}");
+    // The same student and teacher as the reference's second epoch: the same terms.
+    let expected = reference.gradients(vec![batch], 1).0.read();
+    assert_eq!(taught, expected);
+
+    std::fs::write(
+        folder.path().join("weights.safetensors"),
+        trained.optimizer_bytes(),
+    )
+    .unwrap();
+    let refused = Replica::<B>::new(&config, &device)
+        .err()
+        .expect("a refusal");
+    assert!(
+        refused.to_string().contains("changed since the run began"),
+        "{refused}"
     );
 }
 

@@ -56,6 +56,22 @@ fn training_checkpoints_and_resume_as_if_never_stopped() {
         replica.weights_hash()
     );
 
+    // The finished run's checkpoint teaches a two-stage run, frozen, from its first epoch on.
+    let two_stage = tempfile::tempdir().unwrap();
+    let teacher = last.to_str().unwrap();
+    let flags = ["--workers", "2", "--batch-size", "1", "--epochs", "1"];
+    train(
+        two_stage.path(),
+        &[&flags[..], &["--teacher-weights", teacher]].concat(),
+    );
+    for step in step_lines(two_stage.path()) {
+        assert!(step.losses["distillation"] > 0.0, "{step:?}");
+    }
+    let recorded = read_json(&checkpoint(two_stage.path(), 0).join("config.json"));
+    let frozen = &recorded["method"]["teacher_weights"];
+    assert_eq!(frozen["folder"], teacher, "{recorded}");
+    assert_eq!(frozen["sha256"], state["weights_sha256"], "{recorded}");
+
     // One epoch, stop, resume for the second: the same weights as straight through.
     let stopped = tempfile::tempdir().unwrap();
     train(

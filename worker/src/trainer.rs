@@ -573,7 +573,8 @@ fn load_initial_state<B: AutodiffBackend>(
     replica
         .load_optimizer_bytes(&moments)
         .context("loading the optimizer state")?;
-    if config.distillation_weight(reg.start_epoch as usize) > 0.0 {
+    // A frozen teacher came from its folder with the replica.
+    if config.teacher_from_last_epoch(reg.start_epoch as usize) {
         // The teacher of an epoch is the student at the end of the one before: the
         // checkpoint's weights at an epoch's start, a file of its own inside one.
         let bytes = match (reg.start_step, reg.generation) {

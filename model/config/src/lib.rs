@@ -19,7 +19,7 @@ pub use architecture::{ArchitectureError, Decoder, Encoder, MonodepthConfig};
 pub use backend_kind::{BackendError, BackendKind, ConvEngine};
 pub use train_config::{
     AllreduceDtype, LossConfig, LossConfigError, LrSchedule, MaskKind, Method, MethodConfig,
-    MethodConfigError, MvcSources, OptimizerConfig, Precision, TrainConfig,
+    MethodConfigError, MvcSources, OptimizerConfig, Precision, TeacherWeights, TrainConfig,
 };
 pub use variant::{
     CheckTest, DepthSampling, DistillMean, StepRules, TeacherFrames, TeacherNorm, Variant,

@@ -281,6 +281,23 @@ pub struct MethodConfig {
     pub teacher_precision: Option<Precision>,
     /// The paper's rule or the authors' code, where they differ ([`Variant::rules`]).
     pub variant: Variant,
+    /// Two-stage distillation's frozen teacher, from a finished run: it teaches from the first
+    /// epoch and is never updated. `None`: self-reference, each epoch's teacher the student at
+    /// the end of the one before.
+    #[serde(default)]
+    pub teacher_weights: Option<TeacherWeights>,
+}
+
+/// A frozen teacher's folder (a checkpoint, or Monodepth2's model), which every worker reads,
+/// and the digest of its files when the run began: a folder changed since is refused.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TeacherWeights {
+    /// The folder.
+    pub folder: PathBuf,
+    /// SHA-256 of its weight files, in the order [`WeightsFolder::files`] lists them.
+    ///
+    /// [`WeightsFolder::files`]: crate::weights_folder::WeightsFolder::files
+    pub sha256: String,
 }
 
 impl Default for MethodConfig {
@@ -296,6 +313,7 @@ impl Default for MethodConfig {
             teacher_pose: true,
             teacher_precision: None,
             variant: Variant::Paper,
+            teacher_weights: None,
         }
     }
 }
@@ -329,6 +347,9 @@ impl MethodConfig {
         if self.mask == MaskKind::SelfDiscovered && !self.distillation {
             return Err(MethodConfigError::SelfDiscoveredWithoutTeacher);
         }
+        if self.teacher_weights.is_some() && !self.distillation {
+            return Err(MethodConfigError::FrozenTeacherWithoutDistillation);
+        }
         Ok(())
     }
 }
@@ -349,6 +370,12 @@ pub enum MethodConfigError {
          (or --method paper), or choose another --mask"
     )]
     SelfDiscoveredWithoutTeacher,
+    /// `--teacher-weights` without distillation to use the teacher.
+    #[error(
+        "--teacher-weights gives distillation its frozen teacher, and distillation is off: \
+         add --distillation on (or --method paper), or drop --teacher-weights"
+    )]
+    FrozenTeacherWithoutDistillation,
 }
 
 /// Everything a training run is: data, input size, batching, networks, optimiser and method.
@@ -557,13 +584,21 @@ impl TrainConfig {
         }
     }
 
-    /// Distillation weight in a 0-based epoch: off in the first epoch (no teacher yet).
+    /// Distillation weight in a 0-based epoch: off in the first epoch (no teacher yet) unless
+    /// the teacher is frozen.
     pub fn distillation_weight(&self, epoch: usize) -> f64 {
-        if self.method.distillation && epoch > 0 {
+        let frozen = self.method.teacher_weights.is_some();
+        if self.method.distillation && (epoch > 0 || frozen) {
             self.method.gamma
         } else {
             0.0
         }
+    }
+
+    /// Whether 0-based `epoch` distils from the student at the end of the epoch before (self
+    /// reference), which checkpoints inside it and workers joining it must be given.
+    pub fn teacher_from_last_epoch(&self, epoch: usize) -> bool {
+        self.method.teacher_weights.is_none() && self.distillation_weight(epoch) > 0.0
     }
 }
 

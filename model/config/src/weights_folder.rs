@@ -134,6 +134,27 @@ impl WeightsFolder {
         })
     }
 
+    /// The files its weights are read from: the checkpoint's [`WEIGHTS`], or Monodepth2's
+    /// parts in [`MONODEPTH2_PARTS`]' order.
+    pub fn files(&self) -> Vec<PathBuf> {
+        match &self.kind {
+            FolderKind::Checkpoint(_) => vec![self.dir.join(WEIGHTS)],
+            FolderKind::Monodepth2(parts) => parts.clone(),
+        }
+    }
+
+    /// SHA-256 of [`files`](Self::files)' bytes one after the other, as hex: what a frozen
+    /// teacher is recorded with ([`crate::TeacherWeights`]).
+    pub fn sha256(&self) -> std::io::Result<String> {
+        use sha2::{Digest, Sha256};
+        let mut hasher = Sha256::new();
+        for path in self.files() {
+            let mut file = std::fs::File::open(&path)?;
+            std::io::copy(&mut file, &mut hasher)?;
+        }
+        Ok(format!("{:x}", hasher.finalize()))
+    }
+
     /// The optimizer state the folder holds, if any: not used, which whoever starts the run
     /// says.
     pub fn unused_optimizer(&self) -> Option<PathBuf> {
