@@ -74,7 +74,7 @@ fn package_env() -> impl Iterator<Item = String> {
 pub fn dataset() -> &'static Path {
     static DATA: OnceLock<tempfile::TempDir> = OnceLock::new();
     DATA.get_or_init(|| {
-        let dir = tempfile::tempdir().expect("temporary folder");
+        let dir = scratch();
         let config = SynthConfig {
             seed: 5,
             drives: 1,
@@ -89,6 +89,18 @@ pub fn dataset() -> &'static Path {
         dir
     })
     .path()
+}
+
+/// A fresh folder for a run's `--out`: in memory (`/dev/shm`) where the machine has one. Every
+/// checkpoint writes and fsyncs about 360 MB (weights and AdamW's moments), which on a disk
+/// costs a run seconds; what these tests check is what the run does, and the checkpoint's
+/// durability has tests of its own (`coordinator/src/checkpoint.rs`).
+pub fn scratch() -> tempfile::TempDir {
+    let memory = Path::new("/dev/shm");
+    match memory.is_dir().then(|| tempfile::tempdir_in(memory)) {
+        Some(Ok(dir)) => dir,
+        _ => tempfile::tempdir().expect("a temporary folder"),
+    }
 }
 
 /// A copy of the folder `from` in `to`, which must not exist yet.

@@ -15,7 +15,7 @@ type Backend = Autodiff<model::backend::Cpu>;
 #[test]
 fn training_checkpoints_and_resume_as_if_never_stopped() {
     let _one_at_a_time = serial();
-    let straight = tempfile::tempdir().unwrap();
+    let straight = scratch();
     train(
         straight.path(),
         &["--workers", "2", "--batch-size", "1", "--epochs", "2"],
@@ -57,7 +57,7 @@ fn training_checkpoints_and_resume_as_if_never_stopped() {
     );
 
     // The finished run's checkpoint teaches a two-stage run, frozen, from its first epoch on.
-    let two_stage = tempfile::tempdir().unwrap();
+    let two_stage = scratch();
     let teacher = last.to_str().unwrap();
     let flags = ["--workers", "2", "--batch-size", "1", "--epochs", "1"];
     train(
@@ -73,7 +73,7 @@ fn training_checkpoints_and_resume_as_if_never_stopped() {
     assert_eq!(frozen["sha256"], state["weights_sha256"], "{recorded}");
 
     // One epoch, stop, resume for the second: the same weights as straight through.
-    let stopped = tempfile::tempdir().unwrap();
+    let stopped = scratch();
     train(
         stopped.path(),
         &["--workers", "2", "--batch-size", "1", "--epochs", "1"],
@@ -160,12 +160,12 @@ fn assert_two_workers_equal_one_accumulating(epochs: usize, extra: &[&str]) {
         extra,
     ]
     .concat();
-    let parallel = tempfile::tempdir().unwrap();
+    let parallel = scratch();
     train(
         parallel.path(),
         &[&common[..], &["--workers", "2"]].concat(),
     );
-    let accumulated = tempfile::tempdir().unwrap();
+    let accumulated = scratch();
     train(
         accumulated.path(),
         &[&common[..], &["--workers", "1", "--grad-accum", "2"]].concat(),
@@ -180,7 +180,7 @@ fn assert_two_workers_equal_one_accumulating(epochs: usize, extra: &[&str]) {
         let config: TrainConfig =
             serde_json::from_value(read_json(&last(&parallel).join("config.json"))).unwrap();
         let replica = Replica::<Backend>::new(&config, &Default::default()).unwrap();
-        let dir = tempfile::tempdir().unwrap();
+        let dir = scratch();
         let path = dir.path().join("init.safetensors");
         std::fs::write(&path, replica.state_bytes()).unwrap();
         read_tensors(&path)
@@ -191,7 +191,7 @@ fn assert_two_workers_equal_one_accumulating(epochs: usize, extra: &[&str]) {
 #[test]
 fn a_worker_with_the_wrong_token_is_refused() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let mut coordinator = Command::new(&binaries().coordinator)
         .arg("--data")
         .arg(dataset())
@@ -253,7 +253,7 @@ fn a_worker_with_the_wrong_token_is_refused() {
 #[test]
 fn resume_skips_a_corrupt_checkpoint_for_the_one_before() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let flags = ["--workers", "2", "--batch-size", "1", "--epochs", "2"];
     train(out.path(), &[&flags[..], &BASELINE].concat());
     let second = checkpoint(out.path(), 1);
@@ -308,7 +308,7 @@ fn every_encoder_trains_with_the_hr_decoder() {
         "mpvit-small",
         "swin-tiny",
     ] {
-        let out = tempfile::tempdir().unwrap();
+        let out = scratch();
         let flags = [
             "--encoder",
             encoder,
@@ -340,7 +340,7 @@ fn validation_figures_are_the_whole_splits_whatever_the_workers() {
     use data::gt::{GroundTruthSource, export_ground_truth, write_ground_truth};
     use data::kitti::{KittiRaw, read_split};
     let _one_at_a_time = serial();
-    let dir = tempfile::tempdir().unwrap();
+    let dir = scratch();
     // The training lines serve as the held-out split: 8 lines, uneven over 3 ranks' worth.
     let train_split = dataset().join("splits/synth/train_files.txt");
     let lines = std::fs::read_to_string(&train_split).unwrap();
@@ -398,7 +398,7 @@ fn validation_figures_are_the_whole_splits_whatever_the_workers() {
 #[test]
 fn batches_emptied_by_skip_bad_are_counted_and_never_trained_on() {
     let _one_at_a_time = serial();
-    let data = tempfile::tempdir().unwrap();
+    let data = scratch();
     let root = data.path().join("data");
     copy_dir(dataset(), &root);
     // One unreadable frame of each camera: each sample it is part of (target or neighbour)
@@ -408,7 +408,7 @@ fn batches_emptied_by_skip_bad_are_counted_and_never_trained_on() {
     for frame in frames {
         std::fs::write(&frame, b"not an image").unwrap();
     }
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let flags = [
         "--workers",
         "2",
@@ -463,7 +463,7 @@ fn frames_named(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> 
 fn checkpoints_inside_epochs_resume_as_if_never_stopped() {
     let _one_at_a_time = serial();
     let flags = ["--workers", "2", "--batch-size", "1", "--epochs", "2"];
-    let straight = tempfile::tempdir().unwrap();
+    let straight = scratch();
     train(
         straight.path(),
         &[&flags[..], &["--save-every-steps", "1"]].concat(),
@@ -506,7 +506,7 @@ fn checkpoints_inside_epochs_resume_as_if_never_stopped() {
     let finished = read_json(&checkpoint(straight.path(), 1).join("state.json"));
 
     for (index, resumed_from) in [(0, written[0]), (2, written[2])] {
-        let out = tempfile::tempdir().unwrap();
+        let out = scratch();
         copy_dir(straight.path(), out.path());
         // Stopped right after that checkpoint: the newer ones were never written.
         for newer in &written[index + 1..] {

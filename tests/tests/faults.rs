@@ -33,7 +33,7 @@ const EXIT_BOUND: Duration = Duration::from_secs(30);
 #[test]
 fn workers_exit_naming_the_coordinator_when_it_stops_answering() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let (run, workers) = LocalRun::training(out.path());
 
     // SIGSTOP: the coordinator's sockets stay open and its kernel still accepts what the
@@ -66,7 +66,7 @@ fn workers_exit_naming_the_coordinator_when_it_stops_answering() {
 #[test]
 fn the_coordinator_stops_the_run_naming_a_worker_that_stops_answering() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let (mut run, workers) = LocalRun::training(out.path());
     signal("STOP", workers[1]);
     let stopped = Instant::now();
@@ -100,7 +100,7 @@ fn the_coordinator_stops_the_run_naming_a_worker_that_stops_answering() {
 #[test]
 fn sigterm_stops_the_run_as_cleanly_as_ctrl_c() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let (mut run, workers) = LocalRun::training(out.path());
     // What Slurm, Kubernetes and `kill` send.
     signal("TERM", run.coordinator.id());
@@ -145,7 +145,7 @@ enum Kill {
 #[test]
 fn a_run_killed_anywhere_resumes_to_the_weights_of_one_never_killed() {
     let _one_at_a_time = serial();
-    let clean = tempfile::tempdir().unwrap();
+    let clean = scratch();
     let started = Instant::now();
     let mut run = LocalRun::start(clean.path(), KILL_EPOCHS, &[]);
     let status = run.coordinator.wait().unwrap();
@@ -164,7 +164,7 @@ fn a_run_killed_anywhere_resumes_to_the_weights_of_one_never_killed() {
         Kill::WorkerAfter(1, delay()),
     ];
     for kill in trials {
-        let out = tempfile::tempdir().unwrap();
+        let out = scratch();
         let interrupted = kill_and_resume(out.path(), &kill);
         assert_eq!(
             final_digest(out.path()),
@@ -178,7 +178,7 @@ fn a_run_killed_anywhere_resumes_to_the_weights_of_one_never_killed() {
 #[test]
 fn a_loss_that_is_not_finite_stops_the_run_naming_rank_step_and_the_last_checkpoint() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     // A learning rate this large (finite, so accepted) throws the weights to around 1e38 in
     // one step: what follows overflows.
     let mut run = LocalRun::start(
@@ -223,7 +223,7 @@ fn a_loss_that_is_not_finite_stops_the_run_naming_rank_step_and_the_last_checkpo
 #[test]
 fn a_worker_lost_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_lost() {
     let _one_at_a_time = serial();
-    let clean = tempfile::tempdir().unwrap();
+    let clean = scratch();
     let mut run = LocalRun::start(clean.path(), KILL_EPOCHS, &RESTARTS);
     assert!(
         run.coordinator.wait().unwrap().success(),
@@ -235,7 +235,7 @@ fn a_worker_lost_inside_an_epoch_is_replaced_and_the_run_ends_as_if_never_lost()
     let mut rng = StdRng::seed_from_u64(32);
     for fault in ["KILL", "STOP", "KILL remote"] {
         let global_step = [1, 3, 5][rng.random_range(0..3)];
-        let out = tempfile::tempdir().unwrap();
+        let out = scratch();
         let recovered = match fault {
             "KILL remote" => lose_a_remote_worker(out.path(), global_step),
             signal => lose_a_worker(out.path(), signal, global_step),

@@ -39,7 +39,7 @@ const COORDINATOR_METHODS: [&str; 8] = [
 #[test]
 fn garbage_at_the_coordinator_and_ring_ports_is_refused_and_the_run_completes() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let (coordinator, lines, address) = start_coordinator(out.path(), &["--epochs", "1"]);
     let mut coordinator = Running(coordinator);
     // Rank 0 waits in Register for rank 1 meanwhile, its Peer service up.

@@ -30,7 +30,7 @@ fn certificates(dir: &Path) -> [PathBuf; 3] {
 #[test]
 fn a_run_with_mutual_tls_trains() {
     let _one_at_a_time = serial();
-    let out = tempfile::tempdir().unwrap();
+    let out = scratch();
     let [cert, key, ca] = certificates(out.path());
     let path = |p: &PathBuf| p.to_str().unwrap().to_string();
     let (cert, key, ca) = (path(&cert), path(&key), path(&ca));

@@ -3,13 +3,13 @@
 use std::net::TcpListener;
 use std::process::Command;
 
-use integration::{binaries, dataset};
+use integration::{binaries, dataset, scratch};
 
 #[test]
 fn a_start_that_cannot_serve_leaves_out_as_it_found_it() {
     let taken = TcpListener::bind("127.0.0.1:0").unwrap();
     let listen = taken.local_addr().unwrap().to_string();
-    let dir = tempfile::tempdir().unwrap();
+    let dir = scratch();
     let out = dir.path().join("out");
     let failed = Command::new(&binaries().coordinator)
         .args([

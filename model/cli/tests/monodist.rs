@@ -15,6 +15,7 @@ use data::gt::{
 use data::kitti::{KittiRaw, SplitEntry, read_split};
 use data::npy::{Array, write_npy};
 use data::synth::generate;
+use eval::make3d::Make3dProtocol;
 use eval::predict::{MAX_DEPTH, MIN_DEPTH, load_input};
 use eval::{disp_to_depth, post_process_disparity};
 use run::monodist_ok;
@@ -183,6 +184,34 @@ fn agrees_with_python_monodepth2_reference() {
     let names = ["abs_rel", "sq_rel", "rmse", "rmse_log10"];
     worst = worst.max(largest_metric_difference(
         "make3d", &names, &ours, &reference,
+    ));
+    // The SRD authors' protocol: whole grids, KITTI's seven metrics.
+    let ours = make3d.join("ours_authors.json");
+    let reference = make3d.join("reference_authors.json");
+    let root = [
+        "--make3d-root",
+        &make3d_root,
+        "--pred-disps",
+        &pred_path,
+        "--out",
+    ];
+    monodist_ok(
+        &[
+            &["evaluate", "--protocol", "authors"][..],
+            &root,
+            &[&s(&ours)],
+        ]
+        .concat(),
+    );
+    let protocol = ["evaluate", "--protocol", "make3d_authors"];
+    python(&[&protocol[..], &root, &[&s(&reference)]].concat());
+    let (ours, reference) = (read_json(&ours), read_json(&reference));
+    let names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"];
+    worst = worst.max(largest_metric_difference(
+        "make3d_authors",
+        &names,
+        &ours,
+        &reference,
     ));
     println!("largest metric difference: {worst:.3e}");
 }
@@ -437,7 +466,8 @@ fn write_mat(path: &Path, name: &str, dims: &[u32], values: &[f64]) {
     std::fs::write(path, file).unwrap();
 }
 
-/// A Make3D root with `n` test images: depth grids (55 x 305 x 4, depth in channel 4) and the
+/// A Make3D root with `n` test images, in Make3D's file formats: depth grids (55 x 305 x 4,
+/// depth in channel 4), the images (portrait JPEGs, as Make3D's, smaller) and Monodepth2's
 /// list; returns the root and the cropped (rows 17..38) depths, row-major.
 fn make3d_root(name: &str, n: usize) -> (PathBuf, Vec<Vec<f32>>) {
     let root = scratch(name);
@@ -461,6 +491,16 @@ fn make3d_root(name: &str, n: usize) -> (PathBuf, Vec<Vec<f32>>) {
             .join("Gridlaserdata")
             .join(format!("depth_sph_corr-{image}.mat"));
         write_mat(&path, "Position3DGrid", &[55, 305, 4], &values);
+        let picture = image::RgbImage::from_fn(96, 128, |x, y| {
+            image::Rgb([
+                (x * 2) as u8,
+                (y * 2) as u8,
+                (40 * i as u32 + x * y / 64) as u8,
+            ])
+        });
+        let jpeg = root.join("Test134").join(format!("img-{image}.jpg"));
+        std::fs::create_dir_all(jpeg.parent().unwrap()).unwrap();
+        picture.save(&jpeg).unwrap();
         cropped.push(
             (17..38)
                 .flat_map(|r| (0..cols).map(move |c| depth(r, c) as f32))
@@ -471,10 +511,89 @@ fn make3d_root(name: &str, n: usize) -> (PathBuf, Vec<Vec<f32>>) {
     (root, cropped)
 }
 
+/// `evaluate --eval-split make3d --weights`: Make3D's test set as downloaded (no list: the
+/// images in Test134/) predicted and scored by either protocol, the same as scoring the
+/// disparities of inputs made here by each protocol's rule (Monodepth2's: the 2:1 centre crop;
+/// the authors': the whole image).
+#[test]
+fn make3d_predicts_its_test_set_and_scores_it_by_either_protocol() {
+    use config::{MonodepthConfig, TrainConfig};
+    use data::image_io::{read_rgb, resize_rgb, write_planar};
+    use eval::predict::{DepthRange, predict_batch};
+    use model::backend::Cpu;
+    use model::nets::Monodepth;
+
+    let (root, _) = make3d_root("make3d-e2e", 2);
+    std::fs::remove_file(root.join("make3d_test_files.txt")).unwrap();
+    let (h, w) = (64, 96);
+    let device = Default::default();
+    let net = Monodepth::<Cpu>::init(&MonodepthConfig::default(), &device);
+    let checkpoint = root.join("epoch-0001");
+    std::fs::create_dir_all(&checkpoint).unwrap();
+    model::weights::save_module(&net, &checkpoint.join("weights.safetensors")).unwrap();
+    let mut config = TrainConfig::baseline(dataset().to_path_buf(), split("train"));
+    (config.height, config.width) = (h, w);
+    std::fs::write(
+        checkpoint.join("config.json"),
+        serde_json::to_string(&config).unwrap(),
+    )
+    .unwrap();
+
+    let s = |p: &Path| p.display().to_string();
+    let mut names: Vec<String> = std::fs::read_dir(root.join("Test134"))
+        .unwrap()
+        .map(|e| e.unwrap().path().display().to_string())
+        .collect();
+    names.sort();
+    for (protocol, crop) in [("monodepth2", true), ("authors", false)] {
+        let by_weights = root.join(format!("{protocol}-weights.json"));
+        let by_disps = root.join(format!("{protocol}-disps.json"));
+        let make3d = ["evaluate", "--eval-split", "make3d", "--protocol", protocol];
+        let data = ["--data-path", &s(&root)];
+        let weights = ["--weights", &s(&checkpoint), "--out", &s(&by_weights)];
+        monodist_ok(&[&make3d[..], &data, &weights].concat());
+
+        let inputs: Vec<f32> = names
+            .iter()
+            .flat_map(|path| {
+                let mut image = read_rgb(Path::new(path)).unwrap();
+                if crop {
+                    // 96 wide: the middle 48 of its 128 rows.
+                    image = image::imageops::crop_imm(&image, 0, 40, 96, 48).to_image();
+                }
+                let mut planar = vec![0.0; 3 * h * w];
+                write_planar(&resize_rgb(&image, w as u32, h as u32), &mut planar);
+                planar
+            })
+            .collect();
+        let range = DepthRange::new(MIN_DEPTH, MAX_DEPTH).unwrap();
+        let disps = predict_batch(&net.depth, &device, inputs, (h, w), range, false, false).disps;
+        let pred = root.join(format!("{protocol}.npy"));
+        write_npy(&pred, &Array::new(vec![2, h, w], disps)).unwrap();
+        let given = ["--pred-disps", &s(&pred), "--out", &s(&by_disps)];
+        monodist_ok(&[&make3d[..], &data, &given].concat());
+
+        let (a, b) = (read_json(&by_weights), read_json(&by_disps));
+        assert_eq!(a["images"], 2, "{a}");
+        let metrics = a["metrics"].as_object().unwrap();
+        assert_eq!(metrics.len(), if crop { 4 } else { 7 }, "{a}");
+        for (name, value) in metrics {
+            let (x, y) = (
+                value.as_f64().unwrap(),
+                b["metrics"][name].as_f64().unwrap(),
+            );
+            assert!(
+                (x - y).abs() <= 1e-6 * y.abs().max(1.0),
+                "{protocol} {name}: {x} vs {y}"
+            );
+        }
+    }
+}
+
 #[test]
 fn make3d_reads_mat_ground_truth_and_scores_a_perfect_prediction() {
     let (root, cropped) = make3d_root("make3d", 2);
-    let gt = eval::make3d::read_ground_truth(&root).unwrap();
+    let gt = eval::make3d::read_ground_truth(&root, Make3dProtocol::Monodepth2).unwrap();
     assert_eq!(gt.len(), 2);
     assert_eq!((gt[0].height, gt[0].width), (21, 305));
     assert_eq!(gt[1].data, cropped[1]);
@@ -510,7 +629,7 @@ fn make3d_reads_mat_ground_truth_and_scores_a_perfect_prediction() {
     // A file that is not a MAT file is an error naming it.
     let broken = root.join("Gridlaserdata/depth_sph_corr-10.21op2-p-001t000.mat");
     std::fs::write(&broken, b"not a mat file").unwrap();
-    let err = eval::make3d::read_ground_truth(&root)
+    let err = eval::make3d::read_ground_truth(&root, Make3dProtocol::Monodepth2)
         .unwrap_err()
         .to_string();
     assert!(err.contains(&s(&broken)), "{err}");

@@ -105,7 +105,7 @@ pub struct RatioStats {
 /// was on.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EvalReport {
-    /// `eigen`, `eigen_benchmark` or `make3d`.
+    /// `eigen`, `eigen_benchmark`, `make3d` or `make3d_authors`.
     pub protocol: &'static str,
     /// Number of images evaluated.
     pub images: usize,

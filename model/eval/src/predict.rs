@@ -291,14 +291,19 @@ pub fn predict_batch<B: Backend>(
     }
 }
 
-/// Scaled disparities `[N, height, width]` over `depth_range` for every entry, in order, in
-/// batches of `batch_size`; `progress` is called once per batch with the number of lines done.
+/// The network input of image `i` at `(height, width)`: planar `[3, height, width]` in [0, 1].
+pub type LoadInput<'a> =
+    dyn Fn(usize, (usize, usize)) -> Result<Vec<f32>, PredictError> + Sync + 'a;
+
+/// Scaled disparities `[N, height, width]` over `depth_range` for images `0..count`, as `load`
+/// gives them, in order, in batches of `batch_size`; `progress` is called once per batch with
+/// the number of images done.
 #[allow(clippy::too_many_arguments)]
 pub fn predict_disparities<B: Backend>(
     net: &DepthNet<B>,
     device: &B::Device,
-    raw: &KittiRaw,
-    entries: &[SplitEntry],
+    count: usize,
+    load: &LoadInput,
     (height, width): (usize, usize),
     depth_range: DepthRange,
     batch_size: usize,
@@ -306,17 +311,18 @@ pub fn predict_disparities<B: Backend>(
     progress: &dyn Fn(usize),
 ) -> Result<Array, PredictError> {
     check_input_size(height, width)?;
-    let mut out = Vec::with_capacity(entries.len() * height * width);
-    for chunk in entries.chunks(batch_size.max(1)) {
+    let size = (height, width);
+    let mut out = Vec::with_capacity(count * height * width);
+    let indices: Vec<usize> = (0..count).collect();
+    for chunk in indices.chunks(batch_size.max(1)) {
         let inputs: Vec<Vec<f32>> = chunk
             .par_iter()
-            .map(|e| load_input(raw, e, height, width))
+            .map(|&i| load(i, size))
             .collect::<Result<_, _>>()?;
         let batch = inputs.concat();
-        let size = (height, width);
         let prediction = predict_batch(net, device, batch, size, depth_range, post_process, false);
         out.extend(prediction.disps);
         progress(chunk.len());
     }
-    Ok(Array::new(vec![entries.len(), height, width], out))
+    Ok(Array::new(vec![count, height, width], out))
 }

@@ -7,7 +7,8 @@ with numpy (and cv2 for the resize, as Monodepth2 uses it).
   monodepth2_reference.py evaluate --gt gt.npz --pred-disps pred.npy --protocol eigen --out m.json
   monodepth2_reference.py evaluate --make3d-root DIR --pred-disps pred.npy --protocol make3d --out m.json
 
-Make3D follows the code Monodepth2's authors posted in its issue #89 (needs scipy for .mat).
+Make3D follows the code Monodepth2's authors posted in its issue #89 (needs scipy for .mat);
+make3d_authors the SRD authors' evaluate_depth_make3d.py (whole grids, gt > 0, 1e-3..80 m).
 
 Ground-truth files hold one H x W float32 array per split line named 000000, 000001, ...
 (the layout `monodist export-gt` writes; Monodepth2 pickles a list instead).
@@ -153,11 +154,24 @@ def evaluate_make3d(args):
         json.dump({"images": len(errors), "metrics": {n: float(v) for n, v in zip(names, mean_errors)}}, f, indent=2)
 
 
+def read_make3d_grids(root):
+    """The whole depth grids of the SRD authors' Make3D evaluation, in sorted name order."""
+    import scipy.io
+
+    names = sorted(f[4:-4] for f in os.listdir(os.path.join(root, "Test134")) if f.startswith("img-"))
+    return [scipy.io.loadmat(os.path.join(root, "Gridlaserdata", "depth_sph_corr-{}.mat".format(n)))
+            ["Position3DGrid"][:, :, 3] for n in names]
+
+
 def evaluate(args):
     if args.protocol == "make3d":
         return evaluate_make3d(args)
-    archive = np.load(args.gt)
-    gt_depths = [archive["{:06d}".format(i)] for i in range(len(archive.files))]
+    if args.protocol == "make3d_authors":
+        # The authors' evaluate_depth_make3d.py: its mask is KITTI's benchmark one (gt > 0).
+        gt_depths = read_make3d_grids(args.make3d_root)
+    else:
+        archive = np.load(args.gt)
+        gt_depths = [archive["{:06d}".format(i)] for i in range(len(archive.files))]
     pred_disps = np.load(args.pred_disps)
     errors = []
     ratios = []
@@ -210,7 +224,7 @@ def main():
     ev.add_argument("--gt")
     ev.add_argument("--make3d-root")
     ev.add_argument("--pred-disps", required=True)
-    ev.add_argument("--protocol", choices=["eigen", "eigen_benchmark", "make3d"], default="eigen")
+    ev.add_argument("--protocol", choices=["eigen", "eigen_benchmark", "make3d", "make3d_authors"], default="eigen")
     ev.add_argument("--pred-depth-scale-factor", type=float, default=1.0)
     ev.add_argument("--disable-median-scaling", action="store_true")
     ev.add_argument("--out", required=True)

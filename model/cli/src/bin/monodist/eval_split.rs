@@ -1,5 +1,5 @@
 //! `evaluate --eval-split`: Monodepth2's split folders (`splits/eigen/test_files.txt`,
-//! `splits/eigen_benchmark/test_files.txt`, each beside its `gt_depths.npz`).
+//! `splits/eigen_benchmark/test_files.txt`, each beside its `gt_depths.npz`), or Make3D.
 
 use std::path::{Path, PathBuf};
 
@@ -11,15 +11,29 @@ use eval::KittiProtocol;
 /// The splits folder when --splits-dir is not given: a Monodepth2 checkout's.
 pub const DEFAULT_SPLITS_DIR: &str = "splits";
 
-/// Parses Monodepth2's split names into the library's protocol: eval has no clap feature, and
-/// the names are Monodepth2's spelling (`eigen_benchmark`), which the flag keeps.
-pub fn parser() -> impl TypedValueParser<Value = KittiProtocol> {
-    const SPLITS: [KittiProtocol; 2] = [KittiProtocol::Eigen, KittiProtocol::EigenBenchmark];
-    PossibleValuesParser::new(SPLITS.map(KittiProtocol::name)).map(|name| {
-        SPLITS
+/// A test split --eval-split names.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    /// One of Monodepth2's KITTI test splits.
+    Kitti(KittiProtocol),
+    /// Make3D's test set.
+    Make3d,
+}
+
+/// Make3D's name on the command line.
+const MAKE3D: &str = "make3d";
+
+/// Parses Monodepth2's split names into the library's protocol (`make3d` for Make3D): eval has
+/// no clap feature, and the names are Monodepth2's spelling (`eigen_benchmark`), which the
+/// flag keeps.
+pub fn parser() -> impl TypedValueParser<Value = Split> {
+    const KITTI: [KittiProtocol; 2] = [KittiProtocol::Eigen, KittiProtocol::EigenBenchmark];
+    let names = KITTI.map(KittiProtocol::name).into_iter().chain([MAKE3D]);
+    PossibleValuesParser::new(names).map(|name| {
+        KITTI
             .into_iter()
             .find(|s| s.name() == name)
-            .expect("clap accepts only the listed names")
+            .map_or(Split::Make3d, Split::Kitti)
     })
 }
 

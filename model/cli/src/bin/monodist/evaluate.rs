@@ -9,10 +9,12 @@ use clap::{Args, ValueEnum};
 use data::gt::DepthMap;
 use data::kitti::read_split;
 use data::npy::{Array, read_npy};
-use eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti, make3d};
+use eval::make3d::{self, Make3dProtocol};
+use eval::{EvalReport, KittiProtocol, Scaling, evaluate_kitti};
 
-use crate::inference::{InferenceArgs, run_network};
-use crate::{eval_split, gt_file};
+use crate::eval_split::{self, Split};
+use crate::gt_file;
+use crate::inference::{InferenceArgs, predict_split, run_network};
 
 /// The evaluation protocol. The flag's own choice rather than a library enum: Make3D reads
 /// other files than the two KITTI protocols ([`KittiProtocol`]).
@@ -23,8 +25,24 @@ enum ProtocolArg {
     /// KITTI's improved ground truth, every pixel with gt > 0.
     #[value(alias = "eigen_benchmark")]
     EigenBenchmark,
-    /// Make3D (Monodepth2 issue #89): central crop, depths below 70 m.
-    Make3d,
+    /// Make3D as Monodepth2 evaluates it (its issue #89): centre crops, depths below 70 m,
+    /// four metrics.
+    #[value(alias = "make3d")]
+    Monodepth2,
+    /// Make3D as the SRD authors evaluate it (`evaluate_depth_make3d.py`): whole images and
+    /// depth grids, depths 1e-3 to 80 m, KITTI's seven metrics.
+    Authors,
+}
+
+impl ProtocolArg {
+    /// The Make3D protocol this is, if it is one.
+    fn make3d(self) -> Option<Make3dProtocol> {
+        match self {
+            ProtocolArg::Monodepth2 => Some(Make3dProtocol::Monodepth2),
+            ProtocolArg::Authors => Some(Make3dProtocol::Authors),
+            ProtocolArg::Eigen | ProtocolArg::EigenBenchmark => None,
+        }
+    }
 }
 
 #[derive(Args)]
@@ -34,12 +52,13 @@ pub struct EvaluateArgs {
     #[arg(long, required_unless_present = "weights", conflicts_with = "weights")]
     pred_disps: Option<PathBuf>,
     /// Predict with this checkpoint instead (a folder or weights file, as for `predict`);
-    /// needs --split-file (or --eval-split) and --data-path.
+    /// needs --split-file (or --eval-split) and --data-path, or Make3D's root.
     #[arg(long)]
     weights: Option<PathBuf>,
     #[command(flatten)]
     inference: InferenceArgs,
-    /// The protocol [default: the --eval-split's, else eigen].
+    /// The protocol: eigen or eigen-benchmark on KITTI, monodepth2 or authors on Make3D
+    /// [default: the --eval-split's (monodepth2 for make3d), else eigen].
     #[arg(long, value_enum)]
     protocol: Option<ProtocolArg>,
     /// Ground truth from `export-gt` (KITTI protocols) [default with --eval-split:
@@ -53,14 +72,16 @@ pub struct EvaluateArgs {
     split_file: Option<PathBuf>,
     /// A KITTI test split by Monodepth2's name, found in its splits folder: the split file is
     /// SPLITS_DIR/<split>/test_files.txt, the protocol the split's own (unless --protocol
-    /// says otherwise).
+    /// says otherwise). `make3d`: Make3D's test set at --data-path (or --make3d-root), as
+    /// downloaded (Test134/img-*.jpg, Gridlaserdata/depth_sph_corr-*.mat).
     #[arg(long, value_parser = eval_split::parser(), conflicts_with = "split_file")]
-    eval_split: Option<KittiProtocol>,
+    eval_split: Option<Split>,
     /// Monodepth2's splits folder, holding eigen/ and eigen_benchmark/ [default: splits, as
     /// in a Monodepth2 checkout].
     #[arg(long, requires = "eval_split")]
     splits_dir: Option<PathBuf>,
-    /// Make3D root holding make3d_test_files.txt and Gridlaserdata/ (Make3D protocol).
+    /// Make3D's test set (the Make3D protocols): Gridlaserdata/, and Test134/ to predict
+    /// with --weights; the names come from make3d_test_files.txt where it has one.
     #[arg(long)]
     make3d_root: Option<PathBuf>,
     /// Skip per-image median scaling (stereo-trained models).
@@ -94,7 +115,10 @@ pub fn run(mut args: EvaluateArgs) -> Result<()> {
 
 /// The ground truth of the chosen protocol, read and checked against the split.
 enum GroundTruth {
-    Make3d(Vec<DepthMap>),
+    Make3d {
+        maps: Vec<DepthMap>,
+        protocol: Make3dProtocol,
+    },
     Kitti {
         maps: Vec<DepthMap>,
         /// The --split-file line of each map, for errors.
@@ -107,17 +131,17 @@ enum GroundTruth {
 impl GroundTruth {
     fn read(args: &EvaluateArgs, scaling: Scaling) -> Result<Self> {
         let protocol = match args.protocol() {
-            ProtocolArg::Make3d => {
-                let Some(root) = &args.make3d_root else {
-                    bail!("--protocol make3d needs --make3d-root");
-                };
-                if scaling != Scaling::default() {
-                    bail!("the Make3D protocol always median-scales; drop the scaling options");
-                }
-                return Ok(GroundTruth::Make3d(make3d::read_ground_truth(root)?));
-            }
             ProtocolArg::Eigen => KittiProtocol::Eigen,
             ProtocolArg::EigenBenchmark => KittiProtocol::EigenBenchmark,
+            make3d => {
+                let protocol = make3d.make3d().expect("a Make3D protocol");
+                let root = args.make3d_root()?;
+                if scaling != Scaling::default() {
+                    bail!("the Make3D protocols always median-scale; drop the scaling options");
+                }
+                let maps = make3d::read_ground_truth(root, protocol)?;
+                return Ok(GroundTruth::Make3d { maps, protocol });
+            }
         };
         let Some(path) = &args.gt else {
             bail!("the KITTI protocols need --gt (from `monodist export-gt`)");
@@ -150,7 +174,9 @@ impl GroundTruth {
     /// The report of `pred` (from `source`) against this ground truth.
     fn evaluate(&self, pred: &Array, source: &Path, scaling: Scaling) -> Result<EvalReport> {
         match self {
-            GroundTruth::Make3d(maps) => Ok(make3d::evaluate_make3d(maps, pred)?),
+            GroundTruth::Make3d { maps, protocol } => {
+                Ok(make3d::evaluate_make3d(maps, pred, *protocol)?)
+            }
             GroundTruth::Kitti {
                 maps,
                 lines,
@@ -172,13 +198,36 @@ impl EvaluateArgs {
     fn protocol(&self) -> ProtocolArg {
         self.protocol.unwrap_or(ProtocolArg::Eigen)
     }
+
+    /// Make3D's test set, for the Make3D protocols.
+    fn make3d_root(&self) -> Result<&Path> {
+        match &self.make3d_root {
+            Some(root) => Ok(root),
+            None => bail!(
+                "the Make3D protocols need Make3D's test set: --eval-split make3d --data-path \
+                 ROOT, or --make3d-root ROOT"
+            ),
+        }
+    }
 }
 
-/// Turns --eval-split into the split file, protocol and ground truth it stands for, leaving
-/// whatever was given explicitly.
+/// Turns --eval-split into the split file, protocol and ground truth it stands for (for
+/// Make3D: its root, --data-path), leaving whatever was given explicitly.
 fn resolve_eval_split(args: &mut EvaluateArgs) -> Result<()> {
-    let Some(split) = args.eval_split else {
-        return Ok(());
+    let split = match args.eval_split {
+        None => return Ok(()),
+        Some(Split::Make3d) => {
+            let protocol = *args.protocol.get_or_insert(ProtocolArg::Monodepth2);
+            if protocol.make3d().is_none() {
+                bail!("--eval-split make3d is evaluated by --protocol monodepth2 or authors");
+            }
+            if args.make3d_root.is_none() {
+                args.make3d_root = args.inference.data_path.clone();
+            }
+            println!("-> Evaluating Make3D ({})", args.make3d_root()?.display());
+            return Ok(());
+        }
+        Some(Split::Kitti(split)) => split,
     };
     let dir = args
         .splits_dir
@@ -189,8 +238,11 @@ fn resolve_eval_split(args: &mut EvaluateArgs) -> Result<()> {
         KittiProtocol::Eigen => ProtocolArg::Eigen,
         KittiProtocol::EigenBenchmark => ProtocolArg::EigenBenchmark,
     });
-    if *protocol == ProtocolArg::Make3d {
-        bail!("--eval-split names a KITTI split; the Make3D protocol reads --make3d-root");
+    if protocol.make3d().is_some() {
+        bail!(
+            "--eval-split {} is a KITTI split: its protocols are eigen and eigen-benchmark",
+            split.name()
+        );
     }
     println!(
         "-> Evaluating the {} split ({})",
@@ -211,8 +263,11 @@ fn predictions(args: &EvaluateArgs) -> Result<(Array, &Path)> {
             Ok((read_npy(path)?, path))
         }
         (None, Some(weights)) => {
-            if args.protocol() == ProtocolArg::Make3d {
-                bail!("--weights evaluates KITTI splits; for Make3D pass --pred-disps");
+            if let Some(protocol) = args.protocol().make3d() {
+                return Ok((
+                    predict_make3d(weights, args.make3d_root()?, protocol, args)?,
+                    weights,
+                ));
             }
             let Some(split) = &args.split_file else {
                 bail!(
@@ -220,12 +275,28 @@ fn predictions(args: &EvaluateArgs) -> Result<(Array, &Path)> {
                 );
             };
             Ok((
-                run_network(weights, &read_split(split)?, &args.inference)?,
+                predict_split(weights, &read_split(split)?, &args.inference)?,
                 weights,
             ))
         }
         (None, None) => unreachable!("clap requires --pred-disps or --weights"),
     }
+}
+
+/// Every Make3D test image of `root` predicted with `weights`, in list order, each seen as
+/// `protocol` shows it to the network.
+fn predict_make3d(
+    weights: &Path,
+    root: &Path,
+    protocol: Make3dProtocol,
+    args: &EvaluateArgs,
+) -> Result<Array> {
+    let paths: Vec<PathBuf> = make3d::read_test_names(root)?
+        .iter()
+        .map(|name| make3d::image_path(root, name))
+        .collect();
+    let load = |i: usize, size| make3d::load_input(&paths[i], protocol, size);
+    run_network(weights, paths.len(), &load, &args.inference)
 }
 
 fn print_report(report: &EvalReport) {

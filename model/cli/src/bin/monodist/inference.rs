@@ -9,7 +9,10 @@ use clap::Args;
 use config::{BackendKind, Decoder, Encoder, MonodepthConfig};
 use data::kitti::{KittiRaw, SplitEntry};
 use data::npy::Array;
-use eval::predict::{Checkpoint, DepthRange, MAX_DEPTH, MIN_DEPTH, Trained, predict_disparities};
+use eval::predict::{
+    Checkpoint, DepthRange, LoadInput, MAX_DEPTH, MIN_DEPTH, Trained, load_input,
+    predict_disparities,
+};
 use model::backend::{BackendTask, parse_compiled, run_on};
 
 use crate::progress_bar;
@@ -99,11 +102,28 @@ pub fn load_checkpoint(weights: &Path, args: &InferenceArgs) -> Result<Checkpoin
     Ok(checkpoint)
 }
 
-/// Loads the checkpoint and predicts every entry on the chosen backend.
-pub fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs) -> Result<Array> {
+/// Loads the checkpoint and predicts every entry of a KITTI split on the chosen backend.
+pub fn predict_split(
+    weights: &Path,
+    entries: &[SplitEntry],
+    args: &InferenceArgs,
+) -> Result<Array> {
     let Some(data_path) = &args.data_path else {
         bail!("predicting needs --data-path, the KITTI root holding the split's images");
     };
+    let raw = KittiRaw::new(data_path);
+    let load = |i: usize, (height, width)| load_input(&raw, &entries[i], height, width);
+    run_network(weights, entries.len(), &load, args)
+}
+
+/// Loads the checkpoint and predicts images `0..count`, as `load` reads them, on the chosen
+/// backend.
+pub fn run_network(
+    weights: &Path,
+    count: usize,
+    load: &LoadInput,
+    args: &InferenceArgs,
+) -> Result<Array> {
     let checkpoint = load_checkpoint(weights, args)?;
     let trained = &checkpoint.trained;
     println!(
@@ -116,8 +136,8 @@ pub fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs)
     );
     struct Predict<'a> {
         checkpoint: Checkpoint,
-        raw: KittiRaw,
-        entries: &'a [SplitEntry],
+        count: usize,
+        load: &'a LoadInput<'a>,
         args: &'a InferenceArgs,
     }
     impl BackendTask for Predict<'_> {
@@ -129,12 +149,12 @@ pub fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs)
         ) -> Result<Array> {
             let trained = self.checkpoint.trained.clone();
             let net = self.checkpoint.depth_net::<B::InnerBackend>(&device)?;
-            let bar = progress_bar(self.entries.len(), "predicting");
+            let bar = progress_bar(self.count, "predicting");
             let pred = predict_disparities(
                 &net,
                 &device,
-                &self.raw,
-                self.entries,
+                self.count,
+                self.load,
                 (trained.height, trained.width),
                 trained.depth_range,
                 self.args.batch_size,
@@ -147,8 +167,8 @@ pub fn run_network(weights: &Path, entries: &[SplitEntry], args: &InferenceArgs)
     }
     let task = Predict {
         checkpoint,
-        raw: KittiRaw::new(data_path),
-        entries,
+        count,
+        load,
         args,
     };
     run_on(args.backend, args.device, task)?

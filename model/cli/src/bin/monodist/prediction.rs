@@ -10,7 +10,7 @@ use data::kitti::read_split;
 use data::npy::write_npy;
 
 use crate::depth_pictures;
-use crate::inference::{InferenceArgs, run_network};
+use crate::inference::{InferenceArgs, predict_split};
 
 /// Predicts for a split (--split-file) or for pictures (--image-path), never both.
 #[derive(Args)]
@@ -72,7 +72,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
         .expect("clap requires --split-file or --image-path");
     let out = args.out.unwrap_or_else(|| "pred_disps.npy".into());
     let entries = read_split(split_file)?;
-    let pred = run_network(&args.weights, &entries, &args.inference)?;
+    let pred = predict_split(&args.weights, &entries, &args.inference)?;
     write_npy(&out, &pred)?;
     println!(
         "-> Saved {} disparity maps ({}x{}) to {}",
