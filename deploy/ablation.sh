@@ -21,7 +21,9 @@ height="${HEIGHT:-64}" width="${WIDTH:-192}" batch="${BATCH:-2}"
 epochs="${EPOCHS:-3}" steps="${STEPS:-20}" backend="${BACKEND:-cpu}"
 
 if [ -z "${BIN:-}" ]; then
-  cargo build --release -p coordinator -p worker -p monodist --bin coordinator --bin worker --bin monodist
+  # The workspace's default members, as `cargo test --release` resolves them: nothing rebuilds
+  # after the tests (naming packages would resolve other features and rebuild burn).
+  cargo build --release
 fi
 bin="${BIN:-target/release}"
 data="$out/data"

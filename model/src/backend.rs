@@ -84,18 +84,19 @@ pub fn run_on<T: BackendTask>(
     index: usize,
     task: T,
 ) -> Result<T::Output, BackendError> {
-    use burn::backend::Autodiff;
+    // A build without backends uses neither `task` nor Autodiff.
     let _ = &task;
     check_device(kind, index)?;
     match kind {
         #[cfg(feature = "cpu")]
-        BackendKind::Cpu => Ok(task.run::<Autodiff<Cpu>>(Default::default())),
+        BackendKind::Cpu => Ok(task.run::<burn::backend::Autodiff<Cpu>>(Default::default())),
         #[cfg(feature = "cuda")]
         BackendKind::Cuda => {
-            Ok(task.run::<Autodiff<Cuda>>(burn::backend::cuda::CudaDevice::new(index)))
+            Ok(task
+                .run::<burn::backend::Autodiff<Cuda>>(burn::backend::cuda::CudaDevice::new(index)))
         }
         #[cfg(feature = "wgpu")]
-        BackendKind::Wgpu => Ok(task.run::<Autodiff<Wgpu>>(wgpu_device(index))),
+        BackendKind::Wgpu => Ok(task.run::<burn::backend::Autodiff<Wgpu>>(wgpu_device(index))),
         #[allow(unreachable_patterns)]
         other => Err(BackendError::NotCompiled {
             requested: other.name().to_string(),
