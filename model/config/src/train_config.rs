@@ -283,8 +283,9 @@ pub struct MethodConfig {
     pub variant: Variant,
     /// Two-stage distillation's frozen teacher, from a finished run: it teaches from the first
     /// epoch and is never updated. `None`: self-reference, each epoch's teacher the student at
-    /// the end of the one before.
-    #[serde(default)]
+    /// the end of the one before. Recorded only when set: runs of one stage record what they
+    /// always did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_weights: Option<TeacherWeights>,
 }
 
