@@ -546,7 +546,7 @@ impl Args {
         config.tie_break_noise &= !self.no_tie_break_noise;
         self.apply_method_switches(&mut config);
         if let Some(dir) = &self.teacher_weights {
-            let teacher = frozen_teacher(dir, &config)
+            let teacher = TeacherWeights::record(dir)
                 .with_context(|| format!("--teacher-weights {}", dir.display()))?;
             config.method.teacher_weights = Some(teacher);
         }
@@ -974,31 +974,13 @@ fn validate(config: &TrainConfig) -> Result<()> {
     Ok(())
 }
 
-/// The frozen teacher in `dir`, recorded with its digest: the run's networks, a checkpoint
-/// verified against its manifest.
-fn frozen_teacher(dir: &Path, config: &TrainConfig) -> Result<TeacherWeights> {
-    let folder = WeightsFolder::open(dir)?;
+/// The recorded teacher's folder holds what it held when the run began, and the run's
+/// networks (a checkpoint verified against its manifest, as --resume verifies one).
+fn check_frozen_teacher(teacher: &TeacherWeights, config: &TrainConfig) -> Result<()> {
+    let folder = teacher.verify()?;
     folder.check_fits(&config.model)?;
     if let FolderKind::Checkpoint(_) = folder.kind {
-        crate::checkpoint::load(dir)?;
-    }
-    let sha256 = folder.sha256().context("reading its weights")?;
-    Ok(TeacherWeights {
-        folder: dir.to_path_buf(),
-        sha256,
-    })
-}
-
-/// The recorded teacher's folder holds what it held when the run began.
-fn check_frozen_teacher(teacher: &TeacherWeights, config: &TrainConfig) -> Result<()> {
-    let found = frozen_teacher(&teacher.folder, config)?;
-    if found.sha256 != teacher.sha256 {
-        bail!(
-            "its weights changed since the run began (SHA-256 {}, recorded {}): the teacher \
-             must stay the one the run was started with",
-            found.sha256,
-            teacher.sha256
-        );
+        crate::checkpoint::load(&teacher.folder)?;
     }
     Ok(())
 }

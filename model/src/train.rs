@@ -11,7 +11,7 @@ use std::hash::Hasher;
 use burn::module::{AutodiffModule, Module};
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{DType, Int, Tensor, TensorData};
-use config::weights_folder::WeightsFolder;
+use config::weights_folder::TeacherError;
 use config::{MaskKind, MvcSources, TeacherFrames, TeacherNorm, TeacherWeights, TrainConfig};
 use data::batch_draws_seed;
 use data::image_io::PlanarValue;
@@ -547,27 +547,13 @@ pub enum TrainError {
     /// The configured `load_weights` folder cannot be read or does not hold these networks.
     #[error(transparent)]
     WeightsFolder(#[from] folder_weights::LoadError),
-    /// The frozen teacher's folder cannot be read.
-    #[error("cannot read the teacher's weights in {}: {source}", folder.display())]
-    TeacherUnreadable {
+    /// The frozen teacher's folder cannot be used.
+    #[error("the frozen teacher in {}: {problem}", folder.display())]
+    FrozenTeacher {
         /// The folder.
         folder: std::path::PathBuf,
-        /// Why.
-        source: std::io::Error,
-    },
-    /// The frozen teacher's folder no longer holds the weights the run began with.
-    #[error(
-        "the teacher's weights in {} changed since the run began (SHA-256 {found}, recorded \
-         {recorded}): a frozen teacher stays the one the run started with",
-        folder.display()
-    )]
-    TeacherChanged {
-        /// The folder.
-        folder: std::path::PathBuf,
-        /// The digest the run recorded.
-        recorded: String,
-        /// The digest of what it holds now.
-        found: String,
+        /// What is wrong with it.
+        problem: TeacherError,
     },
     /// A flat vector (gradient, statistics, moment) has the wrong length for this network.
     #[error("{what} has {actual} values; this network needs {expected}")]
@@ -826,21 +812,12 @@ impl<B: AutodiffBackend> Replica<B> {
     /// Make the teacher the configured frozen one, from its folder, refusing a folder whose
     /// files changed since the run recorded their digest.
     fn load_frozen_teacher(&mut self, recorded: &TeacherWeights) -> Result<(), TrainError> {
-        let folder =
-            WeightsFolder::open(&recorded.folder).map_err(folder_weights::LoadError::from)?;
-        let found = folder
-            .sha256()
-            .map_err(|source| TrainError::TeacherUnreadable {
+        recorded
+            .verify()
+            .map_err(|problem| TrainError::FrozenTeacher {
                 folder: recorded.folder.clone(),
-                source,
+                problem,
             })?;
-        if found != recorded.sha256 {
-            return Err(TrainError::TeacherChanged {
-                folder: recorded.folder.clone(),
-                recorded: recorded.sha256.clone(),
-                found,
-            });
-        }
         let mut teacher = Monodepth::<B::InnerBackend>::init(&self.config.model, &self.device);
         folder_weights::load(&recorded.folder, &mut teacher, &self.config.model)?;
         self.load_teacher_tensors(named_tensors(&teacher))

@@ -414,16 +414,23 @@ fn write_checkpoint(dir: &std::path::Path, replica: &Replica<B>) {
     std::fs::write(dir.join("config.json"), config).unwrap();
 }
 
+/// A replica one step away from its initial weights (on the batch of `seed`), written to `dir`
+/// as a checkpoint.
+fn trained_checkpoint(dir: &std::path::Path, seed: u64) -> Replica<B> {
+    let mut trained = Replica::<B>::new(&tiny_config(), &Default::default()).unwrap();
+    let (_, grads) = trained.gradients(vec![random_batch(seed, 2)], 0);
+    trained.apply(grads, 0);
+    write_checkpoint(dir, &trained);
+    trained
+}
+
 /// `--load-weights` from a checkpoint folder: the replica starts from its weights exactly,
 /// whatever its own seed would have given.
 #[test]
 fn a_replica_told_to_load_a_checkpoint_starts_from_its_weights() {
     let device = Default::default();
     let folder = tempfile::tempdir().unwrap();
-    let mut trained = Replica::<B>::new(&tiny_config(), &device).unwrap();
-    let (_, grads) = trained.gradients(vec![random_batch(7, 2)], 0);
-    trained.apply(grads, 0);
-    write_checkpoint(folder.path(), &trained);
+    let trained = trained_checkpoint(folder.path(), 7);
     // The optimizer state beside it is named, not read.
     std::fs::write(folder.path().join("optimizer.safetensors"), b"unread").unwrap();
 
@@ -448,20 +455,9 @@ fn a_replica_told_to_load_a_checkpoint_starts_from_its_weights() {
 fn a_frozen_teacher_teaches_from_the_first_epoch_and_must_not_change() {
     let device = Default::default();
     let folder = tempfile::tempdir().unwrap();
-    let mut trained = Replica::<B>::new(&tiny_config(), &device).unwrap();
-    let (_, grads) = trained.gradients(vec![random_batch(8, 2)], 0);
-    trained.apply(grads, 0);
-    write_checkpoint(folder.path(), &trained);
-    let sha256 = WeightsFolder::open(folder.path())
-        .unwrap()
-        .sha256()
-        .unwrap();
-
+    let trained = trained_checkpoint(folder.path(), 8);
     let mut config = tiny_config();
-    config.method.teacher_weights = Some(TeacherWeights {
-        folder: folder.path().into(),
-        sha256,
-    });
+    config.method.teacher_weights = Some(TeacherWeights::record(folder.path()).unwrap());
     let mut frozen = Replica::<B>::new(&config, &device).unwrap();
     // The same student (burn's seed is global: tests beside this one draw from it too).
     let mut reference = Replica::<B>::new(&tiny_config(), &device).unwrap();

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use crate::architecture::{Decoder, MonodepthConfig};
 use crate::checkpoint_files::{CONFIG, OPTIMIZER, WEIGHTS};
-use crate::train_config::TrainConfig;
+use crate::train_config::{TeacherWeights, TrainConfig};
 
 /// Monodepth2's four networks, each saved by `save_model` as `NAME.pth`; their keys are read
 /// as `NAME.` + the state dict's key, the names the `model` crate's `load_monodepth2` maps.
@@ -144,7 +144,7 @@ impl WeightsFolder {
     }
 
     /// SHA-256 of [`files`](Self::files)' bytes one after the other, as hex: what a frozen
-    /// teacher is recorded with ([`crate::TeacherWeights`]).
+    /// teacher is recorded with ([`TeacherWeights`]).
     pub fn sha256(&self) -> std::io::Result<String> {
         use sha2::{Digest, Sha256};
         let mut hasher = Sha256::new();
@@ -162,6 +162,58 @@ impl WeightsFolder {
             .iter()
             .map(|name| self.dir.join(name))
             .find(|path| path.is_file())
+    }
+}
+
+/// Why a frozen teacher's folder cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum TeacherError {
+    /// The folder holds no weights.
+    #[error(transparent)]
+    Folder(#[from] WeightsFolderError),
+    /// Its weight files cannot be read.
+    #[error("cannot read its weights: {error}")]
+    Unreadable {
+        /// Why.
+        error: std::io::Error,
+    },
+    /// The folder no longer holds the weights the run began with.
+    #[error(
+        "its weights changed since the run began (SHA-256 {found}, recorded {recorded}): a \
+         frozen teacher stays the one the run started with"
+    )]
+    Changed {
+        /// The digest the run recorded.
+        recorded: String,
+        /// The digest of what it holds now.
+        found: String,
+    },
+}
+
+impl TeacherWeights {
+    /// The teacher in `dir`, recorded with the digest of its weight files.
+    pub fn record(dir: &Path) -> Result<Self, TeacherError> {
+        let folder = WeightsFolder::open(dir)?;
+        let sha256 = folder
+            .sha256()
+            .map_err(|error| TeacherError::Unreadable { error })?;
+        Ok(TeacherWeights {
+            folder: dir.to_path_buf(),
+            sha256,
+        })
+    }
+
+    /// The recorded folder, opened, refused unless its weight files still have the recorded
+    /// digest: what a run that records a frozen teacher checks whenever it starts.
+    pub fn verify(&self) -> Result<WeightsFolder, TeacherError> {
+        let found = TeacherWeights::record(&self.folder)?;
+        if found.sha256 != self.sha256 {
+            return Err(TeacherError::Changed {
+                recorded: self.sha256.clone(),
+                found: found.sha256,
+            });
+        }
+        Ok(WeightsFolder::open(&self.folder)?)
     }
 }
 

@@ -22,10 +22,10 @@ use rayon::prelude::*;
 use super::{
     EvalError, EvalReport, KittiProtocol, Scaling, evaluate_kitti, resize_nearest, scale_and_clamp,
 };
-use crate::predict::PredictError;
+use crate::predict::{PredictError, planar_input};
 use data::DataError;
 use data::gt::DepthMap;
-use data::image_io::{read_rgb, resize_rgb, write_planar};
+use data::image_io::read_rgb;
 use data::npy::Array;
 
 /// Make3D depths are capped at 70 m.
@@ -111,10 +111,7 @@ pub fn load_input(
         let rows = (w / 2).min(h);
         image = image::imageops::crop_imm(&image, 0, (h - rows) / 2, w, rows).to_image();
     }
-    let resized = resize_rgb(&image, width as u32, height as u32);
-    let mut planar = vec![0.0; 3 * height * width];
-    write_planar(&resized, &mut planar);
-    Ok(planar)
+    Ok(planar_input(&image, height, width))
 }
 
 /// The depth channel of one `depth_sph_corr-*.mat`, uncropped (55 x 305).

@@ -19,6 +19,7 @@ use data::DataError;
 use data::image_io::{read_rgb, resize_rgb, write_planar};
 use data::kitti::{KittiRaw, SplitEntry};
 use data::npy::Array;
+use image::RgbImage;
 use model::folder_weights;
 use model::folder_weights::load_monodepth2;
 use model::nets::{DepthNet, Monodepth};
@@ -214,10 +215,16 @@ pub fn load_image(
 ) -> Result<(Vec<f32>, (usize, usize)), PredictError> {
     let original = read_rgb(path)?;
     let size = (original.height() as usize, original.width() as usize);
-    let image = resize_rgb(&original, width as u32, height as u32);
+    Ok((planar_input(&original, height, width), size))
+}
+
+/// `image` as the network's input: resized to `height` x `width` (Lanczos, as the loader
+/// resizes), planar `[3, height, width]` in [0, 1].
+pub fn planar_input(image: &RgbImage, height: usize, width: usize) -> Vec<f32> {
+    let resized = resize_rgb(image, width as u32, height as u32);
     let mut planar = vec![0.0; 3 * height * width];
-    write_planar(&image, &mut planar);
-    Ok((planar, size))
+    write_planar(&resized, &mut planar);
+    planar
 }
 
 /// Mirrors each row of a stack of `h x w` planes.
